@@ -1,0 +1,96 @@
+"""Stage configurations: one dataclass per workflow section, defaults are the paper's values.
+
+The field names are the workflow YAML keys; `schemas/workflow.schema.json` mirrors them
+and `pipeline.workflow` loads and validates the YAML into these records.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass(frozen=True)
+class SourceConfig:
+    """One map source. `kind`: random | pcd | rosbag | mesh. Kind-specific options live in `options`."""
+
+    kind: str
+    name: str
+    path: str | None = None  # file or bag folder (pcd, rosbag, mesh), relative to the workflow file
+    environment: str | None = None  # sim, forest, urban, indoor, other; inferred when None
+    n_tiles: int = 10  # tiles drawn from this source
+    options: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class TileConfig:
+    size: tuple[float, float, float] = (12.5, 12.5, 5.0)
+    voxel: float = 0.1  # downsampling resolution of tile points [m]
+    safety_radius: float = 0.3  # obstacle inflation for all collision queries [m]
+    grid_resolution: float = 0.1  # collision grid cell [m]
+    min_points: int = 500
+    min_free_fraction: float = 0.2  # free volume fraction after inflation
+    max_attempts: int = 20  # crop positions tried per requested tile
+
+
+@dataclass(frozen=True)
+class QueryConfig:
+    per_tile: int = 100
+    min_distance: float | None = None  # None: half the tile's xy diagonal
+    margin: float = 0.5  # distance of start/goal from the tile boundary [m]
+    boundary: str = "rest"  # rest | nonrest
+    max_attempts: int = 200  # draws per query before rejecting it
+
+
+@dataclass(frozen=True)
+class PathConfig:
+    planner: str = "InformedRRTstar"
+    max_iterations: int = 4000  # work budget per query (planner iterations), never wall time
+    range: float = 1.5  # RRT* extension length [m]
+    check_resolution: float = 0.05  # motion check step [m]
+    simplify: bool = True
+
+
+@dataclass(frozen=True)
+class CorridorConfig:
+    max_segments: int = 5  # M_max
+    max_faces: int = 50  # F_max
+    step: float = 2.0  # path step between polytope seeds [m]
+    local_box: float = 3.0  # half-size of the local inflation box [m]
+    min_overlap: float = 0.1  # interior margin required between consecutive polytopes [m]
+
+
+@dataclass(frozen=True)
+class LabelConfig:
+    order: str = "jerk"  # jerk (kappa 3, degree 5) | snap (kappa 4, degree 7)
+    v_max: float = 4.0
+    a_max: float = 6.0
+    j_max: float = 8.0
+    w_t: float = 17.5
+    n_res: int = 20
+    max_iterations: int = 500  # L-BFGS iteration budget
+    tolerance: float = 1e-6
+
+    @property
+    def kappa(self) -> int:
+        return {"jerk": 3, "snap": 4}[self.order]
+
+
+@dataclass(frozen=True)
+class ShardConfig:
+    tiles_per_shard: int = 4
+    compression: str = "gzip"
+
+
+@dataclass(frozen=True)
+class Workflow:
+    name: str
+    seed: int
+    sources: tuple[SourceConfig, ...]
+    tile: TileConfig = TileConfig()
+    queries: QueryConfig = QueryConfig()
+    path: PathConfig = PathConfig()
+    corridor: CorridorConfig = CorridorConfig()
+    label: LabelConfig = LabelConfig()
+    shards: ShardConfig = ShardConfig()
+    base_dir: str = "."  # folder of the workflow file; relative source paths resolve against it

@@ -1,0 +1,82 @@
+"""Records passed between stages. Everything is in the tile frame (DESIGN.md), float64 unless noted."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+STAGES: tuple[str, ...] = ("tiles", "queries", "paths", "corridors", "labels")
+
+
+@dataclass
+class Reject:
+    """A query (or tile, query = -1) that a stage could not serve: counted and stored, never dropped."""
+
+    tile: int
+    query: int
+    stage: str
+    reason: str
+
+
+@dataclass
+class Tile:
+    """A cropped, re-centred map: `points` (P,3) float32 in the tile frame, `origin` its centre in the map frame."""
+
+    tile_id: str
+    environment: str
+    source: str
+    origin: np.ndarray
+    points: np.ndarray
+
+
+@dataclass
+class Query:
+    """A start/goal pair; states are (3, kappa): [axis, derivative 0..kappa-1]."""
+
+    index: int
+    start: np.ndarray
+    goal: np.ndarray
+
+
+@dataclass
+class Corridor:
+    """Overlapping H-polytopes covering a path: hpolys[i] is (F_i, 4) rows [nx, ny, nz, b], n.x <= b, |n| = 1."""
+
+    hpolys: list[np.ndarray]
+
+    @property
+    def n_segments(self) -> int:
+        return len(self.hpolys)
+
+
+@dataclass
+class Label:
+    """The reference time allocation of a corridor and the trajectory it gives."""
+
+    ref_times: np.ndarray  # (M,) durations > 0
+    coeffs: np.ndarray  # (M, 3, 2*kappa) ascending powers, t in [0, dt_i]
+    total_time: float
+    control_effort: float
+    objective: float
+    qp_feasible: bool
+    qp_effort: float = float("nan")  # control effort of the fixed-time QP solution (nan when infeasible)
+    iterations: int = 0
+
+
+@dataclass
+class Sample:
+    """One finished training sample: a query with its path, corridor and label."""
+
+    tile: int
+    query: Query
+    path: np.ndarray  # (K, 3)
+    corridor: Corridor
+    label: Label
+
+
+@dataclass
+class StageTimes:
+    """Seconds spent per stage, summed over the work of a shard (for reports, never for results)."""
+
+    seconds: dict[str, float] = field(default_factory=lambda: {s: 0.0 for s in STAGES})

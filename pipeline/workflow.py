@@ -1,0 +1,232 @@
+"""Workflow files: YAML checked against `schemas/workflow.schema.json`, loaded into `pipeline.config` records.
+
+Errors are one line naming the file, the line and the dotted key, e.g.
+`workflows/demo.yaml:14: label.v_max: -1 is less than or equal to the minimum of 0`.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import math
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+import yaml
+
+from pipeline.config import (
+    CorridorConfig,
+    LabelConfig,
+    PathConfig,
+    QueryConfig,
+    ShardConfig,
+    SourceConfig,
+    TileConfig,
+    Workflow,
+)
+
+SCHEMA_DIR = Path(__file__).resolve().parent.parent / "schemas"
+SECTIONS: dict[str, type] = {
+    "tile": TileConfig,
+    "queries": QueryConfig,
+    "path": PathConfig,
+    "corridor": CorridorConfig,
+    "label": LabelConfig,
+    "shards": ShardConfig,
+}
+
+
+class ConfigError(Exception):
+    """A workflow that cannot be used; the message is one line naming the file and key."""
+
+
+@cache
+def workflow_schema() -> dict[str, Any]:
+    return json.loads((SCHEMA_DIR / "workflow.schema.json").read_text())
+
+
+def _key_lines(node: yaml.Node, prefix: tuple = ()) -> dict[tuple, int]:
+    """Map each key path in a composed YAML tree to its 1-based line."""
+    lines: dict[tuple, int] = {prefix: node.start_mark.line + 1}
+    if isinstance(node, yaml.MappingNode):
+        for key_node, value_node in node.value:
+            path = prefix + (key_node.value,)
+            lines.update(_key_lines(value_node, path))
+            lines[path] = key_node.start_mark.line + 1
+    elif isinstance(node, yaml.SequenceNode):
+        for i, item in enumerate(node.value):
+            lines.update(_key_lines(item, prefix + (i,)))
+    return lines
+
+
+def _dotted(path: tuple) -> str:
+    return ".".join(str(p) for p in path) or "(top level)"
+
+
+def _parse_yaml(text: str, label: str) -> tuple[Any, dict[tuple, int]]:
+    try:
+        node = yaml.compose(text, Loader=yaml.SafeLoader)
+        data = yaml.load(text, Loader=yaml.SafeLoader)
+    except yaml.MarkedYAMLError as exc:
+        mark = exc.problem_mark or exc.context_mark
+        where = f"{label}:{mark.line + 1}" if mark else label
+        raise ConfigError(f"{where}: invalid YAML: {exc.problem or exc.context}") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{label}: invalid YAML: {str(exc).splitlines()[0]}") from None
+    return data, (_key_lines(node) if node is not None else {})
+
+
+def apply_override(data: dict[str, Any], assignment: str) -> None:
+    """Apply one `--set dotted.key=value` (value parsed as YAML) to the raw workflow dict."""
+    key, sep, raw = assignment.partition("=")
+    if not sep or not key:
+        raise ConfigError(f"--set {assignment}: expected dotted.key=value")
+    try:
+        value = yaml.safe_load(raw)
+    except yaml.YAMLError:
+        raise ConfigError(f"--set {key}: value {raw!r} is not valid YAML") from None
+    parts: list[str | int] = [int(p) if p.isdigit() else p for p in key.split(".")]
+    target: Any = data
+    for i, part in enumerate(parts[:-1]):
+        try:
+            target = target[part]
+        except (KeyError, IndexError, TypeError):
+            if isinstance(target, dict) and isinstance(part, str):
+                target = target.setdefault(part, {})
+            else:
+                raise ConfigError(f"--set {key}: {_dotted(tuple(parts[: i + 1]))} does not exist") from None
+    last = parts[-1]
+    if isinstance(target, list):
+        if not isinstance(last, int) or last >= len(target):
+            raise ConfigError(f"--set {key}: no item {last} in {_dotted(tuple(parts[:-1]))}")
+        target[last] = value
+    elif isinstance(target, dict):
+        target[str(last)] = value
+    else:
+        raise ConfigError(f"--set {key}: {_dotted(tuple(parts[:-1]))} is not a mapping")
+
+
+def _first_error(data: Any, lines: dict[tuple, int], label: str) -> str | None:
+    validator = jsonschema.Draft202012Validator(workflow_schema())
+    errors = sorted(validator.iter_errors(data), key=lambda e: (len(e.absolute_path), list(map(str, e.absolute_path))))
+    if not errors:
+        return None
+    err = errors[0]
+    # Descend into anyOf/allOf wrappers so the message names the innermost cause.
+    while err.context:
+        err = sorted(err.context, key=lambda e: -len(e.absolute_path))[0]
+    path = tuple(err.absolute_path)
+    if err.validator == "additionalProperties":
+        extra = sorted(set(err.instance) - set(err.schema.get("properties", {})))
+        if extra:
+            path = path + (extra[0],)
+            msg = f"unknown key {extra[0]!r}"
+            return f"{_where(label, lines, path)}: {_dotted(path)}: {msg}"
+    return f"{_where(label, lines, path)}: {_dotted(path)}: {err.message}"
+
+
+def _where(label: str, lines: dict[tuple, int], path: tuple) -> str:
+    for cut in range(len(path), -1, -1):
+        if path[:cut] in lines:
+            return f"{label}:{lines[path[:cut]]}"
+    return label
+
+
+def _finite_numbers(value: Any, path: tuple = ()) -> tuple | None:
+    """The path of the first NaN/inf number in `value`, JSON Schema accepts them as numbers."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return path
+    if isinstance(value, dict):
+        items = value.items()
+    elif isinstance(value, list):
+        items = enumerate(value)
+    else:
+        return None
+    for k, v in items:
+        bad = _finite_numbers(v, path + (k,))
+        if bad is not None:
+            return bad
+    return None
+
+
+def _section(cls: type, values: dict[str, Any]):
+    kwargs = dict(values)
+    if cls is TileConfig and "size" in kwargs:
+        kwargs["size"] = tuple(float(x) for x in kwargs["size"])
+    return cls(**kwargs)
+
+
+def _sources(raw: list[dict[str, Any]], label: str, lines: dict[tuple, int]) -> tuple[SourceConfig, ...]:
+    out: list[SourceConfig] = []
+    seen: set[str] = set()
+    for i, entry in enumerate(raw):
+        name = entry.get("name") or (Path(entry["path"]).stem if entry.get("path") else entry["kind"])
+        name = name.replace(" ", "_")
+        if name in seen:
+            path = ("sources", i, "name")
+            raise ConfigError(f"{_where(label, lines, path)}: sources.{i}.name: duplicate source name {name!r}")
+        seen.add(name)
+        out.append(
+            SourceConfig(
+                kind=entry["kind"],
+                name=name,
+                path=entry.get("path"),
+                environment=entry.get("environment"),
+                n_tiles=entry.get("n_tiles", SourceConfig.n_tiles),
+                options=dict(entry.get("options") or {}),
+            )
+        )
+    return tuple(out)
+
+
+def workflow_from_dict(data: Any, label: str = "<workflow>", lines: dict[tuple, int] | None = None, base_dir: str = ".") -> Workflow:
+    """Validate a raw workflow mapping and build the `Workflow` record."""
+    lines = lines or {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{label}: expected a mapping of workflow keys, got {type(data).__name__}")
+    bad = _finite_numbers(data)
+    if bad is not None:
+        raise ConfigError(f"{_where(label, lines, bad)}: {_dotted(bad)}: NaN and infinity are not allowed")
+    problem = _first_error(data, lines, label)
+    if problem:
+        raise ConfigError(problem)
+    sections = {key: _section(cls, data.get(key) or {}) for key, cls in SECTIONS.items()}
+    return Workflow(name=data["name"], seed=int(data["seed"]), sources=_sources(data["sources"], label, lines), base_dir=base_dir, **sections)
+
+
+def load_workflow(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Workflow:
+    """Read, override (`--set`), validate and build a workflow file."""
+    path = Path(path)
+    label = str(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{label}: no such workflow file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{label}: cannot read workflow: {exc}") from None
+    data, lines = _parse_yaml(text, label)
+    if data is None:
+        raise ConfigError(f"{label}: the workflow file is empty")
+    data = copy.deepcopy(data)
+    for assignment in overrides:
+        if not isinstance(data, dict):
+            break
+        apply_override(data, assignment)
+    return workflow_from_dict(data, label, lines, base_dir=str(path.resolve().parent))
+
+
+def workflow_to_dict(wf: Workflow) -> dict[str, Any]:
+    """The resolved workflow as JSON-able data (stored in the manifest, reloadable by workflow_from_dict)."""
+    out: dict[str, Any] = {"name": wf.name, "seed": wf.seed, "sources": []}
+    for src in wf.sources:
+        entry = {k: v for k, v in dataclasses.asdict(src).items() if v is not None}
+        if entry.get("path") and not Path(entry["path"]).is_absolute():
+            entry["path"] = str(Path(wf.base_dir) / entry["path"])
+        out["sources"].append(entry)
+    for key in SECTIONS:
+        section = dataclasses.asdict(getattr(wf, key))
+        out[key] = {k: list(v) if isinstance(v, tuple) else v for k, v in section.items()}
+    return out

@@ -1,0 +1,105 @@
+"""Workflow loading: schema checks with file lines, --set overrides, defaults equal to the paper's."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+
+from pipeline.config import CorridorConfig, LabelConfig, QueryConfig, TileConfig
+from pipeline.workflow import SECTIONS, ConfigError, load_workflow, workflow_from_dict, workflow_schema, workflow_to_dict
+
+REPO = Path(__file__).resolve().parent.parent
+
+MINIMAL = """\
+name: t
+seed: 1
+sources:
+  - kind: random
+    n_tiles: 2
+label:
+  v_max: 3
+"""
+
+
+def write(tmp_path: Path, text: str) -> Path:
+    p = tmp_path / "wf.yaml"
+    p.write_text(text)
+    return p
+
+
+def test_paper_defaults():
+    assert TileConfig().size == (12.5, 12.5, 5.0)
+    assert QueryConfig().per_tile == 100
+    assert CorridorConfig().max_faces == 50 and CorridorConfig().max_segments == 5
+    lab = LabelConfig()
+    assert (lab.v_max, lab.a_max, lab.j_max, lab.w_t, lab.n_res, lab.kappa) == (4.0, 6.0, 8.0, 17.5, 20, 3)
+
+
+def test_schema_defaults_match_records():
+    """The schema documents the same defaults as the records the stages use."""
+    props = workflow_schema()["properties"]
+    for key, cls in SECTIONS.items():
+        schema_fields = props[key]["properties"]
+        record_fields = {f.name: f.default for f in dataclasses.fields(cls)}
+        assert set(schema_fields) == set(record_fields), key
+        for name, spec in schema_fields.items():
+            default = record_fields[name]
+            expected = list(default) if isinstance(default, tuple) else default
+            assert spec.get("default") == expected, f"{key}.{name}"
+
+
+def test_load_and_override(tmp_path):
+    wf = load_workflow(write(tmp_path, MINIMAL), ["label.order=snap", "sources.0.n_tiles=5", "queries.per_tile=7"])
+    assert wf.label.v_max == 3 and wf.label.kappa == 4
+    assert wf.sources[0].n_tiles == 5 and wf.sources[0].name == "random"
+    assert wf.queries.per_tile == 7
+    assert wf.tile.size == (12.5, 12.5, 5.0)
+
+
+def test_round_trip_through_dict(tmp_path):
+    wf = load_workflow(write(tmp_path, MINIMAL))
+    again = workflow_from_dict(workflow_to_dict(wf), base_dir=wf.base_dir)
+    assert again == wf
+
+
+@pytest.mark.parametrize(
+    "text, overrides, expected",
+    [
+        (MINIMAL.replace("v_max: 3", "v_max: -1"), [], r"wf.yaml:7: label.v_max: -1 is less than or equal to the minimum of 0"),
+        (MINIMAL.replace("v_max: 3", "vmax: 3"), [], r"wf.yaml:7: label.vmax: unknown key 'vmax'"),
+        (MINIMAL.replace("n_tiles: 2", "n_tiles: two"), [], r"wf.yaml:5: sources.0.n_tiles: 'two' is not of type 'integer'"),
+        (MINIMAL.replace("seed: 1", "seed: .nan"), [], r"wf.yaml:2: seed: NaN and infinity are not allowed"),
+        (MINIMAL, ["label.order=fast"], r"label.order: 'fast' is not one of \['jerk', 'snap'\]"),
+        (MINIMAL, ["sources.3.n_tiles=1"], r"--set sources.3.n_tiles: .*"),
+        (MINIMAL, ["novalue"], r"--set novalue: expected dotted.key=value"),
+        (MINIMAL.replace("kind: random", "kind: pcd"), [], r"sources.0: 'path' is a required property"),
+        ("name: t\nseed: 1\nsources: []\n", [], r"wf.yaml:3: sources: \[\] should be non-empty"),
+        ("name: t\nseed: !!python/object/apply:os.system ['true']\nsources: []\n", [], r"wf.yaml:2: invalid YAML"),
+        ("name: [unclosed\n", [], r"wf.yaml:2: invalid YAML"),
+        ("", [], r"wf.yaml: the workflow file is empty"),
+        ("- a\n- b\n", [], r"expected a mapping"),
+    ],
+)
+def test_errors_name_file_line_and_key(tmp_path, text, overrides, expected):
+    with pytest.raises(ConfigError, match=expected) as info:
+        load_workflow(write(tmp_path, text), overrides)
+    assert "\n" not in str(info.value)
+
+
+def test_duplicate_source_names(tmp_path):
+    text = "name: t\nseed: 1\nsources:\n  - kind: random\n  - kind: random\n"
+    with pytest.raises(ConfigError, match=r"wf.yaml:5: sources.1.name: duplicate source name 'random'"):
+        load_workflow(write(tmp_path, text))
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(ConfigError, match="no such workflow file"):
+        load_workflow(tmp_path / "nope.yaml")
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in (REPO / "workflows").glob("*.yaml")))
+def test_shipped_workflows_are_valid(name):
+    wf = load_workflow(REPO / "workflows" / name)
+    assert wf.sources
