@@ -1,0 +1,14 @@
+# allocgen worker / scheduler / build image: the same pinned environment as `make`.
+FROM python:3.11-slim-bookworm
+RUN apt-get update && apt-get install -y --no-install-recommends libusb-1.0-0 libgomp1 && rm -rf /var/lib/apt/lists/*
+WORKDIR /opt/allocgen
+COPY requirements.lock pyproject.toml README.md ./
+RUN pip install --no-cache-dir -r requirements.lock
+COPY pipeline ./pipeline
+COPY storage ./storage
+COPY schemas ./schemas
+COPY workflows ./workflows
+COPY tests/fixtures ./tests/fixtures
+RUN pip install --no-cache-dir --no-deps -e .
+ENV PYTHONUNBUFFERED=1
+CMD ["dask", "worker", "tcp://scheduler:8786", "--nthreads", "1"]

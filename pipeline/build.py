@@ -1,0 +1,364 @@
+"""The build driver: plans shards against the manifest, runs them on Dask, records them atomically.
+
+The unit of work is one shard, computed and written by a worker (`run_shard`); only the driver
+touches the manifest. Orchestration lives here; the stages in `pipeline.shardwork` know nothing of it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import fcntl
+import logging
+import os
+import sys
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+from pipeline.config import SourceConfig, Workflow
+from pipeline.keys import stage_keys
+from pipeline.records import STAGES
+from pipeline.shardwork import ShardSpec, compute_shard, label_candidates, plan_shards
+from pipeline.workflow import ConfigError, load_workflow, workflow_from_dict, workflow_to_dict
+
+log = logging.getLogger("allocgen.build")
+EXIT_OK, EXIT_PROBLEMS, EXIT_USAGE = 0, 1, 2
+
+
+# ----------------------------------------------------------------------------- planning
+
+@dataclass
+class ShardPlan:
+    """What a build would do with one shard: up_to_date, missing, stale (relabel or rebuild) or remove."""
+
+    shard_id: str
+    action: str  # up_to_date | build | relabel | remove
+    reason: str
+    spec: ShardSpec | None = None
+    keys: dict[str, str] = field(default_factory=dict)
+
+
+def _source_hash(source: SourceConfig, base_dir: str) -> str:
+    from pipeline.sources import source_content_hash
+
+    return source_content_hash(source, base_dir)
+
+
+def plan_build(wf: Workflow, folder: Path) -> list[ShardPlan]:
+    """Compare every shard the workflow asks for with the manifest, without computing anything."""
+    from storage.manifest import Manifest
+
+    manifest = Manifest.load(folder) if (folder / "manifest.json").exists() else Manifest.new(wf.name)
+    listed = {s["id"]: s for s in manifest.shards}
+    failed = {f.get("shard") for f in manifest.failed}
+    hashes: dict[str, str | Exception] = {}
+    plans: list[ShardPlan] = []
+    for spec in plan_shards(wf):
+        src = spec.source
+        if src.name not in hashes:
+            try:
+                hashes[src.name] = _source_hash(src, wf.base_dir)
+            except Exception as exc:  # noqa: BLE001 - a missing source is planned as a failure, not a crash
+                hashes[src.name] = exc
+        h = hashes[src.name]
+        if isinstance(h, Exception):
+            plans.append(ShardPlan(spec.shard_id, "build", f"source unreadable: {h}", spec))
+            continue
+        keys = stage_keys(wf, src, h, spec.tile_indices)
+        old = listed.get(spec.shard_id)
+        if old is None:
+            why = "failed before" if spec.shard_id in failed else "missing"
+            plans.append(ShardPlan(spec.shard_id, "build", why, spec, keys))
+            continue
+        if not (folder / old["path"]).exists():
+            plans.append(ShardPlan(spec.shard_id, "build", "listed file missing", spec, keys))
+            continue
+        changed = [s for s in STAGES if old.get("keys", {}).get(s) != keys[s]]
+        if not changed:
+            plans.append(ShardPlan(spec.shard_id, "up_to_date", "", spec, keys))
+        elif changed == ["labels"]:
+            plans.append(ShardPlan(spec.shard_id, "relabel", "label settings or code changed", spec, keys))
+        else:
+            plans.append(ShardPlan(spec.shard_id, "build", f"{changed[0]} stage changed", spec, keys))
+    wanted = {p.shard_id for p in plans}
+    for shard_id in listed:
+        if shard_id not in wanted:
+            plans.append(ShardPlan(shard_id, "remove", "no longer in the workflow"))
+    return plans
+
+
+# ----------------------------------------------------------------------------- worker side
+
+@lru_cache(maxsize=2)
+def _cloud(source: SourceConfig, base_dir: str, content_hash: str):
+    """A loaded map, kept per worker process so a source's shards load it once."""
+    from pipeline.sources import load_source
+
+    return load_source(source, base_dir)
+
+
+def _shard_meta(wf: Workflow, shard_id: str):
+    from storage.shard import ShardMeta
+
+    lab = wf.label
+    return ShardMeta(shard_id=shard_id, M_max=wf.corridor.max_segments, F_max=wf.corridor.max_faces, kappa=lab.kappa,
+                     tile_size=tuple(wf.tile.size), v_max=lab.v_max, a_max=lab.a_max, j_max=lab.j_max, w_t=lab.w_t)
+
+
+def run_shard(wf_data: dict[str, Any], plan: ShardPlan, folder: str, until: str = "labels") -> dict[str, Any]:
+    """Compute one shard and write it atomically under `folder/shards/`; return what the manifest needs."""
+    from pipeline.sources import SourceError
+    from storage.shard import read_candidates, write_shard
+
+    wf = workflow_from_dict(wf_data)
+    spec = plan.spec
+    out: dict[str, Any] = {"id": plan.shard_id, "source": spec.source.name, "until": until}
+    final = Path(folder) / "shards" / f"{plan.shard_id}.{plan.keys['labels'][:12]}.h5"
+    try:
+        if plan.action == "relabel":
+            res = read_candidates(Path(folder) / plan.keys.get("_old_path", ""))
+            res = label_candidates(wf, res)
+        else:
+            cloud = None
+            if spec.source.kind != "random":
+                cloud = _cloud(spec.source, wf.base_dir, plan.keys["tiles"])
+            res = compute_shard(wf, spec, cloud, until=until)
+    except SourceError as exc:
+        out["error"] = str(exc)
+        return out
+    out.update(
+        rejects=Counter(f"{r.stage}:{r.reason}" for r in res.rejects),
+        seconds=res.seconds,
+        entered=dict(res.entered),
+        n_samples=len(res.samples),
+        environments=Counter(t.environment for t in res.tiles),
+    )
+    if until != "labels":
+        return out
+    info = write_shard(final, _shard_meta(wf, plan.shard_id), res.tiles, res.samples, res.rejects, candidates=res.candidates)
+    out.update(path=str(final.relative_to(folder)), sha256=info.sha256, n_rejects=len(res.rejects),
+               keys={k: v for k, v in plan.keys.items() if not k.startswith("_")}, tiles=[t.tile_id for t in res.tiles])
+    return out
+
+
+# ----------------------------------------------------------------------------- driver side
+
+class FolderLock:
+    """An exclusive flock on DIR/.lock: a second build is refused; a killed build's lock dies with it."""
+
+    def __init__(self, folder: Path):
+        self.path = folder / ".lock"
+        self.fh = None
+
+    def __enter__(self) -> "FolderLock":
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.fh = open(self.path, "a+")
+        try:
+            fcntl.flock(self.fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self.fh.seek(0)
+            holder = self.fh.read().strip() or "unknown"
+            self.fh.close()
+            raise ConfigError(f"{self.path.parent}: in use by another build (pid {holder}); wait for it or stop it") from None
+        self.fh.seek(0)
+        self.fh.truncate()
+        self.fh.write(str(os.getpid()))
+        self.fh.flush()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        fcntl.flock(self.fh, fcntl.LOCK_UN)
+        self.fh.close()
+
+
+class Progress:
+    """A live line on a TTY, plain periodic lines otherwise."""
+
+    def __init__(self, total: int, stream=sys.stderr):
+        self.total, self.done, self.samples, self.stream = total, 0, 0, stream
+        self.rejects: Counter = Counter()
+        self.t0 = time.monotonic()
+        self.last = 0.0
+        self.tty = stream.isatty()
+
+    def update(self, result: dict[str, Any]) -> None:
+        self.done += 1
+        self.samples += result.get("n_samples", 0)
+        for key, n in result.get("rejects", {}).items():
+            self.rejects[key.split(":")[0]] += n
+        now = time.monotonic()
+        if self.tty or now - self.last > 10 or self.done == self.total:
+            self.last = now
+            elapsed = now - self.t0
+            rate = self.samples / elapsed if elapsed > 0 else 0.0
+            eta = elapsed / self.done * (self.total - self.done) if self.done else 0.0
+            rej = " ".join(f"{s}={self.rejects[s]}" for s in STAGES if self.rejects[s])
+            line = (f"shards {self.done}/{self.total}  samples {self.samples}  {rate:.1f} samples/s  "
+                    f"ETA {eta:.0f}s  rejects: {rej or 'none'}")
+            if self.tty:
+                self.stream.write("\r" + line.ljust(100) + ("\n" if self.done == self.total else ""))
+            else:
+                self.stream.write(line + "\n")
+            self.stream.flush()
+
+
+def _client(args: argparse.Namespace):
+    """A Dask client: an existing scheduler (--scheduler) or a LocalCluster bound to 127.0.0.1."""
+    import dask
+    from distributed import Client, LocalCluster
+
+    dask.config.set({"distributed.worker.daemon": False, "distributed.admin.system-monitor.gil.enabled": False})
+    if args.scheduler:
+        security = None
+        if getattr(args, "tls_ca_file", None):
+            from distributed.security import Security
+
+            security = Security(tls_ca_file=args.tls_ca_file, tls_client_cert=args.tls_cert, tls_client_key=args.tls_key,
+                                require_encryption=True)
+        return Client(args.scheduler, security=security), None
+    n = args.workers or os.cpu_count() or 1
+    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                           dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR)
+    return Client(cluster), cluster
+
+
+def _execute(wf: Workflow, folder: Path, plans: list[ShardPlan], args: argparse.Namespace, until: str = "labels") -> dict[str, Any]:
+    """Run the planned shards on Dask and record each finished shard in the manifest as it lands."""
+    from distributed import as_completed
+
+    from storage.atomic import remove_stale_temps
+    from storage.manifest import Manifest
+
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "shards").mkdir(exist_ok=True)
+    writing = until == "labels"
+    if writing:
+        remove_stale_temps(folder / "shards")
+    manifest = Manifest.load(folder) if (folder / "manifest.json").exists() else Manifest.new(wf.name)
+    manifest.workflow = workflow_to_dict(wf)
+    listed = {s["id"]: s for s in manifest.shards}
+    summary: dict[str, Any] = {"samples": 0, "rejects": Counter(), "seconds": Counter(), "failed": [], "entered": Counter(),
+                               "environments": Counter()}
+    if writing:
+        for plan in plans:
+            if plan.action == "remove":
+                manifest.remove_shard(plan.shard_id, folder)
+            elif plan.action == "relabel":
+                plan.keys["_old_path"] = listed[plan.shard_id]["path"]
+        manifest.remove_unlisted(folder)
+        manifest.save(folder)
+    todo = [p for p in plans if p.action in ("build", "relabel")]
+    if not todo:
+        return summary
+    client, cluster = _client(args)
+    try:
+        log.info("dask dashboard: %s", client.dashboard_link)
+        wf_data = workflow_to_dict(wf)
+        futures = [client.submit(run_shard, wf_data, p, str(folder), until, key=f"shard-{p.shard_id}-{p.keys.get('labels', '')}",
+                                 pure=False) for p in todo]
+        progress = Progress(len(todo))
+        for fut in as_completed(futures):
+            try:
+                result = fut.result()
+            except Exception as exc:  # noqa: BLE001 - a crashed shard is recorded, the others go on
+                shard_id = fut.key.split("-", 1)[1].rsplit("-", 1)[0]
+                result = {"id": shard_id, "error": f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"}
+            if "error" in result:
+                summary["failed"].append(result)
+                log.error("shard %s failed: %s", result["id"], result["error"])
+                if writing:
+                    manifest.record_failure(result["id"], result.get("source", ""), result["error"])
+                    manifest.save(folder)
+                if not getattr(args, "keep_going", True):
+                    for f in futures:
+                        f.cancel()
+                    break
+            else:
+                if writing:
+                    manifest.upsert_shard({k: result[k] for k in ("id", "path", "n_samples", "n_rejects", "sha256", "keys", "tiles", "source")}
+                                          | {"rejects": dict(result["rejects"]), "seconds": result["seconds"]}, folder)
+                    manifest.save(folder)
+                summary["samples"] += result["n_samples"]
+                summary["rejects"].update(result["rejects"])
+                summary["seconds"].update(result["seconds"])
+                summary["entered"].update(result["entered"])
+                summary["environments"].update(result["environments"])
+            progress.update(result)
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+    return summary
+
+
+def _print_summary(summary: dict[str, Any], folder: Path, seconds: float, until: str) -> None:
+    print(f"built {summary['samples']} samples in {seconds:.1f}s" + (f" (stopped after {until}; nothing written)" if until != "labels" else f" into {folder}"))
+    entered = summary["entered"]
+    for stage in STAGES:
+        n = entered.get(stage, 0)
+        if n:
+            per = summary["seconds"][stage] / n * 1000
+            print(f"  {stage:<10} {n:>7} in   {per:8.2f} ms each")
+    if summary["rejects"]:
+        print("  rejects by stage and reason:")
+        for key, n in sorted(summary["rejects"].items()):
+            print(f"    {key:<40} {n}")
+    if summary["environments"]:
+        print("  tiles by environment: " + ", ".join(f"{k}={v}" for k, v in sorted(summary["environments"].items())))
+    for failure in summary["failed"]:
+        print(f"  FAILED shard {failure['id']}: {failure['error']}")
+
+
+def _dataset_folder(args: argparse.Namespace, wf: Workflow) -> Path:
+    return Path(args.out) if args.out else Path("data") / wf.name
+
+
+def cmd_build(args: argparse.Namespace) -> int:
+    wf = load_workflow(args.workflow, args.overrides)
+    folder = _dataset_folder(args, wf)
+    t0 = time.monotonic()
+    until = args.until or "labels"
+    with FolderLock(folder):
+        plans = plan_build(wf, folder)
+        if until != "labels":
+            plans = [ShardPlan(p.shard_id, "build", p.reason, p.spec, p.keys) for p in plans if p.spec is not None]
+        summary = _execute(wf, folder, plans, args, until)
+    _print_summary(summary, folder, time.monotonic() - t0, until)
+    return EXIT_PROBLEMS if summary["failed"] else EXIT_OK
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    wf = load_workflow(args.workflow, args.overrides)
+    folder = _dataset_folder(args, wf)
+    plans = plan_build(wf, folder)
+    words = {"up_to_date": "up to date", "build": "build", "relabel": "relabel", "remove": "remove"}
+    for p in plans:
+        print(f"{p.shard_id:<28} {words[p.action]:<11} {p.reason}".rstrip())
+    counts = Counter(p.action for p in plans)
+    print(", ".join(f"{words[a]}: {counts[a]}" for a in words if counts[a]), file=sys.stderr)
+    changes = sum(n for a, n in counts.items() if a != "up_to_date")
+    return EXIT_PROBLEMS if args.check and changes else EXIT_OK
+
+
+def cmd_regen(args: argparse.Namespace) -> int:
+    from storage.manifest import Manifest
+
+    folder = Path(args.dataset)
+    if not (folder / "manifest.json").exists():
+        raise ConfigError(f"{folder}: no manifest.json: not a dataset folder")
+    manifest = Manifest.load(folder)
+    wf_data = manifest.workflow
+    wf = workflow_from_dict(wf_data, label=f"{folder}/manifest.json:workflow")
+    t0 = time.monotonic()
+    with FolderLock(folder):
+        plans = {p.shard_id: p for p in plan_build(wf, folder)}
+        unknown = [s for s in args.shard if s not in plans or plans[s].spec is None]
+        if unknown:
+            raise ConfigError(f"{folder}: unknown shard id(s): {', '.join(unknown)}")
+        chosen = [ShardPlan(s, "build", "regen requested", plans[s].spec, plans[s].keys) for s in args.shard]
+        summary = _execute(wf, folder, chosen, args)
+    _print_summary(summary, folder, time.monotonic() - t0, "labels")
+    return EXIT_PROBLEMS if summary["failed"] else EXIT_OK

@@ -1,0 +1,146 @@
+"""The work of one shard, as pure functions of (workflow, shard spec, inputs): tiles -> ... -> labels.
+
+Every random draw comes from `pipeline.rng.stream(seed, tile id, query, stage)`, so a shard's result
+does not depend on which worker computes it or on what else that worker did before.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline.config import SourceConfig, Workflow
+from pipeline.records import STAGES, Corridor, Query, Reject, Sample, Tile
+from pipeline.rng import stream
+
+
+@dataclass(frozen=True)
+class ShardSpec:
+    """One unit of work: consecutive tiles of one source."""
+
+    shard_id: str
+    source: SourceConfig
+    tile_indices: tuple[int, ...]
+
+
+@dataclass
+class Candidate:
+    """A query that has a path and an accepted corridor: the input of the labels stage."""
+
+    tile: int
+    query: Query
+    path: np.ndarray
+    corridor: Corridor
+
+
+@dataclass
+class ShardResult:
+    tiles: list[Tile] = field(default_factory=list)
+    candidates: list[Candidate] = field(default_factory=list)
+    samples: list[Sample] = field(default_factory=list)
+    rejects: list[Reject] = field(default_factory=list)
+    seconds: dict[str, float] = field(default_factory=lambda: {s: 0.0 for s in STAGES})
+    entered: Counter = field(default_factory=Counter)  # queries (tiles, for "tiles") that entered each stage
+
+
+def plan_shards(wf: Workflow) -> list[ShardSpec]:
+    """Split every source's tiles into shards of `shards.tiles_per_shard`; shards never mix sources."""
+    per = wf.shards.tiles_per_shard
+    specs = []
+    for source in wf.sources:
+        for k, first in enumerate(range(0, source.n_tiles, per)):
+            indices = tuple(range(first, min(first + per, source.n_tiles)))
+            specs.append(ShardSpec(f"{source.name}-{k:04d}", source, indices))
+    return specs
+
+
+def resize_state(state: np.ndarray, kappa: int) -> np.ndarray:
+    """A (3, k) boundary state as (3, kappa): higher derivatives dropped or zero-filled."""
+    out = np.zeros((3, kappa))
+    k = min(kappa, state.shape[1])
+    out[:, :k] = state[:, :k]
+    return out
+
+
+def corridor_candidates(wf: Workflow, spec: ShardSpec, cloud, until: str = "corridors") -> ShardResult:
+    """Stages tiles .. corridors (or fewer, with `until`) for one shard."""
+    from pipeline.collision import CollisionModel
+    from pipeline.corridors import cover_path
+    from pipeline.paths import plan_path
+    from pipeline.queries import sample_queries
+    from pipeline.tiles import make_tiles
+
+    stop = STAGES.index(until)
+    res = ShardResult()
+    size = np.asarray(wf.tile.size, dtype=float)
+    label = wf.label
+
+    t0 = time.perf_counter()
+    res.entered["tiles"] += len(spec.tile_indices)
+    for index in spec.tile_indices:
+        tiles, rejects = make_tiles(wf.tile, spec.source, cloud, wf.seed, index, 1)
+        res.tiles.extend(tiles)
+        res.rejects.extend(Reject(-1, r.tile if r.query < 0 else r.query, "tiles", r.reason) for r in rejects)
+    res.seconds["tiles"] += time.perf_counter() - t0
+    if stop == 0:
+        return res
+
+    for row, tile in enumerate(res.tiles):
+        t0 = time.perf_counter()
+        model = CollisionModel.build(tile.points, size, wf.tile.grid_resolution, wf.tile.safety_radius)
+        rng = stream(wf.seed, tile.tile_id, "queries")
+        queries, rejects = sample_queries(wf.queries, model, label.kappa, label.v_max, label.a_max, rng, row)
+        res.rejects.extend(rejects)
+        res.entered["queries"] += wf.queries.per_tile
+        res.seconds["queries"] += time.perf_counter() - t0
+        if stop == 1:
+            continue
+        for query in queries:
+            t0 = time.perf_counter()
+            res.entered["paths"] += 1
+            path = plan_path(wf.path, model, query, stream(wf.seed, tile.tile_id, query.index, "paths"))
+            res.seconds["paths"] += time.perf_counter() - t0
+            if isinstance(path, str):
+                res.rejects.append(Reject(row, query.index, "paths", path))
+                continue
+            if stop == 2:
+                continue
+            t0 = time.perf_counter()
+            res.entered["corridors"] += 1
+            corridor = cover_path(wf.corridor, model.obstacles, size, wf.tile.safety_radius, path)
+            res.seconds["corridors"] += time.perf_counter() - t0
+            if isinstance(corridor, str):
+                res.rejects.append(Reject(row, query.index, "corridors", corridor))
+                continue
+            res.candidates.append(Candidate(row, query, path, corridor))
+    return res
+
+
+def label_candidates(wf: Workflow, res: ShardResult) -> ShardResult:
+    """The labels stage over a shard's candidates; fills `res.samples` and label rejects in place."""
+    from pipeline.labels import label_corridor
+
+    kappa = wf.label.kappa
+    for cand in res.candidates:
+        t0 = time.perf_counter()
+        res.entered["labels"] += 1
+        query = Query(cand.query.index, resize_state(cand.query.start, kappa), resize_state(cand.query.goal, kappa))
+        label = label_corridor(wf.label, cand.corridor.hpolys, query.start, query.goal)
+        res.seconds["labels"] += time.perf_counter() - t0
+        if isinstance(label, str):
+            res.rejects.append(Reject(cand.tile, query.index, "labels", label))
+            continue
+        res.samples.append(Sample(cand.tile, query, cand.path, cand.corridor, label))
+    return res
+
+
+def compute_shard(wf: Workflow, spec: ShardSpec, cloud, until: str = "labels") -> ShardResult:
+    """All stages of one shard up to `until`."""
+    res = corridor_candidates(wf, spec, cloud, until=min(until, "corridors", key=STAGES.index))
+    if until == "labels":
+        label_candidates(wf, res)
+    res.rejects.sort(key=lambda r: (r.tile, r.query, STAGES.index(r.stage)))
+    return res
