@@ -1,0 +1,178 @@
+"""Collision model of one tile: an obstacle distance field on a regular grid.
+
+Built once per tile from its points and shared by the queries, paths and corridors stages.
+Cell (i,j,k) has its centre at origin + (i+0.5, j+0.5, k+0.5) * resolution, origin = -n*resolution/2,
+so the grid covers the box [-size/2, size/2] (slightly more when size is not a multiple of the
+resolution). The box faces are not obstacles; anything outside the box is not free.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+
+
+@dataclass
+class CollisionModel:
+    """Inflated occupancy of one tile: a distance field on a regular grid covering the tile box (centred at 0).
+
+    `distance` is the grid (cell-centre to occupied-cell-centre) distance, off by at most
+    resolution*sqrt(3)/2 from the true distance to the points, except near the inflation surface
+    where it is exact; so `free` is exact at every cell centre (true distance > safety_radius).
+    """
+
+    size: np.ndarray  # (3,) tile box edge lengths, box = [-size/2, size/2]
+    resolution: float  # grid cell edge [m]
+    safety_radius: float  # inflation [m]
+    distance: np.ndarray  # (nx,ny,nz) float32: distance from each cell centre to the nearest obstacle point [m]
+    free: np.ndarray  # (nx,ny,nz) bool: distance > safety_radius
+    obstacles: np.ndarray  # (P,3) float64 obstacle points (the tile points)
+    origin: np.ndarray = field(default=None)  # (3,) corner of cell (0,0,0)
+    _free_flat: np.ndarray = field(default=None, repr=False, compare=False)
+    _scalar: "ScalarLookup | None" = field(default=None, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        self.size = np.asarray(self.size, dtype=float)
+        shape = np.asarray(self.free.shape)
+        if self.origin is None:
+            self.origin = -shape * self.resolution / 2.0
+        self._free_flat = np.ascontiguousarray(self.free).ravel()
+        self._half = self.size / 2.0
+        self._strides = np.array([self.free.shape[1] * self.free.shape[2], self.free.shape[2], 1], dtype=np.int64)
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_scalar"] = None  # a cache of ~1e6 Python floats: rebuilt on demand, never shipped
+        return state
+
+    @classmethod
+    def build(cls, points: np.ndarray, size, resolution: float, safety_radius: float) -> "CollisionModel":
+        """Mark the cells holding points, Euclidean distance transform, then exact distances near the
+        inflation surface (cKDTree) so that `free` does not depend on where points sit in their cells."""
+        size = np.asarray(size, dtype=float)
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        res = float(resolution)
+        shape = np.maximum(np.ceil(size / res - 1e-9).astype(int), 1)
+        origin = -shape * res / 2.0
+        # Pad so that points just outside the box still inflate into it.
+        pad = int(np.ceil(safety_radius / res)) + 2
+        occ = np.zeros(shape + 2 * pad, dtype=bool)
+        if len(points):
+            idx = np.floor((points - origin) / res).astype(np.int64) + pad
+            ok = np.all((idx >= 0) & (idx < occ.shape), axis=1)
+            occ[tuple(idx[ok].T)] = True
+        if occ.any():
+            dist = ndimage.distance_transform_edt(~occ).astype(np.float32) * np.float32(res)
+        else:
+            dist = np.full(occ.shape, np.inf, dtype=np.float32)
+        dist = dist[pad:-pad, pad:-pad, pad:-pad]
+        if len(points):
+            # The grid distance is within e = res*sqrt(3)/2 of the true one (a point vs its cell centre),
+            # so only cells with |grid - safety_radius| <= e can be misclassified: those get exact
+            # distances, which makes `free` exact at every cell centre.
+            band = res * np.sqrt(3.0) / 2.0 + 1e-6
+            shell = np.nonzero(np.abs(dist - safety_radius) <= band)
+            if len(shell[0]):
+                centres = origin + (np.stack(shell, axis=1) + 0.5) * res
+                tree = cKDTree(points)
+                d, _ = tree.query(centres, k=1, distance_upper_bound=safety_radius + 2.0 * band)
+                d = np.where(np.isfinite(d), d, dist[shell])  # beyond the query bound: keep the grid value
+                dist[shell] = d.astype(np.float32)
+        free = dist > safety_radius
+        return cls(
+            size=size,
+            resolution=res,
+            safety_radius=float(safety_radius),
+            distance=dist,
+            free=free,
+            obstacles=points,
+            origin=origin,
+        )
+
+    # ---- lookups -------------------------------------------------------------------------------
+    def _cells(self, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Flat cell index of each point and whether the point is inside the box."""
+        xyz = np.asarray(xyz, dtype=float).reshape(-1, 3)
+        inside = np.all(np.abs(xyz) <= self._half, axis=1)
+        idx = np.floor((xyz - self.origin) / self.resolution).astype(np.int64)
+        np.clip(idx, 0, np.asarray(self.free.shape) - 1, out=idx)
+        return idx @ self._strides, inside
+
+    def clearance(self, xyz: np.ndarray) -> np.ndarray:
+        """(N,) distance field at points (nearest cell); 0 outside the box."""
+        flat, inside = self._cells(xyz)
+        out = self.distance.ravel()[flat].astype(np.float64)
+        out[~inside] = 0.0
+        return out
+
+    def points_free(self, xyz: np.ndarray) -> np.ndarray:
+        """(N,) bool: inside the box and in a free cell."""
+        flat, inside = self._cells(xyz)
+        return self._free_flat[flat] & inside
+
+    def scalar_lookup(self) -> "ScalarLookup":
+        """Cached pure-Python view of the grid for per-point tests (the planner's callbacks)."""
+        if self._scalar is None:
+            self._scalar = ScalarLookup(self)
+        return self._scalar
+
+    def point_free(self, x: float, y: float, z: float) -> bool:
+        """Scalar points_free without numpy overhead."""
+        return self.scalar_lookup().value(x, y, z) > 0.0
+
+    def segments_free(self, a: np.ndarray, b: np.ndarray, step: float) -> np.ndarray:
+        """(N,) bool: every point sampled along a[i]->b[i] at spacing <= step (ends included) is free."""
+        a = np.asarray(a, dtype=float).reshape(-1, 3)
+        b = np.asarray(b, dtype=float).reshape(-1, 3)
+        n_seg = len(a)
+        if n_seg == 0:
+            return np.zeros(0, dtype=bool)
+        length = np.linalg.norm(b - a, axis=1)
+        counts = np.ceil(length / step).astype(np.int64) + 1  # samples per segment, >= 1 interval
+        counts = np.maximum(counts, 2)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        seg = np.repeat(np.arange(n_seg), counts)
+        t = (np.arange(seg.size) - starts[seg]) / (counts[seg] - 1)
+        pts = a[seg] + t[:, None] * (b - a)[seg]
+        pts[starts + counts - 1] = b  # a + 1*(b-a) can round past b (and out of the box)
+        ok = self.points_free(pts)
+        return np.logical_and.reduceat(ok, starts)
+
+    @property
+    def free_fraction(self) -> float:
+        """Fraction of free cells (the tiles stage filters on it)."""
+        return float(self.free.mean())
+
+
+class ScalarLookup:
+    """Grid values as a flat Python list: value(x,y,z) is the distance of a free cell, -1 otherwise.
+
+    One list lookup per point (~0.3 us) instead of numpy's per-call overhead (~5 us); the planner
+    tests single points from OMPL callbacks. Outside the box the value is -1 (not free).
+    """
+
+    def __init__(self, model: CollisionModel) -> None:
+        self.values: list[float] = np.where(model.free, model.distance.astype(np.float64), -1.0).ravel().tolist()
+        self.origin = tuple(float(v) for v in model.origin)
+        self.resolution = float(model.resolution)
+        nx, ny, nz = model.free.shape
+        self.strides = (ny * nz, nz)
+        self.max_index = (nx - 1, ny - 1, nz - 1)
+        self.half = tuple(float(v) for v in model.size / 2.0)
+
+    def value(self, x: float, y: float, z: float) -> float:
+        hx, hy, hz = self.half
+        if not (-hx <= x <= hx and -hy <= y <= hy and -hz <= z <= hz):
+            return -1.0
+        ox, oy, oz = self.origin
+        mx, my, mz = self.max_index
+        # same arithmetic as CollisionModel._cells, so scalar and vectorized tests agree bit for bit
+        res = self.resolution
+        i = min(int((x - ox) / res), mx)
+        j = min(int((y - oy) / res), my)
+        k = min(int((z - oz) / res), mz)
+        return self.values[i * self.strides[0] + j * self.strides[1] + k]

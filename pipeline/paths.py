@@ -1,0 +1,295 @@
+"""The `paths` stage: a collision-free front-end path per query (OMPL Informed RRT*, then shortcut).
+
+Planning runs in R^3 (position only) against the inflated collision model. Everything that ends
+the search counts work (planner iterations), never wall time, so a path is a pure function of
+(config, model, query, rng). All OMPL objects live inside `plan_path` and are released when it
+returns: nanobind then has nothing to report as "leaked" at interpreter exit.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+
+import numpy as np
+
+from pipeline.collision import CollisionModel
+from pipeline.config import PathConfig
+from pipeline.records import Query
+from pipeline.rng import seed32
+
+_PLANNERS = ("InformedRRTstar", "RRTstar")
+_OMPL_LOCK = threading.Lock()
+# r-disc neighbourhoods (radius capped by the range) instead of k-nearest: same path quality on our
+# tiles at about half the cost per iteration (measured on pillar tiles)
+_KNEAREST = False
+
+
+def _ompl():
+    """Import OMPL lazily and silence its log (stages must not print)."""
+    import ompl.base as ob
+    import ompl.geometric as og
+    import ompl.util as ou
+
+    ou.setLogLevel(ou.LogLevel.LOG_NONE)
+    return ob, og, ou
+
+
+class CheckCounter:
+    """Counts state validity checks (single points tested) done by one plan, for benchmarks."""
+
+    def __init__(self) -> None:
+        self.points = 0
+        self.motions = 0
+        self.iterations = 0  # planner iterations used
+        self.first_solution = -1  # iteration of the first exact solution (-1: none / not planned)
+
+
+def _motion_checker(model: CollisionModel, step: float, counter: CheckCounter):
+    """checkMotion(a, b) for OMPL, sampling exactly the points `model.segments_free(a, b, step)` tests.
+
+    Same sample positions (t = k/(n-1), n = ceil(L/step)+1) and the same cell arithmetic, so a
+    motion the planner accepts passes the final vectorized verification bit for bit. In open space
+    samples are skipped: a sample whose cell has clearance d guarantees every point closer than
+    d - safety_radius - 2*sqrt(3)*resolution lies in a free cell (two cell-centre offsets and two
+    grid errors of resolution*sqrt(3)/2 each), so skipping changes no result, only the cost.
+    """
+    lookup = model.scalar_lookup()
+    values = lookup.values
+    ox, oy, oz = lookup.origin
+    res = lookup.resolution
+    sx, sy = lookup.strides
+    mx, my, mz = lookup.max_index
+    hx, hy, hz = lookup.half
+    skip_margin = model.safety_radius + 2.0 * math.sqrt(3.0) * model.resolution + 1e-6
+
+    def check(ax: float, ay: float, az: float, bx: float, by: float, bz: float) -> bool:
+        # inlined ScalarLookup.value (same arithmetic), the hot loop of planning
+        if not (-hx <= bx <= hx and -hy <= by <= hy and -hz <= bz <= hz):
+            return False
+        dx, dy, dz = bx - ax, by - ay, bz - az
+        length = math.sqrt(dx * dx + dy * dy + dz * dz)
+        n = math.ceil(length / step) + 1
+        if n < 2:
+            n = 2
+        last = n - 1
+        h = length / last
+        counted = 1
+        i = int((bx - ox) / res)
+        j = int((by - oy) / res)
+        k = int((bz - oz) / res)
+        # the new state first: most invalid motions end in collision
+        if values[(i if i < mx else mx) * sx + (j if j < my else my) * sy + (k if k < mz else mz)] <= 0.0:
+            counter.motions += 1
+            counter.points += 1
+            return False
+        ok = True
+        q = 0
+        while q < last:
+            t = q / last
+            i = int((ax + t * dx - ox) / res)
+            j = int((ay + t * dy - oy) / res)
+            k = int((az + t * dz - oz) / res)
+            v = values[(i if i < mx else mx) * sx + (j if j < my else my) * sy + (k if k < mz else mz)]
+            counted += 1
+            if v <= 0.0:
+                ok = False
+                break
+            q += 1
+            if v - skip_margin > h > 0.0:
+                q += int((v - skip_margin) / h)
+        counter.motions += 1
+        counter.points += counted
+        return ok
+
+    return check
+
+
+def densify(path: np.ndarray, spacing: float) -> np.ndarray:
+    """The polyline with extra vertices so that no edge is longer than `spacing` (same geometry)."""
+    path = np.asarray(path, dtype=float)
+    out = [path[:1]]
+    for p, q in zip(path[:-1], path[1:]):
+        n = max(int(np.ceil(np.linalg.norm(q - p) / spacing)), 1)
+        t = np.arange(1, n + 1)[:, None] / n
+        out.append(p + t * (q - p))
+    return np.concatenate(out)
+
+
+def _greedy(model: CollisionModel, path: np.ndarray, step: float, chunk: int = 16) -> np.ndarray:
+    """From each kept vertex jump to the farthest later vertex in free line of sight."""
+    keep = [0]
+    i = 0
+    last = len(path) - 1
+    while i < last:
+        j = i + 1  # the next vertex (an input edge, or a piece of one)
+        for hi in range(last, i + 1, -chunk):  # farthest candidates first, in vectorized chunks
+            cand = np.arange(hi, max(hi - chunk, i + 1), -1)
+            ok = model.segments_free(np.repeat(path[i][None], len(cand), axis=0), path[cand], step)
+            if ok.any():
+                j = int(cand[np.argmax(ok)])
+                break
+        keep.append(j)
+        i = j
+    return path[keep]
+
+
+def shortcut(model: CollisionModel, path: np.ndarray, step: float, spacing: float = 0.5, rounds: int = 2) -> np.ndarray:
+    """Shorten a free polyline: densify to `spacing`, greedy line-of-sight shortcut, `rounds` times.
+
+    Deterministic (no sampling) and never longer than the input. New edges are checked with
+    model.segments_free(., ., step); a round that keeps an unchecked piece of a densified edge which
+    fails that check (samples fall elsewhere than on the whole edge) is discarded, so the result is
+    free at `step` whenever the input is.
+    """
+    path = np.asarray(path, dtype=float)
+    if len(path) <= 2:
+        return path.copy()
+    out = _greedy(model, path, step)
+    for _ in range(rounds):
+        nxt = _greedy(model, densify(out, spacing), step)
+        if not path_free(model, nxt, step):
+            break
+        out = nxt
+    return out
+
+
+def path_free(model: CollisionModel, path: np.ndarray, step: float) -> bool:
+    """True when every segment of the polyline is free at sample spacing <= step."""
+    path = np.asarray(path, dtype=float)
+    if len(path) < 2:
+        return bool(model.points_free(path).all())
+    return bool(model.segments_free(path[:-1], path[1:], step).all())
+
+
+def plan_path(
+    cfg: PathConfig,
+    model: CollisionModel,
+    query: Query,
+    rng: np.random.Generator,
+    counter: CheckCounter | None = None,
+    *,
+    custom_motion: bool = True,
+) -> np.ndarray | str:
+    """(K,3) collision-free path from query.start to query.goal positions, or a reject reason.
+
+    `counter` (optional) accumulates work figures for benchmarks. `custom_motion=False` uses OMPL's
+    own discrete motion validator calling a Python per-state checker (the slow baseline of the bench).
+
+    Reasons: start_in_collision, goal_in_collision, no_path (no exact solution within
+    cfg.max_iterations), path_in_collision (final fine check failed; should not happen).
+    A straight start-goal segment that is free is returned as is (it is the optimum).
+    """
+    if cfg.planner not in _PLANNERS:
+        raise ValueError(f"path.planner: unknown planner {cfg.planner!r}; use one of {', '.join(_PLANNERS)}")
+    counter = counter if counter is not None else CheckCounter()
+    start = np.asarray(query.start, float).reshape(3, -1)[:, 0]
+    goal = np.asarray(query.goal, float).reshape(3, -1)[:, 0]
+    # One step for the planner's motion checks and the final verification (identical samples, so
+    # they agree): cfg.check_resolution, capped at resolution/4 so a verified path keeps at least
+    # safety_radius - resolution from every obstacle point (cell-centre error res*sqrt(3)/2 plus half
+    # a step). Open-space samples are skipped exactly (see _motion_checker), so the cap is cheap.
+    fine = min(cfg.check_resolution, model.resolution / 4.0)
+    if not model.points_free(start[None])[0]:
+        return "start_in_collision"
+    if not model.points_free(goal[None])[0]:
+        return "goal_in_collision"
+    seed = seed32(rng)  # drawn even for straight lines, so rng use does not depend on the map
+    if model.segments_free(start[None], goal[None], fine)[0]:
+        return np.stack([start, goal])
+
+    raw = _solve(cfg, model, start, goal, seed, fine, counter, custom_motion)
+    if isinstance(raw, str):
+        return raw
+    raw[0], raw[-1] = start, goal
+    out = shortcut(model, raw, fine) if cfg.simplify else raw
+    if path_free(model, out, fine):
+        return out
+    if out is not raw and path_free(model, raw, fine):
+        return raw
+    return "path_in_collision"
+
+
+def _solve(
+    cfg: PathConfig,
+    model: CollisionModel,
+    start: np.ndarray,
+    goal: np.ndarray,
+    seed: int,
+    step: float,
+    counter: CheckCounter,
+    custom_motion: bool = True,
+) -> np.ndarray | str:
+    """Run the OMPL planner under the module lock (OMPL's seed is process-global and its samplers
+    draw their seeds inside solve, so concurrent plans in threads would not be reproducible)."""
+    with _OMPL_LOCK:
+        objects: dict = {}
+        try:
+            return _solve_locked(cfg, model, start, goal, seed, step, counter, custom_motion, objects)
+        finally:
+            # drop every OMPL object even when an exception keeps this frame alive in a traceback,
+            # so nanobind finds nothing "leaked" at interpreter exit
+            objects.clear()
+
+
+def _solve_locked(cfg, model, start, goal, seed, step, counter, custom_motion, o: dict) -> np.ndarray | str:
+    ob, og, ou = _ompl()
+    check = _motion_checker(model, step, counter)
+    value = model.scalar_lookup().value
+
+    def valid(state) -> bool:
+        counter.points += 1
+        return value(state[0], state[1], state[2]) > 0.0
+
+    ou.RNG.setSeed(seed)  # before any planner object exists: its samplers take seeds from here
+    o["space"] = space = ob.RealVectorStateSpace(3)
+    bounds = ob.RealVectorBounds(3)
+    for axis in range(3):
+        bounds.setLow(axis, float(-model.size[axis] / 2))
+        bounds.setHigh(axis, float(model.size[axis] / 2))
+    space.setBounds(bounds)
+    o["si"] = si = ob.SpaceInformation(space)
+    si.setStateValidityChecker(valid)
+    si.setStateValidityCheckingResolution(step / space.getMaximumExtent())  # used by custom_motion=False
+    if custom_motion:
+
+        class _Motion(ob.MotionValidator):
+            def checkMotion(self, a, b) -> bool:  # noqa: N802 (OMPL's name)
+                return check(a[0], a[1], a[2], b[0], b[1], b[2])
+
+        si.setMotionValidator(_Motion(si))
+    si.setup()
+    o["pdef"] = pdef = ob.ProblemDefinition(si)
+    s, g = space.allocState(), space.allocState()
+    for axis in range(3):
+        s[axis] = float(start[axis])
+        g[axis] = float(goal[axis])
+    pdef.setStartAndGoalStates(s, g)
+    del s, g
+    pdef.setOptimizationObjective(ob.PathLengthOptimizationObjective(si))
+    planner = og.InformedRRTstar(si) if cfg.planner == "InformedRRTstar" else og.RRTstar(si)
+    o["planner"] = planner
+    planner.setRange(float(cfg.range))
+    planner.setKNearest(_KNEAREST)
+    planner.setProblemDefinition(pdef)
+    planner.setup()
+
+    budget = int(cfg.max_iterations)
+    refine = int(getattr(cfg, "refine_iterations", budget))
+    iterations = 0
+    first = -1  # iteration of the first exact solution
+
+    def stop() -> bool:
+        nonlocal iterations, first
+        iterations += 1
+        if first < 0 and math.isfinite(planner.bestCost().value()):
+            first = iterations
+        return iterations > budget or (first >= 0 and iterations - first >= refine)
+
+    planner.solve(ob.PlannerTerminationCondition(stop))
+    counter.iterations = iterations
+    counter.first_solution = first
+    if not pdef.hasExactSolution():
+        return "no_path"
+    sol = pdef.getSolutionPath()
+    return np.array([[sol.getState(i)[a] for a in range(3)] for i in range(sol.getStateCount())], dtype=float)
