@@ -1,0 +1,403 @@
+"""The `corridors` stage: a chain of overlapping convex polytopes (a safe flight corridor) around a path.
+
+GCOPTER's convex cover (Wang et al. 2022) with FIRI-style inflation (Wang et al. 2024):
+1. walk the path in steps of `cfg.step` metres; each step is a seed segment [a, b];
+2. inflate a polytope around the seed inside a local box (seed bounds +- `cfg.local_box`, cut
+   to the tile box) from the obstacle points in that box:
+   - pass 0 ("segment metric"): every point q gets the plane through q with normal from the
+     closest seed point c(q) to q; points are taken nearest-first, each chosen plane discards
+     the points it already keeps out (Liu et al. 2017 / FIRI's restrictive inflation);
+   - passes 1.. ("ellipsoid metric"): the same greedy sweep, ordered by the distance in the
+     metric of an ellipsoid inscribed in the previous polytope and with that ellipsoid's
+     tangent planes, falling back to the pass-0 plane of a point when the tangent plane would
+     cut the seed. FIRI uses the maximum-volume inscribed ellipsoid (an SOCP); we use the
+     Dikin ellipsoid at the analytic centre (a few Newton steps), which is inscribed and
+     follows the polytope's shape. The choice only steers the shape: safety does not depend on it;
+3. keep obstacles at the safety radius: the plane of point q is shifted by
+   s(q) = min(safety_radius, dist(q, seed) - SEED_MARGIN) toward the seed, and a point counts as
+   kept out only by a plane with n.q - b >= s(q). A path whose true clearance is below
+   safety_radius (grid-checked paths can be ~half a cell closer) thus still gets a corridor,
+   which keeps every obstacle at least as far as the path itself is; more than
+   `cfg.clearance_slack` short of the radius is rejected ("path_clearance");
+4. prune redundant half-spaces (dual convex hull), insert a bridging polytope (seed: the
+   junction point) where consecutive polytopes overlap with a Chebyshev radius below
+   `cfg.min_overlap`, then drop polytopes that later ones make redundant (GCOPTER's shortCut).
+
+Every guarantee is checked before returning; a failed check is a reject reason, never a wrong
+corridor: seed segments inside with SEED_MARGIN, every cropped obstacle point certified by a
+face of the unpruned set (n.q - b >= s(q) - 1e-6) and the pruned set equal to it (its vertices
+satisfy every unpruned face; points outside the crop are farther than the radius from the local
+box that contains the polytope), unit normals, at most cfg.max_faces faces, consecutive
+overlaps with Chebyshev radius >= cfg.min_overlap, start in the first and goal in the last
+polytope with SEED_MARGIN, at most cfg.max_segments polytopes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from pipeline.config import CorridorConfig
+from pipeline.polytope import analytic_center, box_hpoly, chebyshev_center_fast, prune
+from pipeline.records import Corridor
+
+SEED_MARGIN = 0.02  # every face keeps this distance from the seed segment, start and goal [m]
+CERT_TOL = 1e-6  # tolerance of the obstacle certificate n.q - b >= s(q) [m]
+DEFAULT_ITERATIONS = 2  # inflation passes (1 segment-metric pass + ellipsoid passes)
+DEFAULT_CLEARANCE_SLACK = 0.1  # how far a path's true clearance may fall below safety_radius [m]
+
+
+@dataclass
+class Polytope:
+    """One inflated polytope with what later steps need: faces, vertices and an interior point."""
+
+    h: np.ndarray  # (F, 4) unit rows [n, b]
+    vertices: np.ndarray  # (V, 3)
+    center: np.ndarray  # (3,) strictly interior (analytic centre)
+
+
+@numba.njit(cache=True)
+def _crop(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """The points inside the box [lo, hi] (one pass, no temporaries)."""
+    keep = np.empty(points.shape[0], dtype=np.int64)
+    n = 0
+    for i in range(points.shape[0]):
+        if (
+            lo[0] <= points[i, 0] <= hi[0]
+            and lo[1] <= points[i, 1] <= hi[1]
+            and lo[2] <= points[i, 2] <= hi[2]
+        ):
+            keep[n] = i
+            n += 1
+    out = np.empty((n, 3))
+    for j in range(n):
+        out[j] = points[keep[j]]
+    return out
+
+
+@numba.njit(cache=True)
+def _seed_distance(q: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distance of each point to the segment [a, b] and the closest segment points."""
+    n = q.shape[0]
+    ab = b - a
+    l2 = ab[0] * ab[0] + ab[1] * ab[1] + ab[2] * ab[2]
+    dist = np.empty(n)
+    closest = np.empty((n, 3))
+    for i in range(n):
+        t = 0.0
+        if l2 > 0.0:
+            t = ((q[i, 0] - a[0]) * ab[0] + (q[i, 1] - a[1]) * ab[1] + (q[i, 2] - a[2]) * ab[2]) / l2
+            t = min(max(t, 0.0), 1.0)
+        d2 = 0.0
+        for k in range(3):
+            closest[i, k] = a[k] + t * ab[k]
+            d2 += (q[i, k] - closest[i, k]) ** 2
+        dist[i] = np.sqrt(d2)
+    return dist, closest
+
+
+@numba.njit(cache=True)
+def _greedy_planes(
+    q: np.ndarray,
+    shift: np.ndarray,
+    dist: np.ndarray,
+    closest: np.ndarray,
+    a: np.ndarray,
+    b: np.ndarray,
+    center: np.ndarray,
+    metric: np.ndarray,
+    use_metric: bool,
+    box: np.ndarray,
+    seed_margin: float,
+) -> np.ndarray:
+    """Separating planes for the points q (one inflation pass), nearest first in the chosen metric.
+
+    Plane of point i: normal n_i, offset n_i.q_i - shift_i. A point is done when some plane (or
+    box face) has n.q - b >= shift, i.e. its ball of radius shift lies outside.
+    """
+    n_pts = q.shape[0]
+    normals = np.empty((n_pts, 3))
+    key = np.empty(n_pts)
+    for i in range(n_pts):
+        done = False
+        if use_metric:
+            v0 = q[i, 0] - center[0]
+            v1 = q[i, 1] - center[1]
+            v2 = q[i, 2] - center[2]
+            w0 = metric[0, 0] * v0 + metric[0, 1] * v1 + metric[0, 2] * v2
+            w1 = metric[1, 0] * v0 + metric[1, 1] * v1 + metric[1, 2] * v2
+            w2 = metric[2, 0] * v0 + metric[2, 1] * v1 + metric[2, 2] * v2
+            wn = np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+            key[i] = v0 * w0 + v1 * w1 + v2 * w2
+            if wn > 0.0:
+                w0 /= wn
+                w1 /= wn
+                w2 /= wn
+                off = w0 * q[i, 0] + w1 * q[i, 1] + w2 * q[i, 2] - shift[i] - seed_margin
+                if w0 * a[0] + w1 * a[1] + w2 * a[2] <= off and w0 * b[0] + w1 * b[1] + w2 * b[2] <= off:
+                    normals[i, 0] = w0
+                    normals[i, 1] = w1
+                    normals[i, 2] = w2
+                    done = True
+        else:
+            key[i] = dist[i]
+        if not done:  # plane facing the closest seed point: always keeps the seed inside
+            for k in range(3):
+                normals[i, k] = (q[i, k] - closest[i, k]) / dist[i]
+    # points already kept out by a box face
+    active = np.empty(n_pts, dtype=np.int64)
+    n_active = 0
+    for i in range(n_pts):
+        out = False
+        for f in range(box.shape[0]):
+            if box[f, 0] * q[i, 0] + box[f, 1] * q[i, 1] + box[f, 2] * q[i, 2] - box[f, 3] >= shift[i]:
+                out = True
+                break
+        if not out:
+            active[n_active] = i
+            n_active += 1
+    planes = np.empty((n_active, 4))
+    n_planes = 0
+    best = -1
+    for j in range(n_active):
+        if best < 0 or key[active[j]] < key[best]:
+            best = active[j]
+    while n_active > 0:
+        p0, p1, p2 = normals[best, 0], normals[best, 1], normals[best, 2]
+        off = p0 * q[best, 0] + p1 * q[best, 1] + p2 * q[best, 2] - shift[best]
+        planes[n_planes, 0] = p0
+        planes[n_planes, 1] = p1
+        planes[n_planes, 2] = p2
+        planes[n_planes, 3] = off
+        n_planes += 1
+        kept = 0
+        nxt = -1  # the sweep also finds the nearest remaining point
+        for j in range(n_active):
+            i = active[j]
+            if p0 * q[i, 0] + p1 * q[i, 1] + p2 * q[i, 2] - off < shift[i] and i != best:
+                active[kept] = i
+                kept += 1
+                if nxt < 0 or key[i] < key[nxt]:
+                    nxt = i
+        n_active = kept
+        best = nxt
+    return planes[:n_planes].copy()
+
+
+@numba.njit(cache=True)
+def _uncertified(q: np.ndarray, shift: np.ndarray, h: np.ndarray, tol: float) -> np.ndarray:
+    """Indices of points with no face n.q - b >= shift - tol (their inflated ball may touch the polytope)."""
+    bad = np.empty(q.shape[0], dtype=np.int64)
+    n_bad = 0
+    for i in range(q.shape[0]):
+        ok = False
+        for f in range(h.shape[0]):
+            if h[f, 0] * q[i, 0] + h[f, 1] * q[i, 1] + h[f, 2] * q[i, 2] - h[f, 3] >= shift[i] - tol:
+                ok = True
+                break
+        if not ok:
+            bad[n_bad] = i
+            n_bad += 1
+    return bad[:n_bad].copy()
+
+
+def local_box(cfg: CorridorConfig, size: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The inflation box of a seed: seed bounds +- cfg.local_box, cut to the tile box, never closer than SEED_MARGIN to the seed."""
+    half = np.asarray(size, dtype=np.float64) / 2.0
+    s_lo, s_hi = np.minimum(a, b), np.maximum(a, b)
+    lo = np.minimum(np.maximum(s_lo - cfg.local_box, -half), s_lo - SEED_MARGIN)
+    hi = np.maximum(np.minimum(s_hi + cfg.local_box, half), s_hi + SEED_MARGIN)
+    return lo, hi
+
+
+def inflate(
+    points: np.ndarray,
+    a: np.ndarray,
+    b: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    safety_radius: float,
+    clearance_slack: float = DEFAULT_CLEARANCE_SLACK,
+    iterations: int = DEFAULT_ITERATIONS,
+) -> Polytope | str:
+    """A polytope inside the box [lo, hi] that contains the seed segment [a, b] and keeps every
+    point's ball of radius min(safety_radius, dist(point, seed) - SEED_MARGIN) outside; or a reason."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    box = box_hpoly(lo, hi)
+    if np.any(box[:, :3] @ a - box[:, 3] > -SEED_MARGIN + 1e-12) or np.any(box[:, :3] @ b - box[:, 3] > -SEED_MARGIN + 1e-12):
+        return "seed_not_contained"
+    r = safety_radius
+    q = _crop(points, lo - r, hi + r)
+    dist, closest = _seed_distance(q, a, b)
+    if len(q) and dist.min() - SEED_MARGIN < r - clearance_slack:
+        return "path_clearance"
+    shift = np.minimum(r, dist - SEED_MARGIN)
+    mid = 0.5 * (a + b)
+    center, metric = mid, np.eye(3)
+    h = box
+    for it in range(max(iterations, 1)):
+        planes = _greedy_planes(q, shift, dist, closest, a, b, center, metric, it > 0, box, SEED_MARGIN)
+        h = np.vstack([box, planes])
+        if it == iterations - 1:
+            break
+        ac = analytic_center(h, mid)
+        if ac is None:
+            return "inflation_failed"
+        try:
+            h_pruned, _ = prune(h, ac[0])
+        except ValueError:
+            return "inflation_failed"
+        ac = analytic_center(h_pruned, ac[0])
+        if ac is None:
+            return "inflation_failed"
+        center, metric = ac
+    ac = analytic_center(h, mid)
+    if ac is None:
+        return "inflation_failed"
+    try:
+        h_pruned, verts = prune(h, ac[0])
+    except ValueError:
+        return "inflation_failed"
+    # the pruned polytope must equal the full one (its vertices satisfy every face), and every
+    # cropped point must be certified by a face of the full set; pruning may drop a certifying
+    # face, but a dropped face is implied by the kept ones, so the ball stays outside
+    if np.max(verts @ h[:, :3].T - h[:, 3]) > 1e-9 or len(_uncertified(q, shift, h, CERT_TOL)):
+        return "inflation_failed"
+    if np.any(h_pruned[:, :3] @ a - h_pruned[:, 3] > -SEED_MARGIN + 1e-9) or np.any(
+        h_pruned[:, :3] @ b - h_pruned[:, 3] > -SEED_MARGIN + 1e-9
+    ):
+        return "seed_not_contained"
+    return Polytope(h=h_pruned, vertices=verts, center=ac[0])
+
+
+def seed_segments(path: np.ndarray, step: float, first: float | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
+    """GCOPTER's walk: consecutive pieces of the polyline, each at most `step` long (the first at
+    most `first`, which shifts every junction), never across a vertex."""
+    seeds: list[tuple[np.ndarray, np.ndarray]] = []
+    b = path[0]
+    i = 1
+    limit = step if first is None else first
+    while i < len(path):
+        a = b
+        d = np.linalg.norm(path[i] - a)
+        if d > limit:
+            b = a + (path[i] - a) * (limit / d)
+        else:
+            b = path[i]
+            i += 1
+        if np.linalg.norm(b - a) > 1e-9:
+            seeds.append((a, b))
+            limit = step
+    if not seeds:  # start == goal
+        seeds.append((path[0], path[0]))
+    return seeds
+
+
+class _Overlaps:
+    """Memoized overlap radii between polytopes of one corridor (AABB test first, then the barrier LP)."""
+
+    def __init__(self, polys: list[Polytope]) -> None:
+        self.polys = polys
+        self.memo: dict[tuple[int, int], float] = {}
+
+    def radius(self, i: int, j: int) -> float:
+        key = (min(i, j), max(i, j))
+        if key not in self.memo:
+            p, q = self.polys[key[0]], self.polys[key[1]]
+            lo = np.maximum(p.vertices.min(axis=0), q.vertices.min(axis=0))
+            hi = np.minimum(p.vertices.max(axis=0), q.vertices.max(axis=0))
+            if np.any(hi - lo <= 0.0):
+                self.memo[key] = -np.inf
+            else:
+                self.memo[key] = chebyshev_center_fast(np.vstack([p.h, q.h]), 0.5 * (lo + hi))[1]
+        return self.memo[key]
+
+
+def short_cut(polys: list[Polytope], min_overlap: float) -> list[Polytope]:
+    """GCOPTER's shortCut: from the last polytope back, jump to the earliest one it still overlaps."""
+    if len(polys) <= 2:
+        return list(polys)
+    ov = _Overlaps(polys)
+    keep = [len(polys) - 1]
+    i = len(polys) - 1
+    while i > 0:
+        for j in range(i):
+            if j == i - 1 or ov.radius(i, j) >= min_overlap:
+                keep.append(j)
+                i = j
+                break
+    return [polys[k] for k in reversed(keep)]
+
+
+def cover_path(
+    cfg: CorridorConfig, obstacles: np.ndarray, size: np.ndarray, safety_radius: float, path: np.ndarray
+) -> Corridor | str:
+    """The safe flight corridor of a collision-free path (start path[0], goal path[-1]), or a reject reason."""
+    path = np.asarray(path, dtype=np.float64)
+    size = np.asarray(size, dtype=np.float64)
+    if path.ndim != 2 or path.shape[1] != 3 or len(path) < 1 or not np.all(np.isfinite(path)):
+        return "bad_path"
+    if np.any(np.abs(path) > size / 2 + 1e-6):
+        return "path_outside_tile"
+    slack = float(cfg.clearance_slack)
+    iterations = int(cfg.iterations)
+    obstacles = np.asarray(obstacles, dtype=np.float64).reshape(-1, 3)
+    reach = cfg.local_box + safety_radius + SEED_MARGIN
+    points = _crop(np.ascontiguousarray(obstacles), path.min(axis=0) - reach, path.max(axis=0) + reach)
+
+    def capped(a: np.ndarray, b: np.ndarray) -> Polytope | str:
+        # ellipsoid passes can fan a flat wall into many faces: fall back to the segment pass
+        lo, hi = local_box(cfg, size, a, b)
+        poly = inflate(points, a, b, lo, hi, safety_radius, slack, iterations)
+        if not isinstance(poly, str) and len(poly.h) > cfg.max_faces and iterations > 1:
+            poly = inflate(points, a, b, lo, hi, safety_radius, slack, 1)
+        return poly
+
+    def chain(first: float | None) -> list[Polytope] | str:
+        polys: list[Polytope] = []
+        for a, b in seed_segments(path, cfg.step, first):
+            poly = capped(a, b)
+            if isinstance(poly, str):
+                return poly
+            if polys:
+                prev = polys[-1]
+                if chebyshev_center_fast(np.vstack([prev.h, poly.h]), a)[1] < cfg.min_overlap:
+                    bridge = capped(a, a)
+                    if isinstance(bridge, str):
+                        return bridge
+                    if (
+                        chebyshev_center_fast(np.vstack([prev.h, bridge.h]), a)[1] < cfg.min_overlap
+                        or chebyshev_center_fast(np.vstack([bridge.h, poly.h]), a)[1] < cfg.min_overlap
+                    ):
+                        return "no_overlap"
+                    polys.append(bridge)
+            polys.append(poly)
+        return short_cut(polys, cfg.min_overlap)
+
+    # a junction at a narrow spot can leave no overlap of radius min_overlap: shift all junctions by step/2
+    polys = chain(None)
+    if isinstance(polys, str) and polys == "no_overlap":
+        polys = chain(0.5 * cfg.step)
+    if isinstance(polys, str):
+        return polys
+
+    # final checks, independent of how the chain was built
+    if len(polys) > cfg.max_segments:
+        return "too_many_segments"
+    for p in polys:
+        if len(p.h) > cfg.max_faces:
+            return "too_many_faces"
+        if not np.allclose(np.linalg.norm(p.h[:, :3], axis=1), 1.0, atol=1e-9):
+            return "inflation_failed"
+    for p, q in zip(polys[:-1], polys[1:]):
+        if chebyshev_center_fast(np.vstack([p.h, q.h]), 0.5 * (p.center + q.center))[1] < cfg.min_overlap:
+            return "no_overlap"
+    margin = SEED_MARGIN - 1e-9
+    if np.any(polys[0].h[:, :3] @ path[0] - polys[0].h[:, 3] > -margin):
+        return "start_not_contained"
+    if np.any(polys[-1].h[:, :3] @ path[-1] - polys[-1].h[:, 3] > -margin):
+        return "goal_not_contained"
+    return Corridor(hpolys=[p.h.copy() for p in polys])

@@ -1,0 +1,283 @@
+"""H-polytope utilities: rows [nx, ny, nz, b] mean n.x <= b (|n| = 1 after `unit_rows`).
+
+Two kinds of tools live here:
+- exact, general ones on scipy (HiGHS LP for the Chebyshev centre, Qhull for the dual convex
+  hull, half-space intersection and volume), for checks, tests and benchmarks;
+- small numba kernels for the corridor hot loop, where a scipy call (about 2 ms for one
+  `linprog`) would cost more than the whole polytope: a log-barrier Newton solver of the
+  Chebyshev-centre LP and the analytic centre with its Dikin ellipsoid. Their answers are
+  certificates (a feasible point and the slack it actually has), never estimates.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+from scipy.optimize import linprog
+from scipy.spatial import ConvexHull, HalfspaceIntersection, QhullError
+
+
+def unit_rows(h: np.ndarray) -> np.ndarray:
+    """Scale each row [n, b] so that |n| = 1 (rows with n = 0 are left as they are)."""
+    h = np.asarray(h, dtype=np.float64)
+    norm = np.linalg.norm(h[:, :3], axis=1)
+    norm[norm == 0.0] = 1.0
+    return h / norm[:, None]
+
+
+def box_hpoly(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """The axis-aligned box [lo, hi] as 6 unit half-spaces (+x, -x, +y, -y, +z, -z)."""
+    h = np.zeros((6, 4))
+    for axis in range(3):
+        h[2 * axis, axis] = 1.0
+        h[2 * axis, 3] = hi[axis]
+        h[2 * axis + 1, axis] = -1.0
+        h[2 * axis + 1, 3] = -lo[axis]
+    return h
+
+
+def max_violation(h: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """(N,) max_i (n_i.x - b_i): <= 0 inside, and for unit normals minus the distance to the nearest face."""
+    x = np.atleast_2d(np.asarray(x, dtype=np.float64))
+    return np.max(x @ h[:, :3].T - h[:, 3], axis=1)
+
+
+def contains(h: np.ndarray, x: np.ndarray, margin: float = 0.0) -> np.ndarray:
+    """(N,) bool: x lies inside with at least `margin` to every face."""
+    return max_violation(h, x) <= -margin
+
+
+def chebyshev_center(h: np.ndarray) -> tuple[np.ndarray, float]:
+    """Largest inscribed ball (unit normals assumed) by LP with HiGHS: (centre, radius); radius -inf if infeasible.
+
+    The radius is negative when the polytope is empty but the LP is bounded (the "most nearly
+    feasible" point); callers compare it with a required margin.
+    """
+    h = np.asarray(h, dtype=np.float64)
+    g = np.hstack([h[:, :3], np.ones((len(h), 1))])
+    res = linprog(
+        c=[0.0, 0.0, 0.0, -1.0], A_ub=g, b_ub=h[:, 3], bounds=[(None, None)] * 4, method="highs"
+    )
+    if res.status != 0:
+        return np.full(3, np.nan), -np.inf
+    return res.x[:3].copy(), float(res.x[3])
+
+
+@numba.njit(cache=True)
+def _spd_solve(m: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Solve m x = v for a small symmetric positive definite m (Cholesky, no LAPACK call overhead)."""
+    n = m.shape[0]
+    lo = np.zeros((n, n))
+    for i in range(n):
+        for j in range(i + 1):
+            acc = m[i, j]
+            for k in range(j):
+                acc -= lo[i, k] * lo[j, k]
+            if i == j:
+                lo[i, i] = np.sqrt(max(acc, 1e-300))
+            else:
+                lo[i, j] = acc / lo[j, j]
+    y = np.empty(n)
+    for i in range(n):
+        acc = v[i]
+        for k in range(i):
+            acc -= lo[i, k] * y[k]
+        y[i] = acc / lo[i, i]
+    x = np.empty(n)
+    for i in range(n - 1, -1, -1):
+        acc = y[i]
+        for k in range(i + 1, n):
+            acc -= lo[k, i] * x[k]
+        x[i] = acc / lo[i, i]
+    return x
+
+
+@numba.njit(cache=True)
+def _cheb_barrier(a: np.ndarray, b: np.ndarray, x0: np.ndarray, gap: float) -> tuple[np.ndarray, float]:
+    """max r s.t. a x + r <= b by a log-barrier path-following Newton method from the strictly
+    feasible start (x0, min(b - a x0) - 1). Returns the final point and its actual radius."""
+    m = a.shape[0]
+    z = np.empty(4)
+    z[:3] = x0
+    r0 = np.inf
+    for i in range(m):
+        r0 = min(r0, b[i] - (a[i, 0] * x0[0] + a[i, 1] * x0[1] + a[i, 2] * x0[2]))
+    z[3] = r0 - 1.0
+    s = np.empty(m)
+    t = 1.0
+    grad = np.empty(4)
+    hess = np.empty((4, 4))
+    for _outer in range(40):
+        for _newton in range(60):
+            grad[:] = 0.0
+            grad[3] = -t
+            hess[:, :] = 0.0
+            for i in range(m):
+                s[i] = b[i] - (a[i, 0] * z[0] + a[i, 1] * z[1] + a[i, 2] * z[2]) - z[3]
+                inv = 1.0 / s[i]
+                g0, g1, g2 = a[i, 0] * inv, a[i, 1] * inv, a[i, 2] * inv
+                gv = (g0, g1, g2, inv)
+                for p in range(4):
+                    grad[p] += gv[p]
+                    for q in range(4):
+                        hess[p, q] += gv[p] * gv[q]
+            for p in range(4):
+                hess[p, p] += 1e-12
+            dz = -_spd_solve(hess, grad)
+            decrement = -(grad[0] * dz[0] + grad[1] * dz[1] + grad[2] * dz[2] + grad[3] * dz[3])
+            if decrement < 1e-10:
+                break
+            # step length: stay strictly feasible, then backtrack on the barrier objective
+            step = 1.0
+            for i in range(m):
+                ds = -(a[i, 0] * dz[0] + a[i, 1] * dz[1] + a[i, 2] * dz[2]) - dz[3]
+                if ds < 0.0:
+                    step = min(step, -0.99 * s[i] / ds)
+            f0 = -t * z[3]
+            for i in range(m):
+                f0 -= np.log(s[i])
+            slope = grad[0] * dz[0] + grad[1] * dz[1] + grad[2] * dz[2] + grad[3] * dz[3]
+            while True:
+                zn = z + step * dz
+                f1 = -t * zn[3]
+                ok = True
+                for i in range(m):
+                    si = b[i] - (a[i, 0] * zn[0] + a[i, 1] * zn[1] + a[i, 2] * zn[2]) - zn[3]
+                    if si <= 0.0:
+                        ok = False
+                        break
+                    f1 -= np.log(si)
+                if ok and f1 <= f0 + 0.25 * step * slope:
+                    break
+                step *= 0.5
+                if step < 1e-14:
+                    break
+            z = z + step * dz
+            if decrement < 1e-8:
+                break
+        if m / t < gap:
+            break
+        t *= 20.0
+    x = z[:3].copy()
+    r = np.inf
+    for i in range(m):
+        r = min(r, b[i] - (a[i, 0] * x[0] + a[i, 1] * x[1] + a[i, 2] * x[2]))
+    return x, r
+
+
+def chebyshev_center_fast(h: np.ndarray, x0: np.ndarray | None = None, gap: float = 1e-4) -> tuple[np.ndarray, float]:
+    """Chebyshev centre by the numba barrier solver (unit normals assumed): (point, radius it certifies).
+
+    The radius is the true min slack of the returned point, so it is a lower bound on the optimum,
+    within about `gap` of it. Use for bounded polytopes (a box among the faces).
+    """
+    h = np.ascontiguousarray(h, dtype=np.float64)
+    if x0 is None:
+        x0 = np.zeros(3)
+    return _cheb_barrier(h[:, :3].copy(), h[:, 3].copy(), np.asarray(x0, dtype=np.float64), gap)
+
+
+@numba.njit(cache=True)
+def _analytic_center(a: np.ndarray, b: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+    """argmin -sum log(b - a x) by damped Newton from the strictly feasible x0; also the Hessian
+    sum a a^T / s^2 there, whose ellipsoid (x-c)^T H (x-c) <= 1 (Dikin) is inscribed in the polytope."""
+    m = a.shape[0]
+    x = x0.copy()
+    s = np.empty(m)
+    hess = np.empty((3, 3))
+    grad = np.empty(3)
+    for i in range(m):
+        if b[i] - (a[i, 0] * x[0] + a[i, 1] * x[1] + a[i, 2] * x[2]) <= 0.0:
+            return x, np.eye(3), False
+    for _it in range(200):
+        grad[:] = 0.0
+        hess[:, :] = 0.0
+        for i in range(m):
+            s[i] = b[i] - (a[i, 0] * x[0] + a[i, 1] * x[1] + a[i, 2] * x[2])
+            inv = 1.0 / s[i]
+            for p in range(3):
+                grad[p] += a[i, p] * inv
+                for q in range(3):
+                    hess[p, q] += a[i, p] * a[i, q] * inv * inv
+        dx = -_spd_solve(hess, grad)
+        decrement = -(grad[0] * dx[0] + grad[1] * dx[1] + grad[2] * dx[2])
+        if decrement < 1e-12:
+            break
+        step = 1.0 / (1.0 + np.sqrt(decrement)) if decrement > 0.25 else 1.0
+        for i in range(m):
+            ds = -(a[i, 0] * dx[0] + a[i, 1] * dx[1] + a[i, 2] * dx[2])
+            if ds < 0.0:
+                step = min(step, -0.99 * s[i] / ds)
+        x = x + step * dx
+    hess[:, :] = 0.0
+    for i in range(m):
+        s[i] = b[i] - (a[i, 0] * x[0] + a[i, 1] * x[1] + a[i, 2] * x[2])
+        inv = 1.0 / s[i]
+        for p in range(3):
+            for q in range(3):
+                hess[p, q] += a[i, p] * a[i, q] * inv * inv
+    return x, hess.copy(), True
+
+
+def analytic_center(h: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Analytic centre c and Dikin matrix H ((x-c)^T H (x-c) <= 1 is inside the polytope); None if x0 is not strictly inside."""
+    h = np.ascontiguousarray(h, dtype=np.float64)
+    c, hess, ok = _analytic_center(h[:, :3].copy(), h[:, 3].copy(), np.asarray(x0, dtype=np.float64))
+    return (c, hess) if ok else None
+
+
+def prune(h: np.ndarray, interior: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Remove redundant half-spaces by the dual convex hull around a strictly interior point.
+
+    Face i maps to the dual point n_i / (b_i - n_i.x0); the non-redundant faces are the hull's
+    vertices and the hull's facets are the polytope's vertices. Returns (faces, vertices); raises
+    ValueError when the polytope is unbounded or the interior point is not interior.
+    """
+    h = np.asarray(h, dtype=np.float64)
+    x0 = np.asarray(interior, dtype=np.float64)
+    slack = h[:, 3] - h[:, :3] @ x0
+    if np.any(slack <= 0.0):
+        raise ValueError("interior point is not strictly inside")
+    dual = h[:, :3] / slack[:, None]
+    try:
+        hull = ConvexHull(dual)
+    except QhullError as exc:  # flat dual set: the polytope is unbounded in some direction
+        raise ValueError(f"degenerate polytope: {exc}") from exc
+    offsets = hull.equations[:, 3]
+    if np.any(offsets >= 0.0):  # origin not strictly inside the dual hull: unbounded primal
+        raise ValueError("unbounded polytope")
+    verts = x0 - hull.equations[:, :3] / offsets[:, None]
+    keep = np.sort(hull.vertices)
+    return h[keep].copy(), verts
+
+
+def vertices(h: np.ndarray, interior: np.ndarray | None = None) -> np.ndarray:
+    """Vertices of a bounded polytope (Qhull half-space intersection; interior from the LP when None)."""
+    h = np.asarray(h, dtype=np.float64)
+    if interior is None:
+        interior, radius = chebyshev_center(h)
+        if not radius > 0.0:
+            return np.empty((0, 3))
+    hs = HalfspaceIntersection(np.hstack([h[:, :3], -h[:, 3:4]]), np.asarray(interior, dtype=np.float64))
+    return hs.intersections.copy()
+
+
+def volume(h: np.ndarray, interior: np.ndarray | None = None) -> float:
+    """Volume of a bounded polytope [m^3] (0 when it has no interior)."""
+    verts = vertices(h, interior)
+    if len(verts) < 4:
+        return 0.0
+    try:
+        return float(ConvexHull(verts).volume)
+    except QhullError:
+        return 0.0
+
+
+def overlap_radius(h1: np.ndarray, h2: np.ndarray, x0: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    """Chebyshev centre and radius of the intersection of two polytopes (fast solver, certified radius)."""
+    return chebyshev_center_fast(np.vstack([h1, h2]), x0)
+
+
+def overlap(h1: np.ndarray, h2: np.ndarray, margin: float) -> bool:
+    """The intersection contains a ball of radius `margin`."""
+    return overlap_radius(h1, h2)[1] >= margin
