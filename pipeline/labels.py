@@ -1,0 +1,148 @@
+"""The `labels` stage: reference time allocation of a corridor (the paper's "Dataset generation").
+
+label_corridor runs the spatial-temporal optimizer (pipeline.trajopt, MINCO + L-BFGS) against a
+slightly tightened corridor and limits, verifies the result independently (pipeline.verify), retries
+with stiffer penalties a bounded number of times, and finally solves the paper's fixed-time QP
+(Problem 2, pipeline.qp) at the found durations for the `qp_feasible` / `qp_effort` fields.
+Deterministic: no rng.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import linprog
+
+from pipeline.config import LabelConfig
+from pipeline.minco import control_energy, to_record_layout, solve_coeffs
+from pipeline.qp import fixed_time_qp
+from pipeline.records import Label
+from pipeline.trajopt import make_problem, optimize, soft_center
+from pipeline.verify import verify_trajectory
+
+MARGIN_POS = 0.01  # corridor tightening while optimizing [m]
+MARGIN_DYN = 0.02  # relative tightening of v, a, j limits while optimizing
+WEIGHTS = np.array([1e4, 1e3, 1e3, 1e3])  # smoothed-L1 penalty weights [pos, v, a, j]
+RETRY_FACTOR = 10.0  # penalty weights multiply by this on each verification retry
+MAX_RETRIES = 2
+INIT_SPEED = 0.5  # initial durations: segment length / (INIT_SPEED * v_max)
+VERIFY_TOL = 1e-3
+
+
+def overlap_points(hpolys: list[np.ndarray], r_cap: float = 1.0) -> tuple[np.ndarray, np.ndarray] | None:
+    """Chebyshev centres (M-1, 3) and radii (capped at r_cap) of the overlaps of consecutive polytopes.
+
+    One LP for all overlaps (block diagonal). None if the LP fails (an empty overlap gives a radius <= 0).
+    """
+    M = len(hpolys)
+    if M < 2:
+        return np.zeros((0, 3)), np.zeros(0)
+    rows, rhs = [], []
+    nv = 4 * (M - 1)
+    for i in range(M - 1):
+        H = np.concatenate([hpolys[i], hpolys[i + 1]])
+        A = np.zeros((len(H), nv))
+        A[:, 4 * i : 4 * i + 3] = H[:, :3]
+        A[:, 4 * i + 3] = np.linalg.norm(H[:, :3], axis=1)
+        rows.append(A)
+        rhs.append(H[:, 3])
+    cost = np.zeros(nv)
+    cost[3::4] = -1.0
+    bounds = [(None, None), (None, None), (None, None), (None, r_cap)] * (M - 1)
+    res = linprog(cost, A_ub=np.concatenate(rows), b_ub=np.concatenate(rhs), bounds=bounds, method="highs")
+    if res.status != 0:
+        return None
+    z = res.x.reshape(M - 1, 4)
+    return z[:, :3].copy(), z[:, 3].copy()
+
+
+def _check_inputs(cfg: LabelConfig, hpolys: list[np.ndarray], start: np.ndarray, goal: np.ndarray) -> str | None:
+    kappa = cfg.kappa
+    if len(hpolys) == 0:
+        return "empty_corridor"
+    if start.shape != (3, kappa) or goal.shape != (3, kappa):
+        return "bad_state_shape"
+    if not (np.all(np.isfinite(start)) and np.all(np.isfinite(goal))):
+        return "bad_state"
+    for h in hpolys:
+        if h.ndim != 2 or h.shape[1] != 4 or h.shape[0] < 4 or not np.all(np.isfinite(h)):
+            return "bad_polytope"
+    if np.any(hpolys[0][:, :3] @ start[:, 0] - hpolys[0][:, 3] > 0.0):
+        return "start_outside_corridor"
+    if np.any(hpolys[-1][:, :3] @ goal[:, 0] - hpolys[-1][:, 3] > 0.0):
+        return "goal_outside_corridor"
+    lims = [cfg.v_max, cfg.a_max, cfg.j_max]
+    for j in range(1, kappa):
+        if j <= 3 and (np.any(np.abs(start[:, j]) > lims[j - 1]) or np.any(np.abs(goal[:, j]) > lims[j - 1])):
+            return "boundary_exceeds_limits"
+    return None
+
+
+def initial_guess(cfg: LabelConfig, hpolys: list[np.ndarray], start: np.ndarray, goal: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray] | str:
+    """Waypoints deep inside the overlaps (soft-min centres, the Chebyshev-centre LP when that point is shallow),
+    durations from segment length / (INIT_SPEED v_max)."""
+    M = len(hpolys)
+    q0 = np.zeros((M - 1, 3))
+    for i in range(M - 1):
+        H = np.ascontiguousarray(np.concatenate([hpolys[i], hpolys[i + 1]]))
+        x0 = start[:, 0] + (i + 1) / M * (goal[:, 0] - start[:, 0])
+        q0[i], slack = soft_center(H, x0)
+        if slack <= 2.0 * MARGIN_POS:
+            ov = overlap_points(hpolys[i : i + 2])
+            if ov is None or ov[1][0] <= MARGIN_POS:
+                return "corridor_no_overlap"
+            q0[i] = ov[0][0]
+    pts = np.concatenate([start[None, :, 0], q0, goal[None, :, 0]])
+    dist = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    T0 = np.maximum(dist / (INIT_SPEED * cfg.v_max), 0.3)
+    return q0, T0
+
+
+def label_corridor(cfg: LabelConfig, hpolys: list[np.ndarray], start: np.ndarray, goal: np.ndarray) -> Label | str:
+    """Reference time allocation of a corridor: a verified Label, or a reject reason code."""
+    hpolys = [np.asarray(h, dtype=np.float64) for h in hpolys]
+    start = np.asarray(start, dtype=np.float64)
+    goal = np.asarray(goal, dtype=np.float64)
+    bad = _check_inputs(cfg, hpolys, start, goal)
+    if bad is not None:
+        return bad
+    kappa = cfg.kappa
+    guess = initial_guess(cfg, hpolys, start, goal)
+    if isinstance(guess, str):
+        return guess
+    q, T = guess
+    weights = WEIGHTS.copy()
+    iterations = 0
+    reason = "optimizer_no_converge"
+    for _attempt in range(MAX_RETRIES + 1):
+        pb = make_problem(hpolys, start, goal, kappa, cfg.v_max, cfg.a_max, cfg.j_max, cfg.w_t, cfg.n_res,
+                          MARGIN_POS, MARGIN_DYN, weights)
+        res = optimize(pb, q, T, cfg.max_iterations, cfg.tolerance)
+        iterations += res.iterations
+        if res.status == 3 or not np.all(np.isfinite(res.x)):
+            return "optimizer_nan"
+        if res.status == 1:
+            return "optimizer_no_converge"
+        q, T = res.q, res.T
+        _, c = solve_coeffs(pb.start, pb.goal, np.ascontiguousarray(q), np.ascontiguousarray(T), kappa)
+        coeffs = to_record_layout(c, kappa)
+        reason = verify_trajectory(hpolys, start, goal, T, coeffs, kappa, cfg.v_max, cfg.a_max, cfg.j_max,
+                                   tol=VERIFY_TOL)
+        if reason is None:
+            break
+        weights = weights * RETRY_FACTOR
+    if reason is not None:
+        return reason
+    effort = control_energy(coeffs, T, kappa)
+    total = float(np.sum(T))
+    qp = fixed_time_qp(hpolys, start, goal, T, kappa, cfg.v_max, cfg.a_max, cfg.j_max, cfg.n_res, warm=coeffs)
+    return Label(
+        ref_times=T.copy(),
+        coeffs=coeffs,
+        total_time=total,
+        control_effort=float(effort),
+        objective=float(effort + cfg.w_t * total),
+        qp_feasible=bool(qp.feasible),
+        qp_effort=float(qp.effort) if qp.feasible else float("nan"),
+        iterations=iterations,
+    )

@@ -1,0 +1,161 @@
+"""The labels stage: verified, near-optimal reference time allocations, or a reject reason."""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+
+import corridor_cases as cc  # noqa: E402
+from pipeline import labels as L  # noqa: E402
+from pipeline.config import LabelConfig  # noqa: E402
+from pipeline.minco import control_energy, minco_coeffs  # noqa: E402
+from pipeline.records import Label  # noqa: E402
+from pipeline.trajopt import make_problem, optimize  # noqa: E402
+from pipeline.verify import verify_trajectory  # noqa: E402
+
+CFG = LabelConfig()
+SNAP = replace(LabelConfig(), order="snap")
+P = np.polynomial.polynomial
+
+
+def _max_abs_deriv(label: Label, j: int) -> float:
+    out = 0.0
+    for c, T in zip(label.coeffs, label.ref_times):
+        t = np.linspace(0.0, T, 400)
+        for a in range(3):
+            out = max(out, float(np.abs(P.polyval(t, P.polyder(c[a], j))).max()))
+    return out
+
+
+def _check_label(cfg: LabelConfig, case: cc.Case, lab: Label) -> None:
+    M = len(case.hpolys)
+    assert isinstance(lab, Label), lab
+    assert lab.ref_times.shape == (M,) and np.all(lab.ref_times > 0)
+    assert lab.coeffs.shape == (M, 3, 2 * cfg.kappa)
+    assert verify_trajectory(case.hpolys, case.start, case.goal, lab.ref_times, lab.coeffs, cfg.kappa,
+                             cfg.v_max, cfg.a_max, cfg.j_max) is None
+    assert lab.total_time == pytest.approx(lab.ref_times.sum(), rel=1e-12)
+    assert lab.control_effort == pytest.approx(control_energy(lab.coeffs, lab.ref_times, cfg.kappa), rel=1e-9)
+    assert lab.objective == pytest.approx(lab.control_effort + cfg.w_t * lab.total_time, rel=1e-12)
+    assert lab.iterations > 0
+    if lab.qp_feasible:
+        # the QP keeps constraints only at samples and continuity to kappa-1: a relaxation of the label
+        assert lab.qp_effort <= lab.control_effort * (1 + 2e-3) + 1e-6
+
+
+@pytest.mark.parametrize("case", cc.hand_cases(3), ids=lambda c: c.name)
+def test_hand_cases_jerk(case):
+    _check_label(CFG, case, L.label_corridor(CFG, case.hpolys, case.start, case.goal))
+
+
+@pytest.mark.parametrize("case", [cc.l_shape(4), cc.zigzag(4, 4), cc.slanted_chain(4, 0)], ids=lambda c: c.name)
+def test_snap_cases(case):
+    _check_label(SNAP, case, L.label_corridor(SNAP, case.hpolys, case.start, case.goal))
+
+
+def test_random_chains_verified():
+    rng = np.random.default_rng(2024)
+    cases = [cc.random_chain(rng, nonrest=(k % 3 == 0), extra_faces=(6 if k % 2 else 0)) for k in range(24)]
+    n_ok = 0
+    qp_ok = 0
+    for case in cases:
+        lab = L.label_corridor(CFG, case.hpolys, case.start, case.goal)
+        if isinstance(lab, str):
+            assert lab in {"corridor_no_overlap", "start_outside_corridor", "goal_outside_corridor"} or lab.startswith(
+                ("verify_", "optimizer_")), lab
+            continue
+        _check_label(CFG, case, lab)
+        n_ok += 1
+        qp_ok += lab.qp_feasible
+    assert n_ok >= 22
+    assert qp_ok >= 0.75 * n_ok
+
+
+def _true_objective(cfg, case, q, T):
+    c = minco_coeffs(case.start, case.goal, q, T, cfg.kappa)
+    ok = verify_trajectory(case.hpolys, case.start, case.goal, T, c, cfg.kappa, cfg.v_max, cfg.a_max, cfg.j_max) is None
+    return control_energy(c, T, cfg.kappa) + cfg.w_t * T.sum(), ok
+
+
+@pytest.mark.parametrize("seed", [3, 5, 11])
+def test_near_optimal_against_tight_solve(seed):
+    """Gap to the same problem solved from the label with far more iterations and a tight tolerance, and from
+    a different initial time allocation: < 0.5 %."""
+    case = cc.random_chain(np.random.default_rng(seed))
+    lab = L.label_corridor(CFG, case.hpolys, case.start, case.goal)
+    assert isinstance(lab, Label)
+    pb = make_problem(case.hpolys, case.start, case.goal, 3, CFG.v_max, CFG.a_max, CFG.j_max, CFG.w_t, CFG.n_res,
+                      L.MARGIN_POS, L.MARGIN_DYN, L.WEIGHTS)
+    q0, T0 = L.initial_guess(CFG, case.hpolys, case.start, case.goal)
+    best = np.inf
+    for Tinit in (T0 * 0.6, T0 * 1.7):
+        r = optimize(pb, q0, Tinit, 5000, 1e-10)
+        r = optimize(pb, r.q, r.T, 5000, 1e-12)
+        f, ok = _true_objective(CFG, case, r.q, r.T)
+        if ok:
+            best = min(best, f)
+    assert np.isfinite(best)
+    assert lab.objective <= best * 1.005
+
+
+def test_velocity_limit_binds_on_long_straight_corridor():
+    case = cc.straight(3, length=24.0, n=3)
+    lab = L.label_corridor(CFG, case.hpolys, case.start, case.goal)
+    _check_label(CFG, case, lab)
+    vmax = _max_abs_deriv(lab, 1)
+    assert 0.95 * CFG.v_max <= vmax <= CFG.v_max * (1 + 1e-3)
+    # without the limit the same corridor would be flown faster
+    loose = replace(CFG, v_max=100.0)
+    free = L.label_corridor(loose, case.hpolys, case.start, case.goal)
+    assert isinstance(free, Label) and _max_abs_deriv(free, 1) > 1.05 * CFG.v_max
+    assert free.total_time < lab.total_time
+
+
+def test_rejects_with_reasons():
+    far = [cc.box([0, 0, 0], [2, 2, 2]), cc.box([3, 0, 0], [5, 2, 2])]
+    assert L.label_corridor(CFG, far, cc.rest_state([1, 1, 1], 3), cc.rest_state([4, 1, 1], 3)) == "corridor_no_overlap"
+    case = cc.l_shape(3)
+    assert L.label_corridor(CFG, case.hpolys, cc.rest_state([9, 9, 9], 3), case.goal) == "start_outside_corridor"
+    assert L.label_corridor(CFG, case.hpolys, case.start, cc.rest_state([9, 9, 9], 3)) == "goal_outside_corridor"
+    fast = case.start.copy()
+    fast[0, 1] = 2 * CFG.v_max
+    assert L.label_corridor(CFG, case.hpolys, fast, case.goal) == "boundary_exceeds_limits"
+    assert L.label_corridor(CFG, case.hpolys, case.start[:, :2], case.goal) == "bad_state_shape"
+    # a budget too small to converge is reported, never emitted
+    assert L.label_corridor(replace(CFG, max_iterations=3), case.hpolys, case.start, case.goal) == "optimizer_no_converge"
+
+
+def test_deterministic():
+    case = cc.zigzag(3, 5)
+    a = L.label_corridor(CFG, case.hpolys, case.start, case.goal)
+    b = L.label_corridor(CFG, case.hpolys, case.start, case.goal)
+    assert np.array_equal(a.ref_times, b.ref_times) and np.array_equal(a.coeffs, b.coeffs)
+
+
+def test_verify_catches_each_violation():
+    case = cc.zigzag(3, 3)
+    lab = L.label_corridor(CFG, case.hpolys, case.start, case.goal)
+    args = (case.hpolys, case.start, case.goal)
+    k = np.arange(6)
+    lim = (CFG.v_max, CFG.a_max, CFG.j_max)
+    assert verify_trajectory(*args, lab.ref_times, lab.coeffs, 3, *lim) is None
+    # same path flown twice as fast (time scaled by 1/2): dynamic limits break, boundary still rest
+    fast = lab.coeffs * 2.0 ** k[None, None, :]
+    assert verify_trajectory(*args, lab.ref_times / 2, fast, 3, *lim) in {"verify_velocity", "verify_acceleration", "verify_jerk"}
+    assert verify_trajectory(*args, lab.ref_times, lab.coeffs, 3, 0.5, *lim[1:]) == "verify_velocity"
+    assert verify_trajectory(*args, lab.ref_times, lab.coeffs, 3, lim[0], 0.5, lim[2]) == "verify_acceleration"
+    assert verify_trajectory(*args, lab.ref_times, lab.coeffs, 3, lim[0], lim[1], 0.5) == "verify_jerk"
+    bad = lab.coeffs.copy()
+    bad[1, 0, 0] += 0.01
+    assert verify_trajectory(*args, lab.ref_times, bad, 3, *lim) == "verify_continuity"
+    shifted = lab.coeffs.copy()
+    shifted[:, 2, 0] += 5.0  # everything 5 m up: out of the corridor but continuous; boundary breaks first
+    assert verify_trajectory(*args, lab.ref_times, shifted, 3, *lim) == "verify_boundary"
+    up = (case.hpolys, case.start + np.array([[0], [0], [5.0]]) * (np.arange(3) == 0), case.goal + np.array([[0], [0], [5.0]]) * (np.arange(3) == 0))
+    assert verify_trajectory(*up, lab.ref_times, shifted, 3, *lim) == "verify_corridor"
