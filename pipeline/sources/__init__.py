@@ -1,0 +1,189 @@
+"""Map sources: load a point-cloud map (PCD/PLY/XYZ, ROS bag, mesh) into one `MapCloud`.
+
+`random` sources have no map: `pipeline.tiles` generates each tile directly
+(`pipeline.sources.random_maps`). Every other kind is loaded once per source with
+`load_source` and then cropped into tiles.
+
+Options read for every loaded kind (SourceConfig.options):
+- `voxel` (float, default 0.05 m): the whole map is voxel-downsampled (Open3D, voxel means) to
+  this resolution right after loading, so 20M+ point maps fit in memory; tiles are downsampled
+  again to TileConfig.voxel. 0 or null keeps every point.
+
+Non-finite points (NaN/inf coordinates) are dropped with a logged warning and counted in
+`MapCloud.dropped_points`; a file with no finite point at all is a `SourceError`.
+
+Environment: SourceConfig.environment when set, else inferred from the file name
+(M3ED sequence names: *forest* -> forest, *urban* -> urban, *indoor* -> indoor,
+*outdoor* -> other), else "other". Random sources are "sim".
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import re
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from pipeline.config import SourceConfig
+
+log = logging.getLogger("allocgen.sources")
+
+ENVIRONMENTS: tuple[str, ...] = ("sim", "forest", "urban", "indoor", "other")
+KINDS: tuple[str, ...] = ("random", "pcd", "rosbag", "mesh")
+DEFAULT_MAP_VOXEL = 0.05
+
+
+class SourceError(Exception):
+    """A source cannot be read: the message is one line naming the file and the problem."""
+
+
+@dataclass
+class MapCloud:
+    """A loaded map: (P,3) float32 points in the map frame plus where they came from."""
+
+    points: np.ndarray
+    environment: str
+    source: str
+    content_hash: str
+    dropped_points: int = 0  # non-finite points removed at load
+    _index: Any = field(default=None, repr=False, compare=False)  # tiles' crop index, built lazily
+
+
+def display_path(path: str) -> str:
+    """The path as the user wrote it, shortened to be relative to the cwd when that is shorter."""
+    try:
+        rel = os.path.relpath(path)
+    except ValueError:
+        return path
+    return rel if len(rel) < len(path) else path
+
+
+def resolve_path(cfg: SourceConfig, base_dir: str) -> str:
+    """Absolute path of a file source; SourceError when the config has none or it does not exist."""
+    if not cfg.path:
+        raise SourceError(f"source {cfg.name!r}: kind {cfg.kind!r} needs a 'path'")
+    path = cfg.path if os.path.isabs(cfg.path) else os.path.join(base_dir, cfg.path)
+    path = os.path.normpath(path)
+    if not os.path.exists(path):
+        raise SourceError(f"{display_path(path)}: file not found (source {cfg.name!r})")
+    return path
+
+
+def infer_environment(cfg: SourceConfig, path: str | None = None) -> str:
+    """Configured environment, else one inferred from the file name (M3ED sequence names), else other."""
+    if cfg.environment:
+        if cfg.environment not in ENVIRONMENTS:
+            raise SourceError(f"source {cfg.name!r}: environment {cfg.environment!r} not one of {ENVIRONMENTS}")
+        return cfg.environment
+    if cfg.kind == "random":
+        return "sim"
+    name = os.path.basename(os.path.normpath(path or cfg.path or "")).lower()
+    for word, env in (("forest", "forest"), ("urban", "urban"), ("indoor", "indoor"), ("outdoor", "other")):
+        if re.search(rf"(^|[^a-z]){word}([^a-z]|$)", name):
+            return env
+    return "other"
+
+
+_HASH_CACHE: dict[tuple[str, int, int], str] = {}
+
+
+def _file_sha256(path: str) -> str:
+    st = os.stat(path)
+    key = (path, st.st_size, st.st_mtime_ns)
+    if key not in _HASH_CACHE:  # pure memo keyed on (path, size, mtime): hashing a 600 MB map takes seconds
+        h = hashlib.sha256()
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 22), b""):
+                h.update(block)
+        _HASH_CACHE[key] = h.hexdigest()
+    return _HASH_CACHE[key]
+
+
+def path_sha256(path: str) -> str:
+    """sha256 of a file, or of a folder (a ROS2 bag): names and contents of its files in sorted order."""
+    if os.path.isfile(path):
+        return _file_sha256(path)
+    h = hashlib.sha256()
+    for root, dirs, files in os.walk(path):
+        dirs.sort()
+        for name in sorted(files):
+            full = os.path.join(root, name)
+            h.update(os.path.relpath(full, path).encode() + b"\0" + _file_sha256(full).encode())
+    return h.hexdigest()
+
+
+def source_content_hash(cfg: SourceConfig, base_dir: str) -> str:
+    """Key of a source's content for stage keys: sha256 of its file(s), "random:<options>" for random."""
+    if cfg.kind == "random":
+        return "random:" + json.dumps(cfg.options, sort_keys=True, separators=(",", ":"), default=str)
+    if cfg.kind not in KINDS:
+        raise SourceError(f"source {cfg.name!r}: unknown kind {cfg.kind!r} (expected one of {KINDS})")
+    return path_sha256(resolve_path(cfg, base_dir))
+
+
+def finite_points(points: np.ndarray, path: str) -> tuple[np.ndarray, int]:
+    """Drop non-finite rows (warning with the count); SourceError when nothing finite remains."""
+    points = np.asarray(points).reshape(-1, 3)
+    if len(points) == 0:
+        raise SourceError(f"{display_path(path)}: no points")
+    ok = np.isfinite(points).all(axis=1)
+    dropped = int(len(ok) - np.count_nonzero(ok))
+    if dropped == len(ok):
+        raise SourceError(f"{display_path(path)}: all {dropped} points have NaN/inf coordinates")
+    if dropped:
+        log.warning("%s: dropped %d of %d points with NaN/inf coordinates", display_path(path), dropped, len(ok))
+        points = points[ok]
+    return points, dropped
+
+
+def voxel_downsample_map(points: np.ndarray, voxel: float | None) -> np.ndarray:
+    """Open3D voxel-mean downsampling of a whole map (float64 in, float32 out); voxel <= 0 keeps all."""
+    if not voxel or voxel <= 0 or len(points) == 0:
+        return np.ascontiguousarray(points, dtype=np.float32)
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
+    down = pcd.voxel_down_sample(float(voxel))
+    del pcd
+    return np.asarray(down.points, dtype=np.float32)
+
+
+def map_voxel(cfg: SourceConfig) -> float | None:
+    v = cfg.options.get("voxel", DEFAULT_MAP_VOXEL)
+    return None if v is None else float(v)
+
+
+def load_source(cfg: SourceConfig, base_dir: str) -> MapCloud:
+    """Load a pcd / rosbag / mesh source into a MapCloud (map frame, float32); raises SourceError."""
+    if cfg.kind == "random":
+        raise SourceError(f"source {cfg.name!r}: random sources have no map to load (tiles generate them)")
+    path = resolve_path(cfg, base_dir) if cfg.kind in KINDS else None
+    if cfg.kind == "pcd":
+        from pipeline.sources.pointcloud import read_point_file
+
+        raw = read_point_file(path)
+    elif cfg.kind == "rosbag":
+        from pipeline.sources.rosbag import read_bag
+
+        raw = read_bag(path, cfg.options)
+    elif cfg.kind == "mesh":
+        from pipeline.sources.mesh import read_mesh
+
+        raw = read_mesh(path, cfg.options)
+    else:
+        raise SourceError(f"source {cfg.name!r}: unknown kind {cfg.kind!r} (expected one of {KINDS})")
+    pts, dropped = finite_points(raw, path)
+    del raw
+    pts = voxel_downsample_map(pts, map_voxel(cfg))
+    return MapCloud(
+        points=pts,
+        environment=infer_environment(cfg, path),
+        source=cfg.name,
+        content_hash=path_sha256(path),
+        dropped_points=dropped,
+    )

@@ -1,0 +1,252 @@
+"""Point-cloud files (kind `pcd`): PCD (ascii, binary, binary_compressed; extra fields such as
+M3ED's intensity/normal_*/curvature are ignored), PLY and XYZ, read with Open3D, except binary
+PCD (the M3ED format), whose x y z columns are memory-mapped with numpy after the header check.
+
+Open3D returns an empty cloud (or garbage) on many broken files without raising, so the PCD and
+PLY headers are validated here first (fields, sizes, types, counts, point count, data length)
+and the number of points Open3D returns is checked against the header.
+
+Options: only the shared `voxel` (see `pipeline.sources`).
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.sources import SourceError, display_path
+
+POINT_EXTENSIONS: tuple[str, ...] = (".pcd", ".ply", ".xyz", ".xyzn", ".xyzrgb", ".pts")
+_PCD_TYPES = {("F", 4), ("F", 8), ("I", 1), ("I", 2), ("I", 4), ("I", 8), ("U", 1), ("U", 2), ("U", 4), ("U", 8)}
+_MAX_HEADER = 1 << 16
+
+
+@dataclass
+class PcdHeader:
+    """The validated header of a PCD file."""
+
+    fields: list[str]
+    size: list[int]
+    type: list[str]
+    count: list[int]
+    width: int
+    height: int
+    points: int
+    data: str  # ascii | binary | binary_compressed
+    data_offset: int  # byte offset of the data section
+
+    @property
+    def point_bytes(self) -> int:
+        return int(sum(s * c for s, c in zip(self.size, self.count)))
+
+
+def read_pcd_header(path: str) -> PcdHeader:
+    """Parse and validate a PCD header (and the data length); SourceError naming the problem."""
+    where = display_path(path)
+    file_size = os.path.getsize(path)
+    if file_size == 0:
+        raise SourceError(f"{where}: empty file")
+    with open(path, "rb") as f:
+        head = f.read(_MAX_HEADER)
+    entries: dict[str, list[str]] = {}
+    offset = 0
+    data_offset = -1
+    for raw in head.split(b"\n"):
+        line_end = offset + len(raw) + 1
+        try:
+            line = raw.decode("ascii").strip()
+        except UnicodeDecodeError:
+            raise SourceError(f"{where}: broken PCD header: non-text bytes before the DATA line") from None
+        offset = line_end
+        if not line or line.startswith("#"):
+            continue
+        key, *vals = line.split()
+        key = key.upper()
+        entries[key] = vals
+        if key == "DATA":
+            data_offset = line_end
+            break
+    if data_offset < 0:
+        raise SourceError(f"{where}: broken PCD header: no DATA line")
+    for key in ("FIELDS", "SIZE", "TYPE", "WIDTH", "HEIGHT", "DATA"):
+        if key not in entries or not entries[key]:
+            raise SourceError(f"{where}: broken PCD header: missing {key}")
+    fields = entries["FIELDS"]
+    n = len(fields)
+    try:
+        size = [int(v) for v in entries["SIZE"]]
+        count = [int(v) for v in entries.get("COUNT", ["1"] * n)]
+        width = int(entries["WIDTH"][0])
+        height = int(entries["HEIGHT"][0])
+        points = int(entries["POINTS"][0]) if "POINTS" in entries else width * height
+    except ValueError as err:
+        raise SourceError(f"{where}: broken PCD header: {err}") from None
+    types = [t.upper() for t in entries["TYPE"]]
+    for key, vals in (("SIZE", size), ("TYPE", types), ("COUNT", count)):
+        if len(vals) != n:
+            raise SourceError(f"{where}: broken PCD header: {n} FIELDS but {len(vals)} {key} entries")
+    for name, t, s in zip(fields, types, size):
+        if (t, s) not in _PCD_TYPES:
+            raise SourceError(f"{where}: broken PCD header: field {name} has unsupported TYPE {t} SIZE {s}")
+    if any(c < 1 for c in count) or width < 0 or height < 0 or points < 0:
+        raise SourceError(f"{where}: broken PCD header: negative or zero WIDTH/HEIGHT/POINTS/COUNT")
+    if points != width * height:
+        raise SourceError(f"{where}: broken PCD header: POINTS {points} != WIDTH*HEIGHT {width * height}")
+    if not {"x", "y", "z"} <= set(fields):
+        raise SourceError(f"{where}: broken PCD header: FIELDS {' '.join(fields)} lack x y z")
+    data = entries["DATA"][0].lower()
+    if data not in ("ascii", "binary", "binary_compressed"):
+        raise SourceError(f"{where}: broken PCD header: unknown DATA {data!r}")
+    hdr = PcdHeader(fields, size, types, count, width, height, points, data, data_offset)
+    if points == 0:
+        raise SourceError(f"{where}: no points (POINTS 0)")
+    _check_pcd_data(path, hdr, file_size)
+    return hdr
+
+
+def _check_pcd_data(path: str, hdr: PcdHeader, file_size: int) -> None:
+    where = display_path(path)
+    available = file_size - hdr.data_offset
+    expected = hdr.points * hdr.point_bytes
+    if hdr.data == "binary":
+        if available < expected:
+            raise SourceError(
+                f"{where}: truncated binary PCD: expected {expected} bytes of data, found {available}"
+            )
+    elif hdr.data == "binary_compressed":
+        if available < 8:
+            raise SourceError(f"{where}: truncated binary_compressed PCD: no size words after DATA")
+        with open(path, "rb") as f:
+            f.seek(hdr.data_offset)
+            compressed, uncompressed = struct.unpack("<II", f.read(8))
+        if uncompressed != expected:
+            raise SourceError(
+                f"{where}: broken binary_compressed PCD: uncompressed size {uncompressed} != "
+                f"POINTS*point size {expected}"
+            )
+        if available - 8 < compressed:
+            raise SourceError(
+                f"{where}: truncated binary_compressed PCD: expected {compressed} compressed bytes, "
+                f"found {available - 8}"
+            )
+    else:
+        lines = _count_data_lines(path, hdr.data_offset)
+        if lines < hdr.points:
+            raise SourceError(f"{where}: truncated ascii PCD: expected {hdr.points} point lines, found {lines}")
+
+
+def _count_data_lines(path: str, offset: int) -> int:
+    """Number of non-empty lines from offset on (ascii data), read in blocks."""
+    n = 0
+    last = b"\n"
+    with open(path, "rb") as f:
+        f.seek(offset)
+        for block in iter(lambda: f.read(1 << 22), b""):
+            n += block.count(b"\n") - block.count(b"\n\n")
+            last = block[-1:]
+    return n + (last != b"\n")
+
+
+def check_ply_header(path: str) -> int:
+    """Validate a PLY header (magic, format, vertex element with x y z, data length); the vertex count."""
+    where = display_path(path)
+    file_size = os.path.getsize(path)
+    if file_size == 0:
+        raise SourceError(f"{where}: empty file")
+    with open(path, "rb") as f:
+        head = f.read(_MAX_HEADER)
+    if not head.startswith(b"ply"):
+        raise SourceError(f"{where}: broken PLY header: does not start with 'ply'")
+    end = head.find(b"end_header")
+    if end < 0:
+        raise SourceError(f"{where}: broken PLY header: no end_header line")
+    data_offset = head.find(b"\n", end) + 1
+    lines = head[:end].decode("ascii", "replace").splitlines()
+    fmt = None
+    sizes = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
+             "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
+    elements: list[tuple[str, int, list[tuple[str, str]]]] = []
+    for line in lines[1:]:
+        parts = line.split()
+        if not parts:
+            continue
+        if parts[0] == "format" and len(parts) >= 2:
+            fmt = parts[1]
+        elif parts[0] == "element" and len(parts) == 3:
+            try:
+                elements.append((parts[1], int(parts[2]), []))
+            except ValueError:
+                raise SourceError(f"{where}: broken PLY header: bad element line {line!r}") from None
+        elif parts[0] == "property" and elements:
+            elements[-1][2].append((parts[1], parts[-1]))
+    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise SourceError(f"{where}: broken PLY header: unknown format {fmt!r}")
+    vertex = [e for e in elements if e[0] == "vertex"]
+    if not vertex:
+        raise SourceError(f"{where}: broken PLY header: no vertex element")
+    _, n_vertex, props = vertex[0]
+    if not {"x", "y", "z"} <= {p[1] for p in props}:
+        raise SourceError(f"{where}: broken PLY header: vertex properties lack x y z")
+    if n_vertex == 0:
+        raise SourceError(f"{where}: no points (element vertex 0)")
+    if fmt != "ascii" and elements[0][0] == "vertex" and all(p[0] in sizes for p in props):
+        need = n_vertex * sum(sizes[p[0]] for p in props)
+        if file_size - data_offset < need:
+            raise SourceError(
+                f"{where}: truncated binary PLY: expected {need} bytes of vertex data, found {file_size - data_offset}"
+            )
+    return n_vertex
+
+
+def _read_binary_pcd_xyz(path: str, hdr: PcdHeader) -> np.ndarray:
+    """x y z of a validated binary PCD through a memory map: only three columns are ever read, so a
+    20M-point M3ED map with 8 fields costs 480 MB here instead of Open3D's points + normals copies."""
+    names, formats, offsets, off = [], [], [], 0
+    for name, t, s, c in zip(hdr.fields, hdr.type, hdr.size, hdr.count):
+        if name in ("x", "y", "z"):
+            if c != 1:
+                raise SourceError(f"{display_path(path)}: broken PCD header: field {name} has COUNT {c}")
+            names.append(name)
+            formats.append("<" + {"F": "f", "I": "i", "U": "u"}[t] + str(s))
+            offsets.append(off)
+        off += s * c
+    dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": hdr.point_bytes})
+    rec = np.memmap(path, dtype=dtype, mode="r", offset=hdr.data_offset, shape=(hdr.points,))
+    out = np.empty((hdr.points, 3), dtype=np.float64)
+    for a, name in enumerate("xyz"):
+        out[:, a] = rec[name]
+    del rec
+    return out
+
+
+def read_point_file(path: str) -> np.ndarray:
+    """(P,3) float64 points of a PCD/PLY/XYZ file (non-finite rows kept; the caller filters them)."""
+    where = display_path(path)
+    ext = os.path.splitext(path)[1].lower()
+    if ext not in POINT_EXTENSIONS:
+        raise SourceError(f"{where}: unknown point-cloud extension {ext!r} (expected one of {POINT_EXTENSIONS})")
+    if os.path.getsize(path) == 0:
+        raise SourceError(f"{where}: empty file")
+    if ext == ".pcd":
+        hdr = read_pcd_header(path)
+        if hdr.data == "binary":
+            return _read_binary_pcd_xyz(path, hdr)
+        expected = hdr.points
+    elif ext == ".ply":
+        expected = check_ply_header(path)
+    else:
+        expected = None
+    import open3d as o3d
+
+    pcd = o3d.io.read_point_cloud(path, format="auto", remove_nan_points=False, remove_infinite_points=False)
+    pts = np.asarray(pcd.points)
+    if len(pts) == 0:
+        raise SourceError(f"{where}: Open3D read no points (unreadable or empty {ext[1:].upper()} data)")
+    if expected is not None and len(pts) != expected:
+        raise SourceError(f"{where}: header promises {expected} points, Open3D read {len(pts)}")
+    out = np.array(pts, dtype=np.float64)  # own the memory, drop normals/colors with the Open3D cloud
+    del pcd, pts
+    return out

@@ -1,0 +1,242 @@
+"""The `tiles` stage: cut tile-size boxes out of a map (or generate them, for random sources),
+re-centre them, voxel-downsample them and keep only boxes a planner can fly through.
+
+Tile i of a source is a pure function of (tile config, source, map, seed, i):
+- Crop centres. Candidate centres for a source are drawn in sequence from
+  `stream(seed, source.name, "centres")`: a map cell (xy grid of quarter-tile cells holding
+  points) uniformly, then a point uniformly inside it, so centres cover the map's footprint
+  rather than the empty corners of its bounding box. A candidate closer than a quarter tile to an
+  earlier accepted centre is re-drawn (up to 64 draws, then the farthest draw is taken: a map
+  smaller than n_tiles separated tiles still yields its tiles). Tile i's first attempt uses the
+  i-th accepted centre; its retries draw from `stream(seed, source.name, i, "tiles")`, away from
+  every other tile's first centre.
+- Floor. The box's z range starts at the `floor_percentile` of the point heights in its xy
+  window minus `floor_margin`, so the tile holds the flyable layer above the local ground.
+- Checks (each failed attempt is retried at another position, up to TileConfig.max_attempts):
+  at least `min_points` points ("too_few_points"), a free fraction of the inflated occupancy
+  grid (`pipeline.collision.CollisionModel`) of at least `min_free_fraction`
+  ("too_little_free_space"), and a largest connected free component whose bounding box spans at
+  least half the tile diagonal ("fragmented_free_space"). A tile whose attempts all fail is one
+  Reject(tile=i, query=-1, "tiles", reason) with the most frequent attempt reason (ties: latest).
+- Random sources: every attempt generates a new map at tile size from the tile's rng; origin 0.
+
+Tile-related options read from SourceConfig.options (pcd, rosbag, mesh sources):
+- `floor_percentile` (float, default 2.0): percentile of z in the window taken as the ground.
+- `floor_margin` (float, default 0.1 m): the box starts this far below that ground height.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+from pipeline.collision import CollisionModel
+from pipeline.config import SourceConfig, TileConfig
+from pipeline.records import Reject, Tile
+from pipeline.rng import stream
+from pipeline.sources import MapCloud, infer_environment
+from pipeline.sources.random_maps import generate_random_map
+
+STAGE = "tiles"
+CENTRE_DRAWS = 64  # draws per centre before the separation rule gives way
+MIN_CELL_POINTS = 10  # a map cell with fewer points does not count as map footprint
+
+
+def tile_id(source_name: str, i: int) -> str:
+    """Stable, dataset-unique tile id."""
+    return f"{source_name}-{i:05d}"
+
+
+def voxel_downsample(points: np.ndarray, voxel: float, lo: np.ndarray) -> np.ndarray:
+    """Mean of the points in each voxel of a grid anchored at lo, ordered by voxel (deterministic)."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(points) == 0 or voxel <= 0:
+        return points
+    idx = np.floor((points - lo) / voxel).astype(np.int64)
+    idx -= idx.min(axis=0)
+    dims = idx.max(axis=0) + 1
+    key = (idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2]
+    uniq, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    out = np.empty((len(uniq), 3))
+    for a in range(3):
+        out[:, a] = np.bincount(inverse, weights=points[:, a], minlength=len(uniq)) / counts
+    return out
+
+
+def free_space_reason(points: np.ndarray, tile_cfg: TileConfig) -> str | None:
+    """Why a tile (tile-frame points) is not flyable, or None when it passes all checks."""
+    if len(points) < tile_cfg.min_points:
+        return "too_few_points"
+    size = np.asarray(tile_cfg.size, dtype=float)
+    model = CollisionModel.build(points, size, tile_cfg.grid_resolution, tile_cfg.safety_radius)
+    free = model.free
+    if free.mean() < tile_cfg.min_free_fraction:
+        return "too_little_free_space"
+    labels, n = ndimage.label(free)
+    if n == 0:
+        return "too_little_free_space"
+    largest = int(np.argmax(np.bincount(labels.ravel())[1:])) + 1
+    box = ndimage.find_objects(labels, max_label=largest)[largest - 1]
+    span = np.array([s.stop - s.start for s in box], dtype=float) * model.resolution
+    if np.linalg.norm(span) < 0.5 * np.linalg.norm(size):
+        return "fragmented_free_space"
+    return None
+
+
+@dataclass
+class CropIndex:
+    """A map's points sorted once by xy cell, so a crop reads a few contiguous slices (no full copy)."""
+
+    lo: np.ndarray  # (2,) xy corner of cell (0, 0)
+    cell: float
+    shape: tuple[int, int]
+    points: np.ndarray  # (P,3) float32 sorted by cell id ix * ny + iy
+    offsets: np.ndarray  # (nx*ny + 1,) int64
+    occupied: np.ndarray  # flat ids of cells with >= MIN_CELL_POINTS points
+    centres: dict = field(default_factory=dict)  # (seed, n) -> (n,2) accepted centres, memo
+
+    @classmethod
+    def build(cls, points: np.ndarray, cell: float) -> "CropIndex":
+        pts = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+        lo = pts[:, :2].min(axis=0).astype(np.float64) if len(pts) else np.zeros(2)
+        ij = np.floor((pts[:, :2] - lo) / cell).astype(np.int64) if len(pts) else np.zeros((0, 2), np.int64)
+        shape = tuple(int(v) for v in (ij.max(axis=0) + 1)) if len(pts) else (1, 1)
+        cid = ij[:, 0] * shape[1] + ij[:, 1]
+        order = np.argsort(cid, kind="stable")
+        counts = np.bincount(cid, minlength=shape[0] * shape[1])
+        offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        occupied = np.nonzero(counts >= MIN_CELL_POINTS)[0]
+        if len(occupied) == 0:  # a near-empty map: any cell with points is footprint
+            occupied = np.nonzero(counts)[0]
+        return cls(lo, float(cell), shape, pts[order], offsets, occupied)
+
+    def window(self, x0: float, x1: float, y0: float, y1: float) -> np.ndarray:
+        """Points with x0 <= x < x1 and y0 <= y < y1 (all z), float32."""
+        nx, ny = self.shape
+        i0, i1 = (int(np.floor((v - self.lo[0]) / self.cell)) for v in (x0, x1))
+        j0, j1 = (int(np.floor((v - self.lo[1]) / self.cell)) for v in (y0, y1))
+        i0, j0, i1, j1 = max(i0, 0), max(j0, 0), min(i1, nx - 1), min(j1, ny - 1)
+        if i0 > i1 or j0 > j1:
+            return np.zeros((0, 3), np.float32)
+        parts = [self.points[self.offsets[i * ny + j0] : self.offsets[i * ny + j1 + 1]] for i in range(i0, i1 + 1)]
+        pts = np.concatenate(parts)
+        keep = (pts[:, 0] >= x0) & (pts[:, 0] < x1) & (pts[:, 1] >= y0) & (pts[:, 1] < y1)
+        return pts[keep]
+
+    def draw(self, rng: np.random.Generator, k: int) -> np.ndarray:
+        """k candidate xy centres: a footprint cell uniformly, then uniformly inside it."""
+        cells = self.occupied[rng.integers(0, len(self.occupied), k)]
+        ij = np.stack([cells // self.shape[1], cells % self.shape[1]], axis=1)
+        return self.lo + (ij + rng.uniform(size=(k, 2))) * self.cell
+
+
+def crop_index(cloud: MapCloud, tile_cfg: TileConfig) -> CropIndex:
+    """The cloud's crop index for this tile size (built once, kept on the cloud)."""
+    cell = float(min(tile_cfg.size[0], tile_cfg.size[1])) / 4.0
+    if cloud._index is None or cloud._index.cell != cell:
+        cloud._index = CropIndex.build(cloud.points, cell)
+    return cloud._index
+
+
+def _farthest_ok(cands: np.ndarray, others: np.ndarray, sep: float) -> np.ndarray:
+    """First candidate at least sep from all others, else the one farthest from them."""
+    if len(others) == 0:
+        return cands[0]
+    d = np.sqrt(((cands[:, None, :] - others[None, :, :]) ** 2).sum(-1)).min(axis=1)
+    ok = np.nonzero(d >= sep)[0]
+    return cands[ok[0]] if len(ok) else cands[int(np.argmax(d))]
+
+
+def primary_centres(index: CropIndex, source: SourceConfig, tile_cfg: TileConfig, seed: int, n: int) -> np.ndarray:
+    """(n,2) first-attempt xy centres of tiles 0..n-1 of a source, drawn in sequence."""
+    sep = min(tile_cfg.size[0], tile_cfg.size[1]) / 4.0
+    key = (seed, source.name, n, sep)
+    if key not in index.centres:
+        rng = stream(seed, source.name, "centres")
+        out = np.zeros((n, 2))
+        for i in range(n):
+            out[i] = _farthest_ok(index.draw(rng, CENTRE_DRAWS), out[:i], sep)
+        index.centres[key] = out
+    return index.centres[key]
+
+
+def crop(index: CropIndex, centre_xy: np.ndarray, tile_cfg: TileConfig, options: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Tile-frame float64 points (before downsampling) and origin of the box at centre_xy, floor on the ground."""
+    sx, sy, sz = (float(s) for s in tile_cfg.size)
+    cx, cy = float(centre_xy[0]), float(centre_xy[1])
+    col = index.window(cx - sx / 2, cx + sx / 2, cy - sy / 2, cy + sy / 2)
+    if len(col) == 0:
+        return np.zeros((0, 3)), np.array([cx, cy, 0.0])
+    floor = float(np.percentile(col[:, 2], float(options.get("floor_percentile", 2.0))))
+    floor -= float(options.get("floor_margin", 0.1))
+    origin = np.array([cx, cy, floor + sz / 2])
+    col = col[(col[:, 2] >= floor) & (col[:, 2] <= floor + sz)]
+    return col.astype(np.float64) - origin, origin
+
+
+def _final_reason(reasons: list[str]) -> str:
+    counts = Counter(reasons)
+    top = max(counts.values())
+    return [r for r in reversed(reasons) if counts[r] == top][0]
+
+
+def make_tiles(
+    tile_cfg: TileConfig, source: SourceConfig, cloud: MapCloud | None, seed: int, first_index: int, count: int
+) -> tuple[list[Tile], list[Reject]]:
+    """Tiles first_index .. first_index+count-1 of a source, and a Reject for each that found no flyable box."""
+    size = np.asarray(tile_cfg.size, dtype=float)
+    half = size / 2
+    lo = -half
+    tiles: list[Tile] = []
+    rejects: list[Reject] = []
+    is_random = source.kind == "random"
+    if is_random:
+        environment, source_name = infer_environment(source), source.name
+    else:
+        if cloud is None:
+            raise ValueError(f"source {source.name!r} ({source.kind}) needs a loaded MapCloud")
+        environment, source_name = cloud.environment, source.name
+        index = crop_index(cloud, tile_cfg)
+        n_primary = max(source.n_tiles, first_index + count)
+        centres = primary_centres(index, source, tile_cfg, seed, n_primary) if len(index.occupied) else None
+        sep = min(size[0], size[1]) / 4.0
+    for i in range(first_index, first_index + count):
+        rng = stream(seed, source.name, i, STAGE)
+        reasons: list[str] = []
+        accepted = None
+        for attempt in range(max(tile_cfg.max_attempts, 1)):
+            if is_random:
+                pts, origin = generate_random_map(size, rng, source.options), np.zeros(3)
+            elif centres is None:
+                reasons.append("empty_map")
+                break
+            else:
+                if attempt == 0:
+                    centre = centres[i]
+                else:
+                    centre = _farthest_ok(index.draw(rng, CENTRE_DRAWS), np.delete(centres, i, axis=0), sep)
+                pts, origin = crop(index, centre, tile_cfg, source.options)
+            pts = pts[np.all(np.abs(pts) <= half, axis=1)]
+            pts = voxel_downsample(pts, tile_cfg.voxel, lo)
+            reason = free_space_reason(pts, tile_cfg)
+            if reason is None:
+                accepted = (pts, origin)
+                break
+            reasons.append(reason)
+        if accepted is None:
+            rejects.append(Reject(tile=i, query=-1, stage=STAGE, reason=_final_reason(reasons)))
+            continue
+        pts, origin = accepted
+        tiles.append(
+            Tile(
+                tile_id=tile_id(source.name, i),
+                environment=environment,
+                source=source_name,
+                origin=np.asarray(origin, dtype=np.float64),
+                points=np.clip(pts, -half, half).astype(np.float32),
+            )
+        )
+    return tiles, rejects

@@ -1,0 +1,201 @@
+"""Map sources: every format loads the points that were written, bags are put in the map frame,
+bad input gives a one-line SourceError naming the file."""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import sys
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "fixtures"))
+import make_fixtures as fx  # noqa: E402
+
+from pipeline.config import SourceConfig  # noqa: E402
+from pipeline.sources import SourceError, infer_environment, load_source, source_content_hash  # noqa: E402
+
+N_POINTS = 120_000
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory) -> dict[str, str]:
+    return fx.write_all(str(tmp_path_factory.mktemp("maps")), N_POINTS)
+
+
+def _small_truth() -> np.ndarray:
+    pts = fx.forest_points(N_POINTS, 0).astype(np.float32)
+    return pts[:: max(1, len(pts) // 200_000)].astype(np.float64)
+
+
+def _same_set(a: np.ndarray, b: np.ndarray, tol: float) -> None:
+    assert len(a) == len(b)
+    d, _ = cKDTree(b).query(a)
+    assert d.max() < tol
+
+
+def _load(kind: str, path: str, **options) -> "object":
+    return load_source(SourceConfig(kind=kind, name="s", path=path, options=options), "/")
+
+
+@pytest.mark.parametrize("key", ["ascii", "compressed", "ply", "xyz"])
+def test_point_formats_load_the_written_points(files, key):
+    cloud = _load("pcd", files[key], voxel=0)
+    assert cloud.points.dtype == np.float32 and cloud.points.shape[1] == 3
+    _same_set(cloud.points.astype(np.float64), _small_truth(), 1e-4)
+
+
+def test_m3ed_binary_pcd_with_extra_fields(files):
+    cloud = _load("pcd", files["m3ed"], voxel=0)
+    truth = fx.forest_points(N_POINTS, 0).astype(np.float32)
+    np.testing.assert_array_equal(cloud.points, truth)  # extra fields must not shift x y z
+    assert cloud.environment == "forest"
+    with open(files["m3ed"], "rb") as f:
+        assert cloud.content_hash == hashlib.sha256(f.read()).hexdigest()
+
+
+def test_map_voxel_downsampling_keeps_one_point_per_voxel(files):
+    cloud = _load("pcd", files["m3ed"], voxel=0.2)
+    assert 1000 < len(cloud.points) < N_POINTS
+    full = fx.forest_points(N_POINTS, 0)
+    d, _ = cKDTree(full).query(cloud.points.astype(np.float64))
+    assert d.max() < 0.2 * np.sqrt(3)  # voxel means stay inside their voxel
+
+
+@pytest.mark.parametrize("fmt", ["bag_ros1", "bag_sqlite3", "bag_mcap"])
+def test_bags_accumulate_clouds_in_map_frame(files, fmt):
+    truth = np.concatenate([s[1] for s in fx.bag_scans()])
+    cloud = _load("rosbag", files[fmt], topic="/points", pose_topic="/odom", voxel=0)
+    # poses are at other times than the scans: only correct interpolation lands on the truth
+    assert cloud.points.shape == truth.shape
+    assert np.abs(cloud.points - truth).max() < 1e-3
+    nearest = _load("rosbag", files[fmt], topic="/points", pose_topic="/odom", voxel=0, interpolate=False)
+    assert np.abs(nearest.points - truth).max() > 0.05  # the test can tell interpolation from nearest
+
+
+@pytest.mark.parametrize("pose", ["pose", "tf"])
+def test_bag_pose_stamped_and_tf(tmp_path, pose):
+    path = str(tmp_path / f"{pose}.bag")
+    truth = fx.write_bag(path, "ros1", pose=pose, n_scans=3, per_scan=500)
+    opts = {"pose_topic": "/pose"} if pose == "pose" else {}
+    cloud = _load("rosbag", path, voxel=0, **opts)
+    assert np.abs(cloud.points - truth).max() < 1e-3
+
+
+def test_registered_bag_uses_clouds_as_is(files):
+    sensor = np.concatenate([s[2] for s in fx.bag_scans()])
+    cloud = _load("rosbag", files["bag_mcap"], registered=True, voxel=0)
+    assert np.abs(cloud.points - sensor).max() < 1e-4
+
+
+@pytest.mark.parametrize("ext", ["obj", "stl"])
+def test_mesh_sampling_on_surface_and_deterministic(files, ext):
+    import open3d as o3d
+
+    a = _load("mesh", files[f"mesh_{ext}"], density=20, voxel=0)
+    b = _load("mesh", files[f"mesh_{ext}"], density=20, voxel=0)
+    np.testing.assert_array_equal(a.points, b.points)
+    mesh = fx.fixture_mesh()
+    assert abs(len(a.points) - 20 * mesh.area) < 2
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces, np.uint32))
+    dist = scene.compute_distance(o3d.core.Tensor(a.points[::20])).numpy()
+    assert np.median(dist) < 1e-5 and dist.max() < 0.02  # embree's float32 query is loose on 30 m triangles
+    far = a.points[::20] + np.float32([0, 0, 0.3])  # the check can fail: points off the surface
+    assert (scene.compute_distance(o3d.core.Tensor(far)).numpy() > 0.05).mean() > 0.5
+    c = _load("mesh", files[f"mesh_{ext}"], density=20, voxel=0, seed=1)
+    assert not np.array_equal(a.points, c.points)
+
+
+def test_environment_inference():
+    cfg = lambda path, env=None, kind="pcd": SourceConfig(kind=kind, name="s", path=path, environment=env)  # noqa: E731
+    assert infer_environment(cfg("maps/falcon_forest_into_forest_global.pcd")) == "forest"
+    assert infer_environment(cfg("car_urban_day_horse_global.pcd")) == "urban"
+    assert infer_environment(cfg("falcon_indoor_flight_1_global.pcd")) == "indoor"
+    assert infer_environment(cfg("spot_outdoor_day_srt_global.pcd")) == "other"
+    assert infer_environment(cfg("scan.pcd")) == "other"
+    assert infer_environment(cfg("falcon_forest_a.pcd", env="urban")) == "urban"
+    assert infer_environment(cfg(None, kind="random")) == "sim"
+    with pytest.raises(SourceError):
+        infer_environment(cfg("x.pcd", env="moon"))
+
+
+def test_content_hash(files, tmp_path):
+    cfg = SourceConfig(kind="pcd", name="s", path=os.path.basename(files["xyz"]))
+    base = os.path.dirname(files["xyz"])
+    with open(files["xyz"], "rb") as f:
+        assert source_content_hash(cfg, base) == hashlib.sha256(f.read()).hexdigest()
+    bag = SourceConfig(kind="rosbag", name="b", path=files["bag_sqlite3"])
+    h1 = source_content_hash(bag, "/")
+    assert len(h1) == 64 and h1 != source_content_hash(SourceConfig(kind="rosbag", name="b", path=files["bag_mcap"]), "/")
+    r1 = source_content_hash(SourceConfig(kind="random", name="r", options={"density": 50, "pillars": [1, 3]}), ".")
+    r2 = source_content_hash(SourceConfig(kind="random", name="r", options={"pillars": [1, 3], "density": 50}), ".")
+    assert r1 == r2 and r1.startswith("random:")
+    copy = tmp_path / "c.xyz"
+    copy.write_bytes(open(files["xyz"], "rb").read() + b"1 2 3\n")
+    assert source_content_hash(SourceConfig(kind="pcd", name="s", path=str(copy)), "/") != source_content_hash(cfg, base)
+
+
+BAD_POINT_FILES = ["empty", "broken_header", "bad_size_count", "truncated", "truncated_compressed", "nan_only",
+                   "bad_ply", "garbage_xyz"]
+
+
+@pytest.mark.parametrize("case", BAD_POINT_FILES + ["no_faces", "empty_mesh"])
+def test_bad_files_raise_one_line_source_error(files, case):
+    path = files[f"bad_{case}"]
+    kind = "mesh" if case in ("no_faces", "empty_mesh") else "pcd"
+    with pytest.raises(SourceError) as err:
+        _load(kind, path)
+    msg = str(err.value)
+    assert os.path.basename(path) in msg and "\n" not in msg
+
+
+def test_error_messages_say_what_is_wrong(files):
+    cases = {
+        "truncated": "truncated binary PCD: expected 12000 bytes of data, found 8000",
+        "broken_header": "no DATA line",
+        "nan_only": "NaN/inf",
+        "no_faces": "no faces",
+    }
+    for case, text in cases.items():
+        with pytest.raises(SourceError, match=text):
+            _load("mesh" if case == "no_faces" else "pcd", files[f"bad_{case}"])
+
+
+def test_missing_file_and_bad_bags(files):
+    with pytest.raises(SourceError, match="nothere.pcd: file not found"):
+        load_source(SourceConfig(kind="pcd", name="s", path="nothere.pcd"), "/tmp")
+    with pytest.raises(SourceError, match=r"scans\.bag: topic /lidar not in bag \(topics: /odom, /points\)"):
+        _load("rosbag", files["bag_ros1"], topic="/lidar", pose_topic="/odom")
+    with pytest.raises(SourceError, match="topic /odom has type nav_msgs/msg/Odometry, expected sensor_msgs/msg/PointCloud2"):
+        _load("rosbag", files["bag_sqlite3"], topic="/odom", pose_topic="/odom")
+    with pytest.raises(SourceError, match="pose topic /tf not in bag"):
+        _load("rosbag", files["bag_mcap"], topic="/points")
+    with pytest.raises(SourceError, match="pose topic /points has type"):
+        _load("rosbag", files["bag_mcap"], topic="/points", pose_topic="/points")
+    broken = os.path.join(os.path.dirname(files["bad_empty"]), "broken.bag")
+    with open(broken, "wb") as f:
+        f.write(b"#ROSBAG V2.0\n" + b"\x07" * 100)
+    with pytest.raises(SourceError, match="broken.bag"):
+        _load("rosbag", broken)
+
+
+def test_partial_nan_points_are_dropped_and_counted(tmp_path, caplog):
+    pts = fx.forest_points(1000, 9)
+    pts[::10, 1] = np.nan
+    pts[5, 2] = np.inf
+    path = str(tmp_path / "some_nan.pcd")
+    fx.write_pcd(path, {"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2]}, "binary")
+    with caplog.at_level(logging.WARNING, logger="allocgen.sources"):
+        cloud = _load("pcd", path, voxel=0)
+    assert cloud.dropped_points == 101 and len(cloud.points) == 899
+    assert np.isfinite(cloud.points).all()
+    assert "dropped 101 of 1000" in caplog.text and "some_nan.pcd" in caplog.text
+
+
+def test_random_sources_have_no_map():
+    with pytest.raises(SourceError, match="random"):
+        load_source(SourceConfig(kind="random", name="r"), ".")
