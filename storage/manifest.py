@@ -1,0 +1,114 @@
+"""The dataset manifest (`manifest.json`, schema `schemas/manifest.schema.json`), replaced atomically."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+from storage.atomic import atomic_write_text
+from storage.shard import SCHEMA_VERSION, ShardInfo
+
+MANIFEST_NAME = "manifest.json"
+
+
+def _now() -> str:
+    return datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def shard_entry(
+    shard_id: str,
+    info: ShardInfo,
+    keys: dict[str, str],
+    sources: list[str] | None = None,
+    tiles: list[str] | None = None,
+    path: str | None = None,
+) -> dict[str, Any]:
+    """A manifest shard entry for a shard written as shards/<shard_id>.h5 (or `path`)."""
+    return {
+        "id": shard_id,
+        "path": path or f"shards/{shard_id}.h5",
+        "n_samples": int(info.n_samples),
+        "n_rejects": int(info.n_rejects),
+        "sha256": info.sha256,
+        "bytes": int(info.bytes),
+        "keys": dict(keys),
+        "sources": list(sources or []),
+        "tiles": list(tiles or []),
+    }
+
+
+@dataclass
+class Manifest:
+    """What a dataset folder holds: every shard (relative path, counts, checksum, stage keys) and failed sources."""
+
+    name: str
+    workflow: dict[str, Any] = field(default_factory=dict)
+    shards: list[dict[str, Any]] = field(default_factory=list)
+    failed: list[dict[str, str]] = field(default_factory=list)
+    # Shard files a build may be creating or deleting right now: present or not, they are not part of
+    # the dataset, so a build killed between a rename and a manifest update leaves a valid folder.
+    staging: list[str] = field(default_factory=list)
+    created: str = field(default_factory=_now)
+    schema_version: str = SCHEMA_VERSION
+
+    @classmethod
+    def load(cls, folder: Path) -> Manifest:
+        """Read folder/manifest.json (raises FileNotFoundError / json.JSONDecodeError / KeyError on bad files)."""
+        d = json.loads((Path(folder) / MANIFEST_NAME).read_text(encoding="utf-8"))
+        return cls(
+            name=d["name"],
+            workflow=d.get("workflow", {}),
+            shards=list(d.get("shards", [])),
+            failed=list(d.get("failed", [])),
+            staging=list(d.get("staging", [])),
+            created=d.get("created", _now()),
+            schema_version=d.get("schema_version", SCHEMA_VERSION),
+        )
+
+    @classmethod
+    def load_or_new(cls, folder: Path, name: str, workflow: dict[str, Any] | None = None) -> Manifest:
+        p = Path(folder) / MANIFEST_NAME
+        return cls.load(folder) if p.exists() else cls(name=name, workflow=dict(workflow or {}))
+
+    def to_json(self) -> dict[str, Any]:
+        d = asdict(self)
+        order = ["schema_version", "name", "created", "workflow", "shards", "failed", "staging"]
+        return {k: d[k] for k in order}
+
+    def save(self, folder: Path) -> None:
+        """Replace folder/manifest.json atomically (temp file, fsync, os.replace, fsync folder)."""
+        text = json.dumps(self.to_json(), indent=1, sort_keys=False) + "\n"
+        atomic_write_text(Path(folder) / MANIFEST_NAME, text)
+
+    def shard(self, shard_id: str) -> dict[str, Any] | None:
+        return next((s for s in self.shards if s.get("id") == shard_id), None)
+
+    def upsert_shard(self, entry: dict[str, Any]) -> None:
+        """Insert the entry or replace the one with the same id (order kept)."""
+        for i, s in enumerate(self.shards):
+            if s.get("id") == entry["id"]:
+                self.shards[i] = entry
+                return
+        self.shards.append(entry)
+
+    def remove_shard(self, shard_id: str) -> dict[str, Any] | None:
+        """Drop the entry with this id; returns it (or None)."""
+        for i, s in enumerate(self.shards):
+            if s.get("id") == shard_id:
+                return self.shards.pop(i)
+        return None
+
+    def add_failed(self, source: str, error: str) -> None:
+        """Record a source that could not be built (replacing an earlier record of the same source)."""
+        self.failed = [f for f in self.failed if f.get("source") != source]
+        self.failed.append({"source": source, "error": error})
+
+    def clear_failed(self, source: str) -> None:
+        self.failed = [f for f in self.failed if f.get("source") != source]
+
+    @property
+    def n_samples(self) -> int:
+        return sum(int(s.get("n_samples", 0)) for s in self.shards)

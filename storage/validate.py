@@ -1,0 +1,425 @@
+"""Validation of shards and dataset folders: layout against schemas/*.schema.json, then the invariants.
+
+Every problem is one line naming the file ("shards/x.h5: /samples/hpolys row 12 polytope 1 face 3:
+normal not unit (|n|=0.8)"). Damaged data never raises: each shard is checked under its own guard.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import h5py
+import jsonschema
+import numpy as np
+
+from storage.atomic import is_temp
+
+SCHEMA_DIR = Path(__file__).resolve().parent.parent / "schemas"
+BLOCK_ROWS = 4096  # samples checked per block (bounds memory on big shards)
+MAX_PER_KIND = 5  # lines reported per kind of problem per shard; the rest is summarised
+TOL_UNIT = 1e-3  # | |n| - 1 |
+TOL_INSIDE = 1e-3  # n.x - b for start/goal [m]
+ATTR_SYMBOLS = {"N": "n_samples", "M_max": "M_max", "F_max": "F_max", "kappa": "kappa"}
+
+
+@lru_cache(maxsize=None)
+def load_schema(name: str) -> dict[str, Any]:
+    """schemas/<name>.schema.json as a dict ("shard" or "manifest")."""
+    return json.loads((SCHEMA_DIR / f"{name}.schema.json").read_text())
+
+
+class _Report:
+    """Collects problem lines for one file, at most MAX_PER_KIND per kind."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self.lines: list[str] = []
+        self.counts: dict[str, int] = {}
+
+    def add(self, msg: str, kind: str | None = None) -> None:
+        kind = kind or msg
+        c = self.counts.get(kind, 0)
+        self.counts[kind] = c + 1
+        if c < MAX_PER_KIND:
+            self.lines.append(f"{self.name}: {msg}")
+
+    def finish(self) -> list[str]:
+        for kind, c in self.counts.items():
+            if c > MAX_PER_KIND:
+                self.lines.append(f"{self.name}: ... and {c - MAX_PER_KIND} more of: {kind}")
+        return self.lines
+
+
+# ---------------------------------------------------------------------------------------------
+# layout
+
+
+def _dtype_name(dt: np.dtype) -> str:
+    info = h5py.check_string_dtype(dt)
+    if info is not None:
+        return "string" if info.encoding == "utf-8" and info.length is None else f"string({info.encoding},{info.length})"
+    if dt.kind in "iufb" and dt.byteorder not in (">",):
+        return dt.name
+    return str(dt)
+
+
+def _json_attr(v: Any) -> Any:
+    if isinstance(v, np.ndarray):
+        return [_json_attr(x) for x in v.tolist()]
+    if isinstance(v, (np.bool_, bool)):
+        return bool(v)
+    if isinstance(v, np.integer):
+        return int(v)
+    if isinstance(v, np.floating):
+        return float(v)
+    if isinstance(v, bytes):
+        return v.decode("utf-8", "replace")
+    if isinstance(v, (list, tuple)):
+        return [_json_attr(x) for x in v]
+    if isinstance(v, (int, float, str)):
+        return v
+    return str(v)
+
+
+def describe_shard(f: h5py.File) -> dict[str, Any]:
+    """The JSON description of a shard that schemas/shard.schema.json validates."""
+    datasets: dict[str, Any] = {}
+
+    def visit(name: str, obj: Any) -> None:
+        if isinstance(obj, h5py.Dataset):
+            datasets["/" + name] = {"dtype": _dtype_name(obj.dtype), "shape": list(obj.shape)}
+
+    f.visititems(visit)
+    return {"attributes": {k: _json_attr(v) for k, v in f.attrs.items()}, "datasets": datasets}
+
+
+_EXPR = re.compile(r"^(?:(\d+)\*)?([A-Za-z_][A-Za-z_0-9]*)(?:\+(\d+))?$")
+
+
+def _check_layout(desc: dict[str, Any], rep: _Report) -> bool:
+    """Schema validation plus symbolic shapes; True when the layout is sound enough for invariants."""
+    schema = load_schema("shard")
+    ok = True
+    for err in sorted(jsonschema.Draft202012Validator(schema).iter_errors(desc), key=lambda e: list(map(str, e.path))):
+        ok = False
+        p = [str(x) for x in err.absolute_path]
+        if err.validator == "required" and p in (["datasets"], ["attributes"]):
+            missing = [r for r in err.validator_value if r not in err.instance]
+            what = "dataset" if p == ["datasets"] else "attribute"
+            for m in missing:
+                rep.add(f"missing {what} {m}")
+        elif len(p) >= 3 and p[0] == "datasets" and p[2] == "dtype":
+            rep.add(f"{p[1]}: dtype {err.instance}, expected {err.validator_value}")
+        elif len(p) >= 3 and p[0] == "datasets" and p[2] == "shape":
+            rep.add(f"{p[1]}: rank {len(err.instance)} (shape {tuple(err.instance)}), expected rank {err.validator_value}")
+        elif p and p[0] == "attributes":
+            rep.add(f"attribute {'/'.join(p[1:])}: {err.message}")
+        else:
+            rep.add(f"{'/'.join(p) or 'layout'}: {err.message}")
+    if not ok:
+        return False
+    attrs, present = desc["attributes"], desc["datasets"]
+    bound = {sym: int(attrs[a]) for sym, a in ATTR_SYMBOLS.items()}
+    props = schema["properties"]["datasets"]["properties"]
+    for name, spec in props.items():
+        shape = present[name]["shape"]
+        for d, dim in enumerate(spec["x-shape"]):
+            if isinstance(dim, int):
+                want = dim
+            else:
+                m = _EXPR.match(dim)
+                if m is None:
+                    raise ValueError(f"shard.schema.json: bad x-shape entry {dim!r}")
+                mul, sym, add = int(m.group(1) or 1), m.group(2), int(m.group(3) or 0)
+                if sym not in bound:
+                    if mul == 1 and add == 0:
+                        bound[sym] = shape[d]
+                        continue
+                    bound[sym] = (shape[d] - add) // mul
+                want = mul * bound[sym] + add
+            if shape[d] != want:
+                ok = False
+                rep.add(f"{name}: shape {tuple(shape)}, expected {dim}={want} in dimension {d} "
+                        f"(expected {tuple(spec['x-shape'])})")
+    for name, info in present.items():
+        if name in props:
+            continue
+        for prefix, sym in schema.get("x-extra", {}).items():
+            if name.startswith(prefix) and (not info["shape"] or info["shape"][0] != bound.get(sym)):
+                ok = False
+                rep.add(f"{name}: extra dataset shape {tuple(info['shape'])}, expected leading dimension {sym}={bound.get(sym)}")
+    return ok
+
+
+# ---------------------------------------------------------------------------------------------
+# invariants
+
+
+def _rows(mask: np.ndarray) -> np.ndarray:
+    return np.argwhere(mask)
+
+
+def _check_offsets(rep: _Report, name: str, off: np.ndarray, total: int) -> None:
+    if len(off) == 0:
+        return
+    if off[0] != 0:
+        rep.add(f"{name}[0] = {off[0]}, expected 0")
+    bad = np.flatnonzero(np.diff(off) < 0)
+    for i in bad:
+        rep.add(f"{name} not monotone at row {i} ({off[i]} > {off[i + 1]})", f"{name} not monotone")
+    if off[-1] != total:
+        rep.add(f"{name}[-1] = {off[-1]}, expected {total} (rows of the data)")
+
+
+def _check_invariants(f: h5py.File, rep: _Report) -> dict[str, Any]:
+    schema = load_schema("shard")
+    M_max, F_max, N = int(f.attrs["M_max"]), int(f.attrs["F_max"]), int(f.attrs["n_samples"])
+    tiles, samples, rejects = f["tiles"], f["samples"], f["rejects"]
+    T = tiles["tile_id"].shape[0]
+
+    # no NaN/inf in the contract datasets marked x-finite (extras may carry NaN by design)
+    for name, spec in schema["properties"]["datasets"]["properties"].items():
+        if not spec.get("x-finite"):
+            continue
+        ds = f[name]
+        for lo in range(0, ds.shape[0], BLOCK_ROWS):
+            block = ds[lo : lo + BLOCK_ROWS]
+            bad = ~np.isfinite(block)
+            if bad.any():
+                for idx in _rows(bad)[:MAX_PER_KIND]:
+                    rep.add(f"{name} row {lo + idx[0]} index {tuple(int(x) for x in idx[1:])}: not finite "
+                            f"({block[tuple(idx)]})", f"{name}: not finite")
+
+    tile_ids = [str(x) for x in tiles["tile_id"].asstr()[()]]
+    envs = [str(x) for x in tiles["environment"].asstr()[()]]
+    if len(set(tile_ids)) != len(tile_ids):
+        rep.add("/tiles/tile_id: duplicate tile ids")
+    allowed = set(schema.get("x-environments", []))
+    for i, e in enumerate(envs):
+        if e not in allowed:
+            rep.add(f"/tiles/environment row {i}: {e!r} not one of {sorted(allowed)}", "/tiles/environment")
+    _check_offsets(rep, "/tiles/point_offsets", tiles["point_offsets"][()], tiles["points"].shape[0])
+    _check_offsets(rep, "/samples/path_offsets", samples["path_offsets"][()], samples["path_points"].shape[0])
+    # A rejected tile never reaches /tiles: its reject has tile -1 and the tile's number in its source as query.
+    tile_stage = np.array([str(x) == "tiles" for x in rejects["stage"].asstr()[()]], bool)
+    for grp, tile, lowest in (("/samples/tile", samples["tile"][()], 0), ("/rejects/tile", rejects["tile"][()], -tile_stage.astype(int))):
+        for r in np.flatnonzero((tile < lowest) | (tile >= T)):
+            rep.add(f"{grp} row {r}: tile {tile[r]} out of range [0, {T})", f"{grp} out of range")
+    q = rejects["query"][()]
+    for r in np.flatnonzero(q < -1):
+        rep.add(f"/rejects/query row {r}: {q[r]} < -1", "/rejects/query")
+
+    ar = np.arange(M_max)
+    for lo in range(0, N, BLOCK_ROWS):
+        sl = slice(lo, min(N, lo + BLOCK_ROWS))
+        M = samples["n_segments"][sl].astype(np.int64)
+        nf = samples["n_faces"][sl].astype(np.int64)
+        H = samples["hpolys"][sl]
+        times = samples["ref_times"][sl]
+        stop = samples["stop_tokens"][sl]
+        coeffs = samples["coeffs"][sl]
+        start = samples["start"][sl][:, :, 0].astype(np.float64)
+        goal = samples["goal"][sl][:, :, 0].astype(np.float64)
+        total = samples["total_time"][sl]
+
+        for r in np.flatnonzero((M < 1) | (M > M_max)):
+            rep.add(f"/samples/n_segments row {lo + r}: {M[r]} not in [1, {M_max}]", "n_segments out of range")
+        Mc = np.clip(M, 1, M_max)
+        used = ar[None, :] < Mc[:, None]  # (B, M_max) polytope i < M
+        for r, i in _rows(nf > F_max):
+            rep.add(f"/samples/n_faces row {lo + r} polytope {i}: {nf[r, i]} > F_max {F_max}", "n_faces > F_max")
+        for r, i in _rows(used & (nf < 4)):
+            rep.add(f"/samples/n_faces row {lo + r} polytope {i}: {nf[r, i]} faces < 4 (unbounded)", "n_faces < 4")
+        for r, i in _rows(~used & (nf != 0)):
+            rep.add(f"/samples/n_faces row {lo + r} polytope {i}: {nf[r, i]}, expected 0 past n_segments", "n_faces past M")
+        nfc = np.clip(nf, 0, F_max) * used
+        face = np.arange(F_max)[None, None, :] < nfc[:, :, None]  # (B, M_max, F_max)
+        norm = np.linalg.norm(H[..., :3].astype(np.float64), axis=-1)
+        for r, i, k in _rows(face & (np.abs(norm - 1.0) > TOL_UNIT)):
+            rep.add(f"/samples/hpolys row {lo + r} polytope {i} face {k}: normal not unit (|n|={norm[r, i, k]:.4g})",
+                    "normal not unit")
+        for r, i, k in _rows(~face & np.any(H != 0, axis=-1)):
+            rep.add(f"/samples/hpolys row {lo + r} polytope {i} face {k}: padding row not zero", "padding row not zero")
+        for r, i in _rows(used & ~(times > 0)):
+            rep.add(f"/samples/ref_times row {lo + r} segment {i}: {times[r, i]} not > 0", "ref_times not > 0")
+        for r, i in _rows(~used & (times != 0)):
+            rep.add(f"/samples/ref_times row {lo + r} segment {i}: {times[r, i]} past n_segments, expected 0",
+                    "ref_times past M")
+        want_stop = (ar[None, :] >= Mc[:, None] - 1).astype(np.uint8)
+        for r, i in _rows(stop != want_stop):
+            rep.add(f"/samples/stop_tokens row {lo + r} segment {i}: {stop[r, i]}, expected {want_stop[r, i]} "
+                    f"(n_segments {M[r]})", "stop token inconsistent")
+        for r, i in _rows(~used & np.any(coeffs != 0, axis=(2, 3))):
+            rep.add(f"/samples/coeffs row {lo + r} piece {i}: not zero past n_segments", "coeffs past M")
+        s = np.where(used, times, 0).astype(np.float64).sum(axis=1)
+        for r in np.flatnonzero(np.abs(total - s) > 1e-3 * np.maximum(1.0, s)):
+            rep.add(f"/samples/total_time row {lo + r}: {total[r]}, sum of ref_times {s[r]:.6g}", "total_time != sum")
+        rows = np.arange(len(M))
+        for label, p, idx in (("start", start, np.zeros_like(Mc)), ("goal", goal, Mc - 1)):
+            h = H[rows, idx].astype(np.float64)  # (B, F_max, 4)
+            viol = np.einsum("bfk,bk->bf", h[..., :3], p) - h[..., 3]
+            viol = np.where(face[rows, idx], viol, -np.inf).max(axis=1)
+            which = "first" if label == "start" else "last"
+            for r in np.flatnonzero(viol > TOL_INSIDE):
+                rep.add(f"/samples/{label} row {lo + r}: position outside the {which} polytope (by {viol[r]:.4g} m)",
+                        f"{label} outside {which} polytope")
+    return {"tile_ids": tile_ids}
+
+
+def _validate_shard(path: Path, expect_sha256: str | None, name: str) -> tuple[list[str], dict[str, Any]]:
+    rep = _Report(name)
+    info: dict[str, Any] = {}
+    if expect_sha256 is not None:
+        from storage.shard import sha256_file
+
+        try:
+            got = sha256_file(path)
+            if got != expect_sha256:
+                rep.add(f"checksum mismatch: file sha256 {got}, manifest {expect_sha256}")
+        except OSError as e:
+            rep.add(f"cannot read: {e}")
+            return rep.finish(), info
+    try:
+        f = h5py.File(path, "r")
+    except Exception as e:  # noqa: BLE001 - any failure to open is a damaged file
+        rep.add(f"cannot open: {type(e).__name__}: {e}")
+        return rep.finish(), info
+    try:
+        with f:
+            desc = describe_shard(f)
+            info["attrs"] = desc["attributes"]
+            if _check_layout(desc, rep):
+                info.update(_check_invariants(f, rep))
+            else:
+                rep.add("invariants not checked (layout problems above)")
+    except Exception as e:  # noqa: BLE001 - a damaged chunk, bad attribute, ...
+        rep.add(f"cannot read: {type(e).__name__}: {e}")
+    return rep.finish(), info
+
+
+def validate_shard(path: Path, expect_sha256: str | None = None, name: str | None = None) -> list[str]:
+    """Problems of one shard file (layout, invariants, optional checksum), one line each; [] if valid."""
+    path = Path(path)
+    return _validate_shard(path, expect_sha256, name or path.name)[0]
+
+
+# ---------------------------------------------------------------------------------------------
+# dataset folders
+
+
+def _safe_shard_path(folder: Path, rel: str) -> tuple[Path | None, str | None]:
+    """(absolute path, None) if `rel` stays inside folder/shards, else (None, reason)."""
+    if os.path.isabs(rel) or rel.startswith(("/", "\\")):
+        return None, "absolute path"
+    parts = Path(rel).parts
+    if ".." in parts:
+        return None, "path contains '..'"
+    if not parts or parts[0] != "shards":
+        return None, "path not under shards/"
+    p = folder / rel
+    root = (folder / "shards").resolve()
+    try:
+        resolved = p.resolve()
+    except (OSError, RuntimeError) as e:
+        return None, f"cannot resolve path ({e})"
+    if root not in resolved.parents:
+        return None, f"path escapes the dataset folder (resolves to {resolved})"
+    return p, None
+
+
+class _DatasetState:
+    """What the per-entry checks share: listed files, ids, tile owners, (M_max, F_max, kappa)."""
+
+    def __init__(self) -> None:
+        self.listed: set[Path] = set()
+        self.listed_rel: set[str] = set()
+        self.seen_ids: dict[Any, int] = {}
+        self.tile_owner: dict[str, str] = {}
+        self.dims: tuple[tuple[Any, ...], str] | None = None
+
+
+def _check_entry(folder: Path, k: int, e: dict[str, Any], st: _DatasetState) -> list[str]:
+    """Problems of one manifest shard entry and its file."""
+    lines: list[str] = []
+    rel = e["path"]
+    st.listed_rel.add(Path(rel).as_posix())
+    sid = e.get("id")
+    if sid in st.seen_ids:
+        lines.append(f"manifest.json: shards/{k}: duplicate shard id {sid!r} (also shards/{st.seen_ids[sid]})")
+    st.seen_ids.setdefault(sid, k)
+    p, why = _safe_shard_path(folder, rel)
+    if p is None:
+        return lines + [f"{rel}: {why}; not opened"]
+    if p.resolve() in st.listed:
+        return lines + [f"{rel}: listed twice in manifest"]
+    st.listed.add(p.resolve())
+    if not p.is_file():
+        return lines + [f"{rel}: listed in manifest but missing"]
+    sha = e.get("sha256") if isinstance(e.get("sha256"), str) else None
+    problems, info = _validate_shard(p, sha, rel)
+    lines += problems
+    attrs = info.get("attrs") or {}
+    n_attr = attrs.get("n_samples")
+    if "n_samples" in e and n_attr is not None and n_attr != e["n_samples"]:
+        lines.append(f"{rel}: n_samples attribute {n_attr} != manifest {e['n_samples']}")
+    if "shard_id" in attrs and sid is not None and attrs["shard_id"] != sid:
+        lines.append(f"{rel}: shard_id attribute {attrs['shard_id']!r} != manifest id {sid!r}")
+    if "tile_ids" not in info:  # invariants were not checked: the file is already reported
+        return lines
+    if "n_rejects" in e:
+        with h5py.File(p, "r") as f:
+            R = f["rejects/tile"].shape[0]
+        if R != e["n_rejects"]:
+            lines.append(f"{rel}: {R} rejects stored, manifest says {e['n_rejects']}")
+    if isinstance(e.get("tiles"), list) and sorted(map(str, e["tiles"])) != sorted(info["tile_ids"]):
+        lines.append(f"{rel}: manifest tiles differ from /tiles/tile_id {sorted(info['tile_ids'])[:5]}")
+    for t in info["tile_ids"]:
+        if t in st.tile_owner:
+            lines.append(f"{rel}: tile id {t!r} also in {st.tile_owner[t]}")
+        st.tile_owner.setdefault(t, rel)
+    dims = tuple(attrs.get(a) for a in ("M_max", "F_max", "kappa"))
+    if st.dims is None:
+        st.dims = (dims, rel)
+    elif dims != st.dims[0]:
+        lines.append(f"{rel}: (M_max, F_max, kappa) = {dims} differs from {st.dims[0]} of {st.dims[1]}")
+    return lines
+
+
+def validate_dataset(folder: Path) -> list[str]:
+    """Problems of a dataset folder (manifest.json + shards/*.h5), one line each; [] if valid."""
+    folder = Path(folder)
+    lines: list[str] = []
+    try:
+        manifest = json.loads((folder / "manifest.json").read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        return ["manifest.json: missing"]
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        return [f"manifest.json: not valid JSON: {e}"]
+    for err in jsonschema.Draft202012Validator(load_schema("manifest")).iter_errors(manifest):
+        loc = "/".join(str(x) for x in err.absolute_path)
+        lines.append(f"manifest.json: {loc or '(root)'}: {err.message}")
+    entries = manifest.get("shards") if isinstance(manifest, dict) else None
+    if not isinstance(entries, list):
+        return lines
+    st = _DatasetState()
+    staging = {x for x in manifest.get("staging", []) if isinstance(x, str)} if isinstance(manifest, dict) else set()
+    for k, e in enumerate(entries):
+        if not isinstance(e, dict) or not isinstance(e.get("path"), str):
+            continue  # already reported by the schema
+        try:
+            lines += _check_entry(folder, k, e, st)
+        except Exception as ex:  # noqa: BLE001 - odd manifest values or files must not crash the validator
+            lines.append(f"{e['path']}: cannot check: {type(ex).__name__}: {ex}")
+    shards_dir = folder / "shards"
+    if shards_dir.is_dir():
+        for p in sorted(shards_dir.rglob("*")):
+            rel = p.relative_to(folder).as_posix()
+            known = rel in st.listed_rel or p.resolve() in st.listed or rel in staging
+            if p.suffix == ".h5" and not is_temp(p) and not known and (p.is_file() or p.is_symlink()):
+                lines.append(f"{p.relative_to(folder).as_posix()}: not listed in manifest")
+    return lines

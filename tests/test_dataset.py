@@ -1,0 +1,147 @@
+"""The PyTorch reader: epochs see every sample once, layouts match the stored arrays, splits, filters."""
+
+from __future__ import annotations
+
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import BatchSampler, DataLoader, RandomSampler
+
+from storage.dataset import SampleBatch, ShardDataset, collate_batch, split_by_tile
+from storage.shard import read_shard
+from synthetic import make_dataset
+
+N_SHARDS, N_TILES, PER_TILE = 4, 3, 10  # 120 samples, 12 tiles
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    folder = tmp_path_factory.mktemp("ds")
+    make_dataset(folder / "none", N_SHARDS, N_TILES, PER_TILE, M_max=6, F_max=24, compression="none", seed=5)
+    make_dataset(folder / "gzip", N_SHARDS, N_TILES, PER_TILE, M_max=6, F_max=24, compression="gzip", seed=5)
+    return folder
+
+
+def _stored(folder: Path) -> dict[str, np.ndarray]:
+    """All /samples arrays concatenated over shards in manifest order, plus global tile ids/envs."""
+    parts = [read_shard(folder / "shards" / f"s{k:04d}.h5") for k in range(N_SHARDS)]
+    out = {k: np.concatenate([p["samples"][k] for p in parts]) for k in ("start", "goal", "hpolys", "n_faces",
+           "n_segments", "ref_times", "stop_tokens", "coeffs", "total_time", "objective", "qp_feasible", "query")}
+    out["tile_id"] = np.concatenate([p["tiles"]["tile_id"][p["samples"]["tile"]] for p in parts])
+    out["environment"] = np.concatenate([p["tiles"]["environment"][p["samples"]["tile"]] for p in parts])
+    return out
+
+
+def test_native_values_match_stored(root: Path) -> None:
+    ref = _stored(root / "none")
+    for comp in ("none", "gzip"):
+        ds = ShardDataset(root / comp)
+        assert len(ds) == N_SHARDS * N_TILES * PER_TILE
+        idx = np.random.default_rng(0).permutation(len(ds))[:50].tolist() + [7, 7, 0]
+        b = ds.get_batch(idx)
+        assert b["index"].tolist() == idx
+        for k in ("start", "goal", "hpolys", "n_faces", "n_segments", "ref_times", "stop_tokens", "coeffs",
+                  "total_time", "objective", "qp_feasible"):
+            np.testing.assert_array_equal(b[k].numpy(), ref[k][idx], err_msg=f"{comp} {k}")
+        assert b["coeffs"].dtype == torch.float64 and b["hpolys"].dtype == torch.float32
+        assert [ds.tile_ids[t] for t in b["tile"].tolist()] == list(ref["tile_id"][idx])
+        M = ref["n_segments"][idx]
+        assert b["segment_mask"].sum(1).tolist() == M.tolist()
+        assert b["face_mask"].sum((1, 2)).tolist() == ref["n_faces"][idx].sum(1).tolist()
+        one = ds[idx[3]]
+        assert one["hpolys"].shape == (6, 24, 4) and int(one["index"]) == idx[3]
+        np.testing.assert_array_equal(one["ref_times"].numpy(), ref["ref_times"][idx[3]])
+
+
+def test_allocnet_layout(root: Path) -> None:
+    ref = _stored(root / "none")
+    ds = ShardDataset(root / "gzip", layout="allocnet")
+    idx = [3, 100, 42, 55]
+    b = ds.get_batch(idx)
+    assert set(b) == {"stacked_hpolys", "stacked_state", "traj_times"}
+    assert b["stacked_hpolys"].shape == (4, 24, 4, 6) and b["stacked_state"].shape == (4, 9, 2)
+    assert all(v.dtype == torch.float32 for v in b.values())
+    for j, n in enumerate(idx):
+        for m in range(6):
+            for f in (0, 5, 23):
+                np.testing.assert_array_equal(b["stacked_hpolys"][j, f, :, m].numpy(), ref["hpolys"][n, m, f])
+        for axis in range(3):
+            for d in range(3):  # rows [px,vx,ax,py,vy,ay,pz,vz,az]
+                assert b["stacked_state"][j, 3 * axis + d, 0] == ref["start"][n, axis, d]
+                assert b["stacked_state"][j, 3 * axis + d, 1] == ref["goal"][n, axis, d]
+        np.testing.assert_array_equal(b["traj_times"][j].numpy(), ref["ref_times"][n])
+
+
+def test_dataloader_epoch_sees_every_sample_once(root: Path) -> None:
+    ds = ShardDataset(root / "gzip")
+    ds[0]  # handles opened in the parent must not leak into the forked workers
+    seen: list[tuple[str, int]] = []
+    indices: list[int] = []
+    ref = _stored(root / "gzip")
+    for b in DataLoader(ds, num_workers=2, shuffle=True):  # batch_size 1: __getitems__ + default_collate
+        assert b["hpolys"].shape == (1, 6, 24, 4)
+        i = int(b["index"][0])
+        indices.append(i)
+        seen.append((ds.tile_ids[int(b["tile"][0])], i))
+        np.testing.assert_array_equal(b["ref_times"][0].numpy(), ref["ref_times"][i])
+    assert sorted(indices) == list(range(len(ds)))
+    assert indices != sorted(indices)  # shuffled
+    assert len(set(seen)) == len(ds)
+
+
+def test_batch_sampler_and_collate(root: Path) -> None:
+    ds = ShardDataset(root / "none", layout="allocnet")
+    sampler = BatchSampler(RandomSampler(ds, generator=torch.Generator().manual_seed(1)), 32, False)
+    batches = list(DataLoader(ds, batch_size=None, sampler=sampler, num_workers=2))
+    assert [len(b["traj_times"]) for b in batches] == [32, 32, 32, 24]
+    ref = _stored(root / "none")
+    times = np.concatenate([b["traj_times"].numpy() for b in batches])
+    assert sorted(map(tuple, times.tolist())) == sorted(map(tuple, ref["ref_times"].tolist()))
+    # batch_size=B uses __getitems__: collate_batch passes the stacked batch through
+    nat = ShardDataset(root / "none")
+    got = next(iter(DataLoader(nat, batch_size=16, shuffle=False, collate_fn=collate_batch)))
+    assert got["index"].tolist() == list(range(16)) and got["hpolys"].shape == (16, 6, 24, 4)
+    items = nat.__getitems__([5, 1])
+    assert isinstance(items, SampleBatch) and len(items) == 2 and int(items[1]["index"]) == 1
+
+
+def test_split_by_tile(root: Path) -> None:
+    ds = ShardDataset(root / "none")
+    splits = split_by_tile(ds, (0.5, 0.25, 0.25), seed=0)
+    tiles = [set(s.sample_tiles().tolist()) for s in splits]
+    assert [len(t) for t in tiles] == [6, 3, 3]
+    assert not (tiles[0] & tiles[1] or tiles[0] & tiles[2] or tiles[1] & tiles[2])
+    assert sorted(np.concatenate([s.global_indices for s in splits]).tolist()) == list(range(len(ds)))
+    again = split_by_tile(ShardDataset(root / "none"), (0.5, 0.25, 0.25), seed=0)
+    assert [s.global_indices.tolist() for s in again] == [s.global_indices.tolist() for s in splits]
+    other = split_by_tile(ds, (0.5, 0.25, 0.25), seed=1)
+    assert [s.global_indices.tolist() for s in other] != [s.global_indices.tolist() for s in splits]
+    b = splits[1].get_batch(list(range(len(splits[1]))))
+    assert set(b["tile"].tolist()) == tiles[1]
+
+
+def test_environment_filter(root: Path) -> None:
+    ref = _stored(root / "none")
+    ds = ShardDataset(root / "none", environments=["forest", "urban"])
+    want = np.flatnonzero(np.isin(ref["environment"], ["forest", "urban"]))
+    assert 0 < len(ds) < len(ref["environment"])
+    assert ds.global_indices.tolist() == want.tolist()
+    b = ds.get_batch(list(range(len(ds))))
+    assert {ds.tile_environments[t] for t in b["tile"].tolist()} == {"forest", "urban"}
+    with pytest.raises(ValueError, match="unknown environments"):
+        ShardDataset(root / "none", environments=["moon"])
+    sub = ShardDataset(root / "none", environments=["forest"], indices=want[::2])
+    assert set(sub.global_indices.tolist()) <= set(want.tolist())
+
+
+def test_pickle_drops_handles(root: Path) -> None:
+    ds = ShardDataset(root / "none")
+    before = ds.get_batch([1, 2, 3])
+    clone = pickle.loads(pickle.dumps(ds))
+    assert clone._readers == {}
+    after = clone.get_batch([1, 2, 3])
+    for k in before:
+        assert torch.equal(before[k], after[k])
