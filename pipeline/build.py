@@ -12,6 +12,7 @@ import logging
 import os
 import sys
 import time
+import uuid
 from collections import Counter
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -21,7 +22,7 @@ from typing import Any
 from pipeline.config import SourceConfig, Workflow
 from pipeline.keys import stage_keys
 from pipeline.records import STAGES
-from pipeline.shardwork import ShardSpec, compute_shard, label_candidates, plan_shards
+from pipeline.shardwork import Candidate, ShardResult, ShardSpec, compute_shard, label_candidates, plan_shards
 from pipeline.workflow import ConfigError, load_workflow, workflow_from_dict, workflow_to_dict
 
 log = logging.getLogger("allocgen.build")
@@ -39,6 +40,8 @@ class ShardPlan:
     reason: str
     spec: ShardSpec | None = None
     keys: dict[str, str] = field(default_factory=dict)
+    old_path: str | None = None  # the listed file (relabel input, deleted once the new one is listed)
+    dest: str | None = None  # where the worker writes the new file, relative to the dataset folder
 
 
 def _source_hash(source: SourceConfig, base_dir: str) -> str:
@@ -51,9 +54,9 @@ def plan_build(wf: Workflow, folder: Path) -> list[ShardPlan]:
     """Compare every shard the workflow asks for with the manifest, without computing anything."""
     from storage.manifest import Manifest
 
-    manifest = Manifest.load(folder) if (folder / "manifest.json").exists() else Manifest.new(wf.name)
+    manifest = Manifest.load(folder) if (folder / "manifest.json").exists() else Manifest(name=wf.name)
     listed = {s["id"]: s for s in manifest.shards}
-    failed = {f.get("shard") for f in manifest.failed}
+    failed = {f.get("source") for f in manifest.failed}
     hashes: dict[str, str | Exception] = {}
     plans: list[ShardPlan] = []
     for spec in plan_shards(wf):
@@ -70,7 +73,7 @@ def plan_build(wf: Workflow, folder: Path) -> list[ShardPlan]:
         keys = stage_keys(wf, src, h, spec.tile_indices)
         old = listed.get(spec.shard_id)
         if old is None:
-            why = "failed before" if spec.shard_id in failed else "missing"
+            why = "its source failed before" if src.name in failed else "missing"
             plans.append(ShardPlan(spec.shard_id, "build", why, spec, keys))
             continue
         if not (folder / old["path"]).exists():
@@ -78,15 +81,16 @@ def plan_build(wf: Workflow, folder: Path) -> list[ShardPlan]:
             continue
         changed = [s for s in STAGES if old.get("keys", {}).get(s) != keys[s]]
         if not changed:
-            plans.append(ShardPlan(spec.shard_id, "up_to_date", "", spec, keys))
+            action, why = "up_to_date", ""
         elif changed == ["labels"]:
-            plans.append(ShardPlan(spec.shard_id, "relabel", "label settings or code changed", spec, keys))
+            action, why = "relabel", "labels stage changed"
         else:
-            plans.append(ShardPlan(spec.shard_id, "build", f"{changed[0]} stage changed", spec, keys))
+            action, why = "build", f"{changed[0]} stage changed"
+        plans.append(ShardPlan(spec.shard_id, action, why, spec, keys, old_path=old["path"]))
     wanted = {p.shard_id for p in plans}
-    for shard_id in listed:
+    for shard_id, entry in listed.items():
         if shard_id not in wanted:
-            plans.append(ShardPlan(shard_id, "remove", "no longer in the workflow"))
+            plans.append(ShardPlan(shard_id, "remove", "no longer in the workflow", old_path=entry["path"]))
     return plans
 
 
@@ -100,27 +104,38 @@ def _cloud(source: SourceConfig, base_dir: str, content_hash: str):
     return load_source(source, base_dir)
 
 
-def _shard_meta(wf: Workflow, shard_id: str):
+def _shard_meta(wf: Workflow, shard_id: str, keys: dict[str, str]):
     from storage.shard import ShardMeta
 
     lab = wf.label
     return ShardMeta(shard_id=shard_id, M_max=wf.corridor.max_segments, F_max=wf.corridor.max_faces, kappa=lab.kappa,
-                     tile_size=tuple(wf.tile.size), v_max=lab.v_max, a_max=lab.a_max, j_max=lab.j_max, w_t=lab.w_t)
+                     tile_size=tuple(wf.tile.size), v_max=lab.v_max, a_max=lab.a_max, j_max=lab.j_max, w_t=lab.w_t,
+                     keys=keys)
+
+
+def stored_candidates(path: Path) -> ShardResult:
+    """A stored shard's tiles, label-stage inputs (samples and /candidates) and earlier-stage rejects."""
+    from storage.shard import arrays_to_records, corridor_records, read_shard
+
+    data = read_shard(path)
+    _, tiles, _, rejects = arrays_to_records(data)
+    rows = corridor_records(data["samples"]) + corridor_records(data.get("candidates", {}))
+    candidates = sorted((Candidate(*row) for row in rows), key=lambda c: (c.tile, c.query.index))
+    return ShardResult(tiles=tiles, candidates=candidates, rejects=[r for r in rejects if r.stage != "labels"])
 
 
 def run_shard(wf_data: dict[str, Any], plan: ShardPlan, folder: str, until: str = "labels") -> dict[str, Any]:
-    """Compute one shard and write it atomically under `folder/shards/`; return what the manifest needs."""
+    """Compute one shard and write it atomically to `plan.dest`; return what the manifest needs."""
     from pipeline.sources import SourceError
-    from storage.shard import read_candidates, write_shard
+    from storage.shard import write_shard
 
     wf = workflow_from_dict(wf_data)
     spec = plan.spec
-    out: dict[str, Any] = {"id": plan.shard_id, "source": spec.source.name, "until": until}
-    final = Path(folder) / "shards" / f"{plan.shard_id}.{plan.keys['labels'][:12]}.h5"
+    out: dict[str, Any] = {"id": plan.shard_id, "source": spec.source.name}
     try:
         if plan.action == "relabel":
-            res = read_candidates(Path(folder) / plan.keys.get("_old_path", ""))
-            res = label_candidates(wf, res)
+            res = label_candidates(wf, stored_candidates(Path(folder) / plan.old_path))
+            res.rejects.sort(key=lambda r: (r.tile, r.query, STAGES.index(r.stage)))
         else:
             cloud = None
             if spec.source.kind != "random":
@@ -138,9 +153,12 @@ def run_shard(wf_data: dict[str, Any], plan: ShardPlan, folder: str, until: str 
     )
     if until != "labels":
         return out
-    info = write_shard(final, _shard_meta(wf, plan.shard_id), res.tiles, res.samples, res.rejects, candidates=res.candidates)
-    out.update(path=str(final.relative_to(folder)), sha256=info.sha256, n_rejects=len(res.rejects),
-               keys={k: v for k, v in plan.keys.items() if not k.startswith("_")}, tiles=[t.tile_id for t in res.tiles])
+    labelled = {(s.tile, s.query.index) for s in res.samples}
+    unlabelled = [c for c in res.candidates if (c.tile, c.query.index) not in labelled]
+    info = write_shard(Path(folder) / plan.dest, _shard_meta(wf, plan.shard_id, plan.keys), res.tiles, res.samples,
+                       res.rejects, compression=wf.shards.compression, candidates=unlabelled)
+    out.update(path=plan.dest, sha256=info.sha256, n_rejects=info.n_rejects, bytes=info.bytes, keys=plan.keys,
+               tiles=[t.tile_id for t in res.tiles])
     return out
 
 
@@ -211,6 +229,9 @@ def _client(args: argparse.Namespace):
     from distributed import Client, LocalCluster
 
     dask.config.set({"distributed.worker.daemon": False, "distributed.admin.system-monitor.gil.enabled": False})
+    if not log.isEnabledFor(logging.DEBUG):  # importing distributed installs its own INFO-level loggers
+        for name in ("distributed", "distributed.scheduler", "distributed.nanny", "distributed.core", "distributed.worker"):
+            logging.getLogger(name).setLevel(logging.ERROR)
     if args.scheduler:
         security = None
         if getattr(args, "tls_ca_file", None):
@@ -225,67 +246,126 @@ def _client(args: argparse.Namespace):
     return Client(cluster), cluster
 
 
+class ManifestKeeper:
+    """The driver's side of the manifest: every change is saved atomically, and a shard file is created or
+    deleted only while it is listed in `staging`, so a build killed at any moment leaves a valid folder."""
+
+    def __init__(self, folder: Path, wf: Workflow):
+        from storage.manifest import Manifest
+
+        self.folder = folder
+        exists = (folder / "manifest.json").exists()
+        self.manifest = Manifest.load(folder) if exists else Manifest(name=wf.name)
+        self.manifest.workflow = workflow_to_dict(wf)
+
+    def save(self) -> None:
+        self.manifest.save(self.folder)
+
+    def _delete(self, rel: str) -> None:
+        (self.folder / rel).unlink(missing_ok=True)
+
+    def recover(self) -> None:
+        """Delete what a killed build was creating or deleting, and any file the manifest does not list."""
+        from storage.atomic import remove_stale_temps
+
+        remove_stale_temps(self.folder / "shards")
+        listed = {s["path"] for s in self.manifest.shards}
+        for rel in self.manifest.staging:
+            if rel not in listed:
+                self._delete(rel)
+        for p in (self.folder / "shards").glob("*.h5"):
+            if p.relative_to(self.folder).as_posix() not in listed:
+                p.unlink()
+        self.manifest.staging = []
+        self.save()
+
+    def stage(self, rels: list[str]) -> None:
+        self.manifest.staging = sorted(set(self.manifest.staging) | set(rels))
+        self.save()
+
+    def _retire(self, rel: str | None) -> None:
+        """Delete a file that is no longer listed: staged first, so a kill between the two steps is safe."""
+        if rel and all(s["path"] != rel for s in self.manifest.shards):
+            self.stage([rel])
+            self._delete(rel)
+        self.manifest.staging = [r for r in self.manifest.staging if r != rel]
+
+    def land(self, result: dict[str, Any]) -> None:
+        entry = {k: result[k] for k in ("id", "path", "n_samples", "n_rejects", "sha256", "bytes", "keys", "tiles")}
+        entry |= {"sources": [result["source"]], "rejects": dict(result["rejects"]), "seconds": result["seconds"]}
+        old = self.manifest.shard(entry["id"])
+        self.manifest.upsert_shard(entry)
+        self.manifest.staging = [r for r in self.manifest.staging if r != entry["path"]]
+        self.manifest.clear_failed(result["source"])
+        self.save()
+        if old and old["path"] != entry["path"]:
+            self._retire(old["path"])
+            self.save()
+
+    def fail(self, plan: ShardPlan, error: str) -> None:
+        self.manifest.add_failed(plan.spec.source.name if plan.spec else plan.shard_id, error)
+        self.manifest.staging = [r for r in self.manifest.staging if r != plan.dest]
+        self.save()
+
+    def remove(self, shard_id: str) -> None:
+        entry = self.manifest.remove_shard(shard_id)
+        self.save()
+        if entry:
+            self._retire(entry["path"])
+            self.save()
+
+
 def _execute(wf: Workflow, folder: Path, plans: list[ShardPlan], args: argparse.Namespace, until: str = "labels") -> dict[str, Any]:
-    """Run the planned shards on Dask and record each finished shard in the manifest as it lands."""
+    """Run the planned shards on Dask; each finished shard is listed in the manifest as it lands."""
     from distributed import as_completed
 
-    from storage.atomic import remove_stale_temps
-    from storage.manifest import Manifest
-
-    folder.mkdir(parents=True, exist_ok=True)
-    (folder / "shards").mkdir(exist_ok=True)
     writing = until == "labels"
-    if writing:
-        remove_stale_temps(folder / "shards")
-    manifest = Manifest.load(folder) if (folder / "manifest.json").exists() else Manifest.new(wf.name)
-    manifest.workflow = workflow_to_dict(wf)
-    listed = {s["id"]: s for s in manifest.shards}
     summary: dict[str, Any] = {"samples": 0, "rejects": Counter(), "seconds": Counter(), "failed": [], "entered": Counter(),
                                "environments": Counter()}
+    todo = [p for p in plans if p.action in ("build", "relabel")]
+    keeper = None
     if writing:
+        (folder / "shards").mkdir(parents=True, exist_ok=True)
+        keeper = ManifestKeeper(folder, wf)
+        keeper.recover()
         for plan in plans:
             if plan.action == "remove":
-                manifest.remove_shard(plan.shard_id, folder)
-            elif plan.action == "relabel":
-                plan.keys["_old_path"] = listed[plan.shard_id]["path"]
-        manifest.remove_unlisted(folder)
-        manifest.save(folder)
-    todo = [p for p in plans if p.action in ("build", "relabel")]
+                keeper.remove(plan.shard_id)
+        for plan in todo:
+            plan.dest = f"shards/{plan.shard_id}-{uuid.uuid4().hex[:10]}.h5"
+        keeper.stage([p.dest for p in todo])
     if not todo:
         return summary
     client, cluster = _client(args)
     try:
         log.info("dask dashboard: %s", client.dashboard_link)
         wf_data = workflow_to_dict(wf)
-        futures = [client.submit(run_shard, wf_data, p, str(folder), until, key=f"shard-{p.shard_id}-{p.keys.get('labels', '')}",
-                                 pure=False) for p in todo]
+        futures = {client.submit(run_shard, wf_data, p, str(folder), until, key=f"shard-{p.shard_id}-{uuid.uuid4().hex[:8]}"): p
+                   for p in todo}
         progress = Progress(len(todo))
-        for fut in as_completed(futures):
+        for fut in as_completed(list(futures)):
+            plan = futures[fut]
             try:
                 result = fut.result()
             except Exception as exc:  # noqa: BLE001 - a crashed shard is recorded, the others go on
-                shard_id = fut.key.split("-", 1)[1].rsplit("-", 1)[0]
-                result = {"id": shard_id, "error": f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"}
+                result = {"id": plan.shard_id, "crashed": True,
+                          "error": f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"}
             if "error" in result:
                 summary["failed"].append(result)
-                log.error("shard %s failed: %s", result["id"], result["error"])
-                if writing:
-                    manifest.record_failure(result["id"], result.get("source", ""), result["error"])
-                    manifest.save(folder)
-                if not getattr(args, "keep_going", True):
+                log.error("shard %s failed: %s", plan.shard_id, result["error"])
+                if keeper:
+                    keeper.fail(plan, result["error"])
+                # A bad source never sinks the others; a crash (a bug) stops the build unless --keep-going.
+                if result.get("crashed") and not getattr(args, "keep_going", False):
                     for f in futures:
                         f.cancel()
                     break
             else:
-                if writing:
-                    manifest.upsert_shard({k: result[k] for k in ("id", "path", "n_samples", "n_rejects", "sha256", "keys", "tiles", "source")}
-                                          | {"rejects": dict(result["rejects"]), "seconds": result["seconds"]}, folder)
-                    manifest.save(folder)
+                if keeper:
+                    keeper.land(result)
                 summary["samples"] += result["n_samples"]
-                summary["rejects"].update(result["rejects"])
-                summary["seconds"].update(result["seconds"])
-                summary["entered"].update(result["entered"])
-                summary["environments"].update(result["environments"])
+                for key in ("rejects", "seconds", "entered", "environments"):
+                    summary[key].update(result[key])
             progress.update(result)
     finally:
         client.close()
@@ -358,7 +438,8 @@ def cmd_regen(args: argparse.Namespace) -> int:
         unknown = [s for s in args.shard if s not in plans or plans[s].spec is None]
         if unknown:
             raise ConfigError(f"{folder}: unknown shard id(s): {', '.join(unknown)}")
-        chosen = [ShardPlan(s, "build", "regen requested", plans[s].spec, plans[s].keys) for s in args.shard]
+        chosen = [ShardPlan(s, "build", "regen requested", plans[s].spec, plans[s].keys, old_path=plans[s].old_path)
+                  for s in args.shard]
         summary = _execute(wf, folder, chosen, args)
     _print_summary(summary, folder, time.monotonic() - t0, "labels")
     return EXIT_PROBLEMS if summary["failed"] else EXIT_OK

@@ -49,6 +49,7 @@ class PathConfig:
     range: float = 1.5  # RRT* extension length [m]
     check_resolution: float = 0.05  # motion check step [m]
     simplify: bool = True
+    refine_iterations: int = 500  # iterations after the first solution (Informed RRT* refinement), within max_iterations
 
 
 @dataclass(frozen=True)
@@ -58,6 +59,8 @@ class CorridorConfig:
     step: float = 2.0  # path step between polytope seeds [m]
     local_box: float = 3.0  # half-size of the local inflation box [m]
     min_overlap: float = 0.1  # interior margin required between consecutive polytopes [m]
+    iterations: int = 2  # inflation passes per polytope: 1 segment-metric pass + ellipsoid passes
+    clearance_slack: float = 0.1  # how far a path's true clearance may fall below safety_radius [m]
 
 
 @dataclass(frozen=True)
@@ -79,7 +82,7 @@ class LabelConfig:
 @dataclass(frozen=True)
 class ShardConfig:
     tiles_per_shard: int = 4
-    compression: str = "gzip"
+    compression: str = "none"  # none: fastest random reads for training; gzip: ~4x smaller, for archives
 
 
 @dataclass(frozen=True)

@@ -127,13 +127,16 @@ def label_candidates(wf: Workflow, res: ShardResult) -> ShardResult:
     for cand in res.candidates:
         t0 = time.perf_counter()
         res.entered["labels"] += 1
-        query = Query(cand.query.index, resize_state(cand.query.start, kappa), resize_state(cand.query.goal, kappa))
-        label = label_corridor(wf.label, cand.corridor.hpolys, query.start, query.goal)
+        # Label exactly what the shard stores (float32), so a relabel from stored corridors gives the same label.
+        as_stored = lambda a: np.asarray(a, np.float32).astype(np.float64)  # noqa: E731
+        query = Query(cand.query.index, as_stored(resize_state(cand.query.start, kappa)), as_stored(resize_state(cand.query.goal, kappa)))
+        corridor = Corridor([as_stored(h) for h in cand.corridor.hpolys])
+        label = label_corridor(wf.label, corridor.hpolys, query.start, query.goal)
         res.seconds["labels"] += time.perf_counter() - t0
         if isinstance(label, str):
             res.rejects.append(Reject(cand.tile, query.index, "labels", label))
             continue
-        res.samples.append(Sample(cand.tile, query, cand.path, cand.corridor, label))
+        res.samples.append(Sample(cand.tile, query, cand.path, corridor, label))
     return res
 
 
