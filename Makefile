@@ -7,11 +7,18 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 OUT    ?= data/demo
 
-.PHONY: demo test bench fixtures clean system-deps lock
+.PHONY: demo test bench clean system-deps lock
 
-demo: $(STAMP)
+FIXTURES := data/fixtures/falcon_forest_fixture_global.pcd
+
+demo: $(STAMP) $(FIXTURES)
 	$(BIN)/allocgen build workflows/demo.yaml --out $(OUT)
 	$(BIN)/allocgen validate $(OUT)
+	@echo "demo dataset: $(OUT) (manifest: $(OUT)/manifest.json)"
+
+# The M3ED-like forest map (and the other fixture formats) the demo workflow reads.
+$(FIXTURES): tests/fixtures/make_fixtures.py | $(STAMP)
+	$(BIN)/python tests/fixtures/make_fixtures.py data/fixtures
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

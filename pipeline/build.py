@@ -15,7 +15,6 @@ import time
 import uuid
 from collections import Counter
 from dataclasses import dataclass, field
-from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -96,12 +95,18 @@ def plan_build(wf: Workflow, folder: Path) -> list[ShardPlan]:
 
 # ----------------------------------------------------------------------------- worker side
 
-@lru_cache(maxsize=2)
-def _cloud(source: SourceConfig, base_dir: str, content_hash: str):
-    """A loaded map, kept per worker process so a source's shards load it once."""
+_CLOUDS: dict[tuple[str, str], Any] = {}
+
+
+def _cloud(source: SourceConfig, base_dir: str, tiles_key: str):
+    """A loaded map, kept per worker process (the latest one) so a source's shards load it once."""
     from pipeline.sources import load_source
 
-    return load_source(source, base_dir)
+    key = (source.name, tiles_key)
+    if key not in _CLOUDS:
+        _CLOUDS.clear()  # maps can be GBs: keep one
+        _CLOUDS[key] = load_source(source, base_dir)
+    return _CLOUDS[key]
 
 
 def _shard_meta(wf: Workflow, shard_id: str, keys: dict[str, str]):
@@ -242,7 +247,7 @@ def _client(args: argparse.Namespace):
         return Client(args.scheduler, security=security), None
     n = args.workers or os.cpu_count() or 1
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                           dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR)
+                           dashboard_address="127.0.0.1:0", silence_logs=logging.CRITICAL)
     return Client(cluster), cluster
 
 
@@ -257,6 +262,7 @@ class ManifestKeeper:
         exists = (folder / "manifest.json").exists()
         self.manifest = Manifest.load(folder) if exists else Manifest(name=wf.name)
         self.manifest.workflow = workflow_to_dict(wf)
+        self.order = {spec.shard_id: i for i, spec in enumerate(plan_shards(wf))}
 
     def save(self) -> None:
         self.manifest.save(self.folder)
@@ -295,6 +301,7 @@ class ManifestKeeper:
         entry |= {"sources": [result["source"]], "rejects": dict(result["rejects"]), "seconds": result["seconds"]}
         old = self.manifest.shard(entry["id"])
         self.manifest.upsert_shard(entry)
+        self.manifest.shards.sort(key=lambda e: self.order.get(e["id"], len(self.order)))  # workflow order, not finish order
         self.manifest.staging = [r for r in self.manifest.staging if r != entry["path"]]
         self.manifest.clear_failed(result["source"])
         self.save()

@@ -10,6 +10,7 @@ import copy
 import dataclasses
 import json
 import math
+import os
 from functools import cache
 from pathlib import Path
 from typing import Any
@@ -159,7 +160,7 @@ def _section(cls: type, values: dict[str, Any]):
     return cls(**kwargs)
 
 
-def _sources(raw: list[dict[str, Any]], label: str, lines: dict[tuple, int]) -> tuple[SourceConfig, ...]:
+def _sources(raw: list[dict[str, Any]], label: str, lines: dict[tuple, int], base_dir: str) -> tuple[SourceConfig, ...]:
     out: list[SourceConfig] = []
     seen: set[str] = set()
     for i, entry in enumerate(raw):
@@ -173,7 +174,8 @@ def _sources(raw: list[dict[str, Any]], label: str, lines: dict[tuple, int]) -> 
             SourceConfig(
                 kind=entry["kind"],
                 name=name,
-                path=entry.get("path"),
+                # Relative paths are relative to the workflow file; stored resolved so workers anywhere agree.
+                path=os.path.normpath(os.path.join(base_dir, entry["path"])) if entry.get("path") else None,
                 environment=entry.get("environment"),
                 n_tiles=entry.get("n_tiles", SourceConfig.n_tiles),
                 options=dict(entry.get("options") or {}),
@@ -194,7 +196,7 @@ def workflow_from_dict(data: Any, label: str = "<workflow>", lines: dict[tuple, 
     if problem:
         raise ConfigError(problem)
     sections = {key: _section(cls, data.get(key) or {}) for key, cls in SECTIONS.items()}
-    return Workflow(name=data["name"], seed=int(data["seed"]), sources=_sources(data["sources"], label, lines), base_dir=base_dir, **sections)
+    return Workflow(name=data["name"], seed=int(data["seed"]), sources=_sources(data["sources"], label, lines, base_dir), base_dir=base_dir, **sections)
 
 
 def load_workflow(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Workflow:
@@ -222,10 +224,7 @@ def workflow_to_dict(wf: Workflow) -> dict[str, Any]:
     """The resolved workflow as JSON-able data (stored in the manifest, reloadable by workflow_from_dict)."""
     out: dict[str, Any] = {"name": wf.name, "seed": wf.seed, "sources": []}
     for src in wf.sources:
-        entry = {k: v for k, v in dataclasses.asdict(src).items() if v is not None}
-        if entry.get("path") and not Path(entry["path"]).is_absolute():
-            entry["path"] = str(Path(wf.base_dir) / entry["path"])
-        out["sources"].append(entry)
+        out["sources"].append({k: v for k, v in dataclasses.asdict(src).items() if v is not None})
     for key in SECTIONS:
         section = dataclasses.asdict(getattr(wf, key))
         out[key] = {k: list(v) if isinstance(v, tuple) else v for k, v in section.items()}

@@ -1,6 +1,6 @@
 """Everything that touches disk: sharded HDF5 (shard), the manifest, validation and the PyTorch reader.
 
-`storage.dataset` (torch) is imported on demand: `from storage.dataset import ShardDataset`.
+`storage.ShardDataset` and `storage.split_by_tile` import torch on first use, so the build needs no torch import.
 """
 
 from storage.manifest import Manifest, shard_entry
@@ -30,3 +30,11 @@ __all__ = [
     "write_shard",
     "write_shard_arrays",
 ]
+
+
+def __getattr__(name: str):
+    if name in ("ShardDataset", "split_by_tile", "collate_batch"):
+        from storage import dataset
+
+        return getattr(dataset, name)
+    raise AttributeError(f"module 'storage' has no attribute {name!r}")

@@ -12,7 +12,7 @@ sources:
     path: ../data/fixtures/falcon_forest_fixture_global.pcd
     n_tiles: 2
 queries:
-  per_tile: 40
+  per_tile: 50
 corridor:
   max_segments: 5
   max_faces: 50

@@ -1,0 +1,218 @@
+"""Figures of `allocgen report` and `allocgen show`: matplotlib (Agg, headless) drawings of numbers
+already gathered by pipeline.report. No data access here; every function writes one PNG and returns."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")  # headless: no display, no GUI toolkit
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection  # noqa: E402
+
+from pipeline.records import STAGES  # noqa: E402
+
+DPI = 100
+STAGE_COLORS = dict(zip(STAGES, ("#4c72b0", "#dd8452", "#55a868", "#c44e52", "#8172b3")))
+SPLIT_COLORS = ("#4c72b0", "#55a868", "#c44e52", "#8172b3", "#937860")
+AXIS_COLORS = ("#d62728", "#2ca02c", "#1f77b4")  # x, y, z
+MAX_SCATTER = 20000  # points drawn in the scatter (a deterministic subsample beyond)
+
+
+def _save(fig: plt.Figure, path: Path) -> None:
+    fig.savefig(path, dpi=DPI, facecolor="white")
+    plt.close(fig)
+
+
+def _empty(ax: plt.Axes, text: str) -> None:
+    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, fontsize=12, color="#555555")
+    ax.set_xticks([])
+    ax.set_yticks([])
+
+
+def samples_by_split(path: Path, counts: dict[str, dict[str, int]], splits: list[str]) -> None:
+    """Grouped bars: samples per environment (groups) and split (bars)."""
+    fig, ax = plt.subplots(figsize=(7, 4), layout="constrained")
+    envs = sorted(counts)
+    if not envs:
+        _empty(ax, "no samples")
+    else:
+        x = np.arange(len(envs))
+        w = 0.8 / max(1, len(splits))
+        for k, s in enumerate(splits):
+            vals = [counts[e].get(s, 0) for e in envs]
+            bars = ax.bar(x + (k - (len(splits) - 1) / 2) * w, vals, w, label=s, color=SPLIT_COLORS[k % len(SPLIT_COLORS)])
+            ax.bar_label(bars, fontsize=8)
+        ax.set_xticks(x, envs)
+        ax.set_ylabel("samples")
+        ax.legend(title="split")
+        ax.margins(y=0.15)
+    ax.set_title("Samples per environment and split")
+    _save(fig, path)
+
+
+def rejects_by_stage(path: Path, rejects: dict[str, dict[str, int]]) -> None:
+    """Horizontal bars, one per (stage, reason), coloured by stage; every stage is listed even with none."""
+    rows = [(st, r, n) for st in STAGES for r, n in sorted(rejects.get(st, {}).items())]
+    rows += [(st, r, n) for st in sorted(set(rejects) - set(STAGES)) for r, n in sorted(rejects[st].items())]
+    fig, (a0, a1) = plt.subplots(1, 2, figsize=(10, max(3.0, 0.35 * len(rows) + 1.5)), layout="constrained",
+                                 gridspec_kw={"width_ratios": [1, 2]})
+    totals = [sum(rejects.get(st, {}).values()) for st in STAGES]
+    bars = a0.barh(list(STAGES)[::-1], totals[::-1], color=[STAGE_COLORS[s] for s in STAGES][::-1])
+    a0.bar_label(bars, fontsize=8)
+    a0.set_xlabel("rejected queries")
+    a0.set_title("Rejects by stage")
+    a0.margins(x=0.2)
+    if rows:
+        labels = [f"{st}: {r}" for st, r, _ in rows][::-1]
+        bars = a1.barh(labels, [n for *_, n in rows][::-1],
+                       color=[STAGE_COLORS.get(st, "#888888") for st, *_ in rows][::-1])
+        a1.bar_label(bars, fontsize=8)
+        a1.set_xlabel("rejected queries")
+        a1.margins(x=0.15)
+    else:
+        _empty(a1, "no rejected queries")
+    a1.set_title("Rejects by stage and reason")
+    _save(fig, path)
+
+
+def histograms(path: Path, hists: dict[str, dict[str, Any]], titles: dict[str, str]) -> None:
+    """A grid of the histograms gathered by pipeline.report (edges, counts, log flag)."""
+    names = list(titles)
+    cols = 3
+    rows = (len(names) + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(12, 3.4 * rows), layout="constrained", squeeze=False)
+    for ax, name in zip(axes.flat, names):
+        h = hists[name]
+        edges, counts = np.asarray(h["edges"], float), np.asarray(h["counts"], float)
+        if counts.sum() == 0:
+            _empty(ax, "no data")
+        else:
+            ax.stairs(counts, edges, fill=True, color="#4c72b0", alpha=0.85)
+            ax.stairs(counts, edges, color="#1f3a60")
+            if h.get("log_bins"):
+                ax.set_xscale("log")
+            if h.get("mean") is not None:
+                ax.axvline(h["mean"], color="#c44e52", ls="--", lw=1, label=f"mean {h['mean']:.3g}")
+                ax.legend(fontsize=8)
+            ax.set_ylabel(f"{h['unit']}s")
+        ax.set_title(f"{titles[name]}  (n={h['n']})", fontsize=10)
+    for ax in list(axes.flat)[len(names):]:
+        ax.set_visible(False)
+    _save(fig, path)
+
+
+def length_vs_time(path: Path, length: np.ndarray, total_time: np.ndarray, env: np.ndarray) -> None:
+    """Scatter of front-end path length against the label's total time, coloured by environment."""
+    fig, ax = plt.subplots(figsize=(7, 5), layout="constrained")
+    n = len(length)
+    if n == 0:
+        _empty(ax, "no samples")
+    else:
+        idx = np.arange(n)
+        if n > MAX_SCATTER:
+            idx = np.sort(np.random.default_rng(0).choice(n, MAX_SCATTER, replace=False))
+        for k, e in enumerate(sorted(set(env.tolist()))):
+            sel = idx[env[idx] == e]
+            ax.scatter(length[sel], total_time[sel], s=12, alpha=0.6, label=e, color=SPLIT_COLORS[k % len(SPLIT_COLORS)])
+        ax.set_xlabel("RRT* path length [m]")
+        ax.set_ylabel("total reference time [s]")
+        ax.legend(title="environment")
+        ax.grid(alpha=0.3)
+    ax.set_title("Path length against total time" + (f" ({MAX_SCATTER} of {n} samples)" if n > MAX_SCATTER else ""))
+    _save(fig, path)
+
+
+def stage_time(path: Path, per_sample_ms: dict[str, float], per_shard_s: dict[str, list[float]]) -> None:
+    """Stage cost: milliseconds per stored sample (bars) and seconds per shard (box plots)."""
+    fig, (a0, a1) = plt.subplots(1, 2, figsize=(11, 4), layout="constrained")
+    stages = [s for s in STAGES if s in per_sample_ms]
+    bars = a0.bar(stages, [per_sample_ms[s] for s in stages], color=[STAGE_COLORS[s] for s in stages])
+    a0.bar_label(bars, fmt="%.1f", fontsize=8)
+    a0.set_ylabel("ms per stored sample")
+    a0.set_title("Stage time per sample")
+    a0.margins(y=0.15)
+    data = [per_shard_s.get(s, []) for s in stages]
+    if any(len(d) for d in data):
+        bp = a1.boxplot([d if len(d) else [np.nan] for d in data], tick_labels=stages, patch_artist=True)
+        for patch, s in zip(bp["boxes"], stages):
+            patch.set_facecolor(STAGE_COLORS[s])
+            patch.set_alpha(0.7)
+        a1.set_ylabel("seconds per shard")
+    else:
+        _empty(a1, "no stage times in the manifest")
+    a1.set_title("Stage time per shard")
+    _save(fig, path)
+
+
+# ---------------------------------------------------------------------------------------------
+# one sample
+
+
+def _set_equal_3d(ax: Any, lo: np.ndarray, hi: np.ndarray) -> None:
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_zlim(lo[2], hi[2])
+    ax.set_box_aspect(tuple(np.maximum(hi - lo, 1e-6)))
+
+
+def sample_view(path: Path, view: dict[str, Any]) -> None:
+    """3D scene of one sample (points, start/goal, path, polytopes, trajectory by speed) above the
+    per-axis |v|, |a|, |j| against their limits with piece boundaries marked."""
+    fig = plt.figure(figsize=(11, 13), layout="constrained")
+    gs = fig.add_gridspec(4, 1, height_ratios=[3.2, 1, 1, 1])
+    ax = fig.add_subplot(gs[0], projection="3d")
+    pts = view["points"]
+    if len(pts):
+        ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], s=1.5, c=pts[:, 2], cmap="Greys", alpha=0.35, depthshade=False)
+    for k, (verts, tris) in enumerate(view["polytopes"]):
+        color = plt.cm.tab10(k % 10)
+        ax.add_collection3d(Poly3DCollection(verts[tris], facecolor=color, alpha=0.10, edgecolor=(*color[:3], 0.35),
+                                             linewidths=0.3))
+    p = view["path"]
+    if len(p):
+        ax.plot(p[:, 0], p[:, 1], p[:, 2], color="black", lw=1.2, ls="--", marker="o", ms=2.5, label="RRT* path")
+    traj = view["traj"]
+    pos, speed = traj["pos"], np.linalg.norm(traj["vel"], axis=1)
+    segs = np.stack([pos[:-1], pos[1:]], axis=1)
+    norm = plt.Normalize(0.0, max(float(view["v_max"]) * np.sqrt(3), float(speed.max()) if len(speed) else 1.0))
+    lc = Line3DCollection(segs, cmap="viridis", norm=norm, linewidths=2.5)
+    lc.set_array(0.5 * (speed[:-1] + speed[1:]))
+    ax.add_collection3d(lc)
+    fig.colorbar(lc, ax=ax, shrink=0.6, pad=0.02, label="speed |v| [m/s]")
+    s, g = view["start"], view["goal"]
+    ax.scatter(*s, color="#2ca02c", s=80, marker="o", depthshade=False, label="start", zorder=5)
+    ax.scatter(*g, color="#d62728", s=110, marker="*", depthshade=False, label="goal", zorder=5)
+    half = np.asarray(view["tile_size"], float) / 2
+    _set_equal_3d(ax, -half, half)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_zlabel("z [m]")
+    ax.legend(loc="upper left", fontsize=8)
+    ax.set_title(view["title"], fontsize=11)
+    ax.view_init(elev=35, azim=-60)
+
+    t, bounds = traj["t"], traj["boundaries"]
+    for row, (key, lim, name, unit) in enumerate((("vel", view["v_max"], "|v|", "m/s"), ("acc", view["a_max"], "|a|", "m/s²"),
+                                                  ("jerk", view["j_max"], "|j|", "m/s³"))):
+        a = fig.add_subplot(gs[row + 1])
+        y = np.abs(traj[key])
+        for k, axis in enumerate("xyz"):
+            a.plot(t, y[:, k], color=AXIS_COLORS[k], lw=1.3, label=f"{name}{axis}")
+        a.axhline(lim, color="black", ls="--", lw=1, label=f"limit {lim:g}")
+        for b in bounds:
+            a.axvline(b, color="#999999", ls=":", lw=0.9)
+        a.set_xlim(0.0, float(t[-1]) if len(t) else 1.0)
+        a.set_ylim(0.0, max(lim, float(y.max()) if y.size else 0.0) * 1.12)
+        a.set_ylabel(f"{name} [{unit}]")
+        a.legend(loc="upper right", fontsize=8, ncol=4)
+        a.grid(alpha=0.3)
+        if row == 2:
+            a.set_xlabel("time [s]  (dotted: piece boundaries)")
+    _save(fig, path)
+
+
+__all__ = ["samples_by_split", "rejects_by_stage", "histograms", "length_vs_time", "stage_time", "sample_view"]
