@@ -103,3 +103,24 @@ def test_missing_file(tmp_path):
 def test_shipped_workflows_are_valid(name):
     wf = load_workflow(REPO / "workflows" / name)
     assert wf.sources
+
+
+@pytest.mark.parametrize(
+    "options, expected",
+    [
+        ("{pilars: [1, 2]}", r"wf.yaml:\d+: sources.0.options.pilars: unknown key 'pilars'"),
+        ("{density: -3}", r"sources.0.options.density: -3 is less than or equal to the minimum of 0"),
+        ("{pillars: [1]}", r"sources.0.options.pillars: \[1\] is too short"),
+    ],
+)
+def test_source_options_are_checked_per_kind(tmp_path, options, expected):
+    text = MINIMAL.replace("    n_tiles: 2", f"    n_tiles: 2\n    options: {options}")
+    with pytest.raises(ConfigError, match=expected):
+        load_workflow(write(tmp_path, text))
+
+
+def test_source_option_defaults_match_the_modules():
+    from pipeline.sources.random_maps import DEFAULTS
+
+    schema = workflow_schema()["$defs"]["options_random"]["properties"]
+    assert {k: v["default"] for k, v in schema.items()} == DEFAULTS
