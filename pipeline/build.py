@@ -239,12 +239,17 @@ def _client(args: argparse.Namespace):
             logging.getLogger(name).setLevel(logging.ERROR)
     if args.scheduler:
         security = None
-        if getattr(args, "tls_ca_file", None):
+        if args.tls_ca_file or args.tls_cert or args.tls_key:
             from distributed.security import Security
 
+            if not (args.tls_ca_file and args.tls_cert and args.tls_key):
+                raise ConfigError("--tls-ca-file, --tls-cert and --tls-key go together")
+            for f in (args.tls_ca_file, args.tls_cert, args.tls_key):
+                if not Path(f).is_file():
+                    raise ConfigError(f"{f}: no such TLS file")
             security = Security(tls_ca_file=args.tls_ca_file, tls_client_cert=args.tls_cert, tls_client_key=args.tls_key,
                                 require_encryption=True)
-        return Client(args.scheduler, security=security), None
+        return Client(args.scheduler, security=security, timeout="30s"), None
     n = args.workers or os.cpu_count() or 1
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
                            dashboard_address="127.0.0.1:0", silence_logs=logging.CRITICAL)

@@ -36,14 +36,31 @@ def _workflow_options(p: argparse.ArgumentParser) -> None:
                    help="override a workflow key, e.g. --set label.v_max=2 (value parsed as YAML); repeatable")
 
 
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if not 1 <= value <= 4096:
+        raise argparse.ArgumentTypeError(f"{value} is not in 1..4096")
+    return value
+
+
+def _cluster_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--workers", type=_positive, default=None, help="LocalCluster worker processes (default: cores)")
+    p.add_argument("--scheduler", help="address of an existing Dask scheduler, e.g. tcp://host:8786 or tls://host:8786")
+    p.add_argument("--tls-ca-file", help="CA certificate that signed the scheduler's (TLS to a remote scheduler)")
+    p.add_argument("--tls-cert", help="this client's certificate (PEM)")
+    p.add_argument("--tls-key", help="this client's private key (PEM)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="allocgen", description="Build, check and inspect AllocNet time-allocation datasets.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     p = sub.add_parser("build", help="build or update a dataset from a workflow")
     _workflow_options(p)
-    p.add_argument("--workers", type=int, default=None, help="LocalCluster worker processes (default: cores)")
-    p.add_argument("--scheduler", help="address of an existing Dask scheduler, e.g. tcp://host:8786")
+    _cluster_options(p)
     p.add_argument("--until", choices=["tiles", "queries", "paths", "corridors", "labels"], help="stop after this stage")
     p.add_argument("--keep-going", action="store_true", help="build the other shards when one fails")
     _common(p)
@@ -56,8 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("regen", help="rebuild named shards from the workflow recorded in the dataset")
     p.add_argument("dataset", help="dataset folder")
     p.add_argument("--shard", action="append", required=True, metavar="ID", help="shard id; repeatable")
-    p.add_argument("--workers", type=int, default=None)
-    p.add_argument("--scheduler")
+    _cluster_options(p)
     _common(p)
 
     p = sub.add_parser("validate", help="check a dataset folder: manifest, checksums, layout, invariants")
