@@ -14,7 +14,8 @@ FIXTURES := data/fixtures/falcon_forest_fixture_global.pcd
 demo: $(STAMP) $(FIXTURES)
 	$(BIN)/allocgen build workflows/demo.yaml --out $(OUT)
 	$(BIN)/allocgen validate $(OUT)
-	@echo "demo dataset: $(OUT) (manifest: $(OUT)/manifest.json)"
+	$(BIN)/allocgen report $(OUT)
+	@echo "demo dataset: $(OUT) (manifest: $(OUT)/manifest.json, report: $(OUT)/report/index.html)"
 
 # The M3ED-like forest map (and the other fixture formats) the demo workflow reads.
 $(FIXTURES): tests/fixtures/make_fixtures.py | $(STAMP)

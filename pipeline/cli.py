@@ -10,12 +10,10 @@ import logging
 import sys
 from pathlib import Path
 
+from pipeline.workflow import ConfigError, UsageError
+
 EXIT_OK, EXIT_PROBLEMS, EXIT_USAGE = 0, 1, 2
 log = logging.getLogger("allocgen")
-
-
-class UsageError(Exception):
-    """Bad arguments or configuration: exit 2 with one line."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -146,11 +144,9 @@ COMMANDS = {
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     _configure_logging(args)
-    from pipeline.workflow import ConfigError
-
     try:
         return COMMANDS[args.command](args)
-    except (ConfigError, UsageError) as exc:
+    except ConfigError as exc:  # UsageError included
         if args.debug:
             raise
         print(f"allocgen {args.command}: {exc}", file=sys.stderr)

@@ -152,42 +152,44 @@ def stage_time(path: Path, per_sample_ms: dict[str, float], per_shard_s: dict[st
 # one sample
 
 
-def _set_equal_3d(ax: Any, lo: np.ndarray, hi: np.ndarray) -> None:
+def _set_equal_3d(ax: Any, lo: np.ndarray, hi: np.ndarray, zoom: float = 1.0) -> None:
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])
     ax.set_zlim(lo[2], hi[2])
-    ax.set_box_aspect(tuple(np.maximum(hi - lo, 1e-6)))
+    ax.set_box_aspect(tuple(np.maximum(hi - lo, 1e-6)), zoom=zoom)
 
 
 def sample_view(path: Path, view: dict[str, Any]) -> None:
     """3D scene of one sample (points, start/goal, path, polytopes, trajectory by speed) above the
     per-axis |v|, |a|, |j| against their limits with piece boundaries marked."""
     fig = plt.figure(figsize=(11, 13), layout="constrained")
-    gs = fig.add_gridspec(4, 1, height_ratios=[3.2, 1, 1, 1])
-    ax = fig.add_subplot(gs[0], projection="3d")
+    gs = fig.add_gridspec(4, 2, height_ratios=[3.2, 1, 1, 1], width_ratios=[40, 1])
+    ax = fig.add_subplot(gs[0, 0], projection="3d")
     pts = view["points"]
     if len(pts):
-        ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], s=1.5, c=pts[:, 2], cmap="Greys", alpha=0.35, depthshade=False)
+        z = pts[:, 2]
+        ax.scatter(pts[:, 0], pts[:, 1], z, s=1.5, c=z, cmap="Greys", vmin=z.min() - 0.6 * np.ptp(z) - 1e-9,
+                   vmax=z.max(), alpha=0.45, depthshade=False)
     for k, (verts, tris) in enumerate(view["polytopes"]):
         color = plt.cm.tab10(k % 10)
         ax.add_collection3d(Poly3DCollection(verts[tris], facecolor=color, alpha=0.10, edgecolor=(*color[:3], 0.35),
                                              linewidths=0.3))
     p = view["path"]
     if len(p):
-        ax.plot(p[:, 0], p[:, 1], p[:, 2], color="black", lw=1.2, ls="--", marker="o", ms=2.5, label="RRT* path")
+        ax.plot(p[:, 0], p[:, 1], p[:, 2], color="#444444", lw=0.9, ls="--", marker="o", ms=2.5, label="RRT* path")
     traj = view["traj"]
     pos, speed = traj["pos"], np.linalg.norm(traj["vel"], axis=1)
     segs = np.stack([pos[:-1], pos[1:]], axis=1)
-    norm = plt.Normalize(0.0, max(float(view["v_max"]) * np.sqrt(3), float(speed.max()) if len(speed) else 1.0))
-    lc = Line3DCollection(segs, cmap="viridis", norm=norm, linewidths=2.5)
+    norm = plt.Normalize(0.0, max(float(view["v_max"]), float(speed.max()) if len(speed) else 1.0))
+    lc = Line3DCollection(segs, cmap="plasma", norm=norm, linewidths=3.0, label="trajectory")
     lc.set_array(0.5 * (speed[:-1] + speed[1:]))
     ax.add_collection3d(lc)
-    fig.colorbar(lc, ax=ax, shrink=0.6, pad=0.02, label="speed |v| [m/s]")
+    fig.colorbar(lc, cax=fig.add_subplot(gs[0, 1]), label="speed |v| [m/s]")
     s, g = view["start"], view["goal"]
     ax.scatter(*s, color="#2ca02c", s=80, marker="o", depthshade=False, label="start", zorder=5)
     ax.scatter(*g, color="#d62728", s=110, marker="*", depthshade=False, label="goal", zorder=5)
     half = np.asarray(view["tile_size"], float) / 2
-    _set_equal_3d(ax, -half, half)
+    _set_equal_3d(ax, -half, half, zoom=1.3)
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_zlabel("z [m]")
@@ -198,7 +200,7 @@ def sample_view(path: Path, view: dict[str, Any]) -> None:
     t, bounds = traj["t"], traj["boundaries"]
     for row, (key, lim, name, unit) in enumerate((("vel", view["v_max"], "|v|", "m/s"), ("acc", view["a_max"], "|a|", "m/s²"),
                                                   ("jerk", view["j_max"], "|j|", "m/s³"))):
-        a = fig.add_subplot(gs[row + 1])
+        a = fig.add_subplot(gs[row + 1, :])
         y = np.abs(traj[key])
         for k, axis in enumerate("xyz"):
             a.plot(t, y[:, k], color=AXIS_COLORS[k], lw=1.3, label=f"{name}{axis}")

@@ -12,6 +12,7 @@ import html
 import json
 import os
 import shutil
+import sys
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -19,8 +20,9 @@ from typing import Any
 import h5py
 import numpy as np
 
-from pipeline.cli import EXIT_OK, UsageError
+from pipeline.cli import EXIT_OK, EXIT_PROBLEMS
 from pipeline.records import STAGES
+from pipeline.workflow import UsageError
 
 SPLITS = ("train", "val", "test")  # storage.dataset.split_by_tile default fractions (0.8, 0.1, 0.1)
 PARAM_ATTRS = ("schema_version", "M_max", "F_max", "kappa", "v_max", "a_max", "j_max", "w_t", "tile_size")
@@ -45,6 +47,9 @@ N_BINS = 30
 MAX_PROBLEM_LINES = 50  # validation lines copied into the report
 SHOW_POINTS = 6000  # tile points drawn by `show`
 SHOW_STEPS = 60  # trajectory evaluations per piece
+
+class DataProblem(RuntimeError):
+    """The dataset cannot serve the request (a listed shard is missing or unsafe): exit 1, one line."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -198,10 +203,9 @@ def gather(folder: Path, manifest: dict[str, Any]) -> tuple[dict[str, Any], dict
     n_seg = cat("n_segments").astype(np.int64)
     M_max = max((int(p["attrs"]["M_max"]) for p in parts), default=0)
     F_max = max((int(p["attrs"]["F_max"]) for p in parts), default=0)
-    seg_mask = np.concatenate([np.arange(p["n_faces"].shape[1])[None, :] < p["n_segments"][:, None] for p in parts]) \
-        if parts else np.zeros((0, 0), bool)
-    n_faces = np.concatenate([p["n_faces"][m] for p, m in zip(parts, _split_rows(seg_mask, parts))]) if parts else np.zeros(0)
-    ref_times = np.concatenate([p["ref_times"][m] for p, m in zip(parts, _split_rows(seg_mask, parts))]) if parts else np.zeros(0)
+    masks = [np.arange(p["n_faces"].shape[1])[None, :] < p["n_segments"][:, None] for p in parts]  # used polytopes
+    n_faces = np.concatenate([p["n_faces"][m] for p, m in zip(parts, masks)]) if parts else np.zeros(0)
+    ref_times = np.concatenate([p["ref_times"][m] for p, m in zip(parts, masks)]) if parts else np.zeros(0)
     env = np.array([p["environment"][t] for p in parts for t in p["tile"]], dtype=object)
     qp = cat("qp_feasible").astype(bool)
     arrays = {"path_length": cat("path_length"), "total_time": cat("total_time").astype(np.float64), "environment": env}
@@ -251,7 +255,8 @@ def gather(folder: Path, manifest: dict[str, Any]) -> tuple[dict[str, Any], dict
     qp_by_env = {str(e): float(qp[env == e].mean()) for e in sorted(by_env)}
     length, ttime = arrays["path_length"], arrays["total_time"]
     ok = np.isfinite(length) & np.isfinite(ttime)
-    corr = float(np.corrcoef(length[ok], ttime[ok])[0, 1]) if ok.sum() > 2 and np.std(length[ok]) > 0 and np.std(ttime[ok]) > 0 else None
+    varied = ok.sum() > 2 and np.std(length[ok]) > 0 and np.std(ttime[ok]) > 0
+    corr = float(np.corrcoef(length[ok], ttime[ok])[0, 1]) if varied else None
 
     report = {
         "dataset": {
@@ -278,7 +283,7 @@ def gather(folder: Path, manifest: dict[str, Any]) -> tuple[dict[str, Any], dict
                         "rate_by_environment": qp_by_env},
         "histograms": {
             "n_segments": histogram(n_seg, "sample", integer=True, lo=1, hi=M_max or None),
-            "n_faces": histogram(n_faces, "polytope", integer=True, lo=0, hi=F_max or None),
+            "n_faces": histogram(n_faces, "polytope", integer=True, hi=F_max or None),
             "total_time": histogram(cat("total_time"), "sample"),
             "control_effort": histogram(cat("control_effort"), "sample"),
             "objective": histogram(cat("objective"), "sample"),
@@ -291,16 +296,6 @@ def gather(folder: Path, manifest: dict[str, Any]) -> tuple[dict[str, Any], dict
         "figures": dict(FIGURES),
     }
     return report, arrays
-
-
-def _split_rows(mask: np.ndarray, parts: list[dict[str, Any]]) -> list[np.ndarray]:
-    """`mask` rows cut back into per-shard blocks."""
-    out, at = [], 0
-    for p in parts:
-        n = len(p["n_segments"])
-        out.append(mask[at : at + n])
-        at += n
-    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -376,14 +371,16 @@ def render_html(rep: dict[str, Any]) -> str:
 
     out.append(fig("samples_by_split.png"))
     out.append("<h2>Rejects</h2>")
-    rows = [[st, r, n] for st in [*STAGES, *sorted(set(rep["rejects"]) - set(STAGES))] for r, n in sorted(rep["rejects"].get(st, {}).items())]
+    stages = [*STAGES, *sorted(set(rep["rejects"]) - set(STAGES))]
+    rows = [[st, r, n] for st in stages for r, n in sorted(rep["rejects"].get(st, {}).items())]
     out.append(_table(["stage", "reason", "queries"], rows) if rows else "<p>No rejected queries.</p>")
     out.append(fig("rejects.png"))
     out.append("<h2>Distributions</h2>")
     hrows = []
     for k, title in HIST_TITLES.items():
         h = rep["histograms"][k]
-        hrows.append([title, h["n"], h["unit"], *(("n/a" if h[s] is None else float(h[s])) for s in ("min", "p5", "median", "mean", "p95", "max"))])
+        stats = ("n/a" if h[s] is None else float(h[s]) for s in ("min", "p5", "median", "mean", "p95", "max"))
+        hrows.append([title, h["n"], h["unit"], *stats])
     out.append(_table(["quantity", "n", "per", "min", "p5", "median", "mean", "p95", "max"], hrows))
     out.append(fig("histograms.png"))
     out.append("<h2>Path length against total time</h2>" + fig("length_vs_time.png"))
@@ -416,7 +413,8 @@ def write_report(folder: Path, manifest: dict[str, Any], out: Path) -> dict[str,
         splits = rep["samples_by_environment_split"]
         if not splits:  # no split available: one bar per environment
             splits = {k: {"all": n} for k, n in rep["samples_by_environment"].items()}
-        figures.samples_by_split(tmp / "samples_by_split.png", splits, list(SPLITS) if rep["samples_by_environment_split"] else ["all"])
+        names = list(SPLITS) if rep["samples_by_environment_split"] else ["all"]
+        figures.samples_by_split(tmp / "samples_by_split.png", splits, names)
         figures.rejects_by_stage(tmp / "rejects.png", rep["rejects"])
         figures.histograms(tmp / "histograms.png", rep["histograms"], HIST_TITLES)
         figures.length_vs_time(tmp / "length_vs_time.png", arrays["path_length"], arrays["total_time"], arrays["environment"])
@@ -523,7 +521,7 @@ def load_sample(folder: Path, manifest: dict[str, Any], shard_id: str, row: int)
         raise UsageError(f"--sample: no shard {shard_id!r} in {folder / 'manifest.json'} (shards: {hint or 'none'})")
     p, why = _shard_path(folder, entry)
     if p is None:
-        raise UsageError(f"{entry.get('path')}: cannot read shard {shard_id!r}: {why}")
+        raise DataProblem(f"{entry.get('path')}: cannot read shard {shard_id!r}: {why} (run `allocgen validate`)")
     with h5py.File(p, "r") as f:
         s = f["samples"]
         n = int(s["tile"].shape[0])
@@ -557,7 +555,9 @@ def load_sample(folder: Path, manifest: dict[str, Any], shard_id: str, row: int)
 
 
 def cmd_show(args: argparse.Namespace) -> int:
-    """`allocgen show DIR --sample SHARD_ID:ROW [--out FILE.png]`: draw one sample, print the PNG path."""
+    """`allocgen show DIR --sample SHARD_ID:ROW [--out FILE.png]`: draw one sample, print the PNG path.
+
+    Exit 2 for no dataset / unknown shard / row out of range, 1 when the listed shard file is missing."""
     from pipeline import figures
 
     folder, manifest = _dataset_folder(args.dataset)
@@ -567,7 +567,11 @@ def cmd_show(args: argparse.Namespace) -> int:
         raise UsageError(f"--out {out}: expected a .png file name")
     if not out.parent.is_dir():
         raise UsageError(f"--out {out}: folder {out.parent} does not exist")
-    view = load_sample(folder, manifest, shard_id, row)
+    try:
+        view = load_sample(folder, manifest, shard_id, row)
+    except DataProblem as e:
+        print(f"allocgen show: {e}", file=sys.stderr)
+        return EXIT_PROBLEMS
     view["traj"] = evaluate_trajectory(view["coeffs"], view["ref_times"])
     meshes = [polytope_mesh(h, view["tile_size"]) for h in view["hpolys"]]
     view["polytopes"] = [m for m in meshes if m is not None]

@@ -44,6 +44,10 @@ class ConfigError(Exception):
     """A workflow that cannot be used; the message is one line naming the file and key."""
 
 
+class UsageError(ConfigError):
+    """Bad command-line arguments (a folder, a shard id, an option): exit 2 with one line, like a bad workflow."""
+
+
 @cache
 def workflow_schema() -> dict[str, Any]:
     return json.loads((SCHEMA_DIR / "workflow.schema.json").read_text())
