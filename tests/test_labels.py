@@ -159,3 +159,21 @@ def test_verify_catches_each_violation():
     assert verify_trajectory(*args, lab.ref_times, shifted, 3, *lim) == "verify_boundary"
     up = (case.hpolys, case.start + np.array([[0], [0], [5.0]]) * (np.arange(3) == 0), case.goal + np.array([[0], [0], [5.0]]) * (np.arange(3) == 0))
     assert verify_trajectory(*up, lab.ref_times, shifted, 3, *lim) == "verify_corridor"
+
+
+@pytest.mark.parametrize("n_boxes", [1, 2, 3])
+def test_rest_to_rest_straight_line_matches_closed_form(n_boxes):
+    """With no active limit, rest-to-rest min-jerk over a distance d costs 720 d^2 / T^5, so the optimal
+    free total time is T* = (3600 d^2 / w_t)^(1/6), however many pieces the corridor has."""
+    d = 8.0
+    edges = np.linspace(-d / 2 - 0.5, d / 2 + 0.5, n_boxes + 1)
+    hpolys = [cc.box([lo - 0.3 if i else lo, -1.0, -1.0], [hi + 0.3, 1.0, 1.0])
+              for i, (lo, hi) in enumerate(zip(edges[:-1], edges[1:]))]
+    start, goal = cc.rest_state([-d / 2, 0.2, 0.1], 3), cc.rest_state([d / 2, 0.2, 0.1], 3)
+    lab = L.label_corridor(CFG, hpolys, start, goal)
+    assert isinstance(lab, Label), lab
+    T_star = (3600 * d**2 / CFG.w_t) ** (1 / 6)
+    assert 1.875 * d / T_star < CFG.v_max  # the closed form is the constrained optimum too
+    assert lab.total_time == pytest.approx(T_star, rel=2e-3)
+    assert lab.control_effort == pytest.approx(720 * d**2 / T_star**5, rel=1e-2)
+    assert lab.objective == pytest.approx(720 * d**2 / T_star**5 + CFG.w_t * T_star, rel=1e-3)
