@@ -23,6 +23,7 @@ import numpy as np
 from pipeline.cli import EXIT_OK, EXIT_PROBLEMS
 from pipeline.records import STAGES
 from pipeline.workflow import UsageError
+from storage.shard import jsonable
 
 SPLITS = ("train", "val", "test")  # storage.dataset.split_by_tile default fractions (0.8, 0.1, 0.1)
 PARAM_ATTRS = ("schema_version", "M_max", "F_max", "kappa", "v_max", "a_max", "j_max", "w_t", "tile_size")
@@ -111,24 +112,6 @@ def _read_shard_numbers(path: Path) -> dict[str, Any]:
         out["rejects"] = list(zip((str(x) for x in r["stage"].asstr()[()]), (str(x) for x in r["reason"].asstr()[()]))) \
             if "stage" in r else []
     return out
-
-
-def _jsonable(v: Any) -> Any:
-    if isinstance(v, np.ndarray):
-        return [_jsonable(x) for x in v.tolist()]
-    if isinstance(v, (np.bool_, bool)):
-        return bool(v)
-    if isinstance(v, np.integer):
-        return int(v)
-    if isinstance(v, np.floating):
-        return float(v)
-    if isinstance(v, bytes):
-        return v.decode("utf-8", "replace")
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, dict):
-        return {str(k): _jsonable(x) for k, x in v.items()}
-    return v
 
 
 def histogram(values: np.ndarray, unit: str, integer: bool = False, lo: float | None = None,
@@ -241,7 +224,7 @@ def gather(folder: Path, manifest: dict[str, Any]) -> tuple[dict[str, Any], dict
     keys_by_shard: dict[str, dict[str, str]] = {}
     for sid, p in zip(shard_ids, parts):
         for k in PARAM_ATTRS:
-            v = _jsonable(p["attrs"].get(k))
+            v = jsonable(p["attrs"].get(k))
             if v not in attr_values[k]:
                 attr_values[k].append(v)
         try:
@@ -268,7 +251,7 @@ def gather(folder: Path, manifest: dict[str, Any]) -> tuple[dict[str, Any], dict
             "n_samples": n_manifest,
             "n_samples_read": n_read,
             "n_rejects": int(sum(sum(r.values()) for r in rejects.values())),
-            "failed_sources": _jsonable(manifest.get("failed", [])),
+            "failed_sources": jsonable(manifest.get("failed", [])),
         },
         "validation": {"valid": not problems, "n_problems": len(problems), "problems": problems[:MAX_PROBLEM_LINES],
                        "unreadable_shards": unread},
@@ -419,7 +402,7 @@ def write_report(folder: Path, manifest: dict[str, Any], out: Path) -> dict[str,
         figures.histograms(tmp / "histograms.png", rep["histograms"], HIST_TITLES)
         figures.length_vs_time(tmp / "length_vs_time.png", arrays["path_length"], arrays["total_time"], arrays["environment"])
         figures.stage_time(tmp / "stage_time.png", rep["stage_time"]["ms_per_sample"], rep["stage_time"]["seconds_per_shard"])
-        (tmp / "report.json").write_text(json.dumps(_jsonable(rep), indent=1) + "\n", encoding="utf-8")
+        (tmp / "report.json").write_text(json.dumps(jsonable(rep), indent=1) + "\n", encoding="utf-8")
         (tmp / "index.html").write_text(render_html(rep), encoding="utf-8")
         old = out.parent / f".{out.name}.old-{os.getpid()}"
         if out.exists():

@@ -300,6 +300,27 @@ def write_shard(
 # reading
 
 
+def jsonable(v: Any) -> Any:
+    """numpy / HDF5 values (arrays, scalars, bytes, nested lists and dicts) as plain JSON-able Python."""
+    if isinstance(v, np.ndarray):
+        return [jsonable(x) for x in v.tolist()]
+    if isinstance(v, (np.bool_, bool)):
+        return bool(v)
+    if isinstance(v, np.integer):
+        return int(v)
+    if isinstance(v, np.floating):
+        return float(v)
+    if isinstance(v, bytes):
+        return v.decode("utf-8", "replace")
+    if isinstance(v, (list, tuple)):
+        return [jsonable(x) for x in v]
+    if isinstance(v, dict):
+        return {str(k): jsonable(x) for k, x in v.items()}
+    if v is None or isinstance(v, (int, float, str)):
+        return v
+    return str(v)
+
+
 def _read_attr(v: Any) -> Any:
     if isinstance(v, np.ndarray):
         return v.tolist()

@@ -18,6 +18,7 @@ import jsonschema
 import numpy as np
 
 from storage.atomic import is_temp
+from storage.shard import jsonable
 
 SCHEMA_DIR = Path(__file__).resolve().parent.parent / "schemas"
 BLOCK_ROWS = 4096  # samples checked per block (bounds memory on big shards)
@@ -68,24 +69,6 @@ def _dtype_name(dt: np.dtype) -> str:
     return str(dt)
 
 
-def _json_attr(v: Any) -> Any:
-    if isinstance(v, np.ndarray):
-        return [_json_attr(x) for x in v.tolist()]
-    if isinstance(v, (np.bool_, bool)):
-        return bool(v)
-    if isinstance(v, np.integer):
-        return int(v)
-    if isinstance(v, np.floating):
-        return float(v)
-    if isinstance(v, bytes):
-        return v.decode("utf-8", "replace")
-    if isinstance(v, (list, tuple)):
-        return [_json_attr(x) for x in v]
-    if isinstance(v, (int, float, str)):
-        return v
-    return str(v)
-
-
 def describe_shard(f: h5py.File) -> dict[str, Any]:
     """The JSON description of a shard that schemas/shard.schema.json validates."""
     datasets: dict[str, Any] = {}
@@ -95,7 +78,7 @@ def describe_shard(f: h5py.File) -> dict[str, Any]:
             datasets["/" + name] = {"dtype": _dtype_name(obj.dtype), "shape": list(obj.shape)}
 
     f.visititems(visit)
-    return {"attributes": {k: _json_attr(v) for k, v in f.attrs.items()}, "datasets": datasets}
+    return {"attributes": {k: jsonable(v) for k, v in f.attrs.items()}, "datasets": datasets}
 
 
 _EXPR = re.compile(r"^(?:(\d+)\*)?([A-Za-z_][A-Za-z_0-9]*)(?:\+(\d+))?$")

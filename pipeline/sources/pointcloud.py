@@ -43,14 +43,19 @@ class PcdHeader:
         return int(sum(s * c for s, c in zip(self.size, self.count)))
 
 
-def read_pcd_header(path: str) -> PcdHeader:
-    """Parse and validate a PCD header (and the data length); SourceError naming the problem."""
+def _head(path: str) -> tuple[str, int, bytes]:
+    """(name for messages, file size, the first bytes) of a non-empty file; SourceError if empty."""
     where = display_path(path)
     file_size = os.path.getsize(path)
     if file_size == 0:
         raise SourceError(f"{where}: empty file")
     with open(path, "rb") as f:
-        head = f.read(_MAX_HEADER)
+        return where, file_size, f.read(_MAX_HEADER)
+
+
+def read_pcd_header(path: str) -> PcdHeader:
+    """Parse and validate a PCD header (and the data length); SourceError naming the problem."""
+    where, file_size, head = _head(path)
     entries: dict[str, list[str]] = {}
     offset = 0
     data_offset = -1
@@ -152,12 +157,7 @@ def _count_data_lines(path: str, offset: int) -> int:
 
 def check_ply_header(path: str) -> int:
     """Validate a PLY header (magic, format, vertex element with x y z, data length); the vertex count."""
-    where = display_path(path)
-    file_size = os.path.getsize(path)
-    if file_size == 0:
-        raise SourceError(f"{where}: empty file")
-    with open(path, "rb") as f:
-        head = f.read(_MAX_HEADER)
+    where, file_size, head = _head(path)
     if not head.startswith(b"ply"):
         raise SourceError(f"{where}: broken PLY header: does not start with 'ply'")
     end = head.find(b"end_header")
