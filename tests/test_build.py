@@ -171,3 +171,38 @@ def test_until_runs_stages_and_writes_nothing(workspace, capsys):
     out = capsys.readouterr().out
     assert "stopped after paths; nothing written" in out and " paths " in out and " corridors " not in out
     assert not list((workspace / "until").glob("shards/*.h5"))
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_remote_scheduler_gives_the_same_samples(workspace, reference):
+    """`--scheduler` on a separately started Dask scheduler and worker (loopback) builds the same data."""
+    import subprocess
+    import time
+
+    port = _free_port()
+    addr = f"tcp://127.0.0.1:{port}"
+    procs = [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port", str(port),
+                               "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    try:
+        procs.append(subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", addr, "--nthreads", "1",
+                                       "--nworkers", "1", "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                      cwd=Path(__file__).resolve().parent.parent))
+        from distributed import Client
+
+        with Client(addr, timeout="30s") as client:  # wait for the worker to join
+            deadline = time.monotonic() + 60
+            while not client.scheduler_info()["workers"] and time.monotonic() < deadline:
+                time.sleep(0.2)
+        assert build(workspace, "remote", "--scheduler", addr) == 0
+        assert_same_samples(samples_by_shard(reference), samples_by_shard(workspace / "remote"))
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+            p.wait(timeout=30)
