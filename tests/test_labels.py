@@ -74,7 +74,7 @@ def test_random_chains_verified():
         n_ok += 1
         qp_ok += lab.qp_feasible
     assert n_ok >= 22
-    assert qp_ok >= 0.75 * n_ok
+    assert qp_ok == n_ok  # the fixed-time QP is feasible at every verified label
 
 
 def _true_objective(cfg, case, q, T):
