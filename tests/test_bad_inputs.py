@@ -1,0 +1,174 @@
+"""Bad input through the real CLI: every malformed workflow (YAML tags that construct objects, huge,
+negative, NaN values, empty lists, ...) is one line naming the file, exit 2, no traceback, nothing written;
+every malformed map file (PCD, PLY, XYZ, bags, meshes, paths to non-map files) is a SourceError naming the
+file, and a build records it as a failed source (exit 1) while it builds the others.
+
+The corpus is `tests/bad_inputs/make_bad_inputs.py` (generated, deterministic).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "bad_inputs"))
+import make_bad_inputs as bad  # noqa: E402
+
+from pipeline.cli import main as cli_main  # noqa: E402
+from pipeline.config import SourceConfig  # noqa: E402
+from pipeline.sources import SourceError, load_source  # noqa: E402
+from storage.manifest import Manifest  # noqa: E402
+from storage.validate import validate_dataset  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def corpus(tmp_path_factory: pytest.TempPathFactory) -> dict[str, dict[str, str]]:
+    return bad.write_bad_inputs(str(tmp_path_factory.mktemp("bad")))
+
+
+def _one_line_error(err: str, *must_contain: str) -> str:
+    lines = [line for line in err.strip().splitlines() if line.strip()]
+    assert len(lines) == 1, lines
+    assert "Traceback" not in err
+    for s in must_contain:
+        assert s in lines[0], (s, lines[0])
+    return lines[0]
+
+
+def _params(names: dict, needing_fix: dict, flaky: dict | None = None) -> list:
+    flaky = flaky or {}
+    out = []
+    for n in sorted(names):
+        if n in needing_fix:
+            out.append(pytest.param(n, marks=pytest.mark.xfail(strict=True, reason=f"needs fix: {needing_fix[n]}")))
+        elif n in flaky:  # the bug reads uninitialised memory: it fails only sometimes, so strict is impossible
+            out.append(pytest.param(n, marks=pytest.mark.xfail(strict=False, reason=f"needs fix: {flaky[n]}")))
+        else:
+            out.append(n)
+    return out
+
+
+@pytest.mark.parametrize("name", _params(bad.WORKFLOWS, bad.WORKFLOWS_NEEDING_FIX))
+def test_bad_workflow_is_one_line_exit_2(corpus, tmp_path: Path, capsys, name: str) -> None:
+    path = corpus["workflows"][name]
+    out = tmp_path / "out"
+    cwd = os.getcwd()
+    os.chdir(tmp_path)  # a YAML tag that ran os.system would leave PWNED here
+    try:
+        # a case that loads today (xfail) must not start a whole build: `plan` reads the workflow the same way
+        command = "plan" if name in bad.WORKFLOWS_NEEDING_FIX else "build"
+        rc = cli_main([command, path, "--out", str(out)] + (["--workers", "1"] if command == "build" else []))
+    finally:
+        os.chdir(cwd)
+    cap = capsys.readouterr()
+    assert rc == 2, (rc, cap.err)
+    _one_line_error(cap.err, f"allocgen {command}: ", path)
+    assert not out.exists(), "a refused workflow created the output folder"
+    assert not (tmp_path / "PWNED").exists()
+
+
+@pytest.mark.parametrize("name", sorted(bad.OVERRIDES))
+def test_bad_override_is_one_line_exit_2(tmp_path: Path, capsys, name: str) -> None:
+    wf = tmp_path / "ok.yaml"
+    wf.write_text(bad.BASE)
+    out = tmp_path / "out"
+    rc = cli_main(["build", str(wf), "--out", str(out), "--set", bad.OVERRIDES[name]])
+    cap = capsys.readouterr()
+    assert rc == 2, (rc, cap.err)
+    _one_line_error(cap.err, "allocgen build: ")
+    assert not out.exists()
+
+
+def test_missing_workflow_and_out_is_a_file(tmp_path: Path, capsys) -> None:
+    rc = cli_main(["build", str(tmp_path / "nope.yaml")])
+    assert rc == 2
+    _one_line_error(capsys.readouterr().err, "nope.yaml", "no such workflow file")
+    rc = cli_main(["validate", str(tmp_path / "nope")])
+    assert rc == 2
+    _one_line_error(capsys.readouterr().err, "no such dataset folder")
+
+
+@pytest.mark.xfail(strict=True, reason="needs fix: --out naming an existing file is a usage error (exit 2), not "
+                   "'FileExistsError' exit 1 from FolderLock's mkdir")
+def test_out_is_a_file(tmp_path: Path, capsys) -> None:
+    wf = tmp_path / "ok.yaml"
+    wf.write_text(bad.BASE)
+    (tmp_path / "file").write_text("x")
+    rc = cli_main(["build", str(wf), "--out", str(tmp_path / "file")])
+    assert rc == 2
+    _one_line_error(capsys.readouterr().err, "file")
+
+
+@pytest.mark.parametrize("name", _params(bad.SOURCES, bad.SOURCES_NEEDING_FIX, bad.SOURCES_NONDETERMINISTIC))
+def test_bad_map_file_is_a_source_error_naming_it(corpus, name: str) -> None:
+    kind, _ = bad.SOURCES[name]
+    path = corpus["sources"][name]
+    with pytest.raises(SourceError) as info:
+        load_source(SourceConfig(kind=kind, name="s", path=path), "/")
+    msg = str(info.value)
+    assert "\n" not in msg and name in msg, msg
+
+
+def _bad_sources_workflow(corpus, folder: Path) -> tuple[Path, dict[str, str]]:
+    """One workflow: a good random source plus every bad file that is a SourceError today, and paths outside the workflow's folder (relative ../.. and absolute) to a non-map file."""
+    sources = ["  - kind: random\n    name: good\n    n_tiles: 1\n"]
+    expect: dict[str, str] = {}  # source name -> text the failure line must contain
+    entries = [(n, bad.SOURCES[n][0], corpus["sources"][n]) for n in sorted(bad.SOURCES) if n not in bad.SOURCES_NEEDING_FIX and n not in bad.SOURCES_NONDETERMINISTIC]
+    for i, (name, kind, path) in enumerate(entries):
+        sname = f"bad{i:02d}"
+        sources.append(f"  - kind: {kind}\n    name: {sname}\n    n_tiles: 1\n    path: {json.dumps(path)}\n")
+        expect[sname] = name
+    passwd = corpus["sources"]["passwd_as_map"]
+    rel = os.path.relpath(passwd, folder)  # ../../.../passwd_as_map: outside the workflow's folder
+    assert rel.startswith("..")
+    sources.append(f"  - kind: pcd\n    name: relative_outside\n    n_tiles: 1\n    path: {json.dumps(rel)}\n")
+    sources.append("  - kind: mesh\n    name: etc_passwd\n    n_tiles: 1\n    path: /etc/passwd\n")
+    expect.update(relative_outside="passwd_as_map", etc_passwd="/etc/passwd")
+    wf = folder / "many.yaml"
+    wf.write_text("name: many\nseed: 2\nsources:\n" + "".join(sources) + "queries:\n  per_tile: 2\n")
+    return wf, expect
+
+
+def test_build_records_every_bad_source_and_builds_the_rest(corpus, tmp_path: Path) -> None:
+    wf, expect = _bad_sources_workflow(corpus, tmp_path)
+    out = tmp_path / "ds"
+    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "build", str(wf), "--out", str(out), "--workers", "1"],
+                       cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 1, (r.returncode, r.stdout[-2000:], r.stderr[-2000:])
+    assert "Traceback" not in r.stdout + r.stderr
+    failed = {line.split("FAILED shard ")[1].split(":")[0]: line for line in r.stdout.splitlines() if "FAILED shard" in line}
+    for sname, text in expect.items():
+        line = failed.get(f"{sname}-0000")
+        assert line is not None, f"no FAILED line for {sname} ({text})"
+        assert text in line, line
+    assert len(failed) == len(expect)
+    m = Manifest.load(out)
+    assert [s["id"] for s in m.shards] == ["good-0000"] and m.shards[0]["n_samples"] > 0
+    assert {f["source"] for f in m.failed} == set(expect)
+    assert all("\n" not in f["error"] for f in m.failed)
+    assert validate_dataset(out) == []
+    print(f"{len(expect)} bad sources recorded as failed; good shard built")
+
+
+@pytest.mark.xfail(strict=True, reason="needs fix: a missing source file crashes run_shard with KeyError 'tiles' "
+                   "(plan has no keys), which stops the whole build instead of recording the source as failed")
+def test_build_records_a_missing_source_file(tmp_path: Path) -> None:
+    wf = tmp_path / "missing.yaml"
+    wf.write_text("name: missing\nseed: 2\nsources:\n  - kind: pcd\n    name: gone\n    path: nowhere/map.pcd\n"
+                  "  - kind: random\n    name: good\n    n_tiles: 1\nqueries:\n  per_tile: 2\n")
+    out = tmp_path / "ds"
+    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "build", str(wf), "--out", str(out), "--workers", "1"],
+                       cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    assert any("FAILED shard gone-0000" in line and "nowhere/map.pcd" in line and "not found" in line
+               for line in r.stdout.splitlines()), r.stdout
+    m = Manifest.load(out)
+    assert [s["id"] for s in m.shards] == ["good-0000"] and [f["source"] for f in m.failed] == ["gone"]
+    assert validate_dataset(out) == []

@@ -1,0 +1,756 @@
+"""Reliability: the real `allocgen build` survives SIGKILL of the driver at random moments, SIGKILL of a
+Dask worker, a failing write (RLIMIT_FSIZE: writes past the limit fail with EFBIG), and a second build on
+the same folder; damaged shards are caught by `validate` (every damage kind, shards of 1 to 4200
+samples) and by the reader; stored data holds nothing pickled; the cluster listens on 127.0.0.1 only;
+a TLS scheduler is reachable through the driver's `_client`.
+
+Every build runs the real CLI in a subprocess on a real LocalCluster; one reference build is shared.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import fcntl
+import io
+import json
+import os
+import resource
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import h5py
+import numpy as np
+import psutil
+import pytest
+
+from pipeline.build import FolderLock
+from pipeline.cli import main as cli_main
+from storage.manifest import Manifest
+from storage.shard import sha256_file
+from storage.validate import validate_dataset
+from synthetic import make_dataset
+
+REPO = Path(__file__).resolve().parent.parent
+PY = sys.executable
+WORKFLOW = """\
+name: faults
+seed: 5
+sources:
+  - kind: random
+    name: sim
+    n_tiles: 4
+queries:
+  per_tile: 3
+shards:
+  tiles_per_shard: 1
+"""
+N_SHARDS = 4
+N_KILLS = 10
+KILL_SEED = 20240613
+# OSQP's default adaptive_rho_interval=0 adapts rho on measured setup time, so the QP's iterate (and the
+# extra field qp_effort, ~1e-4 relative) depends on machine load; see the report (fix: pipeline/qp.py).
+TIMING_DEPENDENT = {"qp_effort"}
+
+
+# ----------------------------------------------------------------------------- helpers
+
+def _build_cmd(wf: Path, out: Path, workers: int = 1) -> list[str]:
+    return [PY, "-m", "pipeline.cli", "build", str(wf), "--out", str(out), "--workers", str(workers)]
+
+
+def _run(cmd: list[str], timeout: float = 180, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout, **kw)
+
+
+def _validate(folder: Path) -> tuple[int, str]:
+    """`allocgen validate FOLDER` through the real CLI entry point (in-process: no interpreter start)."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = cli_main(["validate", str(folder)])
+    return rc, out.getvalue() + err.getvalue()
+
+
+def samples_by_shard(folder: Path) -> dict[str, dict[str, np.ndarray]]:
+    """/samples arrays of every listed shard, keyed by shard id (file names carry a random suffix)."""
+    out = {}
+    for e in Manifest.load(folder).shards:
+        with h5py.File(folder / e["path"], "r") as f:
+            out[e["id"]] = {k: v[()] for k, v in f["samples"].items()}
+    return out
+
+
+def assert_same_samples(got: dict, want: dict, only: set[str] | None = None) -> None:
+    ids = set(want) if only is None else only
+    assert set(got) == ids, (sorted(got), sorted(ids))
+    for sid in ids:
+        assert set(got[sid]) == set(want[sid]), sid
+        for name, a in want[sid].items():
+            b = got[sid][name]
+            assert a.dtype == b.dtype and a.shape == b.shape, (sid, name)
+            if name in TIMING_DEPENDENT:
+                np.testing.assert_allclose(b, a, rtol=1e-3, err_msg=f"{sid} /samples/{name}")
+                continue
+            assert a.tobytes() == b.tobytes(), f"{sid} /samples/{name} differs"
+
+
+def _tree(pid: int) -> list[psutil.Process]:
+    try:
+        return psutil.Process(pid).children(recursive=True)
+    except psutil.NoSuchProcess:
+        return []
+
+
+def _reap(procs: list[psutil.Process], timeout: float = 15.0) -> list[int]:
+    """Wait for processes of a killed build to exit; kill (by pid) and return the ones that outlived it."""
+    gone, alive = psutil.wait_procs(procs, timeout=timeout)
+    for p in alive:
+        with contextlib.suppress(psutil.NoSuchProcess):
+            p.kill()
+    return [p.pid for p in alive]
+
+
+def _nothing_written(folder: Path) -> bool:
+    """A killed build that had only taken the lock: no manifest, no shard file (see the xfail below)."""
+    if not folder.exists():
+        return True
+    names = {p.name for p in folder.iterdir()}
+    shards = list((folder / "shards").iterdir()) if (folder / "shards").is_dir() else []
+    return "manifest.json" not in names and not shards
+
+
+@pytest.fixture(scope="module")
+def wf(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    p = tmp_path_factory.mktemp("wf") / "faults.yaml"
+    p.write_text(WORKFLOW)
+    return p
+
+
+@pytest.fixture(scope="module")
+def reference(wf: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """One uninterrupted build: its folder, samples and duration (the kill moments are drawn across it)."""
+    out = tmp_path_factory.mktemp("ref") / "ds"
+    t0 = time.monotonic()
+    r = _run(_build_cmd(wf, out))
+    duration = time.monotonic() - t0
+    assert r.returncode == 0, r.stderr
+    assert len(Manifest.load(out).shards) == N_SHARDS
+    return {"folder": out, "samples": samples_by_shard(out), "duration": duration}
+
+
+# ----------------------------------------------------------------------------- driver SIGKILL
+
+def _check_after_kill(out: Path, reference: dict, what: str) -> int:
+    """The folder right after a kill: validates with a subset of the reference shards; their count (-1: no
+    manifest yet, only the lock file)."""
+    if not (out / "manifest.json").exists():
+        assert _nothing_written(out), f"{what}: {sorted(p.name for p in out.iterdir())}"
+        return -1
+    rc, text = _validate(out)
+    assert rc == 0, f"{what}: {text}"
+    listed = samples_by_shard(out)
+    assert len(listed) <= N_SHARDS
+    assert_same_samples(listed, reference["samples"], only=set(listed))
+    return len(listed)
+
+
+def test_driver_sigkill_at_random_moments(wf: Path, reference: dict, tmp_path: Path) -> None:
+    """SIGKILL of `allocgen build` at 10 seeded random moments of its duration: the folder validates right
+    after each kill (its shards equal the reference's), no worker outlives the driver, and a rerun completes
+    with /samples byte-identical to the uninterrupted build. Two trials run side by side to halve the time."""
+    rng = np.random.default_rng(KILL_SEED)
+    delays = rng.uniform(0.05, 0.95, N_KILLS) * reference["duration"]
+    listed_at_kill: list[int] = []
+    for pair in range(0, N_KILLS, 2):
+        trials = [(i, float(delays[i]), tmp_path / f"k{i}") for i in (pair, pair + 1)]
+        t0 = time.monotonic()
+        procs = {i: subprocess.Popen(_build_cmd(wf, out), cwd=REPO, stdout=subprocess.DEVNULL,
+                                     stderr=subprocess.DEVNULL) for i, _, out in trials}
+        for i, delay, out in sorted(trials, key=lambda t: t[1]):
+            time.sleep(max(0.0, t0 + delay - time.monotonic()))
+            children = _tree(procs[i].pid)
+            procs[i].send_signal(signal.SIGKILL)
+            procs[i].wait(timeout=30)
+            assert _reap(children) == [], f"kill {i}: processes outlived the killed driver"
+        for i, delay, out in trials:
+            listed_at_kill.append(_check_after_kill(out, reference, f"kill {i} at {delay:.2f}s"))
+        reruns = {i: subprocess.Popen(_build_cmd(wf, out), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                      text=True) for i, _, out in trials}
+        for i, _, out in trials:
+            _, err = reruns[i].communicate(timeout=180)
+            assert reruns[i].returncode == 0, f"rerun after kill {i}: {err}"
+            rc, text = _validate(out)
+            assert rc == 0, text
+            assert_same_samples(samples_by_shard(out), reference["samples"])
+            assert not [p for p in (out / "shards").iterdir() if p.name.startswith(".")], "stale temp files left"
+    print(f"kill moments {np.round(delays, 2).tolist()} s of {reference['duration']:.1f} s; "
+          f"shards listed at kill (-1: no manifest yet): {listed_at_kill}")
+
+
+@pytest.mark.xfail(strict=True, reason="needs fix: a build that takes the lock but writes nothing (--until, or "
+                   "killed before its first manifest save) leaves DIR/.lock and no manifest: validate exits 1")
+def test_folder_without_manifest_is_never_left(wf: Path, tmp_path: Path) -> None:
+    out = tmp_path / "until"
+    r = _run(_build_cmd(wf, out) + ["--until", "tiles"])
+    assert r.returncode == 0, r.stderr
+    assert not out.exists() or _validate(out)[0] == 0
+
+
+# ----------------------------------------------------------------------------- worker SIGKILL
+
+def _listening(procs: list[psutil.Process]) -> set[tuple[str, int]]:
+    addrs = set()
+    for p in procs:
+        with contextlib.suppress(psutil.NoSuchProcess, psutil.AccessDenied):
+            for c in p.net_connections(kind="inet"):
+                if c.status == psutil.CONN_LISTEN:
+                    addrs.add((c.laddr.ip, c.laddr.port))
+    return addrs
+
+
+def _cmdline(p: psutil.Process) -> str:
+    try:
+        return " ".join(p.cmdline())
+    except psutil.Error:  # exited meanwhile (zombie)
+        return ""
+
+
+def test_worker_sigkill_mid_shard_loses_nothing(wf: Path, reference: dict, tmp_path: Path) -> None:
+    """SIGKILL of a Dask worker while it computes a shard: the build completes (the task is rerun), every
+    sample is there once, identical to the reference; and every socket of the build listens on loopback."""
+    out = tmp_path / "wk"
+    proc = subprocess.Popen(_build_cmd(wf, out, workers=2), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    killed, listening, deadline = None, set(), time.monotonic() + 120
+    while proc.poll() is None and time.monotonic() < deadline:
+        tree = [psutil.Process(proc.pid)] + _tree(proc.pid)
+        listening |= _listening(tree)
+        workers = [p for p in tree[1:] if "spawn_main" in _cmdline(p)]
+        n_listed = len(Manifest.load(out).shards) if (out / "manifest.json").exists() else 0
+        # the first shard has landed, so both workers hold the remaining three: one is mid-task
+        if killed is None and n_listed >= 1 and len(workers) == 2:
+            killed = workers[0].pid
+            workers[0].send_signal(signal.SIGKILL)
+        time.sleep(0.05)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert killed is not None, "the build finished before a worker could be killed"
+    assert proc.returncode == 0, stderr
+    assert _validate(out)[0] == 0
+    got = samples_by_shard(out)
+    assert_same_samples(got, reference["samples"])
+    keys = [(sid, int(t), int(q)) for sid, a in got.items() for t, q in zip(a["tile"], a["query"])]
+    assert len(keys) == len(set(keys)) == sum(len(a["tile"]) for a in reference["samples"].values())
+    assert listening, "no listening socket seen during the build"
+    assert {ip for ip, _ in listening} <= {"127.0.0.1"}, f"sockets not on loopback: {sorted(listening)}"
+
+
+# ----------------------------------------------------------------------------- failing writes
+
+def _fsize_limit(nbytes: int) -> Callable[[], None]:
+    def apply() -> None:  # Python ignores SIGXFSZ, so a write past the limit fails with EFBIG
+        resource.setrlimit(resource.RLIMIT_FSIZE, (nbytes, nbytes))
+    return apply
+
+
+def test_disk_full_is_a_clear_error_and_the_next_run_completes(wf: Path, reference: dict, tmp_path: Path) -> None:
+    out = tmp_path / "full"
+    smallest = min(e["bytes"] for e in Manifest.load(reference["folder"]).shards)
+    r = _run(_build_cmd(wf, out), preexec_fn=_fsize_limit(smallest // 2))
+    assert r.returncode == 1, (r.returncode, r.stdout, r.stderr)
+    assert "Traceback" not in r.stderr + r.stdout
+    failed = [line for line in r.stdout.splitlines() if "FAILED shard" in line]
+    assert failed and all(("File too large" in line or "No space" in line or "errno" in line.lower()) for line in failed), r.stdout
+    assert _validate(out)[0] == 0
+    m = Manifest.load(out)
+    assert m.shards == [] and m.failed, "a shard that failed to write is listed"
+    assert [p.name for p in (out / "shards").iterdir() if p.suffix == ".h5" or ".tmp-" in p.name] == []
+    r = _run(_build_cmd(wf, out))
+    assert r.returncode == 0, r.stderr
+    assert _validate(out)[0] == 0
+    assert Manifest.load(out).failed == []
+    assert_same_samples(samples_by_shard(out), reference["samples"])
+
+
+# ----------------------------------------------------------------------------- concurrency
+
+def test_second_build_is_refused_while_one_runs(wf: Path, tmp_path: Path) -> None:
+    out = tmp_path / "busy"
+    first = subprocess.Popen(_build_cmd(wf, out), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not ((out / ".lock").exists() and (out / ".lock").read_text().strip() == str(first.pid)):
+        time.sleep(0.02)
+    second = _run(_build_cmd(wf, out))
+    assert second.returncode == 2, second
+    lines = second.stderr.strip().splitlines()
+    assert len(lines) == 1 and str(out) in lines[0] and "in use by another build" in lines[0] and str(first.pid) in lines[0]
+    assert first.wait(timeout=120) == 0, first.stderr.read()
+    assert _validate(out)[0] == 0 and len(Manifest.load(out).shards) == N_SHARDS
+
+
+def test_stale_lock_of_a_killed_build_is_taken_over(tmp_path: Path) -> None:
+    folder = tmp_path / "stale"
+    holder = subprocess.Popen(
+        [PY, "-c", "import sys, time; from pathlib import Path; from pipeline.build import FolderLock\n"
+         "with FolderLock(Path(sys.argv[1])):\n    print('locked', flush=True); time.sleep(120)", str(folder)],
+        cwd=REPO, stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "locked"
+    from pipeline.workflow import ConfigError
+
+    with pytest.raises(ConfigError, match=f"in use by another build \\(pid {holder.pid}\\)"):
+        with FolderLock(folder):
+            pass
+    holder.send_signal(signal.SIGKILL)
+    holder.wait(timeout=10)
+    assert (folder / ".lock").read_text().strip() == str(holder.pid)  # the stale file stays; its flock died
+    with FolderLock(folder):
+        assert (folder / ".lock").read_text().strip() == str(os.getpid())
+        fh = open(folder / ".lock")
+        with pytest.raises(BlockingIOError):
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        fh.close()
+
+
+# ----------------------------------------------------------------------------- validate: every damage kind, every size
+
+SIZES = {"tiny": (1, 1), "medium": (2, 50), "large": (3, 1400)}  # (tiles, samples per tile): 1, 100, 4200 samples
+F_MAX, M_MAX = 20, 5
+DAMAGED = "shards/s0001.h5"
+
+
+def _ok_for_all_kinds(folder: Path) -> bool:
+    with h5py.File(folder / DAMAGED, "r") as f:
+        M, nf = f["samples/n_segments"][()], f["samples/n_faces"][()]
+    return bool(((M >= 2) & (M < M_MAX)).any() and (nf[:, 0] < F_MAX).any())
+
+
+@pytest.fixture(scope="module")
+def sized(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """A clean 2-shard dataset per size; s0001 has the size's sample count (its last row gets the damage,
+    so the 4200-sample shard is damaged past the validator's first 4096-row block)."""
+    out = {}
+    for name, (tiles, per) in SIZES.items():
+        for seed in range(50):  # the tiny shard's one sample must have 2 <= M < M_max for every kind to apply
+            folder = tmp_path_factory.mktemp(f"sized-{name}")
+            make_dataset(folder, n_shards=2, n_tiles=tiles, per_tile=per, M_max=M_MAX, F_max=F_MAX, seed=seed)
+            if _ok_for_all_kinds(folder):
+                break
+            shutil.rmtree(folder)
+        assert validate_dataset(folder) == []
+        out[name] = folder
+    return out
+
+
+def _fix_sha(folder: Path) -> None:
+    m = Manifest.load(folder)
+    m.shard("s0001")["sha256"] = sha256_file(folder / DAMAGED)
+    m.save(folder)
+
+
+def _h5(edit: Callable[[h5py.File, dict], str]) -> Callable[[Path], str]:
+    def apply(folder: Path) -> str:
+        with h5py.File(folder / DAMAGED, "r+") as f:
+            s = f["samples"]
+            M = s["n_segments"][()]
+            ctx = {"N": len(M), "r": len(M) - 1, "M": M, "T": f["tiles/tile_id"].shape[0],
+                   "P": f["tiles/points"].shape[0], "nf": s["n_faces"][()]}
+            phrase = edit(f, ctx)
+        _fix_sha(folder)
+        return phrase
+    return apply
+
+
+def _put(f: h5py.File, name: str, index: tuple, value: float) -> None:
+    a = f[name][()]
+    a[index] = value
+    f[name][...] = a
+
+
+def _swap(f: h5py.File, name: str, make: Callable[[np.ndarray], np.ndarray]) -> None:
+    a = f[name][()]
+    del f[name]
+    f[name] = make(a)
+
+
+def _last(mask: np.ndarray) -> int:
+    return int(np.flatnonzero(mask)[-1])
+
+
+def _flip(folder: Path) -> str:
+    p = folder / DAMAGED
+    with h5py.File(p, "r") as f:
+        ds = f["samples/coeffs"]
+        off = ds.id.get_offset() + (ds.shape[0] - 1) * ds.dtype.itemsize * int(np.prod(ds.shape[1:]))
+    data = bytearray(p.read_bytes())
+    for k in range(8):
+        data[off + k] ^= 0xFF
+    p.write_bytes(bytes(data))
+    return "checksum mismatch"
+
+
+def _truncate(folder: Path) -> str:
+    p = folder / DAMAGED
+    p.write_bytes(p.read_bytes()[: p.stat().st_size // 3])
+    return "cannot open"
+
+
+def _garbage(folder: Path) -> str:
+    (folder / DAMAGED).write_bytes(np.random.default_rng(0).bytes(5000))
+    _fix_sha(folder)
+    return "cannot open"
+
+
+def _symlink(folder: Path) -> str:
+    outside = folder.parent / f"{folder.name}-elsewhere.h5"
+    shutil.move(folder / DAMAGED, outside)
+    os.symlink(outside, folder / DAMAGED)
+    return "path escapes the dataset folder"
+
+
+def _manifest(edit: Callable[[dict], str]) -> Callable[[Path], str]:
+    def apply(folder: Path) -> str:
+        d = json.loads((folder / "manifest.json").read_text())
+        phrase = edit(d["shards"][1])
+        (folder / "manifest.json").write_text(json.dumps(d))
+        return phrase
+    return apply
+
+
+def _wrong_count(e: dict) -> str:
+    e["n_samples"] += 1
+    return f"n_samples attribute {e['n_samples'] - 1} != manifest {e['n_samples']}"
+
+
+def _set_returning(name: str, index: Callable[[dict], tuple], value: float, phrase: Callable[[dict], str]):
+    def edit(f: h5py.File, c: dict) -> str:
+        _put(f, name, index(c), value)
+        return phrase(c)
+    return _h5(edit)
+
+
+def _time_past_m(f: h5py.File, c: dict) -> str:
+    r = _last(c["M"] < M_MAX)
+    _put(f, "samples/ref_times", (r, M_MAX - 1), 0.5)
+    return f"/samples/ref_times row {r} segment {M_MAX - 1}: 0.5 past n_segments, expected 0"
+
+
+def _stop_token(f: h5py.File, c: dict) -> str:
+    r = _last(c["M"] >= 2)
+    _put(f, "samples/stop_tokens", (r, 0), 1)
+    return f"/samples/stop_tokens row {r} segment 0: 1, expected 0"
+
+
+def _padding(f: h5py.File, c: dict) -> str:
+    r = _last(c["nf"][:, 0] < F_MAX)
+    _put(f, "samples/hpolys", (r, 0, F_MAX - 1, 0), 1.0)
+    return f"/samples/hpolys row {r} polytope 0 face {F_MAX - 1}: padding row not zero"
+
+
+def _non_monotone(f: h5py.File, c: dict) -> str:
+    r = c["r"]
+    a = f["samples/path_offsets"][()]
+    a[r] = a[r + 1] + 1
+    f["samples/path_offsets"][...] = a
+    return f"/samples/path_offsets not monotone at row {r}"
+
+
+def _moved(name: str, axis: int, label: str, which: str):
+    def edit(f: h5py.File, c: dict) -> str:
+        g = f[name][()]
+        g[c["r"], axis, 0] += 50.0
+        f[name][...] = g
+        return f"/samples/{label} row {c['r']}: position outside the {which} polytope"
+    return _h5(edit)
+
+
+def _environment(f: h5py.File, c: dict) -> str:
+    _swap(f, "tiles/environment", lambda a: np.array(["moon"] + ["sim"] * (c["T"] - 1), dtype=h5py.string_dtype()))
+    return "/tiles/environment row 0: 'moon'"
+
+
+def _dtype(f: h5py.File, c: dict) -> str:
+    _swap(f, "samples/n_faces", lambda a: a.astype(np.int32))
+    return "/samples/n_faces: dtype int32, expected int16"
+
+
+def _shape(f: h5py.File, c: dict) -> str:
+    _swap(f, "samples/hpolys", lambda a: a[:, :, :-1])
+    return "/samples/hpolys: shape"
+
+
+def _rank(f: h5py.File, c: dict) -> str:
+    _swap(f, "samples/ref_times", lambda a: a[:, :, None])
+    return "/samples/ref_times: rank 3"
+
+
+def _rows(f: h5py.File, c: dict) -> str:
+    _swap(f, "samples/objective", lambda a: a[:-1])
+    return f"/samples/objective: shape ({c['N'] - 1},)"
+
+
+def _missing_ds(f: h5py.File, c: dict) -> str:
+    del f["samples/ref_times"]
+    return "missing dataset /samples/ref_times"
+
+
+def _missing_attr(f: h5py.File, c: dict) -> str:
+    del f.attrs["kappa"]
+    return "missing attribute kappa"
+
+
+def _normal(f: h5py.File, c: dict) -> str:
+    a = f["samples/hpolys"][()]
+    a[c["r"], 0, 0, :3] *= 0.8
+    f["samples/hpolys"][...] = a
+    return f"/samples/hpolys row {c['r']} polytope 0 face 0: normal not unit (|n|=0.8)"
+
+
+DAMAGES: dict[str, Callable[[Path], str]] = {
+    "flipped_bytes": _flip,
+    "truncated": _truncate,
+    "missing_dataset": _h5(_missing_ds),
+    "wrong_dtype": _h5(_dtype),
+    "wrong_shape": _h5(_shape),
+    "wrong_rank": _h5(_rank),
+    "wrong_rows": _h5(_rows),
+    "nan": _set_returning("samples/coeffs", lambda c: (c["r"], 0, 2, 3), np.nan,
+                          lambda c: f"/samples/coeffs row {c['r']} index (0, 2, 3): not finite"),
+    "inf_points": _set_returning("tiles/points", lambda c: (c["P"] - 1, 1), np.inf,
+                                 lambda c: f"/tiles/points row {c['P'] - 1} index (1,): not finite"),
+    "non_unit_normal": _h5(_normal),
+    "wrong_stop_token": _h5(_stop_token),
+    "time_past_m": _h5(_time_past_m),
+    "time_not_positive": _set_returning("samples/ref_times", lambda c: (c["r"], 0), -0.1,
+                                        lambda c: f"/samples/ref_times row {c['r']} segment 0: -0.1"),
+    "n_faces_over_f_max": _set_returning("samples/n_faces", lambda c: (c["r"], 0), F_MAX + 1,
+                                         lambda c: f"/samples/n_faces row {c['r']} polytope 0: {F_MAX + 1} > F_max {F_MAX}"),
+    "n_segments_zero": _set_returning("samples/n_segments", lambda c: (c["r"],), 0,
+                                      lambda c: f"/samples/n_segments row {c['r']}: 0 not in [1, {M_MAX}]"),
+    "offsets_non_monotone": _h5(_non_monotone),
+    "point_offsets_end": _set_returning("tiles/point_offsets", lambda c: (-1,), 3, lambda c: "/tiles/point_offsets[-1] = 3"),
+    "goal_outside": _moved("samples/goal", 0, "goal", "last"),
+    "start_outside": _moved("samples/start", 2, "start", "first"),
+    "padding_not_zero": _h5(_padding),
+    "tile_out_of_range": _set_returning("samples/tile", lambda c: (c["r"],), 7,
+                                        lambda c: f"/samples/tile row {c['r']}: tile 7 out of range [0, {c['T']})"),
+    "bad_environment": _h5(_environment),
+    "total_time": _set_returning("samples/total_time", lambda c: (c["r"],), 99.0,
+                                 lambda c: f"/samples/total_time row {c['r']}: 99"),
+    "missing_attribute": _h5(_missing_attr),
+    "shard_missing": lambda folder: ((folder / DAMAGED).unlink(), "listed in manifest but missing")[1],
+    "garbage_file": _garbage,
+    "symlink_escape": _symlink,
+    "wrong_checksum": _manifest(lambda e: (e.__setitem__("sha256", "ab" * 32), "checksum mismatch")[1]),
+    "wrong_count": _manifest(_wrong_count),
+}
+
+
+@pytest.mark.parametrize("size", sorted(SIZES))
+@pytest.mark.parametrize("kind", sorted(DAMAGES))
+def test_validate_catches_damage_at_every_size(sized: dict[str, Path], tmp_path: Path, kind: str, size: str) -> None:
+    folder = tmp_path / "ds"
+    shutil.copytree(sized[size], folder)
+    phrase = DAMAGES[kind](folder)
+    rc, text = _validate(folder)
+    assert rc == 1
+    problems = [line for line in text.splitlines() if line.startswith(f"{DAMAGED}:")]
+    assert any(phrase in p for p in problems), f"{kind}/{size}: no line with {phrase!r} in {text}"
+    assert not any(line.startswith("shards/s0000.h5:") for line in text.splitlines()), "the clean shard was blamed"
+
+
+# ----------------------------------------------------------------------------- the reader on damaged data
+
+@pytest.fixture()
+def small_ds(tmp_path: Path) -> Path:
+    folder = tmp_path / "small"
+    make_dataset(folder, n_shards=2, n_tiles=2, per_tile=10, M_max=M_MAX, F_max=F_MAX, seed=1)
+    return folder
+
+
+def _read_all(folder: Path) -> None:
+    from storage.dataset import ShardDataset
+
+    ds = ShardDataset(folder)
+    try:
+        ds.get_batch(np.arange(len(ds)))
+    finally:
+        ds.close()
+
+
+def _nan_in_data(folder: Path) -> None:
+    """0xFF bytes over one hpolys value of an uncompressed shard: a NaN, checksum no longer matching."""
+    p = folder / DAMAGED
+    with h5py.File(p, "r") as f:
+        off = f["samples/hpolys"].id.get_offset() + 4 * 7
+    data = bytearray(p.read_bytes())
+    data[off:off + 4] = b"\xff\xff\xff\xff"
+    p.write_bytes(bytes(data))
+
+
+def _segments_out_of_range(folder: Path) -> None:
+    with h5py.File(folder / DAMAGED, "r+") as f:
+        _put(f, "samples/n_segments", (3,), 99)
+
+
+def _gzip_chunk(folder: Path) -> None:
+    """The shard rewritten gzip-compressed (checksum recorded), then 64 bytes of one hpolys chunk damaged."""
+    from storage.shard import ShardMeta, read_shard, write_shard_arrays
+
+    p = folder / DAMAGED
+    data = read_shard(p)
+    p.unlink()
+    write_shard_arrays(p, ShardMeta.from_attrs(data["attrs"]), {k: data[k] for k in ("tiles", "samples", "rejects")},
+                       compression="gzip", chunk_rows=4)
+    with h5py.File(p, "r") as f:
+        info = f["samples/hpolys"].id.get_chunk_info(1)
+    raw = bytearray(p.read_bytes())
+    for k in range(64):
+        raw[info.byte_offset + 10 + k] ^= 0x5A
+    p.write_bytes(bytes(raw))
+    _fix_sha(folder)
+
+
+READER_DAMAGES = {
+    "truncated": _truncate,
+    "garbage": _garbage,
+    "nan_in_data": _nan_in_data,
+    "n_segments_out_of_range": _segments_out_of_range,
+    "damaged_gzip_chunk": _gzip_chunk,
+}
+
+
+@pytest.mark.xfail(strict=True, reason="needs fix: ShardDataset lets h5py errors through without the shard's name "
+                   "and returns NaN / out-of-range n_segments silently (see report: storage/dataset.py)")
+@pytest.mark.parametrize("kind", sorted(READER_DAMAGES))
+def test_reader_names_the_damaged_shard(small_ds: Path, kind: str) -> None:
+    READER_DAMAGES[kind](small_ds)
+    with pytest.raises(Exception) as info:
+        _read_all(small_ds)
+    assert "s0001.h5" in str(info.value), f"{type(info.value).__name__}: {info.value}"
+
+
+def test_reader_reads_clean_data(small_ds: Path) -> None:
+    """The control for the xfail above: an undamaged dataset reads without error and without NaN."""
+    from storage.dataset import ShardDataset
+
+    ds = ShardDataset(small_ds)
+    b = ds.get_batch(np.arange(len(ds)))
+    assert len(ds) == 40 and all(bool(v.isfinite().all()) for v in b.values() if v.dtype.is_floating_point)
+
+
+@pytest.mark.parametrize("path,phrase", [("shards/../../outside/s0001.h5", "path contains '..'"),
+                                         ("/etc/s0001.h5", "absolute path"),
+                                         ("other/s0001.h5", "not under shards/")])
+def test_reader_refuses_manifest_paths_outside_the_folder(small_ds: Path, path: str, phrase: str) -> None:
+    from storage.dataset import ShardDataset
+
+    outside = small_ds.parent / "outside"
+    outside.mkdir()
+    shutil.copy(small_ds / DAMAGED, outside / "s0001.h5")  # a real shard sits at the escaped path
+    d = json.loads((small_ds / "manifest.json").read_text())
+    d["shards"][1]["path"] = path
+    (small_ds / "manifest.json").write_text(json.dumps(d))
+    with pytest.raises(ValueError, match=phrase):
+        ShardDataset(small_ds)
+
+
+def test_reader_refuses_symlink_out_of_the_folder(small_ds: Path) -> None:
+    from storage.dataset import ShardDataset
+
+    _symlink(small_ds)
+    with pytest.raises(ValueError, match="escapes the dataset folder"):
+        ShardDataset(small_ds)
+
+
+# ----------------------------------------------------------------------------- nothing pickled
+
+PICKLE_PREFIXES = (b"\x80\x02", b"\x80\x03", b"\x80\x04", b"\x80\x05", b"cos\n", b"c__builtin__")
+
+
+def test_stored_data_holds_nothing_pickled(reference: dict) -> None:
+    folder = reference["folder"]
+    text = (folder / "manifest.json").read_text(encoding="utf-8")
+    assert isinstance(json.loads(text), dict)
+    n_datasets = 0
+    for e in Manifest.load(folder).shards:
+        with h5py.File(folder / e["path"], "r") as f:
+            objects: list = []
+            f.visititems(lambda name, obj: objects.append((name, obj)))
+            for obj in [f] + [o for _, o in objects]:
+                for k, v in obj.attrs.items():
+                    assert isinstance(v, (str, bytes, np.ndarray, np.number, int, float)), (e["path"], k, type(v))
+                    if isinstance(v, np.ndarray):
+                        assert v.dtype.kind in "biuf", (e["path"], k, v.dtype)
+                    if isinstance(v, bytes):
+                        assert not v.startswith(PICKLE_PREFIXES)
+                json.loads(f.attrs["keys"])
+            for name, obj in objects:
+                if not isinstance(obj, h5py.Dataset):
+                    continue
+                n_datasets += 1
+                string = h5py.check_string_dtype(obj.dtype)
+                if string is not None:
+                    assert string.encoding == "utf-8", name
+                    values = [v if isinstance(v, bytes) else v.encode() for v in obj[()].ravel()]
+                    assert not any(v.startswith(PICKLE_PREFIXES) for v in values), name
+                    for v in values:
+                        v.decode("utf-8")
+                else:
+                    assert obj.dtype.kind in "biuf" and obj.dtype.names is None, (name, obj.dtype)
+    assert n_datasets > 20
+
+
+# ----------------------------------------------------------------------------- TLS to a remote scheduler
+
+def _certs(folder: Path) -> tuple[Path, Path]:
+    cert, key = folder / "cert.pem", folder / "key.pem"
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out", str(cert),
+                    "-days", "2", "-subj", "/CN=localhost", "-addext", "subjectAltName=IP:127.0.0.1,DNS:localhost"],
+                   check=True, capture_output=True, timeout=60)
+    return cert, key
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl CLI not available")
+def test_build_on_a_tls_scheduler(wf: Path, reference: dict, tmp_path: Path) -> None:
+    """A real TLS scheduler and worker (self-signed certificate): `allocgen build --scheduler tls://...
+    --tls-ca-file/--tls-cert/--tls-key` builds the reference samples; a plain-TCP client is refused."""
+    from distributed import Client
+
+    cert, key = _certs(tmp_path)
+    tls = ["--tls-ca-file", str(cert), "--tls-cert", str(cert), "--tls-key", str(key)]
+    sched_file = tmp_path / "scheduler.json"
+    dask = str(Path(PY).with_name("dask"))
+    env = {**os.environ, "PYTHONPATH": str(REPO)}  # scheduler (unpickles the graph) and worker import pipeline
+    sched = subprocess.Popen([dask, "scheduler", "--host", "127.0.0.1", "--protocol", "tls", "--port", "0",
+                              "--dashboard-address", "127.0.0.1:0", "--scheduler-file", str(sched_file), *tls],
+                             cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    worker = None
+    try:
+        deadline = time.monotonic() + 60
+        while not sched_file.exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(0.2)
+        address = json.loads(sched_file.read_text())["address"]
+        assert address.startswith("tls://127.0.0.1:")
+        worker = subprocess.Popen([dask, "worker", address, "--nworkers", "1", "--nthreads", "1", "--host", "127.0.0.1",
+                                   "--no-dashboard", *tls], cwd=tmp_path, env=env, stdout=subprocess.DEVNULL,
+                                  stderr=open(tmp_path / "worker.log", "w"))
+        out = tmp_path / "tls-ds"
+        r = _run([PY, "-m", "pipeline.cli", "build", str(wf), "--out", str(out), "--scheduler", address, *tls])
+        assert r.returncode == 0, r.stderr + (tmp_path / "worker.log").read_text()[-3000:]
+        assert _validate(out)[0] == 0
+        assert_same_samples(samples_by_shard(out), reference["samples"])
+        with pytest.raises(Exception):
+            Client(address.replace("tls://", "tcp://"), timeout=3).close()
+    finally:
+        for p in (worker, sched):
+            if p is not None:
+                p.terminate()
+                try:
+                    p.wait(timeout=15)
+                except subprocess.TimeoutExpired:
+                    p.kill()
