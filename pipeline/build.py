@@ -144,7 +144,7 @@ def run_shard(wf_data: dict[str, Any], plan: ShardPlan, folder: str, until: str 
         else:
             cloud = None
             if spec.source.kind != "random":
-                cloud = _cloud(spec.source, wf.base_dir, plan.keys["tiles"])
+                cloud = _cloud(spec.source, wf.base_dir, plan.keys.get("tiles", ""))  # no key: unreadable, raises SourceError
             res = compute_shard(wf, spec, cloud, until=until)
     except SourceError as exc:
         out["error"] = str(exc)
@@ -177,7 +177,6 @@ class FolderLock:
         self.fh = None
 
     def __enter__(self) -> "FolderLock":
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         self.fh = open(self.path, "a+")
         try:
             fcntl.flock(self.fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -408,16 +407,43 @@ def _dataset_folder(args: argparse.Namespace, wf: Workflow) -> Path:
     return Path(args.out) if args.out else Path("data") / wf.name
 
 
+def ensure_dataset_folder(folder: Path, wf: Workflow) -> None:
+    """Make `folder` a dataset (an empty manifest) before anything else is written into it. A new folder is
+    made complete under a hidden temporary name and renamed, so no moment leaves a folder without manifest."""
+    from storage.manifest import Manifest
+
+    if folder.exists() and not folder.is_dir():
+        raise ConfigError(f"{folder}: exists and is not a folder")
+    if (folder / "manifest.json").exists():
+        return
+    empty = Manifest(name=wf.name, workflow=workflow_to_dict(wf))
+    if folder.exists():
+        empty.save(folder)
+        return
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    tmp = folder.parent / f".{folder.name}.new-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+    tmp.mkdir()
+    empty.save(tmp)
+    try:
+        os.rename(tmp, folder)
+    except OSError:  # another build created it meanwhile: use theirs
+        (tmp / "manifest.json").unlink()
+        tmp.rmdir()
+
+
 def cmd_build(args: argparse.Namespace) -> int:
     wf = load_workflow(args.workflow, args.overrides)
     folder = _dataset_folder(args, wf)
     t0 = time.monotonic()
     until = args.until or "labels"
-    with FolderLock(folder):
-        plans = plan_build(wf, folder)
-        if until != "labels":
-            plans = [ShardPlan(p.shard_id, "build", p.reason, p.spec, p.keys) for p in plans if p.spec is not None]
+    if until != "labels":  # a dry run of some stages: nothing is written, nothing is locked
+        plans = [ShardPlan(p.shard_id, "build", p.reason, p.spec, p.keys) for p in plan_build(wf, folder) if p.spec is not None]
         summary = _execute(wf, folder, plans, args, until)
+        _print_summary(summary, folder, time.monotonic() - t0, until)
+        return EXIT_PROBLEMS if summary["failed"] else EXIT_OK
+    ensure_dataset_folder(folder, wf)
+    with FolderLock(folder):
+        summary = _execute(wf, folder, plan_build(wf, folder), args, until)
     _print_summary(summary, folder, time.monotonic() - t0, until)
     return EXIT_PROBLEMS if summary["failed"] else EXIT_OK
 

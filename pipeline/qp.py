@@ -238,7 +238,10 @@ def fixed_time_qp(
         act &= ~const_rows
         if np.all(s0[~const_rows] >= -1e-9):  # the unconstrained optimum satisfies every row (to roundoff)
             act[:] = False
-        opts = dict(verbose=False, eps_abs=eps, eps_rel=eps, polishing=True, max_iter=max_iter, rho=rho)
+        # adaptive_rho_interval 0 (OSQP's default) times the setup to decide when to adapt rho, which
+        # makes results depend on machine load; a fixed interval keeps labels deterministic.
+        opts = dict(verbose=False, eps_abs=eps, eps_rel=eps, polishing=True, max_iter=max_iter, rho=rho,
+                    adaptive_rho_interval=25)
         opts.update(settings)
         z, y, iters, n_rows = zw, None, 0, 0
         status = "solved"

@@ -53,22 +53,26 @@ def workflow_schema() -> dict[str, Any]:
     return json.loads((SCHEMA_DIR / "workflow.schema.json").read_text())
 
 
-def _key_lines(node: yaml.Node, prefix: tuple = ()) -> dict[tuple, int]:
-    """Map each key path in a composed YAML tree to its 1-based line."""
+def _key_lines(node: yaml.Node, label: str, prefix: tuple = ()) -> dict[tuple, int]:
+    """Map each key path in a composed YAML tree to its 1-based line; a repeated key is an error
+    (YAML would silently keep the last one)."""
     lines: dict[tuple, int] = {prefix: node.start_mark.line + 1}
     if isinstance(node, yaml.MappingNode):
         for key_node, value_node in node.value:
             path = prefix + (key_node.value,)
-            lines.update(_key_lines(value_node, path))
+            if path in lines and len(path) > len(prefix):
+                raise ConfigError(f"{label}:{key_node.start_mark.line + 1}: {_dotted(path)}: duplicate key "
+                                  f"(first on line {lines[path]})")
+            lines.update(_key_lines(value_node, label, path))
             lines[path] = key_node.start_mark.line + 1
     elif isinstance(node, yaml.SequenceNode):
         for i, item in enumerate(node.value):
-            lines.update(_key_lines(item, prefix + (i,)))
+            lines.update(_key_lines(item, label, prefix + (i,)))
     return lines
 
 
 def _dotted(path: tuple) -> str:
-    return ".".join(str(p) for p in path) or "(top level)"
+    return ".".join(str(p) if str(p).isprintable() else repr(p) for p in path) or "(top level)"
 
 
 def _parse_yaml(text: str, label: str) -> tuple[Any, dict[tuple, int]]:
@@ -81,7 +85,7 @@ def _parse_yaml(text: str, label: str) -> tuple[Any, dict[tuple, int]]:
         raise ConfigError(f"{where}: invalid YAML: {exc.problem or exc.context}") from None
     except yaml.YAMLError as exc:
         raise ConfigError(f"{label}: invalid YAML: {str(exc).splitlines()[0]}") from None
-    return data, (_key_lines(node) if node is not None else {})
+    return data, (_key_lines(node, label) if node is not None else {})
 
 
 def apply_override(data: dict[str, Any], assignment: str) -> None:

@@ -19,6 +19,7 @@ h5py fancy indexing (sorted unique rows).
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import mmap
 import os
@@ -43,6 +44,10 @@ SMALL_FIELDS = ("tile", "start", "goal", "n_faces", "n_segments", "ref_times", "
 BIG_FIELDS = {"native": ("hpolys", "coeffs"), "allocnet": ("hpolys",)}
 INT_FIELDS = ("tile", "n_faces", "n_segments")  # returned as int64
 RDCC_BYTES = 16 << 20  # HDF5 chunk cache per dataset (compressed shards)
+
+
+class ShardReadError(ValueError):
+    """A shard that cannot be read or holds values no valid shard has; the message names the shard."""
 
 
 class _ShardReader:
@@ -151,7 +156,11 @@ class ShardDataset(Dataset):
             p, why = _safe_shard_path(self.root, e["path"])
             if p is None:
                 raise ValueError(f"{e['path']}: {why}")
-            with h5py.File(p, "r") as f:
+            try:
+                f = h5py.File(p, "r")
+            except OSError as exc:
+                raise ShardReadError(f"{e['path']}: cannot read shard: {exc}") from None
+            with f, _naming(e["path"]):
                 d = (int(f.attrs["M_max"]), int(f.attrs["F_max"]), int(f.attrs["kappa"]))
                 if dims is not None and d != dims:
                     raise ValueError(f"{e['path']}: (M_max, F_max, kappa) {d} differs from {dims} of earlier shards")
@@ -231,9 +240,11 @@ class ShardDataset(Dataset):
         if self._small is None:
             parts: dict[str, list[np.ndarray]] = {k: [] for k in SMALL_FIELDS}
             for s in range(len(self.paths)):
-                grp = self._reader(s).file["samples"]
-                for k in SMALL_FIELDS:
-                    v = grp[k][()]
+                with _naming(self.paths[s]):
+                    grp = self._reader(s).file["samples"]
+                    fields = {k: grp[k][()] for k in SMALL_FIELDS}
+                    _check_small(fields, self.M_max, self.F_max)
+                for k, v in fields.items():
                     parts[k].append(v.astype(np.int64) + self._tile_first[s] if k == "tile" else v)
             self._small = {k: np.concatenate(v) for k, v in parts.items()}
         return self._small
@@ -273,7 +284,10 @@ class ShardDataset(Dataset):
             # gathered in sorted order into contiguous slices, then one permutation to the requested order
             buf = np.empty((len(gs),) + shape, np.float32 if name == "hpolys" else np.float64)
             for s, lo, hi, rows in runs:
-                vals = self._reader(s).take(name, rows)
+                with _naming(self.paths[s]):
+                    vals = self._reader(s).take(name, rows)
+                    if not np.isfinite(vals).all():
+                        raise ShardReadError(f"non-finite values in /samples/{name}")
                 buf[lo:hi] = vals.transpose(0, 2, 3, 1) if transpose else vals
             out[name] = buf[inverse]
         return self._native(out, g) if self.layout == "native" else self._allocnet(out)
@@ -294,6 +308,32 @@ class ShardDataset(Dataset):
             "stacked_state": torch.from_numpy(np.ascontiguousarray(state, np.float32)),
             "traj_times": torch.from_numpy(a["ref_times"].astype(np.float32, copy=False)),
         }
+
+
+@contextlib.contextmanager
+def _naming(path: str | Path):
+    """Turn any read failure inside into a ShardReadError naming the shard (never garbage, never a bare h5py error)."""
+    try:
+        yield
+    except ShardReadError as exc:
+        if str(path) in str(exc):
+            raise
+        raise ShardReadError(f"{path}: {exc}") from None
+    except (OSError, KeyError, ValueError, TypeError) as exc:
+        raise ShardReadError(f"{path}: cannot read shard: {type(exc).__name__}: {exc}") from None
+
+
+def _check_small(fields: dict[str, np.ndarray], M_max: int, F_max: int) -> None:
+    """The per-sample fields every valid shard satisfies (cheap: done once per shard per process)."""
+    M = fields["n_segments"]
+    if len(M) and (M.min() < 1 or M.max() > M_max):
+        raise ShardReadError(f"/samples/n_segments outside 1..{M_max}")
+    nf = fields["n_faces"]
+    if nf.size and (nf.min() < 0 or nf.max() > F_max):
+        raise ShardReadError(f"/samples/n_faces outside 0..{F_max}")
+    for k, v in fields.items():
+        if v.dtype.kind == "f" and not np.isfinite(v).all():
+            raise ShardReadError(f"non-finite values in /samples/{k}")
 
 
 def split_by_tile(dataset: ShardDataset, fractions: Sequence[float] = (0.8, 0.1, 0.1), seed: int = 0

@@ -259,7 +259,8 @@ def write_shard_arrays(
             f.flush()
         problems = validate_shard(tmp, name=path.name)
         if problems:
-            raise ShardWriteError(f"{path.name}: written shard does not verify:\n  " + "\n  ".join(problems[:20]))
+            more = f" (and {len(problems) - 1} more: " + "; ".join(problems[1:5]) + ")" if len(problems) > 1 else ""
+            raise ShardWriteError(f"{path.name}: written shard does not verify: {problems[0]}{more}")
         info = ShardInfo(
             n_samples=n_samples,
             sha256=sha256_file(tmp),

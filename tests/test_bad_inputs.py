@@ -95,8 +95,6 @@ def test_missing_workflow_and_out_is_a_file(tmp_path: Path, capsys) -> None:
     _one_line_error(capsys.readouterr().err, "no such dataset folder")
 
 
-@pytest.mark.xfail(strict=True, reason="needs fix: --out naming an existing file is a usage error (exit 2), not "
-                   "'FileExistsError' exit 1 from FolderLock's mkdir")
 def test_out_is_a_file(tmp_path: Path, capsys) -> None:
     wf = tmp_path / "ok.yaml"
     wf.write_text(bad.BASE)
@@ -157,8 +155,6 @@ def test_build_records_every_bad_source_and_builds_the_rest(corpus, tmp_path: Pa
     print(f"{len(expect)} bad sources recorded as failed; good shard built")
 
 
-@pytest.mark.xfail(strict=True, reason="needs fix: a missing source file crashes run_shard with KeyError 'tiles' "
-                   "(plan has no keys), which stops the whole build instead of recording the source as failed")
 def test_build_records_a_missing_source_file(tmp_path: Path) -> None:
     wf = tmp_path / "missing.yaml"
     wf.write_text("name: missing\nseed: 2\nsources:\n  - kind: pcd\n    name: gone\n    path: nowhere/map.pcd\n"

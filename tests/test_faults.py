@@ -53,9 +53,9 @@ shards:
 N_SHARDS = 4
 N_KILLS = 10
 KILL_SEED = 20240613
-# OSQP's default adaptive_rho_interval=0 adapts rho on measured setup time, so the QP's iterate (and the
-# extra field qp_effort, ~1e-4 relative) depends on machine load; see the report (fix: pipeline/qp.py).
-TIMING_DEPENDENT = {"qp_effort"}
+# Fields allowed to differ slightly between identical builds (none: OSQP's rho adaptation is on a fixed
+# iteration interval, not on measured setup time, so even qp_effort is byte-identical).
+TIMING_DEPENDENT: set[str] = set()
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -115,15 +115,6 @@ def _reap(procs: list[psutil.Process], timeout: float = 15.0) -> list[int]:
     return [p.pid for p in alive]
 
 
-def _nothing_written(folder: Path) -> bool:
-    """A killed build that had only taken the lock: no manifest, no shard file (see the xfail below)."""
-    if not folder.exists():
-        return True
-    names = {p.name for p in folder.iterdir()}
-    shards = list((folder / "shards").iterdir()) if (folder / "shards").is_dir() else []
-    return "manifest.json" not in names and not shards
-
-
 @pytest.fixture(scope="module")
 def wf(tmp_path_factory: pytest.TempPathFactory) -> Path:
     p = tmp_path_factory.mktemp("wf") / "faults.yaml"
@@ -146,10 +137,9 @@ def reference(wf: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
 # ----------------------------------------------------------------------------- driver SIGKILL
 
 def _check_after_kill(out: Path, reference: dict, what: str) -> int:
-    """The folder right after a kill: validates with a subset of the reference shards; their count (-1: no
-    manifest yet, only the lock file)."""
-    if not (out / "manifest.json").exists():
-        assert _nothing_written(out), f"{what}: {sorted(p.name for p in out.iterdir())}"
+    """The folder right after a kill: absent (killed before it was made) or a dataset that validates with a
+    subset of the reference shards; their count (-1: no folder yet)."""
+    if not out.exists():
         return -1
     rc, text = _validate(out)
     assert rc == 0, f"{what}: {text}"
@@ -192,8 +182,6 @@ def test_driver_sigkill_at_random_moments(wf: Path, reference: dict, tmp_path: P
           f"shards listed at kill (-1: no manifest yet): {listed_at_kill}")
 
 
-@pytest.mark.xfail(strict=True, reason="needs fix: a build that takes the lock but writes nothing (--until, or "
-                   "killed before its first manifest save) leaves DIR/.lock and no manifest: validate exits 1")
 def test_folder_without_manifest_is_never_left(wf: Path, tmp_path: Path) -> None:
     out = tmp_path / "until"
     r = _run(_build_cmd(wf, out) + ["--until", "tiles"])
@@ -294,6 +282,7 @@ def test_second_build_is_refused_while_one_runs(wf: Path, tmp_path: Path) -> Non
 
 def test_stale_lock_of_a_killed_build_is_taken_over(tmp_path: Path) -> None:
     folder = tmp_path / "stale"
+    folder.mkdir()  # builds lock a dataset folder that exists (ensure_dataset_folder makes it first)
     holder = subprocess.Popen(
         [PY, "-c", "import sys, time; from pathlib import Path; from pipeline.build import FolderLock\n"
          "with FolderLock(Path(sys.argv[1])):\n    print('locked', flush=True); time.sleep(120)", str(folder)],
@@ -623,8 +612,6 @@ READER_DAMAGES = {
 }
 
 
-@pytest.mark.xfail(strict=True, reason="needs fix: ShardDataset lets h5py errors through without the shard's name "
-                   "and returns NaN / out-of-range n_segments silently (see report: storage/dataset.py)")
 @pytest.mark.parametrize("kind", sorted(READER_DAMAGES))
 def test_reader_names_the_damaged_shard(small_ds: Path, kind: str) -> None:
     READER_DAMAGES[kind](small_ds)
@@ -634,7 +621,7 @@ def test_reader_names_the_damaged_shard(small_ds: Path, kind: str) -> None:
 
 
 def test_reader_reads_clean_data(small_ds: Path) -> None:
-    """The control for the xfail above: an undamaged dataset reads without error and without NaN."""
+    """The control for the damage cases above: an undamaged dataset reads without error and without NaN."""
     from storage.dataset import ShardDataset
 
     ds = ShardDataset(small_ds)

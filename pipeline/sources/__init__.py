@@ -71,6 +71,8 @@ def resolve_path(cfg: SourceConfig, base_dir: str) -> str:
     path = os.path.normpath(path)
     if not os.path.exists(path):
         raise SourceError(f"{display_path(path)}: file not found (source {cfg.name!r})")
+    if os.path.isdir(path) and cfg.kind != "rosbag":  # ROS2 bags are folders; every other kind is a file
+        raise SourceError(f"{display_path(path)}: is a folder, not a {cfg.kind} file (source {cfg.name!r})")
     return path
 
 
@@ -141,6 +143,9 @@ def finite_points(points: np.ndarray, path: str) -> tuple[np.ndarray, int]:
     return points, dropped
 
 
+MAX_MAP_EXTENT = 100_000.0  # [m]: larger maps are a units error, and overflow voxel indices
+
+
 def voxel_downsample_map(points: np.ndarray, voxel: float | None) -> np.ndarray:
     """Open3D voxel-mean downsampling of a whole map (float64 in, float32 out); voxel <= 0 keeps all."""
     if not voxel or voxel <= 0 or len(points) == 0:
@@ -179,7 +184,12 @@ def load_source(cfg: SourceConfig, base_dir: str) -> MapCloud:
         raise SourceError(f"source {cfg.name!r}: unknown kind {cfg.kind!r} (expected one of {KINDS})")
     pts, dropped = finite_points(raw, path)
     del raw
-    pts = voxel_downsample_map(pts, map_voxel(cfg))
+    voxel = map_voxel(cfg)
+    extent = float(np.ptp(pts, axis=0).max())
+    if extent > MAX_MAP_EXTENT:  # also what Open3D's voxel grid index cannot hold
+        raise SourceError(f"{display_path(path)}: map extent {extent:.3g} m is larger than {MAX_MAP_EXTENT:.0f} m "
+                          "(wrong units or stray points?)")
+    pts = voxel_downsample_map(pts, voxel)
     return MapCloud(
         points=pts,
         environment=infer_environment(cfg, path),

@@ -79,6 +79,9 @@ def read_pcd_header(path: str) -> PcdHeader:
     for key in ("FIELDS", "SIZE", "TYPE", "WIDTH", "HEIGHT", "DATA"):
         if key not in entries or not entries[key]:
             raise SourceError(f"{where}: broken PCD header: missing {key}")
+    for key in ("COUNT", "POINTS", "VIEWPOINT", "VERSION"):  # optional, but a line without a value is broken
+        if key in entries and not entries[key]:
+            raise SourceError(f"{where}: broken PCD header: {key} has no value")
     fields = entries["FIELDS"]
     n = len(fields)
     try:
@@ -155,8 +158,23 @@ def _count_data_lines(path: str, offset: int) -> int:
     return n + (last != b"\n")
 
 
-def check_ply_header(path: str) -> int:
-    """Validate a PLY header (magic, format, vertex element with x y z, data length); the vertex count."""
+_PLY_TYPES = {"char": "i1", "uchar": "u1", "int8": "i1", "uint8": "u1", "short": "i2", "ushort": "u2", "int16": "i2",
+              "uint16": "u2", "int": "i4", "uint": "u4", "int32": "i4", "uint32": "u4", "float": "f4", "float32": "f4",
+              "double": "f8", "float64": "f8"}
+
+
+@dataclass
+class PlyHeader:
+    """The validated header of a PLY point file whose first element is `vertex` with scalar properties."""
+
+    format: str  # ascii | binary_little_endian | binary_big_endian
+    n_vertex: int
+    properties: list[tuple[str, str]]  # (numpy type code, name)
+    data_offset: int
+
+
+def check_ply_header(path: str) -> PlyHeader:
+    """Validate a PLY header (magic, format, a leading vertex element with x y z, data length)."""
     where, file_size, head = _head(path)
     if not head.startswith(b"ply"):
         raise SourceError(f"{where}: broken PLY header: does not start with 'ply'")
@@ -166,8 +184,6 @@ def check_ply_header(path: str) -> int:
     data_offset = head.find(b"\n", end) + 1
     lines = head[:end].decode("ascii", "replace").splitlines()
     fmt = None
-    sizes = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
-             "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
     elements: list[tuple[str, int, list[tuple[str, str]]]] = []
     for line in lines[1:]:
         parts = line.split()
@@ -190,15 +206,55 @@ def check_ply_header(path: str) -> int:
     _, n_vertex, props = vertex[0]
     if not {"x", "y", "z"} <= {p[1] for p in props}:
         raise SourceError(f"{where}: broken PLY header: vertex properties lack x y z")
-    if n_vertex == 0:
-        raise SourceError(f"{where}: no points (element vertex 0)")
-    if fmt != "ascii" and elements[0][0] == "vertex" and all(p[0] in sizes for p in props):
-        need = n_vertex * sum(sizes[p[0]] for p in props)
-        if file_size - data_offset < need:
-            raise SourceError(
-                f"{where}: truncated binary PLY: expected {need} bytes of vertex data, found {file_size - data_offset}"
-            )
-    return n_vertex
+    if n_vertex <= 0:
+        raise SourceError(f"{where}: no points (element vertex {n_vertex})")
+    if elements[0][0] != "vertex":
+        raise SourceError(f"{where}: unsupported PLY layout: element {elements[0][0]!r} before the vertex element")
+    bad = [t for t, _ in props if t not in _PLY_TYPES]
+    if bad:
+        raise SourceError(f"{where}: unsupported PLY vertex property type {bad[0]!r} (list properties on vertices?)")
+    available = file_size - data_offset
+    if fmt == "ascii":
+        need = n_vertex * 2 * len(props)  # at least one digit and one separator per value
+        if available < need:
+            raise SourceError(f"{where}: truncated ascii PLY: header promises {n_vertex} vertices, "
+                              f"{available} bytes of data cannot hold them")
+    else:
+        need = n_vertex * sum(int(_PLY_TYPES[t][1]) for t, _ in props)
+        if available < need:
+            raise SourceError(f"{where}: truncated binary PLY: expected {need} bytes of vertex data, found {available}")
+    return PlyHeader(fmt, n_vertex, [(_PLY_TYPES[t], n) for t, n in props], data_offset)
+
+
+def _read_ply_xyz(path: str, hdr: PlyHeader) -> np.ndarray:
+    """x y z of a validated PLY: binary through a memory map, ascii parsed strictly (every value a number)."""
+    names = [n for _, n in hdr.properties]
+    cols = [names.index(a) for a in "xyz"]
+    if hdr.format == "ascii":
+        rows = _loadtxt(path, hdr.data_offset, hdr.n_vertex, len(names), "ascii PLY")
+        return rows[:, cols]
+    order = "<" if hdr.format == "binary_little_endian" else ">"
+    dtype = np.dtype([(n, order + t) for t, n in hdr.properties])
+    rec = np.memmap(path, dtype=dtype, mode="r", offset=hdr.data_offset, shape=(hdr.n_vertex,))
+    out = np.stack([rec[a].astype(np.float64) for a in "xyz"], axis=1)
+    del rec
+    return out
+
+
+def _loadtxt(path: str, offset: int, n_rows: int, n_cols: int, what: str) -> np.ndarray:
+    """n_rows whitespace-separated numeric rows of exactly n_cols from byte offset on; SourceError otherwise."""
+    where = display_path(path)
+    with open(path, "rb") as f:
+        f.seek(offset)
+        try:
+            rows = np.loadtxt(f, dtype=np.float64, max_rows=n_rows, ndmin=2)
+        except ValueError as exc:
+            raise SourceError(f"{where}: broken {what} data: {str(exc).splitlines()[0]}") from None
+    if rows.shape[0] < n_rows:
+        raise SourceError(f"{where}: truncated {what}: expected {n_rows} point lines, found {rows.shape[0]}")
+    if rows.shape[1] != n_cols:
+        raise SourceError(f"{where}: broken {what} data: {rows.shape[1]} values per line, the header declares {n_cols}")
+    return rows
 
 
 def _read_binary_pcd_xyz(path: str, hdr: PcdHeader) -> np.ndarray:
@@ -222,6 +278,14 @@ def _read_binary_pcd_xyz(path: str, hdr: PcdHeader) -> np.ndarray:
     return out
 
 
+def _read_ascii_pcd_xyz(path: str, hdr: PcdHeader) -> np.ndarray:
+    """x y z of a validated ascii PCD, parsed strictly: Open3D turns text into zeros and short rows into garbage."""
+    starts = np.cumsum([0] + hdr.count[:-1])
+    cols = [int(starts[hdr.fields.index(a)]) for a in "xyz"]
+    rows = _loadtxt(path, hdr.data_offset, hdr.points, int(sum(hdr.count)), "ascii PCD")
+    return rows[:, cols]
+
+
 def read_point_file(path: str) -> np.ndarray:
     """(P,3) float64 points of a PCD/PLY/XYZ file (non-finite rows kept; the caller filters them)."""
     where = display_path(path)
@@ -230,15 +294,16 @@ def read_point_file(path: str) -> np.ndarray:
         raise SourceError(f"{where}: unknown point-cloud extension {ext!r} (expected one of {POINT_EXTENSIONS})")
     if os.path.getsize(path) == 0:
         raise SourceError(f"{where}: empty file")
+    expected = None
     if ext == ".pcd":
         hdr = read_pcd_header(path)
         if hdr.data == "binary":
             return _read_binary_pcd_xyz(path, hdr)
+        if hdr.data == "ascii":
+            return _read_ascii_pcd_xyz(path, hdr)
         expected = hdr.points
     elif ext == ".ply":
-        expected = check_ply_header(path)
-    else:
-        expected = None
+        return _read_ply_xyz(path, check_ply_header(path))
     import open3d as o3d
 
     pcd = o3d.io.read_point_cloud(path, format="auto", remove_nan_points=False, remove_infinite_points=False)

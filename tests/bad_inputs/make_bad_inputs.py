@@ -61,9 +61,8 @@ WORKFLOWS: dict[str, str] = {
     "binary": "\xff\xfe\x00\x01garbage",
     "key_with_newline": BASE + "? \"bad\\nkey\"\n: 1\n",
 }
-# loads silently today (see the xfail in tests/test_bad_inputs.py)
-WORKFLOWS_NEEDING_FIX = {"duplicate_key": "YAML duplicate keys are accepted, the last one silently wins",
-                         "key_with_newline": "an unknown key holding a newline makes a two-line message (found by fuzz_inputs.py)"}
+# cases that loaded silently before their fix (kept empty: a new one goes here with its xfail reason)
+WORKFLOWS_NEEDING_FIX: dict[str, str] = {}
 
 # bad --set overrides on a valid workflow
 OVERRIDES: dict[str, str] = {
@@ -156,21 +155,10 @@ SOURCES: dict[str, tuple[str, object]] = {
     "passwd_as_mesh": ("mesh", _PASSWD),
     "folder_as_mesh": ("mesh", None),
 }
-# files that today crash the loader (not a SourceError: the build stops) or load garbage silently
-SOURCES_NEEDING_FIX = {
-    "huge_vertex_ascii.ply": "Open3D std::bad_alloc (MemoryError): ascii PLY vertex count not checked against the data",
-    "ascii_text_values.ply": "Open3D fails to parse but returns the header's count of garbage points -> RuntimeError",
-    "faces_before_vertices.ply": "Open3D fails to parse but returns garbage points -> RuntimeError",
-    "huge_coordinates.obj": "Open3D voxel_down_sample RuntimeError 'voxel_size is too small' on a 1e12 m map",
-    "ascii_text_values.pcd": "non-numeric ascii PCD values load silently as points",
-    "points_without_value.pcd": "'POINTS' with no value: IndexError in the PCD header reader (found by fuzz_inputs.py)",
-    "folder.pcd": "a folder named *.pcd: IsADirectoryError from open() in pointcloud._head",
-}
-
-# loads uninitialised memory from Open3D: sometimes finite garbage (accepted), sometimes not (SourceError)
-SOURCES_NONDETERMINISTIC = {
-    "ascii_short_rows.pcd": "ascii PCD rows with 2 of 3 columns: Open3D returns uninitialised values as points",
-}
+# files that crash the loader or load garbage, pending a fix (xfail in tests/test_bad_inputs.py); none today
+SOURCES_NEEDING_FIX: dict[str, str] = {}
+# files whose outcome is not deterministic (xfail, non-strict); none today
+SOURCES_NONDETERMINISTIC: dict[str, str] = {}
 
 
 def write_bad_inputs(outdir: str) -> dict[str, dict[str, str]]:
