@@ -58,7 +58,7 @@ class CorridorConfig:
     max_faces: int = 50  # F_max
     step: float = 2.0  # path step between polytope seeds [m]
     local_box: float = 3.0  # half-size of the local inflation box [m]
-    min_overlap: float = 0.1  # interior margin required between consecutive polytopes [m]
+    min_overlap: float = 0.05  # Chebyshev radius required of consecutive polytopes' intersection [m]
     iterations: int = 2  # inflation passes per polytope: 1 segment-metric pass + ellipsoid passes
     clearance_slack: float = 0.1  # how far a path's true clearance may fall below safety_radius [m]
 

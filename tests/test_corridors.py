@@ -218,8 +218,8 @@ def test_narrow_gap_wall_with_door() -> None:
 
 
 def test_door_narrower_than_the_overlap_margin_is_rejected() -> None:
-    # free width 0.7 - 2*0.3 = 0.1 < 2 * min_overlap: no chain can overlap by min_overlap in the door
-    points = maps.wall_with_door(door_width=0.7)
+    # free width door - 2 * safety radius = min_overlap < 2 * min_overlap: no chain can overlap by min_overlap
+    points = maps.wall_with_door(door_width=2 * RS + CFG.min_overlap)
     path = door_path()
     assert cKDTree(points).query(densify(path))[0].min() > RS
     corr = cover_path(CFG, points, SIZE, RS, path)

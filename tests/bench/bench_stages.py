@@ -108,15 +108,24 @@ def main() -> int:
     ap.add_argument("--tiles", type=int, default=4)
     ap.add_argument("--queries", type=int, default=25)
     ap.add_argument("--points", type=int, default=2_000_000, help="points of the M3ED-like fixture")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="workflow override, as for allocgen build (e.g. corridor.min_overlap=0.05)")
+    ap.add_argument("--random-options", default="{}", help="options of the random source, as YAML")
     args = ap.parse_args()
-    from pipeline.workflow import workflow_from_dict
+    import yaml
+
+    from pipeline.workflow import apply_override, workflow_from_dict
 
     with tempfile.TemporaryDirectory() as tmp:
         pcd = Path(tmp) / "falcon_forest_bench_global.pcd"
         write_m3ed_like_pcd(str(pcd), args.points, seed=3)
-        wf = workflow_from_dict({"name": "bench", "seed": 1, "queries": {"per_tile": args.queries},
-                                 "sources": [{"kind": "random", "name": "sim", "n_tiles": args.tiles},
-                                             {"kind": "pcd", "name": "forest", "path": str(pcd), "n_tiles": args.tiles}]})
+        data = {"name": "bench", "seed": 1, "queries": {"per_tile": args.queries},
+                "sources": [{"kind": "random", "name": "sim", "n_tiles": args.tiles, "options": yaml.safe_load(args.random_options)},
+                            {"kind": "pcd", "name": "forest", "path": str(pcd), "n_tiles": args.tiles}]}
+        for assignment in args.overrides:
+            apply_override(data, assignment)
+        wf = workflow_from_dict(data)
+        print(f"corridor: {wf.corridor}")
         for source in wf.sources:
             cloud = None if source.kind == "random" else load_source(source, wf.base_dir)
             run(wf, source, cloud, args.tiles)
