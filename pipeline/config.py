@@ -71,8 +71,8 @@ class LabelConfig:
     j_max: float = 8.0
     w_t: float = 17.5
     n_res: int = 20
-    max_iterations: int = 500  # L-BFGS iteration budget
-    tolerance: float = 1e-6
+    max_iterations: int = 2000  # L-BFGS iteration budget (work, not time)
+    tolerance: float = 1e-8  # relative decrease / gradient stop; 1e-6 left 3% of labels > 0.5% above the optimum
 
     @property
     def kappa(self) -> int:

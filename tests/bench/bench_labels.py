@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -31,8 +32,10 @@ def _pct(x, ps=(50, 95)) -> str:
     return f"median {np.median(x):.3f} mean {x.mean():.3f} p95 {np.percentile(x, 95):.3f} max {x.max():.3f}"
 
 
-def main(n: int = 200, order: str = "jerk") -> None:
+def main(n: int = 200, order: str = "jerk", max_iterations: int | None = None, tolerance: float | None = None) -> None:
     cfg = LabelConfig(order=order)
+    cfg = replace(cfg, max_iterations=max_iterations or cfg.max_iterations, tolerance=tolerance or cfg.tolerance)
+    print(f"label config: {cfg}")
     kappa = cfg.kappa
     rng = np.random.default_rng(12345)
     cases = [cc.random_chain(rng, kappa=kappa, nonrest=(k % 4 == 0), extra_faces=(8 if k % 2 else 0)) for k in range(n)]
@@ -103,4 +106,12 @@ def _label_qT(lab: Label):
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]) if len(sys.argv) > 1 else 200, sys.argv[2] if len(sys.argv) > 2 else "jerk")
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
+    ap.add_argument("n", type=int, nargs="?", default=200, help="random corridors")
+    ap.add_argument("order", nargs="?", default="jerk", choices=["jerk", "snap"])
+    ap.add_argument("--max-iterations", type=int, default=None, help="label.max_iterations (default: the config's)")
+    ap.add_argument("--tolerance", type=float, default=None, help="label.tolerance (default: the config's)")
+    a = ap.parse_args()
+    main(a.n, a.order, a.max_iterations, a.tolerance)
