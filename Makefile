@@ -27,31 +27,39 @@ test: $(STAMP)
 bench: $(STAMP)
 	@for b in tests/bench/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
 
-$(BIN)/python:
+# The venv is complete only once pip is in it; a failed `venv` (no ensurepip) leaves nothing behind.
+$(BIN)/pip:
 	@$(PYTHON) -c 'import sys; sys.exit(sys.version_info < (3, 11))' || { echo "allocgen needs Python >= 3.11 (found $$($(PYTHON) --version)); set PYTHON=python3.11"; exit 2; }
-	$(PYTHON) -m venv $(VENV)
+	@$(PYTHON) -c 'import ensurepip' 2>/dev/null || $(MAKE) --no-print-directory system-deps
+	$(PYTHON) -m venv $(VENV) || { rm -rf $(VENV); echo "python -m venv failed; on Debian: apt-get install -y python3-venv"; exit 2; }
 
-$(STAMP): requirements.lock pyproject.toml | $(BIN)/python
+$(STAMP): requirements.lock pyproject.toml | $(BIN)/pip
 	@$(MAKE) --no-print-directory system-deps
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check -r requirements.lock
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e .
 	@touch $(STAMP)
 
-# Open3D's wheel links libusb-1.0 (Debian: libusb-1.0-0); without it `import open3d` fails.
+# Open3D's wheel links libusb-1.0 (Debian: libusb-1.0-0), without which `import open3d` fails; Debian's
+# python3 needs python3-venv for `python3 -m venv`. Installed when root, else the command is printed.
 system-deps:
-	@if ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then :; \
+	@need=""; \
+	$(PYTHON) -c 'import ctypes.util, sys; sys.exit(ctypes.util.find_library("usb-1.0") is None)' || need="libusb-1.0-0"; \
+	$(PYTHON) -c 'import ensurepip' 2>/dev/null || need="$$need python3-venv"; \
+	if [ -z "$$need" ]; then :; \
 	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
-		echo "installing libusb-1.0-0 (needed by Open3D)"; \
-		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0 >/dev/null; \
+		echo "installing $$need"; \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$need >/dev/null; \
 	else \
-		echo "Open3D needs libusb-1.0; run: sudo apt-get install -y libusb-1.0-0"; exit 2; \
+		echo "allocgen needs system packages; run: sudo apt-get install -y $$need"; exit 2; \
 	fi
 
 # Regenerate requirements.lock from a fresh resolve of pyproject.toml's pins.
-lock: | $(BIN)/python
+lock: | $(BIN)/pip
 	$(BIN)/python -m pip install --quiet -e '.[test]'
-	{ sed -n '1,5p' requirements.lock; $(BIN)/python -m pip freeze --exclude-editable | grep -vE '^(torch|open3d(-cpu)?)=='; } > requirements.lock.new
+	{ sed -n '1,5p' requirements.lock; { $(BIN)/python -m pip freeze --exclude-editable | grep -vE '^(torch|open3d(-cpu)?)=='; \
+	  $(BIN)/python -m pip freeze --all | grep '^setuptools=='; } | sort -f; } > requirements.lock.new
 	mv requirements.lock.new requirements.lock
 
+# Only what make itself creates: downloaded maps and built datasets under data/ are yours.
 clean:
-	rm -rf $(VENV) data build *.egg-info
+	rm -rf $(VENV) data/demo data/fixtures build *.egg-info

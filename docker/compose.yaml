@@ -1,6 +1,8 @@
-# A Dask scheduler, N workers and a build job sharing one data volume.
-#   docker compose -f docker/compose.yaml up --scale worker=8
-# The build job runs `allocgen build` against the scheduler; the dataset lands in the `data` volume.
+# A Dask scheduler, N workers and a build job sharing the repository's data/ folder (bind-mounted at the
+# same path in every container, so source maps and the dataset resolve identically everywhere).
+#   docker compose -f docker/compose.yaml up -d scheduler worker --scale worker=8
+#   WORKFLOW=workflows/paper.yaml DATASET=paper docker compose -f docker/compose.yaml run --rm build
+# The demo workflow's forest map is written into data/fixtures by the build job when missing.
 services:
   scheduler:
     build: {context: .., dockerfile: docker/Dockerfile}
@@ -10,11 +12,15 @@ services:
     build: {context: .., dockerfile: docker/Dockerfile}
     command: ["dask", "worker", "tcp://scheduler:8786", "--nthreads", "1", "--memory-limit", "4GiB"]
     depends_on: [scheduler]
-    volumes: ["data:/data"]
+    volumes: ["../data:/opt/allocgen/data"]
   build:
     build: {context: .., dockerfile: docker/Dockerfile}
-    command: ["allocgen", "build", "${WORKFLOW:-workflows/demo.yaml}", "--scheduler", "tcp://scheduler:8786", "--out", "/data/${DATASET:-demo}"]
+    command:
+      - sh
+      - -c
+      - >-
+        { [ -f data/fixtures/falcon_forest_fixture_global.pcd ] || python tests/fixtures/make_fixtures.py data/fixtures; }
+        && allocgen build "$${WORKFLOW:-workflows/demo.yaml}" --scheduler tcp://scheduler:8786 --out "data/$${DATASET:-demo}"
+    environment: ["WORKFLOW", "DATASET"]
     depends_on: [scheduler, worker]
-    volumes: ["data:/data"]
-volumes:
-  data: {}
+    volumes: ["../data:/opt/allocgen/data"]

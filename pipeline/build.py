@@ -14,7 +14,7 @@ import sys
 import time
 import uuid
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +25,7 @@ from pipeline.shardwork import Candidate, ShardResult, ShardSpec, compute_shard,
 from pipeline.workflow import ConfigError, load_workflow, workflow_from_dict, workflow_to_dict
 
 log = logging.getLogger("allocgen.build")
-EXIT_OK, EXIT_PROBLEMS, EXIT_USAGE = 0, 1, 2
+EXIT_OK, EXIT_PROBLEMS = 0, 1  # as in pipeline.cli (which imports this module lazily)
 
 
 # ----------------------------------------------------------------------------- planning
@@ -40,6 +40,7 @@ class ShardPlan:
     spec: ShardSpec | None = None
     keys: dict[str, str] = field(default_factory=dict)
     old_path: str | None = None  # the listed file (relabel input, deleted once the new one is listed)
+    source_hash: str = ""  # content hash of the source file(s) at plan time
     dest: str | None = None  # where the worker writes the new file, relative to the dataset folder
 
 
@@ -73,10 +74,10 @@ def plan_build(wf: Workflow, folder: Path) -> list[ShardPlan]:
         old = listed.get(spec.shard_id)
         if old is None:
             why = "its source failed before" if src.name in failed else "missing"
-            plans.append(ShardPlan(spec.shard_id, "build", why, spec, keys))
+            plans.append(ShardPlan(spec.shard_id, "build", why, spec, keys, source_hash=h))
             continue
         if not (folder / old["path"]).exists():
-            plans.append(ShardPlan(spec.shard_id, "build", "listed file missing", spec, keys))
+            plans.append(ShardPlan(spec.shard_id, "build", "listed file missing", spec, keys, source_hash=h))
             continue
         changed = [s for s in STAGES if old.get("keys", {}).get(s) != keys[s]]
         if not changed:
@@ -85,7 +86,7 @@ def plan_build(wf: Workflow, folder: Path) -> list[ShardPlan]:
             action, why = "relabel", "labels stage changed"
         else:
             action, why = "build", f"{changed[0]} stage changed"
-        plans.append(ShardPlan(spec.shard_id, action, why, spec, keys, old_path=old["path"]))
+        plans.append(ShardPlan(spec.shard_id, action, why, spec, keys, old_path=old["path"], source_hash=h))
     wanted = {p.shard_id for p in plans}
     for shard_id, entry in listed.items():
         if shard_id not in wanted:
@@ -98,11 +99,11 @@ def plan_build(wf: Workflow, folder: Path) -> list[ShardPlan]:
 _CLOUDS: dict[tuple[str, str], Any] = {}
 
 
-def _cloud(source: SourceConfig, base_dir: str, tiles_key: str):
+def _cloud(source: SourceConfig, base_dir: str, content_hash: str):
     """A loaded map, kept per worker process (the latest one) so a source's shards load it once."""
     from pipeline.sources import load_source
 
-    key = (source.name, tiles_key)
+    key = (source.name, content_hash, repr(sorted(source.options.items())))
     if key not in _CLOUDS:
         _CLOUDS.clear()  # maps can be GBs: keep one
         _CLOUDS[key] = load_source(source, base_dir)
@@ -144,7 +145,7 @@ def run_shard(wf_data: dict[str, Any], plan: ShardPlan, folder: str, until: str 
         else:
             cloud = None
             if spec.source.kind != "random":
-                cloud = _cloud(spec.source, wf.base_dir, plan.keys.get("tiles", ""))  # no key: unreadable, raises SourceError
+                cloud = _cloud(spec.source, wf.base_dir, plan.source_hash)  # unreadable at plan time: raises SourceError here
             res = compute_shard(wf, spec, cloud, until=until)
     except SourceError as exc:
         out["error"] = str(exc)
@@ -307,14 +308,14 @@ class ManifestKeeper:
         self.manifest.upsert_shard(entry)
         self.manifest.shards.sort(key=lambda e: self.order.get(e["id"], len(self.order)))  # workflow order, not finish order
         self.manifest.staging = [r for r in self.manifest.staging if r != entry["path"]]
-        self.manifest.clear_failed(result["source"])
+        self.manifest.clear_failed(result["source"], entry["id"])
         self.save()
         if old and old["path"] != entry["path"]:
             self._retire(old["path"])
             self.save()
 
     def fail(self, plan: ShardPlan, error: str) -> None:
-        self.manifest.add_failed(plan.spec.source.name if plan.spec else plan.shard_id, error)
+        self.manifest.add_failed(plan.spec.source.name if plan.spec else plan.shard_id, error, shard=plan.shard_id)
         self.manifest.staging = [r for r in self.manifest.staging if r != plan.dest]
         self.save()
 
@@ -437,7 +438,7 @@ def cmd_build(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     until = args.until or "labels"
     if until != "labels":  # a dry run of some stages: nothing is written, nothing is locked
-        plans = [ShardPlan(p.shard_id, "build", p.reason, p.spec, p.keys) for p in plan_build(wf, folder) if p.spec is not None]
+        plans = [replace(p, action="build") for p in plan_build(wf, folder) if p.spec is not None]
         summary = _execute(wf, folder, plans, args, until)
         _print_summary(summary, folder, time.monotonic() - t0, until)
         return EXIT_PROBLEMS if summary["failed"] else EXIT_OK
@@ -476,8 +477,7 @@ def cmd_regen(args: argparse.Namespace) -> int:
         unknown = [s for s in args.shard if s not in plans or plans[s].spec is None]
         if unknown:
             raise ConfigError(f"{folder}: unknown shard id(s): {', '.join(unknown)}")
-        chosen = [ShardPlan(s, "build", "regen requested", plans[s].spec, plans[s].keys, old_path=plans[s].old_path)
-                  for s in args.shard]
+        chosen = [replace(plans[s], action="build", reason="regen requested") for s in args.shard]
         summary = _execute(wf, folder, chosen, args)
     _print_summary(summary, folder, time.monotonic() - t0, "labels")
     return EXIT_PROBLEMS if summary["failed"] else EXIT_OK

@@ -45,8 +45,6 @@ from pipeline.records import Corridor
 
 SEED_MARGIN = 0.02  # every face keeps this distance from the seed segment, start and goal [m]
 CERT_TOL = 1e-6  # tolerance of the obstacle certificate n.q - b >= s(q) [m]
-DEFAULT_ITERATIONS = 2  # inflation passes (1 segment-metric pass + ellipsoid passes)
-DEFAULT_CLEARANCE_SLACK = 0.1  # how far a path's true clearance may fall below safety_radius [m]
 
 
 @dataclass
@@ -219,8 +217,8 @@ def inflate(
     lo: np.ndarray,
     hi: np.ndarray,
     safety_radius: float,
-    clearance_slack: float = DEFAULT_CLEARANCE_SLACK,
-    iterations: int = DEFAULT_ITERATIONS,
+    clearance_slack: float = CorridorConfig.clearance_slack,
+    iterations: int = CorridorConfig.iterations,
 ) -> Polytope | str:
     """A polytope inside the box [lo, hi] that contains the seed segment [a, b] and keeps every
     point's ball of radius min(safety_radius, dist(point, seed) - SEED_MARGIN) outside; or a reason."""

@@ -8,12 +8,33 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+from functools import cache
+from pathlib import Path
 from typing import Any
 
 from pipeline.config import SourceConfig, Workflow
 
-# Bump a stage's version when its code changes what it outputs.
-CODE_VERSIONS: dict[str, str] = {"tiles": "1", "queries": "1", "paths": "1", "corridors": "1", "labels": "1"}
+# The code of each stage: its version is a hash of these files, so any change to a stage's code marks its
+# outputs (and everything downstream, through the chained keys) stale. Conservative by design: a stale
+# label is worse than a recomputed one.
+STAGE_MODULES: dict[str, tuple[str, ...]] = {
+    "tiles": ("tiles.py", "sources/__init__.py", "sources/random_maps.py", "sources/pointcloud.py", "sources/rosbag.py",
+              "sources/mesh.py", "rng.py", "shardwork.py"),
+    "queries": ("queries.py", "collision.py"),
+    "paths": ("paths.py",),
+    "corridors": ("corridors.py", "polytope.py"),
+    "labels": ("labels.py", "minco.py", "trajopt.py", "qp.py", "verify.py"),
+}
+
+
+@cache
+def code_version(stage: str) -> str:
+    """Hash of the source files of one stage."""
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for name in STAGE_MODULES[stage]:
+        h.update(name.encode() + b"\0" + (root / name).read_bytes())
+    return h.hexdigest()[:16]
 
 
 def digest(obj: Any) -> str:
@@ -42,9 +63,10 @@ def stage_keys(wf: Workflow, source: SourceConfig, source_hash: str, tile_indice
     # position), so relabeling with new limits reuses them; non-rest start states are drawn within the limits.
     query_limits = (label.kappa, label.v_max, label.a_max) if wf.queries.boundary == "nonrest" else None
     keys: dict[str, str] = {}
-    keys["tiles"] = digest(["tiles", CODE_VERSIONS["tiles"], wf.seed, source_identity(source), source_hash, wf.tile, list(tile_indices)])
-    keys["queries"] = digest(["queries", CODE_VERSIONS["queries"], keys["tiles"], wf.queries, query_limits])
-    keys["paths"] = digest(["paths", CODE_VERSIONS["paths"], keys["queries"], wf.path])
-    keys["corridors"] = digest(["corridors", CODE_VERSIONS["corridors"], keys["paths"], wf.corridor])
-    keys["labels"] = digest(["labels", CODE_VERSIONS["labels"], keys["corridors"], wf.label])
+    keys["tiles"] = digest(["tiles", code_version("tiles"), wf.seed, source_identity(source), source_hash, wf.tile, list(tile_indices)])
+    keys["queries"] = digest(["queries", code_version("queries"), keys["tiles"], wf.queries, query_limits])
+    keys["paths"] = digest(["paths", code_version("paths"), keys["queries"], wf.path])
+    keys["corridors"] = digest(["corridors", code_version("corridors"), keys["paths"], wf.corridor])
+    # The shard layout (compression) is written by the labels step, so a change rewrites the shards.
+    keys["labels"] = digest(["labels", code_version("labels"), keys["corridors"], wf.label, wf.shards.compression])
     return keys

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -11,7 +11,10 @@ STAGES: tuple[str, ...] = ("tiles", "queries", "paths", "corridors", "labels")
 
 @dataclass
 class Reject:
-    """A query (or tile, query = -1) that a stage could not serve: counted and stored, never dropped."""
+    """A query that a stage could not serve: counted and stored, never dropped.
+
+    `tile` is the row in /tiles; a rejected tile never gets a row, so it has tile = -1 and `query` = its
+    number in its source."""
 
     tile: int
     query: int
@@ -73,10 +76,3 @@ class Sample:
     path: np.ndarray  # (K, 3)
     corridor: Corridor
     label: Label
-
-
-@dataclass
-class StageTimes:
-    """Seconds spent per stage, summed over the work of a shard (for reports, never for results)."""
-
-    seconds: dict[str, float] = field(default_factory=lambda: {s: 0.0 for s in STAGES})

@@ -6,6 +6,7 @@ does not depend on which worker computes it or on what else that worker did befo
 
 from __future__ import annotations
 
+import logging
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -15,6 +16,9 @@ import numpy as np
 from pipeline.config import SourceConfig, Workflow
 from pipeline.records import STAGES, Corridor, Query, Reject, Sample, Tile
 from pipeline.rng import stream
+
+
+log = logging.getLogger("allocgen.shardwork")
 
 
 @dataclass(frozen=True)
@@ -65,6 +69,16 @@ def resize_state(state: np.ndarray, kappa: int) -> np.ndarray:
     return out
 
 
+def guarded(stage_call, *args):
+    """A per-query stage call whose unexpected exception becomes a reject reason ("error_<Type>"), so one
+    pathological query costs one counted reject, never its shard's other queries."""
+    try:
+        return stage_call(*args)
+    except Exception as exc:  # noqa: BLE001 - recorded as a reject with the exception's type
+        log.warning("%s raised %s: %s", getattr(stage_call, "__name__", "stage"), type(exc).__name__, exc)
+        return f"error_{type(exc).__name__}"
+
+
 def corridor_candidates(wf: Workflow, spec: ShardSpec, cloud, until: str = "corridors") -> ShardResult:
     """Stages tiles .. corridors (or fewer, with `until`) for one shard."""
     from pipeline.collision import CollisionModel
@@ -83,7 +97,7 @@ def corridor_candidates(wf: Workflow, spec: ShardSpec, cloud, until: str = "corr
     for index in spec.tile_indices:
         tiles, rejects = make_tiles(wf.tile, spec.source, cloud, wf.seed, index, 1)
         res.tiles.extend(tiles)
-        res.rejects.extend(Reject(-1, r.tile if r.query < 0 else r.query, "tiles", r.reason) for r in rejects)
+        res.rejects.extend(rejects)
     res.seconds["tiles"] += time.perf_counter() - t0
     if stop == 0:
         return res
@@ -101,7 +115,7 @@ def corridor_candidates(wf: Workflow, spec: ShardSpec, cloud, until: str = "corr
         for query in queries:
             t0 = time.perf_counter()
             res.entered["paths"] += 1
-            path = plan_path(wf.path, model, query, stream(wf.seed, tile.tile_id, query.index, "paths"))
+            path = guarded(plan_path, wf.path, model, query, stream(wf.seed, tile.tile_id, query.index, "paths"))
             res.seconds["paths"] += time.perf_counter() - t0
             if isinstance(path, str):
                 res.rejects.append(Reject(row, query.index, "paths", path))
@@ -110,7 +124,7 @@ def corridor_candidates(wf: Workflow, spec: ShardSpec, cloud, until: str = "corr
                 continue
             t0 = time.perf_counter()
             res.entered["corridors"] += 1
-            corridor = cover_path(wf.corridor, model.obstacles, size, wf.tile.safety_radius, path)
+            corridor = guarded(cover_path, wf.corridor, model.obstacles, size, wf.tile.safety_radius, path)
             res.seconds["corridors"] += time.perf_counter() - t0
             if isinstance(corridor, str):
                 res.rejects.append(Reject(row, query.index, "corridors", corridor))
@@ -131,7 +145,8 @@ def label_candidates(wf: Workflow, res: ShardResult) -> ShardResult:
         as_stored = lambda a: np.asarray(a, np.float32).astype(np.float64)  # noqa: E731
         query = Query(cand.query.index, as_stored(resize_state(cand.query.start, kappa)), as_stored(resize_state(cand.query.goal, kappa)))
         corridor = Corridor([as_stored(h) for h in cand.corridor.hpolys])
-        label = label_corridor(wf.label, corridor.hpolys, query.start, query.goal)
+        cand.query, cand.corridor = query, corridor  # stored as labelled (a label.order change resizes the states)
+        label = guarded(label_corridor, wf.label, corridor.hpolys, query.start, query.goal)
         res.seconds["labels"] += time.perf_counter() - t0
         if isinstance(label, str):
             res.rejects.append(Reject(cand.tile, query.index, "labels", label))

@@ -9,7 +9,7 @@ Tile i of a source is a pure function of (tile config, source, map, seed, i):
   earlier accepted centre is re-drawn (up to 64 draws, then the farthest draw is taken: a map
   smaller than n_tiles separated tiles still yields its tiles). Tile i's first attempt uses the
   i-th accepted centre; its retries draw from `stream(seed, source.name, i, "tiles")`, away from
-  every other tile's first centre.
+  the first centres of the tiles before it (so tile i never depends on how many tiles follow).
 - Floor. The box's z range starts at the `floor_percentile` of the point heights in its xy
   window minus `floor_margin`, so the tile holds the flyable layer above the local ground.
 - Checks (each failed attempt is retried at another position, up to TileConfig.max_attempts):
@@ -17,7 +17,8 @@ Tile i of a source is a pure function of (tile config, source, map, seed, i):
   grid (`pipeline.collision.CollisionModel`) of at least `min_free_fraction`
   ("too_little_free_space"), and a largest connected free component whose bounding box spans at
   least half the tile diagonal ("fragmented_free_space"). A tile whose attempts all fail is one
-  Reject(tile=i, query=-1, "tiles", reason) with the most frequent attempt reason (ties: latest).
+  Reject(tile=-1, query=i, "tiles", reason) with the most frequent attempt reason (ties: latest):
+  the tile never reaches /tiles, so `query` carries its number in the source.
 - Random sources: every attempt generates a new map at tile size from the tile's rng; origin 0.
 
 Tile-related options read from SourceConfig.options (pcd, rosbag, mesh sources):
@@ -217,7 +218,7 @@ def make_tiles(
                 if attempt == 0:
                     centre = centres[i]
                 else:
-                    centre = _farthest_ok(index.draw(rng, CENTRE_DRAWS), np.delete(centres, i, axis=0), sep)
+                    centre = _farthest_ok(index.draw(rng, CENTRE_DRAWS), centres[:i], sep)
                 pts, origin = crop(index, centre, tile_cfg, source.options)
             pts = pts[np.all(np.abs(pts) <= half, axis=1)]
             pts = voxel_downsample(pts, tile_cfg.voxel, lo)
@@ -227,7 +228,7 @@ def make_tiles(
                 break
             reasons.append(reason)
         if accepted is None:
-            rejects.append(Reject(tile=i, query=-1, stage=STAGE, reason=_final_reason(reasons)))
+            rejects.append(Reject(tile=-1, query=i, stage=STAGE, reason=_final_reason(reasons)))
             continue
         pts, origin = accepted
         tiles.append(

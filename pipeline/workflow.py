@@ -161,6 +161,19 @@ def _finite_numbers(value: Any, path: tuple = ()) -> tuple | None:
     return None
 
 
+def _check_cross_fields(sections: dict[str, Any], label: str, lines: dict[tuple, int]) -> None:
+    """Constraints between keys that the schema cannot state; caught here so a build never starts on them."""
+    size, q = sections["tile"].size, sections["queries"]
+    if 2 * q.margin >= min(size):
+        path = ("queries", "margin")
+        raise ConfigError(f"{_where(label, lines, path)}: queries.margin: {q.margin} m leaves no room in a tile of size {size}")
+    diag = (size[0] ** 2 + size[1] ** 2 + size[2] ** 2) ** 0.5
+    if q.min_distance is not None and q.min_distance >= diag - 2 * q.margin:
+        path = ("queries", "min_distance")
+        raise ConfigError(f"{_where(label, lines, path)}: queries.min_distance: {q.min_distance} m cannot fit in a tile "
+                          f"of size {size} with margin {q.margin} m")
+
+
 def _section(cls: type, values: dict[str, Any]):
     kwargs = dict(values)
     if cls is TileConfig and "size" in kwargs:
@@ -204,6 +217,7 @@ def workflow_from_dict(data: Any, label: str = "<workflow>", lines: dict[tuple, 
     if problem:
         raise ConfigError(problem)
     sections = {key: _section(cls, data.get(key) or {}) for key, cls in SECTIONS.items()}
+    _check_cross_fields(sections, label, lines)
     return Workflow(name=data["name"], seed=int(data["seed"]), sources=_sources(data["sources"], label, lines, base_dir), base_dir=base_dir, **sections)
 
 

@@ -68,11 +68,6 @@ class Manifest:
             schema_version=d.get("schema_version", SCHEMA_VERSION),
         )
 
-    @classmethod
-    def load_or_new(cls, folder: Path, name: str, workflow: dict[str, Any] | None = None) -> Manifest:
-        p = Path(folder) / MANIFEST_NAME
-        return cls.load(folder) if p.exists() else cls(name=name, workflow=dict(workflow or {}))
-
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
         order = ["schema_version", "name", "created", "workflow", "shards", "failed", "staging"]
@@ -101,13 +96,15 @@ class Manifest:
                 return self.shards.pop(i)
         return None
 
-    def add_failed(self, source: str, error: str) -> None:
-        """Record a source that could not be built (replacing an earlier record of the same source)."""
-        self.failed = [f for f in self.failed if f.get("source") != source]
-        self.failed.append({"source": source, "error": error})
+    def add_failed(self, source: str, error: str, shard: str | None = None) -> None:
+        """Record a shard (or, without `shard`, a source) that could not be built, replacing an earlier record."""
+        self.clear_failed(source, shard)
+        self.failed.append({"source": source, "error": error} | ({"shard": shard} if shard else {}))
 
-    def clear_failed(self, source: str) -> None:
-        self.failed = [f for f in self.failed if f.get("source") != source]
+    def clear_failed(self, source: str, shard: str | None = None) -> None:
+        """Forget the failure record of this shard (or, without `shard`, every record of the source)."""
+        self.failed = [f for f in self.failed
+                       if f.get("source") != source or (shard is not None and f.get("shard", shard) != shard)]
 
     @property
     def n_samples(self) -> int:

@@ -25,6 +25,7 @@ BLOCK_ROWS = 4096  # samples checked per block (bounds memory on big shards)
 MAX_PER_KIND = 5  # lines reported per kind of problem per shard; the rest is summarised
 TOL_UNIT = 1e-3  # | |n| - 1 |
 TOL_INSIDE = 1e-3  # n.x - b for start/goal [m]
+STAGE_NAMES = ("tiles", "queries", "paths", "corridors", "labels")  # pipeline.records.STAGES (storage stays import-free of it)
 ATTR_SYMBOLS = {"N": "n_samples", "M_max": "M_max", "F_max": "F_max", "kappa": "kappa"}
 
 
@@ -196,6 +197,18 @@ def _check_invariants(f: h5py.File, rep: _Report) -> dict[str, Any]:
     q = rejects["query"][()]
     for r in np.flatnonzero(q < -1):
         rep.add(f"/rejects/query row {r}: {q[r]} < -1", "/rejects/query")
+    for r, stage in enumerate(rejects["stage"].asstr()[()]):
+        if stage not in STAGE_NAMES:
+            rep.add(f"/rejects/stage row {r}: {stage!r} not one of {list(STAGE_NAMES)}", "/rejects/stage")
+    # Everything is in the tile frame (origin at the tile centre): the cheapest check of a frame bug.
+    half = np.asarray(f.attrs["tile_size"], np.float64) / 2 + TOL_INSIDE
+    for name in ("/tiles/points", "/samples/path_points"):
+        ds = f[name]
+        for lo in range(0, ds.shape[0], 1 << 20):
+            out = np.flatnonzero(np.any(np.abs(ds[lo : lo + (1 << 20)]) > half, axis=1))
+            for r in out[:MAX_PER_KIND]:
+                rep.add(f"{name} row {lo + r}: outside the tile box +-{(half - TOL_INSIDE).tolist()}", f"{name} outside tile")
+    w_t = float(f.attrs["w_t"])
 
     ar = np.arange(M_max)
     for lo in range(0, N, BLOCK_ROWS):
@@ -209,6 +222,7 @@ def _check_invariants(f: h5py.File, rep: _Report) -> dict[str, Any]:
         start = samples["start"][sl][:, :, 0].astype(np.float64)
         goal = samples["goal"][sl][:, :, 0].astype(np.float64)
         total = samples["total_time"][sl]
+        objective, effort = samples["objective"][sl].astype(np.float64), samples["control_effort"][sl].astype(np.float64)
 
         for r in np.flatnonzero((M < 1) | (M > M_max)):
             rep.add(f"/samples/n_segments row {lo + r}: {M[r]} not in [1, {M_max}]", "n_segments out of range")
@@ -242,6 +256,13 @@ def _check_invariants(f: h5py.File, rep: _Report) -> dict[str, Any]:
         s = np.where(used, times, 0).astype(np.float64).sum(axis=1)
         for r in np.flatnonzero(np.abs(total - s) > 1e-3 * np.maximum(1.0, s)):
             rep.add(f"/samples/total_time row {lo + r}: {total[r]}, sum of ref_times {s[r]:.6g}", "total_time != sum")
+        want = effort + w_t * total
+        for r in np.flatnonzero(np.abs(objective - want) > 1e-3 * np.maximum(1.0, np.abs(want))):
+            rep.add(f"/samples/objective row {lo + r}: {objective[r]:.6g}, control_effort + w_t * total_time = "
+                    f"{want[r]:.6g}", "objective inconsistent")
+        for label, p in (("start", start), ("goal", goal)):
+            for r in np.flatnonzero(np.any(np.abs(p) > half, axis=1)):
+                rep.add(f"/samples/{label} row {lo + r}: position outside the tile box", f"{label} outside tile")
         rows = np.arange(len(M))
         for label, p, idx in (("start", start, np.zeros_like(Mc)), ("goal", goal, Mc - 1)):
             h = H[rows, idx].astype(np.float64)  # (B, F_max, 4)

@@ -51,6 +51,8 @@ def make_sample_arrays(rng: np.random.Generator, n: int, n_tiles: int, M_max: in
     steps = rng.uniform(-0.8, 0.8, (n, M_max, 3)) * (h + np.roll(h, 1, axis=1))
     steps[:, 0] = rng.uniform(-4, 4, (n, 3)) * np.array([1, 1, 0.4])
     c = np.cumsum(steps, axis=1)  # consecutive boxes overlap: |c_i+1 - c_i| < h_i + h_i+1 per axis
+    # keep every box inside the default 12.5 x 12.5 x 5 tile; clipping per axis never separates neighbours
+    c = np.clip(c, -np.array([4.75, 4.75, 1.0]), np.array([4.75, 4.75, 1.0]))
     hi_faces = max(6, min(F_max, max_faces))
     nf = np.where(used, rng.integers(6, hi_faces + 1, (n, M_max)), 0)
     H = np.zeros((n, M_max, F_max, 4))

@@ -166,5 +166,5 @@ def test_build_records_a_missing_source_file(tmp_path: Path) -> None:
     assert any("FAILED shard gone-0000" in line and "nowhere/map.pcd" in line and "not found" in line
                for line in r.stdout.splitlines()), r.stdout
     m = Manifest.load(out)
-    assert [s["id"] for s in m.shards] == ["good-0000"] and [f["source"] for f in m.failed] == ["gone"]
+    assert [s["id"] for s in m.shards] == ["good-0000"] and {f["source"] for f in m.failed} == {"gone"}  # one record per failed shard
     assert validate_dataset(out) == []

@@ -127,7 +127,7 @@ def test_near_empty_map_rejects_every_tile_with_reason():
     src = SourceConfig(kind="pcd", name="sparse", path="sparse.pcd", n_tiles=3)
     tiles, rejects = make_tiles(dataclasses.replace(TC, max_attempts=3), src, sparse, 0, 0, 3)
     assert tiles == []
-    assert [(r.tile, r.query, r.stage, r.reason) for r in rejects] == [(i, -1, "tiles", "too_few_points") for i in range(3)]
+    assert [(r.tile, r.query, r.stage, r.reason) for r in rejects] == [(-1, i, "tiles", "too_few_points") for i in range(3)]
 
 
 def test_crowded_random_maps_rejected_for_free_space():

@@ -124,3 +124,15 @@ def test_source_option_defaults_match_the_modules():
 
     schema = workflow_schema()["$defs"]["options_random"]["properties"]
     assert {k: v["default"] for k, v in schema.items()} == DEFAULTS
+
+
+@pytest.mark.parametrize(
+    "overrides, expected",
+    [
+        (["queries.margin=7"], r"queries.margin: 7 m leaves no room in a tile of size \(12.5, 12.5, 5.0\)"),
+        (["queries.min_distance=40"], r"queries.min_distance: 40 m cannot fit in a tile"),
+    ],
+)
+def test_cross_field_constraints(tmp_path, overrides, expected):
+    with pytest.raises(ConfigError, match=expected):
+        load_workflow(write(tmp_path, MINIMAL), overrides)
