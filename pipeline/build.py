@@ -200,8 +200,8 @@ class FolderLock:
 class Progress:
     """A live line on a TTY, plain periodic lines otherwise."""
 
-    def __init__(self, total: int, stream=sys.stderr):
-        self.total, self.done, self.samples, self.stream = total, 0, 0, stream
+    def __init__(self, total: int, stream=sys.stderr, quiet: bool = False):
+        self.total, self.done, self.samples, self.stream, self.quiet = total, 0, 0, stream, quiet
         self.rejects: Counter = Counter()
         self.t0 = time.monotonic()
         self.last = 0.0
@@ -213,6 +213,8 @@ class Progress:
         for key, n in result.get("rejects", {}).items():
             self.rejects[key.split(":")[0]] += n
         now = time.monotonic()
+        if self.quiet:
+            return
         if self.tty or now - self.last > 10 or self.done == self.total:
             self.last = now
             elapsed = now - self.t0
@@ -354,7 +356,7 @@ def _execute(wf: Workflow, folder: Path, plans: list[ShardPlan], args: argparse.
         wf_data = workflow_to_dict(wf)
         futures = {client.submit(run_shard, wf_data, p, str(folder), until, key=f"shard-{p.shard_id}-{uuid.uuid4().hex[:8]}"): p
                    for p in todo}
-        progress = Progress(len(todo))
+        progress = Progress(len(todo), quiet=getattr(args, "quiet", False))
         for fut in as_completed(list(futures)):
             plan = futures[fut]
             try:
