@@ -36,6 +36,9 @@ class TileConfig:
 @dataclass(frozen=True)
 class QueryConfig:
     per_tile: int = 100
+    # None: exactly per_tile queries, each a sample or a counted reject. A number: draw queries in order,
+    # up to this many, until per_tile of them have a corridor (the paper's "100 valid pairs per map").
+    max_per_tile: int | None = None
     min_distance: float | None = None  # None: half the tile's xy diagonal
     margin: float = 0.5  # distance of start/goal from the tile boundary [m]
     boundary: str = "rest"  # rest | nonrest

@@ -9,7 +9,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -106,13 +106,27 @@ def corridor_candidates(wf: Workflow, spec: ShardSpec, cloud, until: str = "corr
         t0 = time.perf_counter()
         model = CollisionModel.build(tile.points, size, wf.tile.grid_resolution, wf.tile.safety_radius)
         rng = stream(wf.seed, tile.tile_id, "queries")
-        queries, rejects = sample_queries(wf.queries, model, label.kappa, label.v_max, label.a_max, rng, row)
-        res.rejects.extend(rejects)
-        res.entered["queries"] += wf.queries.per_tile
+        wanted, budget = wf.queries.per_tile, wf.queries.max_per_tile or wf.queries.per_tile
+        # Draws are prefix-stable, so the first per_tile queries are the same with or without a budget.
+        queries, rejects = sample_queries(replace(wf.queries, per_tile=budget), model, label.kappa, label.v_max,
+                                          label.a_max, rng, row)
         res.seconds["queries"] += time.perf_counter() - t0
-        if stop == 1:
-            continue
-        for query in queries:
+        # Process query indices in order; with a budget, stop once `wanted` passed the last stage run, so the
+        # result never depends on anything but the workflow.
+        by_index = {q.index: q for q in queries} | {r.query: r for r in rejects}
+        passed = 0
+        for index in range(budget):
+            if passed >= wanted:
+                break
+            res.entered["queries"] += 1
+            item = by_index[index]
+            if isinstance(item, Reject):
+                res.rejects.append(item)
+                continue
+            if stop == 1:
+                passed += 1
+                continue
+            query = item
             t0 = time.perf_counter()
             res.entered["paths"] += 1
             path = guarded(plan_path, wf.path, model, query, stream(wf.seed, tile.tile_id, query.index, "paths"))
@@ -121,6 +135,7 @@ def corridor_candidates(wf: Workflow, spec: ShardSpec, cloud, until: str = "corr
                 res.rejects.append(Reject(row, query.index, "paths", path))
                 continue
             if stop == 2:
+                passed += 1
                 continue
             t0 = time.perf_counter()
             res.entered["corridors"] += 1
@@ -130,6 +145,7 @@ def corridor_candidates(wf: Workflow, spec: ShardSpec, cloud, until: str = "corr
                 res.rejects.append(Reject(row, query.index, "corridors", corridor))
                 continue
             res.candidates.append(Candidate(row, query, path, corridor))
+            passed += 1
     return res
 
 

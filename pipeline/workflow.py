@@ -167,6 +167,9 @@ def _check_cross_fields(sections: dict[str, Any], label: str, lines: dict[tuple,
     if 2 * q.margin >= min(size):
         path = ("queries", "margin")
         raise ConfigError(f"{_where(label, lines, path)}: queries.margin: {q.margin} m leaves no room in a tile of size {size}")
+    if q.max_per_tile is not None and q.max_per_tile < q.per_tile:
+        path = ("queries", "max_per_tile")
+        raise ConfigError(f"{_where(label, lines, path)}: queries.max_per_tile: {q.max_per_tile} < per_tile {q.per_tile}")
     diag = (size[0] ** 2 + size[1] ** 2 + size[2] ** 2) ** 0.5
     if q.min_distance is not None and q.min_distance >= diag - 2 * q.margin:
         path = ("queries", "min_distance")

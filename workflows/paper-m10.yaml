@@ -1,5 +1,6 @@
 # yaml-language-server: $schema=../schemas/workflow.schema.json
-# The AllocNet paper's training set with at most 10 segments per corridor (M_max 10): 2,600 tiles x 100 start/goal pairs (260,000 queries), half random
+# The AllocNet paper's training set with at most 10 segments per corridor (M_max 10): 2,600 tiles x 100 valid
+# start/goal pairs (260,000 samples), half random
 # simulated maps, half the M3ED forest flights (the paper trains on "simulation and forest data").
 # Download each sequence's `processed/<seq>/<seq>_global.pcd` from M3ED (README: "Paper-scale build")
 # into data/m3ed/<seq>/. Every setting not named here is the paper's default (v_max 4, a_max 6,
@@ -14,7 +15,8 @@ sources:
   - {kind: pcd, name: falcon_forest_road_1, path: ../data/m3ed/falcon_forest_road_1/falcon_forest_road_1_global.pcd, n_tiles: 260}
   - {kind: pcd, name: falcon_forest_road_2, path: ../data/m3ed/falcon_forest_road_2/falcon_forest_road_2_global.pcd, n_tiles: 260}
 queries:
-  per_tile: 100
+  per_tile: 100        # valid pairs per tile, as the paper: queries are drawn in order until 100 have a corridor
+  max_per_tile: 200    # ... or 200 were tried (every tried query is a sample or a counted reject)
 corridor:
   max_segments: 10
   max_faces: 50
