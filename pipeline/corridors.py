@@ -239,26 +239,16 @@ def inflate(
     for it in range(max(iterations, 1)):
         planes = _greedy_planes(q, shift, dist, closest, a, b, center, metric, it > 0, box, SEED_MARGIN)
         h = np.vstack([box, planes])
+        pruned = _centred_prune(h, mid)
+        if pruned is None:
+            return "inflation_failed"
+        ac, h_pruned, verts = pruned
         if it == iterations - 1:
             break
-        ac = analytic_center(h, mid)
-        if ac is None:
-            return "inflation_failed"
-        try:
-            h_pruned, _ = prune(h, ac[0])
-        except ValueError:
-            return "inflation_failed"
-        ac = analytic_center(h_pruned, ac[0])
+        ac = analytic_center(h_pruned, ac[0])  # the next pass's ellipsoid: the Dikin ellipsoid of the pruned set
         if ac is None:
             return "inflation_failed"
         center, metric = ac
-    ac = analytic_center(h, mid)
-    if ac is None:
-        return "inflation_failed"
-    try:
-        h_pruned, verts = prune(h, ac[0])
-    except ValueError:
-        return "inflation_failed"
     # the pruned polytope must equal the full one (its vertices satisfy every face), and every
     # cropped point must be certified by a face of the full set; pruning may drop a certifying
     # face, but a dropped face is implied by the kept ones, so the ball stays outside
@@ -269,6 +259,18 @@ def inflate(
     ):
         return "seed_not_contained"
     return Polytope(h=h_pruned, vertices=verts, center=ac[0])
+
+
+def _centred_prune(h: np.ndarray, x0: np.ndarray):
+    """(analytic centre, pruned faces, vertices) of the polytope h, or None when it has no interior."""
+    ac = analytic_center(h, x0)
+    if ac is None:
+        return None
+    try:
+        h_pruned, verts = prune(h, ac[0])
+    except ValueError:
+        return None
+    return ac, h_pruned, verts
 
 
 def seed_segments(path: np.ndarray, step: float, first: float | None = None) -> list[tuple[np.ndarray, np.ndarray]]:

@@ -367,6 +367,23 @@ def optimize(pb: Problem, q0: np.ndarray, T0: np.ndarray, max_iter: int, tol: fl
 
 
 @nb.njit(**_NJIT)
+def _soft_max(H: np.ndarray, x: np.ndarray, beta: float, w: np.ndarray) -> float:
+    """(1/beta) log sum exp(beta (n.x - b)) over the rows of H; its softmax weights go into w."""
+    F = H.shape[0]
+    zmax = -np.inf
+    for f in range(F):
+        w[f] = beta * (H[f, 0] * x[0] + H[f, 1] * x[1] + H[f, 2] * x[2] - H[f, 3])
+        zmax = max(zmax, w[f])
+    tot = 0.0
+    for f in range(F):
+        w[f] = np.exp(w[f] - zmax)
+        tot += w[f]
+    for f in range(F):
+        w[f] /= tot
+    return (zmax + np.log(tot)) / beta
+
+
+@nb.njit(**_NJIT)
 def soft_center(H: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, float]:
     """A deep point of {x : n.x <= b} (rows of H) and its smallest slack (negative if outside).
 
@@ -376,22 +393,14 @@ def soft_center(H: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, float]:
     F = H.shape[0]
     x = x0.copy()
     w = np.empty(F)
+    w_trial = np.empty(F)
     for beta in (2.0, 20.0, 200.0, 2000.0):
         for _it in range(40):
             # value, gradient, Hessian of g(x) = (1/beta) log sum exp(beta (n.x - b))
-            zmax = -np.inf
-            for f in range(F):
-                w[f] = beta * (H[f, 0] * x[0] + H[f, 1] * x[1] + H[f, 2] * x[2] - H[f, 3])
-                zmax = max(zmax, w[f])
-            tot = 0.0
-            for f in range(F):
-                w[f] = np.exp(w[f] - zmax)
-                tot += w[f]
-            val = (zmax + np.log(tot)) / beta
+            val = _soft_max(H, x, beta, w)  # w: the softmax weights at x
             g = np.zeros(3)
             Hs = np.zeros((3, 3))
             for f in range(F):
-                w[f] /= tot
                 for a in range(3):
                     g[a] += w[f] * H[f, a]
                     for b in range(3):
@@ -408,14 +417,7 @@ def soft_center(H: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, float]:
             alpha = 1.0
             for _ls in range(30):
                 xn = x + alpha * step
-                zmax = -np.inf
-                for f in range(F):
-                    w[f] = beta * (H[f, 0] * xn[0] + H[f, 1] * xn[1] + H[f, 2] * xn[2] - H[f, 3])
-                    zmax = max(zmax, w[f])
-                tot = 0.0
-                for f in range(F):
-                    tot += np.exp(w[f] - zmax)
-                if (zmax + np.log(tot)) / beta <= val - 0.25 * alpha * dec:
+                if _soft_max(H, xn, beta, w_trial) <= val - 0.25 * alpha * dec:
                     break
                 alpha *= 0.5
             x = xn
