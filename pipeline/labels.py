@@ -10,10 +10,10 @@ Deterministic: no rng.
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import linprog
 
 from pipeline.config import LabelConfig
-from pipeline.minco import control_energy, to_record_layout, solve_coeffs
+from pipeline.minco import control_energy, solve_coeffs, to_record_layout
+from pipeline.polytope import chebyshev_center
 from pipeline.qp import fixed_time_qp
 from pipeline.records import Label
 from pipeline.trajopt import make_problem, optimize, soft_center
@@ -26,33 +26,6 @@ RETRY_FACTOR = 10.0  # penalty weights multiply by this on each verification ret
 MAX_RETRIES = 2
 INIT_SPEED = 0.5  # initial durations: segment length / (INIT_SPEED * v_max)
 VERIFY_TOL = 1e-3
-
-
-def overlap_points(hpolys: list[np.ndarray], r_cap: float = 1.0) -> tuple[np.ndarray, np.ndarray] | None:
-    """Chebyshev centres (M-1, 3) and radii (capped at r_cap) of the overlaps of consecutive polytopes.
-
-    One LP for all overlaps (block diagonal). None if the LP fails (an empty overlap gives a radius <= 0).
-    """
-    M = len(hpolys)
-    if M < 2:
-        return np.zeros((0, 3)), np.zeros(0)
-    rows, rhs = [], []
-    nv = 4 * (M - 1)
-    for i in range(M - 1):
-        H = np.concatenate([hpolys[i], hpolys[i + 1]])
-        A = np.zeros((len(H), nv))
-        A[:, 4 * i : 4 * i + 3] = H[:, :3]
-        A[:, 4 * i + 3] = np.linalg.norm(H[:, :3], axis=1)
-        rows.append(A)
-        rhs.append(H[:, 3])
-    cost = np.zeros(nv)
-    cost[3::4] = -1.0
-    bounds = [(None, None), (None, None), (None, None), (None, r_cap)] * (M - 1)
-    res = linprog(cost, A_ub=np.concatenate(rows), b_ub=np.concatenate(rhs), bounds=bounds, method="highs")
-    if res.status != 0:
-        return None
-    z = res.x.reshape(M - 1, 4)
-    return z[:, :3].copy(), z[:, 3].copy()
 
 
 def _check_inputs(cfg: LabelConfig, hpolys: list[np.ndarray], start: np.ndarray, goal: np.ndarray) -> str | None:
@@ -88,10 +61,10 @@ def initial_guess(cfg: LabelConfig, hpolys: list[np.ndarray], start: np.ndarray,
         x0 = start[:, 0] + (i + 1) / M * (goal[:, 0] - start[:, 0])
         q0[i], slack = soft_center(H, x0)
         if slack <= 2.0 * MARGIN_POS:
-            ov = overlap_points(hpolys[i : i + 2])
-            if ov is None or ov[1][0] <= MARGIN_POS:
+            centre, radius = chebyshev_center(H)  # the LP decides when the soft centre is shallow
+            if not radius > MARGIN_POS:
                 return "corridor_no_overlap"
-            q0[i] = ov[0][0]
+            q0[i] = centre
     pts = np.concatenate([start[None, :, 0], q0, goal[None, :, 0]])
     dist = np.linalg.norm(np.diff(pts, axis=0), axis=1)
     T0 = np.maximum(dist / (INIT_SPEED * cfg.v_max), 0.3)
