@@ -34,6 +34,7 @@ class CollisionModel:
     origin: np.ndarray = field(default=None)  # (3,) corner of cell (0,0,0)
     _free_flat: np.ndarray = field(default=None, repr=False, compare=False)
     _scalar: "ScalarLookup | None" = field(default=None, repr=False, compare=False)
+    _components: tuple | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         self.size = np.asarray(self.size, dtype=float)
@@ -48,6 +49,13 @@ class CollisionModel:
         state = self.__dict__.copy()
         state["_scalar"] = None  # a cache of ~1e6 Python floats: rebuilt on demand, never shipped
         return state
+
+    def components(self) -> tuple[np.ndarray, int]:
+        """(labels, count) of the 6-connected components of free space (label 0: occupied); computed once,
+        shared by the tiles stage's fragmentation check and the queries stage's reachability check."""
+        if self._components is None:
+            self._components = ndimage.label(self.free)
+        return self._components
 
     @classmethod
     def build(cls, points: np.ndarray, size, resolution: float, safety_radius: float) -> "CollisionModel":

@@ -10,7 +10,6 @@ not depend on the map.
 from __future__ import annotations
 
 import numpy as np
-from scipy import ndimage
 
 from pipeline.collision import CollisionModel
 from pipeline.config import QueryConfig
@@ -21,8 +20,7 @@ _BOUNDARIES = ("rest", "nonrest")
 
 def free_components(model: CollisionModel) -> np.ndarray:
     """(nx,ny,nz) int32 label of each free cell's 6-connected component (0: occupied)."""
-    labels, _ = ndimage.label(model.free)
-    return labels
+    return model.components()[0]
 
 
 def _component_of(model: CollisionModel, labels: np.ndarray, xyz: np.ndarray) -> np.ndarray:

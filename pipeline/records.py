@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -31,6 +32,9 @@ class Tile:
     source: str
     origin: np.ndarray
     points: np.ndarray
+    # The tiles stage's collision model of `points` (pipeline.collision.CollisionModel), for the later
+    # stages of the same shard; never stored (None for tiles read back from a shard).
+    model: Any = field(default=None, repr=False, compare=False)
 
 
 @dataclass

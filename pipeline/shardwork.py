@@ -81,11 +81,10 @@ def guarded(stage_call, *args):
 
 def corridor_candidates(wf: Workflow, spec: ShardSpec, cloud, until: str = "corridors") -> ShardResult:
     """Stages tiles .. corridors (or fewer, with `until`) for one shard."""
-    from pipeline.collision import CollisionModel
     from pipeline.corridors import cover_path
     from pipeline.paths import plan_path
     from pipeline.queries import sample_queries
-    from pipeline.tiles import make_tiles
+    from pipeline.tiles import make_tiles, tile_collision_model
 
     stop = STAGES.index(until)
     res = ShardResult()
@@ -104,7 +103,7 @@ def corridor_candidates(wf: Workflow, spec: ShardSpec, cloud, until: str = "corr
 
     for row, tile in enumerate(res.tiles):
         t0 = time.perf_counter()
-        model = CollisionModel.build(tile.points, size, wf.tile.grid_resolution, wf.tile.safety_radius)
+        model = tile.model if tile.model is not None else tile_collision_model(tile.points, wf.tile)
         rng = stream(wf.seed, tile.tile_id, "queries")
         wanted, budget = wf.queries.per_tile, wf.queries.max_per_tile or wf.queries.per_tile
         # Draws are prefix-stable, so the first per_tile queries are the same with or without a budget.

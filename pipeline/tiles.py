@@ -67,16 +67,22 @@ def voxel_downsample(points: np.ndarray, voxel: float, lo: np.ndarray) -> np.nda
     return out
 
 
-def free_space_reason(points: np.ndarray, tile_cfg: TileConfig) -> str | None:
-    """Why a tile (tile-frame points) is not flyable, or None when it passes all checks."""
+def tile_collision_model(points: np.ndarray, tile_cfg: TileConfig) -> CollisionModel:
+    """The inflated collision model of a tile's points, which every later stage queries."""
+    return CollisionModel.build(points, np.asarray(tile_cfg.size, dtype=float), tile_cfg.grid_resolution,
+                                tile_cfg.safety_radius)
+
+
+def free_space_reason(points: np.ndarray, tile_cfg: TileConfig, model: CollisionModel | None = None) -> str | None:
+    """Why a tile (tile-frame points, with its collision model if already built) is not flyable, or None."""
     if len(points) < tile_cfg.min_points:
         return "too_few_points"
     size = np.asarray(tile_cfg.size, dtype=float)
-    model = CollisionModel.build(points, size, tile_cfg.grid_resolution, tile_cfg.safety_radius)
+    model = model if model is not None else tile_collision_model(points, tile_cfg)
     free = model.free
     if free.mean() < tile_cfg.min_free_fraction:
         return "too_little_free_space"
-    labels, n = ndimage.label(free)
+    labels, n = model.components()
     if n == 0:
         return "too_little_free_space"
     largest = int(np.argmax(np.bincount(labels.ravel())[1:])) + 1
@@ -221,23 +227,25 @@ def make_tiles(
                     centre = _farthest_ok(index.draw(rng, CENTRE_DRAWS), centres[:i], sep)
                 pts, origin = crop(index, centre, tile_cfg, source.options)
             pts = pts[np.all(np.abs(pts) <= half, axis=1)]
-            pts = voxel_downsample(pts, tile_cfg.voxel, lo)
-            reason = free_space_reason(pts, tile_cfg)
+            pts = np.clip(voxel_downsample(pts, tile_cfg.voxel, lo), -half, half).astype(np.float32)  # as stored
+            model = tile_collision_model(pts, tile_cfg) if len(pts) >= tile_cfg.min_points else None
+            reason = free_space_reason(pts, tile_cfg, model)
             if reason is None:
-                accepted = (pts, origin)
+                accepted = (pts, origin, model)
                 break
             reasons.append(reason)
         if accepted is None:
             rejects.append(Reject(tile=-1, query=i, stage=STAGE, reason=_final_reason(reasons)))
             continue
-        pts, origin = accepted
+        pts, origin, model = accepted
         tiles.append(
             Tile(
                 tile_id=tile_id(source.name, i),
                 environment=environment,
                 source=source_name,
                 origin=np.asarray(origin, dtype=np.float64),
-                points=np.clip(pts, -half, half).astype(np.float32),
+                points=pts,
+                model=model,
             )
         )
     return tiles, rejects
