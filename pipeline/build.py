@@ -21,7 +21,15 @@ from typing import Any
 from pipeline.config import SourceConfig, Workflow
 from pipeline.keys import stage_keys
 from pipeline.records import STAGES
-from pipeline.shardwork import Candidate, ShardResult, ShardSpec, compute_shard, label_candidates, plan_shards
+from pipeline.shardwork import (
+    Candidate,
+    ShardResult,
+    ShardSpec,
+    compute_shard,
+    label_candidates,
+    plan_shards,
+    reject_order,
+)
 from pipeline.workflow import ConfigError, load_workflow, workflow_from_dict, workflow_to_dict
 
 log = logging.getLogger("allocgen.build")
@@ -44,14 +52,9 @@ class ShardPlan:
     dest: str | None = None  # where the worker writes the new file, relative to the dataset folder
 
 
-def _source_hash(source: SourceConfig, base_dir: str) -> str:
-    from pipeline.sources import source_content_hash
-
-    return source_content_hash(source, base_dir)
-
-
 def plan_build(wf: Workflow, folder: Path) -> list[ShardPlan]:
     """Compare every shard the workflow asks for with the manifest, without computing anything."""
+    from pipeline.sources import source_content_hash
     from storage.manifest import Manifest
 
     manifest = Manifest.load(folder) if (folder / "manifest.json").exists() else Manifest(name=wf.name)
@@ -63,7 +66,7 @@ def plan_build(wf: Workflow, folder: Path) -> list[ShardPlan]:
         src = spec.source
         if src.name not in hashes:
             try:
-                hashes[src.name] = _source_hash(src, wf.base_dir)
+                hashes[src.name] = source_content_hash(src, wf.base_dir)
             except Exception as exc:  # noqa: BLE001 - a missing source is planned as a failure, not a crash
                 hashes[src.name] = exc
         h = hashes[src.name]
@@ -96,7 +99,7 @@ def plan_build(wf: Workflow, folder: Path) -> list[ShardPlan]:
 
 # ----------------------------------------------------------------------------- worker side
 
-_CLOUDS: dict[tuple[str, str], Any] = {}
+_CLOUDS: dict[tuple[str, str, str], Any] = {}
 
 
 def _cloud(source: SourceConfig, base_dir: str, content_hash: str):
@@ -121,13 +124,13 @@ def _shard_meta(wf: Workflow, shard_id: str, keys: dict[str, str]):
 
 def stored_candidates(path: Path) -> ShardResult:
     """A stored shard's tiles, label-stage inputs (samples and /candidates) and earlier-stage rejects."""
-    from storage.shard import arrays_to_records, corridor_records, read_shard
+    from storage.shard import corridor_records, read_shard, reject_records, tile_records
 
     data = read_shard(path)
-    _, tiles, _, rejects = arrays_to_records(data)
     rows = corridor_records(data["samples"]) + corridor_records(data.get("candidates", {}))
     candidates = sorted((Candidate(*row) for row in rows), key=lambda c: (c.tile, c.query.index))
-    return ShardResult(tiles=tiles, candidates=candidates, rejects=[r for r in rejects if r.stage != "labels"])
+    rejects = [r for r in reject_records(data) if r.stage != "labels"]
+    return ShardResult(tiles=tile_records(data), candidates=candidates, rejects=rejects)
 
 
 def run_shard(wf_data: dict[str, Any], plan: ShardPlan, folder: str, until: str = "labels") -> dict[str, Any]:
@@ -141,7 +144,7 @@ def run_shard(wf_data: dict[str, Any], plan: ShardPlan, folder: str, until: str 
     try:
         if plan.action == "relabel":
             res = label_candidates(wf, stored_candidates(Path(folder) / plan.old_path))
-            res.rejects.sort(key=lambda r: (r.tile, r.query, STAGES.index(r.stage)))
+            res.rejects.sort(key=reject_order)
         else:
             cloud = None
             if spec.source.kind != "random":
@@ -296,12 +299,15 @@ class ManifestKeeper:
         self.manifest.staging = sorted(set(self.manifest.staging) | set(rels))
         self.save()
 
+    def _unstage(self, rel: str | None) -> None:  # the caller saves
+        self.manifest.staging = [r for r in self.manifest.staging if r != rel]
+
     def _retire(self, rel: str | None) -> None:
         """Delete a file that is no longer listed: staged first, so a kill between the two steps is safe."""
         if rel and all(s["path"] != rel for s in self.manifest.shards):
             self.stage([rel])
             self._delete(rel)
-        self.manifest.staging = [r for r in self.manifest.staging if r != rel]
+        self._unstage(rel)
 
     def land(self, result: dict[str, Any]) -> None:
         entry = {k: result[k] for k in ("id", "path", "n_samples", "n_rejects", "sha256", "bytes", "keys", "tiles")}
@@ -309,7 +315,7 @@ class ManifestKeeper:
         old = self.manifest.shard(entry["id"])
         self.manifest.upsert_shard(entry)
         self.manifest.shards.sort(key=lambda e: self.order.get(e["id"], len(self.order)))  # workflow order, not finish order
-        self.manifest.staging = [r for r in self.manifest.staging if r != entry["path"]]
+        self._unstage(entry["path"])
         self.manifest.clear_failed(result["source"], entry["id"])
         self.save()
         if old and old["path"] != entry["path"]:
@@ -318,7 +324,7 @@ class ManifestKeeper:
 
     def fail(self, plan: ShardPlan, error: str) -> None:
         self.manifest.add_failed(plan.spec.source.name if plan.spec else plan.shard_id, error, shard=plan.shard_id)
-        self.manifest.staging = [r for r in self.manifest.staging if r != plan.dest]
+        self._unstage(plan.dest)
         self.save()
 
     def remove(self, shard_id: str) -> None:

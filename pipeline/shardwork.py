@@ -61,6 +61,11 @@ def plan_shards(wf: Workflow) -> list[ShardSpec]:
     return specs
 
 
+def reject_order(r: Reject) -> tuple[int, int, int]:
+    """The stored order of rejects (tile row, query, stage), the same however the shard was computed."""
+    return (r.tile, r.query, STAGES.index(r.stage))
+
+
 def resize_state(state: np.ndarray, kappa: int) -> np.ndarray:
     """A (3, k) boundary state as (3, kappa): higher derivatives dropped or zero-filled."""
     out = np.zeros((3, kappa))
@@ -175,5 +180,5 @@ def compute_shard(wf: Workflow, spec: ShardSpec, cloud, until: str = "labels") -
     res = corridor_candidates(wf, spec, cloud, until=min(until, "corridors", key=STAGES.index))
     if until == "labels":
         label_candidates(wf, res)
-    res.rejects.sort(key=lambda r: (r.tile, r.query, STAGES.index(r.stage)))
+    res.rejects.sort(key=reject_order)
     return res

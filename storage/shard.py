@@ -368,13 +368,6 @@ def corridor_records(group: dict[str, np.ndarray]) -> list[tuple[int, Query, np.
 def arrays_to_records(data: dict[str, Any]) -> tuple[ShardMeta, list[Tile], list[Sample], list[Reject]]:
     """Records back from `read_shard` output (for relabelling / regeneration reuse)."""
     meta = ShardMeta.from_attrs(data["attrs"])
-    t = data["tiles"]
-    po = t["point_offsets"]
-    tiles = [
-        Tile(str(t["tile_id"][i]), str(t["environment"][i]), str(t["source"][i]), t["origin"][i].astype(np.float64),
-             t["points"][po[i] : po[i + 1]])
-        for i in range(len(t["tile_id"]))
-    ]
     s = data["samples"]
     samples = []
     for n, (tile, query, path, corridor) in enumerate(corridor_records(s)):
@@ -390,7 +383,20 @@ def arrays_to_records(data: dict[str, Any]) -> tuple[ShardMeta, list[Tile], list
             iterations=int(s["iterations"][n]) if "iterations" in s else 0,
         )
         samples.append(Sample(tile, query, path, corridor, label))
+    return meta, tile_records(data), samples, reject_records(data)
+
+
+def tile_records(data: dict[str, Any]) -> list[Tile]:
+    """The /tiles of `read_shard` output as records."""
+    t = data["tiles"]
+    po = t["point_offsets"]
+    return [Tile(str(t["tile_id"][i]), str(t["environment"][i]), str(t["source"][i]), t["origin"][i].astype(np.float64),
+                 t["points"][po[i] : po[i + 1]])
+            for i in range(len(t["tile_id"]))]
+
+
+def reject_records(data: dict[str, Any]) -> list[Reject]:
+    """The /rejects of `read_shard` output as records."""
     r = data["rejects"]
-    rejects = [Reject(int(r["tile"][i]), int(r["query"][i]), str(r["stage"][i]), str(r["reason"][i]))
-               for i in range(len(r.get("tile", ())))]
-    return meta, tiles, samples, rejects
+    return [Reject(int(r["tile"][i]), int(r["query"][i]), str(r["stage"][i]), str(r["reason"][i]))
+            for i in range(len(r.get("tile", ())))]
