@@ -239,8 +239,10 @@ def _client(args: argparse.Namespace):
     from distributed import Client, LocalCluster
 
     dask.config.set({"distributed.worker.daemon": False, "distributed.admin.system-monitor.gil.enabled": False})
-    if not log.isEnabledFor(logging.DEBUG):  # importing distributed installs its own INFO-level loggers
-        for name in ("distributed", "distributed.scheduler", "distributed.nanny", "distributed.core", "distributed.worker"):
+    if not log.isEnabledFor(logging.DEBUG):  # Dask's INFO chatter (nannies, comms) is not for the user; importing
+        # distributed installs its own loggers, so this comes after the import
+        for name in ("distributed", "distributed.scheduler", "distributed.nanny", "distributed.core", "distributed.worker",
+                     "bokeh", "tornado"):
             logging.getLogger(name).setLevel(logging.ERROR)
     if args.scheduler:
         security = None

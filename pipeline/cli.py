@@ -94,9 +94,6 @@ def build_parser() -> argparse.ArgumentParser:
 def _configure_logging(args: argparse.Namespace) -> None:
     level = logging.DEBUG if args.debug else logging.WARNING if args.quiet else logging.INFO
     logging.basicConfig(level=level, stream=sys.stderr, format="%(levelname).1s %(message)s")
-    if not args.debug:  # Dask's own INFO chatter (nannies, comms) is not for the user
-        for name in ("distributed", "bokeh", "tornado", "asyncio"):
-            logging.getLogger(name).setLevel(logging.ERROR)
 
 
 def _cmd_validate(args: argparse.Namespace) -> int:
