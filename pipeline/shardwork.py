@@ -42,6 +42,8 @@ class Candidate:
 
 @dataclass
 class ShardResult:
+    """What a shard's stages produced, with the time spent and the items that entered each stage."""
+
     tiles: list[Tile] = field(default_factory=list)
     candidates: list[Candidate] = field(default_factory=list)
     samples: list[Sample] = field(default_factory=list)
@@ -153,6 +155,12 @@ def corridor_candidates(wf: Workflow, spec: ShardSpec, cloud, until: str = "corr
     return res
 
 
+def as_stored(a: np.ndarray) -> np.ndarray:
+    """The float64 value of what a shard stores (float32): labels are computed on it, so a relabel from
+    stored corridors gives exactly the label of a fresh build."""
+    return np.asarray(a, np.float32).astype(np.float64)
+
+
 def label_candidates(wf: Workflow, res: ShardResult) -> ShardResult:
     """The labels stage over a shard's candidates; fills `res.samples` and label rejects in place."""
     from pipeline.labels import label_corridor
@@ -161,8 +169,6 @@ def label_candidates(wf: Workflow, res: ShardResult) -> ShardResult:
     for cand in res.candidates:
         t0 = time.perf_counter()
         res.entered["labels"] += 1
-        # Label exactly what the shard stores (float32), so a relabel from stored corridors gives the same label.
-        as_stored = lambda a: np.asarray(a, np.float32).astype(np.float64)  # noqa: E731
         query = Query(cand.query.index, as_stored(resize_state(cand.query.start, kappa)), as_stored(resize_state(cand.query.goal, kappa)))
         corridor = Corridor([as_stored(h) for h in cand.corridor.hpolys])
         cand.query, cand.corridor = query, corridor  # stored as labelled (a label.order change resizes the states)
