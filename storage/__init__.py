@@ -1,6 +1,7 @@
 """Everything that touches disk: sharded HDF5 (shard), the manifest, validation and the PyTorch reader.
 
-`storage.ShardDataset` and `storage.split_by_tile` import torch on first use, so the build needs no torch import.
+`storage.ShardDataset` (storage.dataset) and `storage.split_by_tile` (storage.splits) are imported on first use;
+both work without torch (batches are then numpy arrays).
 """
 
 from storage.manifest import Manifest, shard_entry
@@ -33,8 +34,12 @@ __all__ = [
 
 
 def __getattr__(name: str):
-    if name in ("ShardDataset", "split_by_tile", "collate_batch"):
+    if name in ("ShardDataset", "collate_batch"):
         from storage import dataset
 
         return getattr(dataset, name)
+    if name in ("split_by_tile", "tile_groups", "tile_boxes"):
+        from storage import splits
+
+        return getattr(splits, name)
     raise AttributeError(f"module 'storage' has no attribute {name!r}")

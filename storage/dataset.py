@@ -9,7 +9,7 @@ Usage (batched reads, the fast path: one read per dataset per shard for a whole 
     dl = DataLoader(ds, batch_size=None, sampler=BatchSampler(RandomSampler(ds), 256, False), num_workers=2)
     # (plain DataLoader(ds) with the default collate works too, slower: per-sample dicts are re-stacked)
 
-    train, val, test = split_by_tile(ds, (0.8, 0.1, 0.1), seed=0)   # no tile in two splits
+    train, val, test = split_by_tile(ds, (0.8, 0.1, 0.1), seed=0)   # storage.splits: no map point in two splits
 
 File handles are opened lazily in each process on first access and reopened when os.getpid()
 changes (DataLoader workers after fork); they are never pickled. Uncompressed contiguous datasets
@@ -29,9 +29,15 @@ from typing import Any
 
 import h5py
 import numpy as np
-import torch
-from torch.utils.data import Dataset
-from torch.utils.data._utils.collate import default_collate
+
+try:  # torch is optional: without it (a base install) batches are numpy arrays
+    import torch
+    from torch.utils.data import Dataset
+    from torch.utils.data._utils.collate import default_collate
+except ImportError:  # pragma: no cover - exercised by tests/test_packaging.py's base environment
+    torch = None  # type: ignore[assignment]
+    Dataset = object  # type: ignore[assignment,misc]
+    default_collate = None  # type: ignore[assignment]
 
 from storage.manifest import Manifest
 from storage.validate import _safe_shard_path, load_schema
@@ -41,7 +47,8 @@ from storage.validate import _safe_shard_path, load_schema
 # sample) are read per batch from the shards.
 SMALL_FIELDS = ("tile", "start", "goal", "n_faces", "n_segments", "ref_times", "stop_tokens", "total_time",
                 "objective", "qp_feasible")
-BIG_FIELDS = {"native": ("hpolys", "coeffs"), "allocnet": ("hpolys",)}
+LAYOUTS = ("native", "allocnet", "allocnet-tuple")
+BIG_FIELDS = {"native": ("hpolys", "coeffs"), "allocnet": ("hpolys",), "allocnet-tuple": ("hpolys",)}
 INT_FIELDS = ("tile", "n_faces", "n_segments")  # returned as int64
 RDCC_BYTES = 16 << 20  # HDF5 chunk cache per dataset (compressed shards)
 
@@ -101,22 +108,35 @@ class _ShardReader:
             self._map = None
 
 
-class SampleBatch(Sequence):
-    """What __getitems__ returns: a sequence of per-sample dicts (for default_collate) carrying the
-    already stacked batch in `.batch` (returned as is by collate_batch)."""
+def _tensor(a: np.ndarray) -> Any:
+    """A torch tensor sharing `a`'s memory, or `a` itself when torch is not installed."""
+    return torch.from_numpy(a) if torch is not None else a
 
-    def __init__(self, batch: dict[str, torch.Tensor]) -> None:
+
+def _item(batch: dict[str, Any] | tuple, i: int) -> dict[str, Any] | tuple:
+    """Sample i of a stacked batch (a dict, or a tuple for layout "allocnet-tuple")."""
+    if isinstance(batch, tuple):
+        return tuple(v[i] for v in batch)
+    return {k: v[i] for k, v in batch.items()}
+
+
+class SampleBatch(Sequence):
+    """What __getitems__ returns: a sequence of per-sample dicts (tuples for layout "allocnet-tuple"), for
+    default_collate, carrying the already stacked batch in `.batch` (returned as is by collate_batch)."""
+
+    def __init__(self, batch: dict[str, Any] | tuple) -> None:
         self.batch = batch
-        self._n = len(next(iter(batch.values())))
-        self._items: list[dict[str, torch.Tensor] | None] = [None] * self._n
+        first = batch[0] if isinstance(batch, tuple) else next(iter(batch.values()))
+        self._n = len(first)
+        self._items: list[Any] = [None] * self._n
 
     def __len__(self) -> int:
         return self._n
 
-    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:  # type: ignore[override]
+    def __getitem__(self, i: int) -> Any:  # type: ignore[override]
         item = self._items[i]
         if item is None:
-            item = self._items[i] = {k: v[i] for k, v in self.batch.items()}
+            item = self._items[i] = _item(self.batch, i)
         return item
 
 
@@ -124,7 +144,7 @@ def collate_batch(data: Any) -> Any:
     """collate_fn for DataLoader(batch_size=B): passes the stacked batch of __getitems__ through."""
     if isinstance(data, SampleBatch):
         return data.batch
-    if isinstance(data, dict):
+    if isinstance(data, (dict, tuple)):
         return data
     return default_collate(data)
 
@@ -135,16 +155,21 @@ class ShardDataset(Dataset):
     `layout`: "native" -> dict of start, goal (3,kappa), hpolys (M_max,F_max,4), n_faces, n_segments,
     ref_times, stop_tokens, coeffs, total_time, objective, qp_feasible, tile (global tile number, see
     `tile_ids`), index (global sample number, unique), segment_mask (M_max,) and face_mask (M_max,F_max);
-    "allocnet" -> the seed repo's stacked_hpolys (F_max,4,M_max), stacked_state (9,2)
-    [px,vx,ax,py,vy,ay,pz,vz,az] x (start, goal) and traj_times (M_max,), float32.
+    "allocnet" -> what the paper's AllocNet trains on: the seed repo's stacked_hpolys (F_max,4,M_max),
+    stacked_state (9,2) [px,vx,ax,py,vy,ay,pz,vz,az] x (start, goal), traj_times (M_max,) and
+    stop_tokens (M_max,) (0 before the last segment, 1 from it on), all float32, plus n_segments (),
+    segment_mask (M_max,) bool, face_mask (F_max,M_max) bool (the stacked_hpolys rows in use), tile and
+    index; "allocnet-tuple" -> the tuple (stacked_hpolys, stacked_state, traj_times), as the seed repo's
+    training loop unpacks it (`stacked_hpolys, stacked_state, traj_times = data`).
+    Values are torch tensors, or numpy arrays when torch is not installed.
     `environments`: keep only samples of tiles in these environments. `indices`: keep only these
     global sample numbers (positions in the concatenation of the manifest's shards), in this order.
     """
 
     def __init__(self, root: str | Path, layout: str = "native", environments: Sequence[str] | None = None,
                  indices: Sequence[int] | np.ndarray | None = None) -> None:
-        if layout not in ("native", "allocnet"):
-            raise ValueError(f"layout {layout!r}: expected 'native' or 'allocnet'")
+        if layout not in LAYOUTS:
+            raise ValueError(f"layout {layout!r}: expected one of {', '.join(LAYOUTS)}")
         self.root = Path(root)
         self.layout = layout
         self.environments = tuple(environments) if environments is not None else None
@@ -249,24 +274,25 @@ class ShardDataset(Dataset):
             self._small = {k: np.concatenate(v) for k, v in parts.items()}
         return self._small
 
-    def __getitem__(self, i: Any) -> dict[str, torch.Tensor]:
-        if isinstance(i, (list, tuple, np.ndarray, torch.Tensor)):
+    def __getitem__(self, i: Any) -> Any:
+        if isinstance(i, (list, tuple, np.ndarray)) or (torch is not None and isinstance(i, torch.Tensor)):
             return self.get_batch(i)
-        batch = self.get_batch([int(i)])
-        return {k: v[0] for k, v in batch.items()}
+        return _item(self.get_batch([int(i)]), 0)
 
     def __getitems__(self, indices: list[int]) -> SampleBatch:
         return SampleBatch(self.get_batch(indices))
 
-    def get_batch(self, indices: Sequence[int] | np.ndarray | torch.Tensor) -> dict[str, torch.Tensor]:
-        """Stacked tensors (B, ...) for these item indices, in their order: one read per dataset per shard."""
+    def get_batch(self, indices: Sequence[int] | np.ndarray | torch.Tensor) -> Any:
+        """Stacked tensors (B, ...) for these item indices, in their order: one read per dataset per shard
+        (a dict; a tuple for layout "allocnet-tuple")."""
         idx = np.asarray(indices, np.int64).reshape(-1)
         n = len(self._sel)
         if len(idx) and (idx.min() < -n or idx.max() >= n):
             raise IndexError(f"index out of range for dataset of {n} samples")
         g = self._sel[idx]
         small = self._small_fields()
-        fields = SMALL_FIELDS if self.layout == "native" else ("start", "goal", "ref_times")
+        fields = {"native": SMALL_FIELDS, "allocnet": ("start", "goal", "ref_times", "stop_tokens", "n_segments", "n_faces", "tile"),
+                  "allocnet-tuple": ("start", "goal", "ref_times")}[self.layout]
         out: dict[str, np.ndarray] = {k: small[k][g] for k in fields}
         order = np.argsort(g, kind="stable")
         gs = g[order]
@@ -276,7 +302,7 @@ class ShardDataset(Dataset):
         runs = [(int(shard[lo]), lo, hi, gs[lo:hi] - self._starts[shard[lo]]) for lo, hi in zip(los, his) if hi > lo]
         inverse = np.empty_like(order)
         inverse[order] = np.arange(len(order))
-        transpose = self.layout == "allocnet"  # hpolys (B,M,F,4) -> (B,F,4,M)
+        transpose = self.layout != "native"  # hpolys (B,M,F,4) -> (B,F,4,M)
         for name in BIG_FIELDS[self.layout]:
             shape = {"hpolys": (self.M_max, self.F_max, 4), "coeffs": (self.M_max, 3, 2 * self.kappa)}[name]
             if transpose:
@@ -290,23 +316,35 @@ class ShardDataset(Dataset):
                         raise ShardReadError(f"non-finite values in /samples/{name}")
                 buf[lo:hi] = vals.transpose(0, 2, 3, 1) if transpose else vals
             out[name] = buf[inverse]
-        return self._native(out, g) if self.layout == "native" else self._allocnet(out)
+        return self._native(out, g) if self.layout == "native" else self._allocnet(out, g)
 
-    def _native(self, a: dict[str, np.ndarray], g: np.ndarray) -> dict[str, torch.Tensor]:
+    def _native(self, a: dict[str, np.ndarray], g: np.ndarray) -> dict[str, Any]:
         a["segment_mask"] = np.arange(self.M_max)[None, :] < a["n_segments"][:, None]
         a["face_mask"] = np.arange(self.F_max)[None, None, :] < a["n_faces"][:, :, None]
-        t = {k: torch.from_numpy(v.astype(np.int64) if k in INT_FIELDS else v) for k, v in a.items()}
-        t["index"] = torch.from_numpy(g.copy())
+        t = {k: _tensor(v.astype(np.int64) if k in INT_FIELDS else v) for k, v in a.items()}
+        t["index"] = _tensor(g.copy())
         return t
 
-    def _allocnet(self, a: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    def _allocnet(self, a: dict[str, np.ndarray], g: np.ndarray) -> dict[str, Any] | tuple:
         B = len(a["start"])
         # (B,3,kappa) -> p,v,a per axis: rows axis*3 + derivative; columns start, goal
         state = np.stack([a["start"][:, :, :3], a["goal"][:, :, :3]], axis=-1).reshape(B, 9, 2)
+        hpolys = _tensor(a["hpolys"])  # already (B, F_max, 4, M_max)
+        state_t = _tensor(np.ascontiguousarray(state, np.float32))
+        times = _tensor(a["ref_times"].astype(np.float32, copy=False))
+        if self.layout == "allocnet-tuple":
+            return hpolys, state_t, times
+        M = a["n_segments"].astype(np.int64)
         return {
-            "stacked_hpolys": torch.from_numpy(a["hpolys"]),  # already (B, F_max, 4, M_max)
-            "stacked_state": torch.from_numpy(np.ascontiguousarray(state, np.float32)),
-            "traj_times": torch.from_numpy(a["ref_times"].astype(np.float32, copy=False)),
+            "stacked_hpolys": hpolys,
+            "stacked_state": state_t,
+            "traj_times": times,
+            "stop_tokens": _tensor(a["stop_tokens"].astype(np.float32)),
+            "n_segments": _tensor(M),
+            "segment_mask": _tensor(np.arange(self.M_max)[None, :] < M[:, None]),
+            "face_mask": _tensor(np.arange(self.F_max)[None, :, None] < a["n_faces"][:, None, :]),  # (B, F_max, M_max)
+            "tile": _tensor(a["tile"].astype(np.int64)),
+            "index": _tensor(g.copy()),
         }
 
 
@@ -336,22 +374,4 @@ def _check_small(fields: dict[str, np.ndarray], M_max: int, F_max: int) -> None:
             raise ShardReadError(f"non-finite values in /samples/{k}")
 
 
-def split_by_tile(dataset: ShardDataset, fractions: Sequence[float] = (0.8, 0.1, 0.1), seed: int = 0
-                  ) -> list[ShardDataset]:
-    """Split into len(fractions) datasets by tile: tiles (sorted by id, shuffled with `seed`) are cut by
-    the fractions of the tile count, so no tile is in two splits and every sample is in one."""
-    fr = np.asarray(fractions, np.float64)
-    if len(fr) == 0 or np.any(fr < 0) or fr.sum() <= 0:
-        raise ValueError(f"fractions {tuple(fractions)}: expected non-negative numbers with a positive sum")
-    tiles = dataset.sample_tiles()
-    present = np.unique(tiles)
-    ids = np.array([dataset.tile_ids[t] for t in present], dtype=object)
-    present = present[np.argsort(ids, kind="stable")]
-    perm = present[np.random.default_rng(seed).permutation(len(present))]
-    cuts = np.round(np.cumsum(fr) / fr.sum() * len(perm)).astype(int)
-    split_of_tile = np.empty(len(dataset.tile_ids), np.int64)
-    for k, (lo, hi) in enumerate(zip(np.r_[0, cuts[:-1]], cuts)):
-        split_of_tile[perm[lo:hi]] = k
-    which = split_of_tile[tiles] if len(tiles) else tiles
-    g = dataset.global_indices
-    return [dataset.subset(g[which == k]) for k in range(len(fr))]
+from storage.splits import split_by_tile  # noqa: E402,F401 - kept importable from here (moved to storage.splits)

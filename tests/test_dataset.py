@@ -57,22 +57,53 @@ def test_native_values_match_stored(root: Path) -> None:
 
 
 def test_allocnet_layout(root: Path) -> None:
+    """The paper's tensors, stop tokens and masks included, so a trainer computes nothing from raw fields."""
     ref = _stored(root / "none")
     ds = ShardDataset(root / "gzip", layout="allocnet")
     idx = [3, 100, 42, 55]
     b = ds.get_batch(idx)
-    assert set(b) == {"stacked_hpolys", "stacked_state", "traj_times"}
+    assert set(b) == {"stacked_hpolys", "stacked_state", "traj_times", "stop_tokens", "n_segments", "segment_mask",
+                      "face_mask", "tile", "index"}
     assert b["stacked_hpolys"].shape == (4, 24, 4, 6) and b["stacked_state"].shape == (4, 9, 2)
-    assert all(v.dtype == torch.float32 for v in b.values())
+    assert all(b[k].dtype == torch.float32 for k in ("stacked_hpolys", "stacked_state", "traj_times", "stop_tokens"))
+    assert b["segment_mask"].dtype == torch.bool and b["face_mask"].shape == (4, 24, 6)
     for j, n in enumerate(idx):
         for m in range(6):
             for f in (0, 5, 23):
                 np.testing.assert_array_equal(b["stacked_hpolys"][j, f, :, m].numpy(), ref["hpolys"][n, m, f])
+            assert b["face_mask"][j, :, m].sum() == ref["n_faces"][n, m]
+            # a masked-in face row is a real face (non-zero normal), a masked-out one is padding
+            rows = b["stacked_hpolys"][j, :, :3, m].norm(dim=1) > 0
+            assert torch.equal(rows, b["face_mask"][j, :, m])
         for axis in range(3):
             for d in range(3):  # rows [px,vx,ax,py,vy,ay,pz,vz,az]
                 assert b["stacked_state"][j, 3 * axis + d, 0] == ref["start"][n, axis, d]
                 assert b["stacked_state"][j, 3 * axis + d, 1] == ref["goal"][n, axis, d]
         np.testing.assert_array_equal(b["traj_times"][j].numpy(), ref["ref_times"][n])
+        M = int(ref["n_segments"][n])
+        assert int(b["n_segments"][j]) == M and b["segment_mask"][j].tolist() == [i < M for i in range(6)]
+        assert b["stop_tokens"][j].tolist() == [float(i >= M - 1) for i in range(6)]
+        assert torch.equal(b["segment_mask"][j], b["traj_times"][j] > 0)
+        assert int(b["index"][j]) == n
+
+
+def test_allocnet_tuple_layout_unpacks_like_the_seed_loop(root: Path) -> None:
+    ref = _stored(root / "none")
+    ds = ShardDataset(root / "none", layout="allocnet-tuple")
+    dicts = ShardDataset(root / "none", layout="allocnet")
+    seen = 0
+    for data in DataLoader(ds, batch_size=16, shuffle=False, num_workers=2, collate_fn=collate_batch):
+        stacked_hpolys, stacked_state, traj_times = data
+        want = dicts.get_batch(list(range(seen, seen + len(traj_times))))
+        assert torch.equal(stacked_hpolys, want["stacked_hpolys"]) and torch.equal(stacked_state, want["stacked_state"])
+        np.testing.assert_array_equal(traj_times.numpy(), ref["ref_times"][seen:seen + len(traj_times)])
+        seen += len(traj_times)
+    assert seen == len(ds)
+    # per-sample form, re-stacked by the default collate (the seed repository's DataLoader call)
+    stacked_hpolys, stacked_state, traj_times = next(iter(DataLoader(ds, batch_size=4)))
+    assert stacked_hpolys.shape == (4, 24, 4, 6) and stacked_state.shape == (4, 9, 2) and traj_times.shape == (4, 6)
+    one = ds[5]
+    assert isinstance(one, tuple) and one[2].shape == (6,)
 
 
 def test_dataloader_epoch_sees_every_sample_once(root: Path) -> None:
@@ -108,17 +139,17 @@ def test_batch_sampler_and_collate(root: Path) -> None:
     assert isinstance(items, SampleBatch) and len(items) == 2 and int(items[1]["index"]) == 1
 
 
+@pytest.mark.filterwarnings("ignore:split_by_tile")  # 12 tiles over 5 environments: some miss a split
 def test_split_by_tile(root: Path) -> None:
+    """Disjoint, complete, deterministic (storage.splits has the leakage properties, tests/test_splits.py)."""
     ds = ShardDataset(root / "none")
     splits = split_by_tile(ds, (0.5, 0.25, 0.25), seed=0)
     tiles = [set(s.sample_tiles().tolist()) for s in splits]
-    assert [len(t) for t in tiles] == [6, 3, 3]
+    assert all(tiles) and sum(len(t) for t in tiles) == 12
     assert not (tiles[0] & tiles[1] or tiles[0] & tiles[2] or tiles[1] & tiles[2])
     assert sorted(np.concatenate([s.global_indices for s in splits]).tolist()) == list(range(len(ds)))
     again = split_by_tile(ShardDataset(root / "none"), (0.5, 0.25, 0.25), seed=0)
     assert [s.global_indices.tolist() for s in again] == [s.global_indices.tolist() for s in splits]
-    other = split_by_tile(ds, (0.5, 0.25, 0.25), seed=1)
-    assert [s.global_indices.tolist() for s in other] != [s.global_indices.tolist() for s in splits]
     b = splits[1].get_batch(list(range(len(splits[1]))))
     assert set(b["tile"].tolist()) == tiles[1]
 
