@@ -55,7 +55,7 @@ system-deps:
 
 # Regenerate requirements.lock from a fresh resolve of pyproject.toml's pins.
 lock: | $(BIN)/pip
-	$(BIN)/python -m pip install --quiet -e '.[test]'
+	$(BIN)/python -m pip install --quiet -e '.[build,torch,test]'
 	{ sed -n '1,5p' requirements.lock; { $(BIN)/python -m pip freeze --exclude-editable | grep -vE '^(torch|open3d(-cpu)?)=='; \
 	  $(BIN)/python -m pip freeze --all | grep '^setuptools=='; } | sort -f; } > requirements.lock.new
 	mv requirements.lock.new requirements.lock

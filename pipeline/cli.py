@@ -116,16 +116,30 @@ def _cmd_validate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _cmd_build_like(args: argparse.Namespace) -> int:
-    from pipeline import build
+# modules of the `build` extra (pyproject.toml); without them build/plan/regen/report/show cannot run
+BUILD_MODULES = {"yaml", "scipy", "dask", "distributed", "ompl", "open3d", "osqp", "numba", "trimesh", "rosbags",
+                 "matplotlib", "psutil", "bokeh"}
 
-    return getattr(build, f"cmd_{args.command}")(args)
+
+def _needs_build_extra(command: str):
+    """The module behind `command`, after checking the build extra is installed (else a usage error saying
+    what to install: a training install has only the reader's dependencies)."""
+    import importlib
+    import importlib.util
+
+    missing = sorted(m for m in BUILD_MODULES if importlib.util.find_spec(m) is None)
+    if missing:
+        raise UsageError(f"{command} needs the build dependencies, missing: {', '.join(missing)}; "
+                         "install them with: pip install 'allocgen[build]' (or run `make`, which installs requirements.lock)")
+    return importlib.import_module("pipeline.build" if command in ("build", "plan", "regen") else "pipeline.report")
+
+
+def _cmd_build_like(args: argparse.Namespace) -> int:
+    return getattr(_needs_build_extra(args.command), f"cmd_{args.command}")(args)
 
 
 def _cmd_report_like(args: argparse.Namespace) -> int:
-    from pipeline import report
-
-    return getattr(report, f"cmd_{args.command}")(args)
+    return getattr(_needs_build_extra(args.command), f"cmd_{args.command}")(args)
 
 
 COMMANDS = {

@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import Any
 
 import jsonschema
-import yaml
 
 from pipeline.config import (
     CorridorConfig,
@@ -28,8 +27,8 @@ from pipeline.config import (
     TileConfig,
     Workflow,
 )
+from storage.validate import SCHEMA_DIR
 
-SCHEMA_DIR = Path(__file__).resolve().parent.parent / "schemas"
 SECTIONS: dict[str, type] = {
     "tile": TileConfig,
     "queries": QueryConfig,
@@ -56,6 +55,8 @@ def workflow_schema() -> dict[str, Any]:
 def _key_lines(node: yaml.Node, label: str, prefix: tuple = ()) -> dict[tuple, int]:
     """Map each key path in a composed YAML tree to its 1-based line; a repeated key is an error
     (YAML would silently keep the last one)."""
+    import yaml  # PyYAML is a build dependency: reading and validating shards needs none
+
     lines: dict[tuple, int] = {prefix: node.start_mark.line + 1}
     if isinstance(node, yaml.MappingNode):
         for key_node, value_node in node.value:
@@ -76,6 +77,8 @@ def _dotted(path: tuple) -> str:
 
 
 def _parse_yaml(text: str, label: str) -> tuple[Any, dict[tuple, int]]:
+    import yaml
+
     try:
         node = yaml.compose(text, Loader=yaml.SafeLoader)
         data = yaml.load(text, Loader=yaml.SafeLoader)
@@ -90,6 +93,8 @@ def _parse_yaml(text: str, label: str) -> tuple[Any, dict[tuple, int]]:
 
 def apply_override(data: dict[str, Any], assignment: str) -> None:
     """Apply one `--set dotted.key=value` (value parsed as YAML) to the raw workflow dict."""
+    import yaml
+
     key, sep, raw = assignment.partition("=")
     if not sep or not key:
         raise ConfigError(f"--set {assignment}: expected dotted.key=value")

@@ -20,7 +20,9 @@ import numpy as np
 from storage.atomic import is_temp
 from storage.shard import jsonable
 
-SCHEMA_DIR = Path(__file__).resolve().parent.parent / "schemas"
+# schemas/ of the source tree, or storage/schemas/ of an installed wheel (pyproject's package-dir)
+SCHEMA_DIR = next((d for d in (Path(__file__).resolve().parent / "schemas", Path(__file__).resolve().parent.parent / "schemas")
+                   if (d / "shard.schema.json").is_file()), Path(__file__).resolve().parent.parent / "schemas")
 BLOCK_ROWS = 4096  # samples checked per block (bounds memory on big shards)
 MAX_PER_KIND = 5  # lines reported per kind of problem per shard; the rest is summarised
 TOL_UNIT = 1e-3  # | |n| - 1 |
