@@ -7,6 +7,7 @@ touches the manifest. Orchestration lives here; the stages in `pipeline.shardwor
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import fcntl
 import logging
 import os
@@ -117,9 +118,10 @@ def _shard_meta(wf: Workflow, shard_id: str, keys: dict[str, str]):
     from storage.shard import ShardMeta
 
     lab = wf.label
+    # every label setting is a root attribute of its own name (ShardMeta has a field for each)
+    settings = {f.name: getattr(lab, f.name) for f in dataclasses.fields(lab)}
     return ShardMeta(shard_id=shard_id, M_max=wf.corridor.max_segments, F_max=wf.corridor.max_faces, kappa=lab.kappa,
-                     tile_size=tuple(wf.tile.size), v_max=lab.v_max, a_max=lab.a_max, j_max=lab.j_max, w_t=lab.w_t,
-                     keys=keys)
+                     tile_size=tuple(wf.tile.size), keys=keys, **settings)
 
 
 def stored_candidates(path: Path) -> ShardResult:

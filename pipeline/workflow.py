@@ -171,21 +171,26 @@ def _check_cross_fields(sections: dict[str, Any], label: str, lines: dict[tuple,
     size, q = sections["tile"].size, sections["queries"]
     if 2 * q.margin >= min(size):
         path = ("queries", "margin")
-        raise ConfigError(f"{_where(label, lines, path)}: queries.margin: {q.margin} m leaves no room in a tile of size {size}")
+        raise ConfigError(f"{_where(label, lines, path)}: queries.margin: {q.margin:g} m leaves no room in a tile of size {size}")
     if q.max_per_tile is not None and q.max_per_tile < q.per_tile:
         path = ("queries", "max_per_tile")
         raise ConfigError(f"{_where(label, lines, path)}: queries.max_per_tile: {q.max_per_tile} < per_tile {q.per_tile}")
     diag = (size[0] ** 2 + size[1] ** 2 + size[2] ** 2) ** 0.5
     if q.min_distance is not None and q.min_distance >= diag - 2 * q.margin:
         path = ("queries", "min_distance")
-        raise ConfigError(f"{_where(label, lines, path)}: queries.min_distance: {q.min_distance} m cannot fit in a tile "
-                          f"of size {size} with margin {q.margin} m")
+        raise ConfigError(f"{_where(label, lines, path)}: queries.min_distance: {q.min_distance:g} m cannot fit in a tile "
+                          f"of size {size} with margin {q.margin:g} m")
 
 
 def _section(cls: type, values: dict[str, Any]):
     kwargs = dict(values)
     if cls is TileConfig and "size" in kwargs:
         kwargs["size"] = tuple(float(x) for x in kwargs["size"])
+    # a float setting written as a whole number (`--set label.v_max=2`) is still a float: the same key,
+    # the same stored attribute type as 2.0
+    for f in dataclasses.fields(cls):
+        if f.type in (float, "float") and isinstance(kwargs.get(f.name), int) and not isinstance(kwargs[f.name], bool):
+            kwargs[f.name] = float(kwargs[f.name])
     return cls(**kwargs)
 
 

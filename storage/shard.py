@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -36,7 +36,11 @@ class ShardWriteError(RuntimeError):
 
 @dataclass
 class ShardMeta:
-    """Root attributes of a shard (n_samples and schema_version are added by the writer)."""
+    """Root attributes of a shard (n_samples, schema_version and the conventions are added by the writer).
+
+    Every label setting (pipeline.config.LabelConfig) is a field here under its own name, so a shard says
+    how its labels were made; attributes are written with the field's type (v_max is a float even when
+    the workflow said 2)."""
 
     shard_id: str
     M_max: int
@@ -48,22 +52,62 @@ class ShardMeta:
     j_max: float
     w_t: float
     keys: dict[str, str] = field(default_factory=dict)  # stage -> key this shard was built from
+    # the other label settings (defaults: pipeline.config.LabelConfig's, for shards written before them)
+    order: str = "jerk"
+    n_res: int = 20
+    max_iterations: int = 2000
+    tolerance: float = 1e-8
 
     @classmethod
     def from_attrs(cls, attrs: dict[str, Any]) -> ShardMeta:
         keys = attrs.get("keys", "{}")
-        return cls(
-            shard_id=str(attrs["shard_id"]),
-            M_max=int(attrs["M_max"]),
-            F_max=int(attrs["F_max"]),
-            kappa=int(attrs["kappa"]),
-            tile_size=tuple(float(x) for x in attrs["tile_size"]),  # type: ignore[arg-type]
-            v_max=float(attrs["v_max"]),
-            a_max=float(attrs["a_max"]),
-            j_max=float(attrs["j_max"]),
-            w_t=float(attrs["w_t"]),
-            keys=json.loads(keys) if isinstance(keys, str) else dict(keys),
-        )
+        values: dict[str, Any] = {"keys": json.loads(keys) if isinstance(keys, str) else dict(keys),
+                                  "tile_size": tuple(float(x) for x in attrs["tile_size"])}
+        for f in fields(cls):
+            if f.name not in values and f.name in attrs:
+                values[f.name] = _CASTS[f.type](_read_attr(attrs[f.name]))
+        return cls(**values)
+
+    def attributes(self) -> dict[str, Any]:
+        """The root attributes of this meta, each as its declared type (JSON for keys)."""
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name == "keys":
+                out[f.name] = json.dumps(v, sort_keys=True)
+            elif f.name == "tile_size":
+                out[f.name] = np.asarray(v, np.float64)
+            else:
+                out[f.name] = _CASTS[f.type](v)
+        return out
+
+
+_CASTS = {"str": str, "int": int, "float": float}  # ShardMeta field annotations (strings: postponed evaluation)
+
+
+def dataset_docs(group: str, name: str) -> tuple[str, str]:
+    """(description, units) of /group/name from schemas/shard.schema.json, the one source of truth."""
+    from storage.validate import load_schema  # validate imports this module
+
+    schema = load_schema("shard")
+    props = schema["properties"]["datasets"]["properties"]
+    extra = schema.get("x-extra-fields", {})
+    path = f"/{group}/{name}"
+    spec = props.get(path) or extra.get(path)
+    if spec is None and group == "candidates":  # the label-stage inputs of rejected queries: /samples' fields
+        base = props.get(f"/samples/{name}") or extra.get(f"/samples/{name}")
+        if base is not None:
+            return f"{extra['/candidates/']['description']}: {base['description']}", base["x-units"]
+    if spec is None:
+        return "additional field, not described in schemas/shard.schema.json", "unknown"
+    return spec["description"], spec["x-units"]
+
+
+def conventions() -> dict[str, str]:
+    """The layout conventions written as root attributes (schemas/shard.schema.json x-conventions)."""
+    from storage.validate import load_schema
+
+    return dict(load_schema("shard").get("x-conventions", {}))
 
 
 @dataclass
@@ -244,11 +288,10 @@ def write_shard_arrays(
     n_samples = int(len(arrays["samples"]["tile"]))
     with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
-            attrs = asdict(meta)
-            attrs["keys"] = json.dumps(meta.keys, sort_keys=True)
-            attrs["tile_size"] = np.asarray(meta.tile_size, np.float64)
+            attrs = meta.attributes()
             attrs["schema_version"] = SCHEMA_VERSION
             attrs["n_samples"] = n_samples
+            attrs.update(conventions())
             for k, v in attrs.items():
                 f.attrs[k] = v
             for g in GROUPS:
@@ -256,6 +299,7 @@ def write_shard_arrays(
                 for name, data in arrays.get(g, {}).items():
                     data = np.asarray(data) if not isinstance(data, np.ndarray) else data
                     _create(grp, name, data, compression, chunk_rows)
+                    grp[name].attrs["description"], grp[name].attrs["units"] = dataset_docs(g, name)
             f.flush()
         problems = validate_shard(tmp, name=path.name)
         if problems:
