@@ -25,7 +25,7 @@ from pipeline.records import STAGES
 from pipeline.workflow import UsageError
 from storage.shard import jsonable
 
-SPLITS = ("train", "val", "test")  # storage.dataset.split_by_tile default fractions (0.8, 0.1, 0.1)
+SPLITS = ("train", "val", "test")  # storage.splits.split_by_tile default fractions (0.8, 0.1, 0.1)
 PARAM_ATTRS = ("schema_version", "M_max", "F_max", "kappa", "v_max", "a_max", "j_max", "w_t", "tile_size")
 SAMPLE_FIELDS = ("tile", "n_segments", "n_faces", "ref_times", "total_time", "control_effort", "objective",
                  "qp_feasible", "path_offsets")
@@ -143,12 +143,18 @@ def histogram(values: np.ndarray, unit: str, integer: bool = False, lo: float | 
 
 
 def _splits(folder: Path) -> tuple[dict[str, dict[str, int]], str | None]:
-    """Samples per environment and split (storage.dataset.split_by_tile defaults), or (empty, why not)."""
+    """Samples per environment and split (storage.splits.split_by_tile defaults), or (empty, why not).
+    A split that would be empty on a small dataset is shown empty (training would refuse it)."""
     try:
-        from storage.dataset import ShardDataset, split_by_tile
+        import warnings
+
+        from storage.dataset import ShardDataset
+        from storage.splits import split_by_tile
 
         ds = ShardDataset(folder)
-        parts = split_by_tile(ds)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the table shows which environment misses a split
+            parts = split_by_tile(ds, allow_empty=True)
     except Exception as e:  # noqa: BLE001 - a damaged dataset still gets a report, saying why
         return {}, f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
     env = np.array(ds.tile_environments, dtype=object)
@@ -344,7 +350,8 @@ def render_html(rep: dict[str, Any]) -> str:
         out.append(_table(["environment", *SPLITS, "total", "qp_feasible"],
                           [[env, *[c.get(s, 0) for s in SPLITS], sum(c.values()),
                             f"{qp['rate_by_environment'].get(env, float('nan')):.1%}"] for env, c in sorted(sp.items())]))
-        out.append("<p>Split by tile with <code>storage.dataset.split_by_tile</code> (fractions 0.8/0.1/0.1, seed 0).</p>")
+        out.append("<p>Split with <code>storage.splits.split_by_tile</code> (fractions 0.8/0.1/0.1 of the samples per "
+                   "environment, overlapping tiles kept together, seed 0).</p>")
     else:
         out.append(f"<p class='bad'>Split not available: {e(str(rep['split']['error']))}</p>"
                    + _table(["environment", "samples"], [[k, n] for k, n in rep["samples_by_environment"].items()]))

@@ -189,7 +189,7 @@ def _section(cls: type, values: dict[str, Any]):
     # a float setting written as a whole number (`--set label.v_max=2`) is still a float: the same key,
     # the same stored attribute type as 2.0
     for f in dataclasses.fields(cls):
-        if f.type in (float, "float") and isinstance(kwargs.get(f.name), int) and not isinstance(kwargs[f.name], bool):
+        if f.type in (float, "float", "float | None") and isinstance(kwargs.get(f.name), int) and not isinstance(kwargs[f.name], bool):
             kwargs[f.name] = float(kwargs[f.name])
     return cls(**kwargs)
 

@@ -121,7 +121,7 @@ def test_json_numbers_agree_with_the_data(dataset: Path, report: tuple[Path, dic
     assert h["total_time"]["mean"] == pytest.approx(float(s["total_time"].mean()), rel=1e-6)
 
     ds = ShardDataset(dataset)
-    parts = split_by_tile(ds)
+    parts = split_by_tile(ds, allow_empty=True)
     env = np.array(ds.tile_environments, dtype=object)
     for name, part in zip(("train", "val", "test"), parts):
         want = Counter(env[part.sample_tiles()].tolist())
