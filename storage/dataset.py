@@ -23,7 +23,10 @@ import contextlib
 import copy
 import mmap
 import os
+import stat
+from collections import OrderedDict
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -33,8 +36,20 @@ import torch
 from torch.utils.data import Dataset
 from torch.utils.data._utils.collate import default_collate
 
-from storage.manifest import Manifest
-from storage.validate import _safe_shard_path, load_schema
+from storage.shard import sha256_file
+from storage.validate import (
+    _check_layout,
+    _finite,
+    _Report,
+    _safe_shard_path,
+    check_structure,
+    clip,
+    describe_shard,
+    entry_attr_problems,
+    load_manifest_json,
+    load_schema,
+    shared_attrs,
+)
 
 # per-sample fields of at most a few hundred bytes: read once per process into RAM (about 230 bytes a
 # sample, 60 MB for 260,000), so a batch gathers them in one numpy call; hpolys and coeffs (kB a
@@ -44,6 +59,8 @@ SMALL_FIELDS = ("tile", "start", "goal", "n_faces", "n_segments", "ref_times", "
 BIG_FIELDS = {"native": ("hpolys", "coeffs"), "allocnet": ("hpolys",)}
 INT_FIELDS = ("tile", "n_faces", "n_segments")  # returned as int64
 RDCC_BYTES = 16 << 20  # HDF5 chunk cache per dataset (compressed shards)
+MAX_OPEN_SHARDS = 64  # open shards per process (2 file descriptors each: the HDF5 file and its memory map)
+VERIFY = (None, "sha256")
 
 
 class ShardReadError(ValueError):
@@ -53,8 +70,11 @@ class ShardReadError(ValueError):
 class _ShardReader:
     """Row access to the /samples datasets of one shard, opened in the current process."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, size: int | None = None) -> None:
         self.path = path
+        if size is not None and os.stat(path).st_size != size:
+            raise ShardReadError(f"{path}: changed since the dataset was opened ({os.stat(path).st_size} bytes, "
+                                 f"was {size})")
         self.file = h5py.File(path, "r", rdcc_nbytes=RDCC_BYTES, rdcc_nslots=10007)
         self._map: mmap.mmap | None = None
         self._arrays: dict[str, Any] = {}
@@ -139,39 +159,73 @@ class ShardDataset(Dataset):
     [px,vx,ax,py,vy,ay,pz,vz,az] x (start, goal) and traj_times (M_max,), float32.
     `environments`: keep only samples of tiles in these environments. `indices`: keep only these
     global sample numbers (positions in the concatenation of the manifest's shards), in this order.
+
+    Opening checks what is cheap for every shard (the manifest against its schema, path, size in bytes,
+    HDF5 structure: no links leaving the file, no virtual or external data, declared sizes within the
+    file; layout, and root attributes against the manifest entry and the other shards; ids and tile ids
+    unique); `verify="sha256"` also reads every shard once to compare its checksum with the manifest.
+    Any problem is a ShardReadError of one line naming manifest.json or the shard. At most
+    `max_open_shards` shards are open per process (least recently used closed first; None: no bound),
+    so any number of shards reads under an ordinary open-file limit.
     """
 
     def __init__(self, root: str | Path, layout: str = "native", environments: Sequence[str] | None = None,
-                 indices: Sequence[int] | np.ndarray | None = None) -> None:
+                 indices: Sequence[int] | np.ndarray | None = None, verify: str | None = None,
+                 max_open_shards: int | None = MAX_OPEN_SHARDS) -> None:
         if layout not in ("native", "allocnet"):
             raise ValueError(f"layout {layout!r}: expected 'native' or 'allocnet'")
+        if verify not in VERIFY:
+            raise ValueError(f"verify {verify!r}: expected one of {list(VERIFY)}")
+        if max_open_shards is not None and max_open_shards < 1:
+            raise ValueError(f"max_open_shards {max_open_shards}: expected a positive number or None")
         self.root = Path(root)
         self.layout = layout
         self.environments = tuple(environments) if environments is not None else None
-        manifest = Manifest.load(self.root)
+        self.max_open_shards = max_open_shards
+        entries = _manifest_entries(self.root)
         self.paths: list[Path] = []
+        self._sizes: list[int] = []
         counts, tile_ids, tile_envs, sample_tiles, tile_first = [], [], [], [], []
         dims: tuple[int, int, int] | None = None
-        for e in manifest.shards:
-            p, why = _safe_shard_path(self.root, e["path"])
+        seen_ids: dict[str, int] = {}
+        seen_paths: dict[Path, int] = {}
+        tile_owner: dict[str, str] = {}
+        first: tuple[str, dict[str, Any]] | None = None
+        for k, e in enumerate(entries):
+            rel = e["path"]
+            if e["id"] in seen_ids:
+                raise ShardReadError(f"manifest.json: shards/{k}: duplicate shard id {e['id']!r} "
+                                     f"(also shards/{seen_ids[e['id']]})")
+            seen_ids[e["id"]] = k
+            p, why = _safe_shard_path(self.root, rel)
             if p is None:
-                raise ValueError(f"{e['path']}: {why}")
-            try:
-                f = h5py.File(p, "r")
-            except OSError as exc:
-                raise ShardReadError(f"{e['path']}: cannot read shard: {exc}") from None
-            with f, _naming(e["path"]):
-                d = (int(f.attrs["M_max"]), int(f.attrs["F_max"]), int(f.attrs["kappa"]))
-                if dims is not None and d != dims:
-                    raise ValueError(f"{e['path']}: (M_max, F_max, kappa) {d} differs from {dims} of earlier shards")
-                dims = d
-                tile = f["samples/tile"][()].astype(np.int64)
-                tile_first.append(len(tile_ids))
-                sample_tiles.append(tile + len(tile_ids))
-                tile_ids += [str(x) for x in f["tiles/tile_id"].asstr()[()]]
-                tile_envs += [str(x) for x in f["tiles/environment"].asstr()[()]]
-                counts.append(len(tile))
+                raise ShardReadError(f"manifest.json: shards/{k}/path {clip(rel, 200)!r}: {why}")
+            if p.resolve() in seen_paths:
+                raise ShardReadError(f"manifest.json: shards/{k}/path {rel!r}: listed twice "
+                                     f"(also shards/{seen_paths[p.resolve()]})")
+            seen_paths[p.resolve()] = k
+            h = _open_header(p, rel, e, verify)
+            if first is None:
+                first = (rel, h.shared)
+            elif h.shared != first[1]:
+                differ = sorted(a for a in set(h.shared) | set(first[1]) if h.shared.get(a) != first[1].get(a))
+                a = differ[0]
+                have = f"= {h.shared[a]}" if a in h.shared else "missing"
+                other = f"{first[1][a]}" if a in first[1] else "no such attribute"
+                raise ShardReadError(clip(f"{rel}: attribute {a} {have}, {first[0]} has {other}: "
+                                          "not from the same build"))
+            for t in h.tile_ids:
+                if t in tile_owner:
+                    raise ShardReadError(clip(f"{rel}: tile id {t!r} also in {tile_owner[t]}"))
+                tile_owner[t] = rel
+            dims = h.dims
+            tile_first.append(len(tile_ids))
+            sample_tiles.append(h.sample_tile + len(tile_ids))
+            tile_ids += h.tile_ids
+            tile_envs += h.tile_envs
+            counts.append(len(h.sample_tile))
             self.paths.append(p)
+            self._sizes.append(h.size)
         self.M_max, self.F_max, self.kappa = dims if dims is not None else (0, 0, 0)
         self.tile_ids: list[str] = tile_ids
         self.tile_environments: list[str] = tile_envs
@@ -191,29 +245,39 @@ class ShardDataset(Dataset):
             sel = sel[keep_tile[self._sample_tile[sel]]] if len(sel) else sel
         self._sel = sel
         self._pid: int | None = None
-        self._readers: dict[int, _ShardReader] = {}
+        self._readers: OrderedDict[int, _ShardReader] = OrderedDict()
         self._small: dict[str, np.ndarray] | None = None
 
     # -- process-local handles -------------------------------------------------------------------
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
-        state["_readers"], state["_pid"], state["_small"] = {}, None, None
+        state["_readers"], state["_pid"], state["_small"] = OrderedDict(), None, None
         return state
 
     def _reader(self, s: int) -> _ShardReader:
+        """The open reader of shard s in this process; opening one may close the least recently used."""
         pid = os.getpid()
         if self._pid != pid:  # new process (fork): never use the parent's handles
-            self._readers, self._pid = {}, pid
+            self._readers, self._pid = OrderedDict(), pid
         r = self._readers.get(s)
-        if r is None:
-            r = self._readers[s] = _ShardReader(self.paths[s])
+        if r is not None:
+            self._readers.move_to_end(s)
+            return r
+        while self.max_open_shards is not None and len(self._readers) >= self.max_open_shards:
+            self._readers.popitem(last=False)[1].close()
+        r = self._readers[s] = _ShardReader(self.paths[s], self._sizes[s])
         return r
+
+    @property
+    def open_shards(self) -> int:
+        """Shards open in this process now (at most max_open_shards)."""
+        return len(self._readers) if self._pid == os.getpid() else 0
 
     def close(self) -> None:
         if self._pid == os.getpid():
             for r in self._readers.values():
                 r.close()
-        self._readers = {}
+        self._readers = OrderedDict()
 
     # -- indexing --------------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -232,7 +296,7 @@ class ShardDataset(Dataset):
         """A dataset of the given global sample numbers sharing this one's metadata (no re-scan)."""
         new = copy.copy(self)
         new._sel = np.asarray(indices, np.int64)
-        new._readers, new._pid = {}, None
+        new._readers, new._pid = OrderedDict(), None
         return new
 
     def _small_fields(self) -> dict[str, np.ndarray]:
@@ -277,18 +341,23 @@ class ShardDataset(Dataset):
         inverse = np.empty_like(order)
         inverse[order] = np.arange(len(order))
         transpose = self.layout == "allocnet"  # hpolys (B,M,F,4) -> (B,F,4,M)
+        # gathered in sorted order into contiguous slices, then one permutation to the requested order;
+        # shard by shard (all fields of a shard at once), so a bounded set of open shards is not thrashed
+        bufs: dict[str, np.ndarray] = {}
         for name in BIG_FIELDS[self.layout]:
             shape = {"hpolys": (self.M_max, self.F_max, 4), "coeffs": (self.M_max, 3, 2 * self.kappa)}[name]
             if transpose:
                 shape = (shape[1], shape[2], shape[0])
-            # gathered in sorted order into contiguous slices, then one permutation to the requested order
-            buf = np.empty((len(gs),) + shape, np.float32 if name == "hpolys" else np.float64)
-            for s, lo, hi, rows in runs:
-                with _naming(self.paths[s]):
-                    vals = self._reader(s).take(name, rows)
+            bufs[name] = np.empty((len(gs),) + shape, np.float32 if name == "hpolys" else np.float64)
+        for s, lo, hi, rows in runs:
+            with _naming(self.paths[s]):
+                reader = self._reader(s)
+                for name, buf in bufs.items():
+                    vals = reader.take(name, rows)
                     if not np.isfinite(vals).all():
                         raise ShardReadError(f"non-finite values in /samples/{name}")
-                buf[lo:hi] = vals.transpose(0, 2, 3, 1) if transpose else vals
+                    buf[lo:hi] = vals.transpose(0, 2, 3, 1) if transpose else vals
+        for name, buf in bufs.items():
             out[name] = buf[inverse]
         return self._native(out, g) if self.layout == "native" else self._allocnet(out)
 
@@ -310,6 +379,72 @@ class ShardDataset(Dataset):
         }
 
 
+def _manifest_entries(root: Path) -> list[dict[str, Any]]:
+    """The shard entries of root/manifest.json, checked against its schema (one line naming the key)."""
+    manifest, problems = load_manifest_json(root, path_patterns=False)
+    if problems:
+        more = f" (and {len(problems) - 1} more; see `allocgen validate {root}`)" if len(problems) > 1 else ""
+        raise ShardReadError(f"{root}/{problems[0]}{more}")
+    return manifest["shards"]
+
+
+@dataclass
+class _Header:
+    """What opening checks and keeps of one shard (no per-sample data but the tile column)."""
+
+    size: int
+    dims: tuple[int, int, int]
+    shared: dict[str, Any]
+    tile_ids: list[str]
+    tile_envs: list[str]
+    sample_tile: np.ndarray
+
+
+def _open_header(p: Path, rel: str, e: dict[str, Any], verify: str | None) -> _Header:
+    """Open shard `rel` and run the cheap checks (ShardReadError naming it, the first problem found)."""
+    try:
+        st = os.stat(p)
+    except FileNotFoundError:
+        raise ShardReadError(f"{rel}: listed in manifest but missing") from None
+    except OSError as exc:
+        raise ShardReadError(f"{rel}: cannot read shard: {exc}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise ShardReadError(f"{rel}: not a regular file")
+    if isinstance(e.get("bytes"), int) and st.st_size != e["bytes"]:
+        raise ShardReadError(f"{rel}: {st.st_size} bytes, manifest says {e['bytes']} (changed since it was listed)")
+    if verify == "sha256":
+        got = sha256_file(p)
+        if got != e["sha256"]:
+            raise ShardReadError(f"{rel}: checksum mismatch: file sha256 {got}, manifest {e['sha256']}")
+    try:
+        f = h5py.File(p, "r")
+    except OSError as exc:
+        raise ShardReadError(clip(f"{rel}: cannot read shard: {exc}")) from None
+    with f, _naming(rel):
+        rep = _Report(rel)
+        for kind, line in check_structure(f, st.st_size):
+            rep.add(line, kind)
+        if not rep.lines:
+            desc = describe_shard(f)
+            attrs = desc["attributes"]
+            for a, v in attrs.items():
+                if not _finite(v):
+                    rep.add(f"attribute {a}: {v} not finite")
+            _check_layout(desc, rep)
+            for line in entry_attr_problems(e, attrs):
+                rep.add(line)
+        if rep.lines:
+            more = f" (and {len(rep.lines) - 1} more; see `allocgen validate`)" if len(rep.lines) > 1 else ""
+            raise ShardReadError(clip(rep.lines[0]) + more)
+        tile = f["samples/tile"][()].astype(np.int64)
+        tile_ids = [str(x) for x in f["tiles/tile_id"].asstr()[()]]
+        if len(tile) and (tile.min() < 0 or tile.max() >= len(tile_ids)):
+            raise ShardReadError(f"/samples/tile outside 0..{len(tile_ids) - 1}")
+        return _Header(size=st.st_size, dims=(int(attrs["M_max"]), int(attrs["F_max"]), int(attrs["kappa"])),
+                       shared=shared_attrs(attrs), tile_ids=tile_ids,
+                       tile_envs=[str(x) for x in f["tiles/environment"].asstr()[()]], sample_tile=tile)
+
+
 @contextlib.contextmanager
 def _naming(path: str | Path):
     """Turn any read failure inside into a ShardReadError naming the shard (never garbage, never a bare h5py error)."""
@@ -318,9 +453,9 @@ def _naming(path: str | Path):
     except ShardReadError as exc:
         if str(path) in str(exc):
             raise
-        raise ShardReadError(f"{path}: {exc}") from None
-    except (OSError, KeyError, ValueError, TypeError) as exc:
-        raise ShardReadError(f"{path}: cannot read shard: {type(exc).__name__}: {exc}") from None
+        raise ShardReadError(clip(f"{path}: {exc}")) from None
+    except (OSError, KeyError, ValueError, TypeError, IndexError, RuntimeError) as exc:
+        raise ShardReadError(clip(f"{path}: cannot read shard: {type(exc).__name__}: {exc}")) from None
 
 
 def _check_small(fields: dict[str, np.ndarray], M_max: int, F_max: int) -> None:

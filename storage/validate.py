@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import stat
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
@@ -23,6 +24,15 @@ from storage.shard import jsonable
 SCHEMA_DIR = Path(__file__).resolve().parent.parent / "schemas"
 BLOCK_ROWS = 4096  # samples checked per block (bounds memory on big shards)
 MAX_PER_KIND = 5  # lines reported per kind of problem per shard; the rest is summarised
+MAX_LINE = 400  # characters of one problem line (values from a file are claims of any length)
+MAX_ATTR_BYTES = 64 << 10  # one attribute's value; the largest real one (keys, JSON) is < 1 kB
+MAX_ATTRS = 256  # attributes per object
+MAX_OBJECTS = 4096  # groups + datasets per shard (a shard has about 30)
+# Declared bytes per stored byte of a chunked dataset: deflate expands at most ~1032x, LZF far less; a
+# real shard is about 4x. Bounds the work of reading a shard to a multiple of its size on disk.
+MAX_EXPANSION = 1100
+ALLOWED_FILTERS = {1: "deflate", 2: "shuffle", 3: "fletcher32", 32000: "lzf"}  # what the writer uses
+PER_SHARD_ATTRS = ("shard_id", "n_samples", "keys")  # root attributes that differ between shards of one build
 TOL_UNIT = 1e-3  # | |n| - 1 |
 TOL_INSIDE = 1e-3  # n.x - b for start/goal [m]
 STAGE_NAMES = ("tiles", "queries", "paths", "corridors", "labels")  # pipeline.records.STAGES (storage stays import-free of it)
@@ -44,17 +54,157 @@ class _Report:
         self.counts: dict[str, int] = {}
 
     def add(self, msg: str, kind: str | None = None) -> None:
-        kind = kind or msg
+        kind = clip(kind or msg)
         c = self.counts.get(kind, 0)
         self.counts[kind] = c + 1
         if c < MAX_PER_KIND:
-            self.lines.append(f"{self.name}: {msg}")
+            self.lines.append(clip(f"{self.name}: {msg}"))
 
     def finish(self) -> list[str]:
         for kind, c in self.counts.items():
             if c > MAX_PER_KIND:
                 self.lines.append(f"{self.name}: ... and {c - MAX_PER_KIND} more of: {kind}")
         return self.lines
+
+
+def clip(text: str, limit: int = MAX_LINE) -> str:
+    """`text` on one line of at most `limit` characters (a file's values can be megabytes long)."""
+    text = text.replace("\r", "\\r").replace("\n", "\\n")
+    return text if len(text) <= limit else f"{text[: limit - 40]}... ({len(text)} characters)"
+
+
+# ---------------------------------------------------------------------------------------------
+# structure: what HDF5 allows and the contract does not (checked from metadata, before any data is read)
+
+_LINK_KINDS = {h5py.h5l.TYPE_SOFT: "soft link", h5py.h5l.TYPE_EXTERNAL: "external link"}
+
+
+def _link_problem(grp: h5py.Group, name: bytes, path: str) -> tuple[str, str] | None:
+    """A problem line for a link that is not a hard link (never followed), else None."""
+    kind = grp.id.links.get_info(name).type
+    if kind == h5py.h5l.TYPE_HARD:
+        return None
+    what = _LINK_KINDS.get(kind, f"user-defined link (type {kind})")
+    try:
+        val = grp.id.links.get_val(name)
+        target = ":".join(v.decode("utf-8", "replace") for v in val) if isinstance(val, tuple) else \
+            val.decode("utf-8", "replace") if isinstance(val, bytes) else ""
+    except Exception:  # noqa: BLE001 - a user-defined link has no value h5py can show
+        target = ""
+    return what, f"{path}: {what}{f' to {target}' if target else ''}: not allowed in a shard (only hard links; it is not followed)"
+
+
+def _attr_problems(obj: Any, path: str) -> list[tuple[str, str]]:
+    """Attributes of `obj` that are too many or too large, found before their values are read."""
+    out: list[tuple[str, str]] = []
+    n = h5py.h5o.get_info(obj.id).num_attrs
+    if n > MAX_ATTRS:
+        return [("too many attributes", f"{path}: {n} attributes, at most {MAX_ATTRS} allowed")]
+    for i in range(n):
+        aid = h5py.h5a.open(obj.id, index=i)
+        name = aid.get_name().decode("utf-8", "replace")
+        where = f"{path.rstrip('/')}/@{name}" if path != "/" else f"attribute {name}"
+        size = aid.get_storage_size()
+        if size > MAX_ATTR_BYTES:
+            out.append(("attribute too large", f"{where}: {size} bytes, at most {MAX_ATTR_BYTES} allowed; not read"))
+            continue
+        if h5py.check_vlen_dtype(aid.dtype) is not None or h5py.check_string_dtype(aid.dtype) is not None:
+            v = obj.attrs[name]  # variable-length data sits in the file's heap: bounded by the file size
+            length = sum(len(x) for x in np.ravel(v) if isinstance(x, (str, bytes))) if isinstance(v, np.ndarray) \
+                else len(v) if isinstance(v, (str, bytes)) else 0
+            if length > MAX_ATTR_BYTES:
+                out.append(("attribute too large", f"{where}: {length} characters, at most {MAX_ATTR_BYTES} allowed"))
+    return out
+
+
+def _dataset_problems(ds: h5py.Dataset, path: str, file_size: int) -> list[tuple[str, str]]:
+    """Storage of one dataset that a reader could not serve as stored data: virtual, external, unwritten
+    (read as fill value), larger than the file, or filters the writer never uses."""
+    dcpl = ds.id.get_create_plist()
+    layout = dcpl.get_layout()
+    if layout == h5py.h5d.VIRTUAL:
+        return [("virtual dataset", f"{path}: virtual dataset (data mapped from other files): not allowed in a shard")]
+    if dcpl.get_external_count() > 0:
+        files = ", ".join(dcpl.get_external(i)[0].decode("utf-8", "replace") for i in range(dcpl.get_external_count()))
+        return [("external storage", f"{path}: data stored in external file(s) {files}: not allowed in a shard")]
+    if ds.shape is None:
+        return [("null dataspace", f"{path}: dataset without a dataspace (no shape)")]
+    dt = ds.dtype
+    if h5py.check_string_dtype(dt) is None and (dt.kind not in "biufc" or dt.names is not None or dt.subdtype is not None):
+        return [("dtype", f"{path}: dtype {dt} not allowed (numbers, booleans, UTF-8 strings)")]
+    size = int(np.prod(ds.shape, dtype=object))
+    tid = ds.id.get_type()
+    variable = tid.get_class() == h5py.h5t.VLEN or (tid.get_class() == h5py.h5t.STRING and tid.is_variable_str())
+    # a variable-length element is stored as a heap reference: length (4), heap address, object index (4)
+    elem = 8 + ds.file.id.get_create_plist().get_sizes()[0] if variable else tid.get_size()
+    declared = size * elem
+    stored = ds.id.get_storage_size()
+    out: list[tuple[str, str]] = []
+    for i in range(dcpl.get_nfilters()):
+        fid = dcpl.get_filter(i)[0]
+        if fid not in ALLOWED_FILTERS:
+            out.append(("filter", f"{path}: HDF5 filter {fid} not allowed (only {', '.join(ALLOWED_FILTERS.values())})"))
+    if size == 0:
+        return out
+    if stored > file_size:
+        out.append(("oversize", f"{path}: {stored} bytes of storage in a file of {file_size} bytes"))
+    elif layout == h5py.h5d.CHUNKED:
+        chunks = ds.chunks
+        want = int(np.prod([-(-n // c) for n, c in zip(ds.shape, chunks)], dtype=object))
+        have = ds.id.get_num_chunks()
+        if have != want:
+            out.append(("unwritten", f"{path}: shape {ds.shape} needs {want} chunks, {have} stored "
+                                     "(unwritten data reads as the fill value)"))
+        elif declared > MAX_EXPANSION * max(stored, 1):
+            out.append(("oversize", f"{path}: shape {ds.shape} ({declared} bytes) from {stored} stored bytes "
+                                    f"(more than {MAX_EXPANSION}x expansion)"))
+    elif stored != declared:
+        out.append(("unwritten", f"{path}: shape {ds.shape} declares {declared} bytes, {stored} stored "
+                                 "(unwritten data reads as the fill value)"))
+    elif layout == h5py.h5d.CONTIGUOUS and (ds.id.get_offset() or 0) + stored > file_size:
+        out.append(("oversize", f"{path}: data at bytes {ds.id.get_offset()}..{ds.id.get_offset() + stored} "
+                                f"past the end of the file ({file_size} bytes)"))
+    return out
+
+
+def check_structure(f: h5py.File, file_size: int) -> list[tuple[str, str]]:
+    """(kind, line) for everything in the file a shard may not hold, from metadata only.
+
+    Links other than hard links (soft, external, user-defined) are reported and never followed; so
+    are objects reachable by two names, virtual datasets, external storage, datasets whose storage is
+    not fully written or larger than the file (or than MAX_EXPANSION times their compressed bytes),
+    unknown filters, and oversized or too many attributes. Work is bounded by MAX_OBJECTS objects.
+    """
+    out: list[tuple[str, str]] = _attr_problems(f, "/")
+    seen: dict[int, str] = {h5py.h5o.get_info(f.id).addr: "/"}
+    stack: list[tuple[str, h5py.Group]] = [("", f)]
+    count = 0
+    while stack:
+        prefix, grp = stack.pop()
+        for name in grp.id.__iter__():
+            path = f"{prefix}/{name.decode('utf-8', 'replace')}"
+            problem = _link_problem(grp, name, path)
+            if problem is not None:
+                out.append(problem)
+                continue
+            count += 1
+            if count > MAX_OBJECTS:
+                out.append(("too many objects", f"more than {MAX_OBJECTS} groups and datasets; not checked further"))
+                return out
+            obj = grp[name]
+            addr = h5py.h5o.get_info(obj.id).addr
+            if addr in seen:
+                out.append(("alias", f"{path}: the same object as {seen[addr]} (a second hard link): not allowed"))
+                continue
+            seen[addr] = path
+            out += _attr_problems(obj, path)
+            if isinstance(obj, h5py.Group):
+                stack.append((path, obj))
+            elif isinstance(obj, h5py.Dataset):
+                out += _dataset_problems(obj, path, file_size)
+            else:
+                out.append(("object", f"{path}: {type(obj).__name__} not allowed in a shard"))
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -278,6 +428,14 @@ def _check_invariants(f: h5py.File, rep: _Report) -> dict[str, Any]:
 def _validate_shard(path: Path, expect_sha256: str | None, name: str) -> tuple[list[str], dict[str, Any]]:
     rep = _Report(name)
     info: dict[str, Any] = {}
+    try:
+        st = os.stat(path)
+    except OSError as e:
+        rep.add(f"cannot read: {e}")
+        return rep.finish(), info
+    if not stat.S_ISREG(st.st_mode):
+        rep.add("not a regular file")  # a FIFO or device would block the reader
+        return rep.finish(), info
     if expect_sha256 is not None:
         from storage.shard import sha256_file
 
@@ -295,8 +453,17 @@ def _validate_shard(path: Path, expect_sha256: str | None, name: str) -> tuple[l
         return rep.finish(), info
     try:
         with f:
+            structure = check_structure(f, st.st_size)
+            for kind, line in structure:
+                rep.add(line, kind)
+            if structure:
+                rep.add("not read further (structure problems above)")
+                return rep.finish(), info
             desc = describe_shard(f)
             info["attrs"] = desc["attributes"]
+            for k, v in desc["attributes"].items():
+                if not _finite(v):
+                    rep.add(f"attribute {k}: {v} not finite", "attribute not finite")
             if _check_layout(desc, rep):
                 info.update(_check_invariants(f, rep))
             else:
@@ -304,6 +471,15 @@ def _validate_shard(path: Path, expect_sha256: str | None, name: str) -> tuple[l
     except Exception as e:  # noqa: BLE001 - a damaged chunk, bad attribute, ...
         rep.add(f"cannot read: {type(e).__name__}: {e}")
     return rep.finish(), info
+
+
+def _finite(v: Any) -> bool:
+    """No NaN/inf in a JSON-able attribute value (NaN passes every JSON Schema bound)."""
+    if isinstance(v, float):
+        return bool(np.isfinite(v))
+    if isinstance(v, list):
+        return all(_finite(x) for x in v)
+    return True
 
 
 def validate_shard(path: Path, expect_sha256: str | None = None, name: str | None = None) -> list[str]:
@@ -337,14 +513,57 @@ def _safe_shard_path(folder: Path, rel: str) -> tuple[Path | None, str | None]:
 
 
 class _DatasetState:
-    """What the per-entry checks share: listed files, ids, tile owners, (M_max, F_max, kappa)."""
+    """What the per-entry checks share: listed files, ids, tile owners, the shared root attributes."""
 
     def __init__(self) -> None:
         self.listed: set[Path] = set()
         self.listed_rel: set[str] = set()
         self.seen_ids: dict[Any, int] = {}
         self.tile_owner: dict[str, str] = {}
-        self.dims: tuple[tuple[Any, ...], str] | None = None
+        self.shared: list[tuple[str, dict[str, Any]]] = []  # (rel, root attributes but PER_SHARD_ATTRS)
+
+
+def entry_attr_problems(e: dict[str, Any], attrs: dict[str, Any]) -> list[str]:
+    """Where a shard's root attributes contradict its manifest entry (id, n_samples, stage keys)."""
+    out = []
+    sid = e.get("id")
+    if "shard_id" in attrs and sid is not None and attrs["shard_id"] != sid:
+        out.append(f"shard_id attribute {attrs['shard_id']!r} != manifest id {sid!r}")
+    n_attr = attrs.get("n_samples")
+    if "n_samples" in e and n_attr is not None and n_attr != e["n_samples"]:
+        out.append(f"n_samples attribute {n_attr} != manifest {e['n_samples']}")
+    if isinstance(e.get("keys"), dict) and "keys" in attrs:
+        try:
+            keys = json.loads(attrs["keys"]) if isinstance(attrs["keys"], str) else attrs["keys"]
+        except ValueError:
+            keys = attrs["keys"]
+        if keys != e["keys"]:
+            diff = sorted(k for k in set(e["keys"]) | set(keys if isinstance(keys, dict) else {})
+                          if not isinstance(keys, dict) or keys.get(k) != e["keys"].get(k))
+            out.append(f"stage keys attribute differs from the manifest entry (stages {diff}): built by another build")
+    return out
+
+
+def shared_attrs(attrs: dict[str, Any]) -> dict[str, Any]:
+    """The root attributes every shard of one build has equal (all but PER_SHARD_ATTRS)."""
+    return {k: v for k, v in attrs.items() if k not in PER_SHARD_ATTRS}
+
+
+def shared_attr_problems(shards: list[tuple[str, dict[str, Any]]]) -> list[str]:
+    """Lines for shards whose shared root attributes differ from the other shards' (the most common value
+    of each attribute, ties to the first listed shard, is the reference)."""
+    names = sorted({k for _, a in shards for k in a})
+    out = []
+    for k in names:
+        vals = [json.dumps(a[k], sort_keys=True) if k in a else None for _, a in shards]
+        best = max(dict.fromkeys(vals), key=vals.count)  # first of the most common
+        ref = shards[vals.index(best)][0]
+        for (rel, a), v in zip(shards, vals):
+            if v != best:
+                have = "missing" if v is None else f"= {v}"
+                other = "do not have it" if best is None else f"have {best}"
+                out.append(clip(f"{rel}: attribute {k} {have}, other shards {other} ({ref}): not from the same build"))
+    return out
 
 
 def _check_entry(folder: Path, k: int, e: dict[str, Any], st: _DatasetState) -> list[str]:
@@ -362,17 +581,17 @@ def _check_entry(folder: Path, k: int, e: dict[str, Any], st: _DatasetState) -> 
     if p.resolve() in st.listed:
         return lines + [f"{rel}: listed twice in manifest"]
     st.listed.add(p.resolve())
-    if not p.is_file():
+    if not p.exists():
         return lines + [f"{rel}: listed in manifest but missing"]
+    if p.is_file() and isinstance(e.get("bytes"), int) and p.stat().st_size != e["bytes"]:
+        lines.append(f"{rel}: {p.stat().st_size} bytes, manifest says {e['bytes']}")
     sha = e.get("sha256") if isinstance(e.get("sha256"), str) else None
     problems, info = _validate_shard(p, sha, rel)
     lines += problems
     attrs = info.get("attrs") or {}
-    n_attr = attrs.get("n_samples")
-    if "n_samples" in e and n_attr is not None and n_attr != e["n_samples"]:
-        lines.append(f"{rel}: n_samples attribute {n_attr} != manifest {e['n_samples']}")
-    if "shard_id" in attrs and sid is not None and attrs["shard_id"] != sid:
-        lines.append(f"{rel}: shard_id attribute {attrs['shard_id']!r} != manifest id {sid!r}")
+    lines += [clip(f"{rel}: {x}") for x in entry_attr_problems(e, attrs)]
+    if attrs:
+        st.shared.append((rel, shared_attrs(attrs)))
     if "tile_ids" not in info:  # invariants were not checked: the file is already reported
         return lines
     if "n_rejects" in e:
@@ -381,32 +600,56 @@ def _check_entry(folder: Path, k: int, e: dict[str, Any], st: _DatasetState) -> 
         if R != e["n_rejects"]:
             lines.append(f"{rel}: {R} rejects stored, manifest says {e['n_rejects']}")
     if isinstance(e.get("tiles"), list) and sorted(map(str, e["tiles"])) != sorted(info["tile_ids"]):
-        lines.append(f"{rel}: manifest tiles differ from /tiles/tile_id {sorted(info['tile_ids'])[:5]}")
+        lines.append(clip(f"{rel}: manifest tiles differ from /tiles/tile_id {sorted(info['tile_ids'])[:5]}"))
     for t in info["tile_ids"]:
         if t in st.tile_owner:
-            lines.append(f"{rel}: tile id {t!r} also in {st.tile_owner[t]}")
+            lines.append(clip(f"{rel}: tile id {t!r} also in {st.tile_owner[t]}"))
         st.tile_owner.setdefault(t, rel)
-    dims = tuple(attrs.get(a) for a in ("M_max", "F_max", "kappa"))
-    if st.dims is None:
-        st.dims = (dims, rel)
-    elif dims != st.dims[0]:
-        lines.append(f"{rel}: (M_max, F_max, kappa) = {dims} differs from {st.dims[0]} of {st.dims[1]}")
     return lines
+
+
+def load_manifest_json(folder: Path, path_patterns: bool = True) -> tuple[Any, list[str]]:
+    """(parsed manifest.json or None, problem lines: unreadable, not JSON, schema violations).
+
+    `path_patterns=False` leaves out pattern violations of shards[].path, for callers that pass every
+    path through the path resolver (whose line says why: absolute, '..', not under shards/).
+    """
+    path = Path(folder) / "manifest.json"
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        return None, ["manifest.json: missing"]
+    except OSError as e:
+        return None, [clip(f"manifest.json: cannot read: {e}")]
+    if raw.startswith(b"\xef\xbb\xbf"):
+        return None, ["manifest.json: not valid JSON: starts with a UTF-8 byte order mark (save it without one)"]
+    try:
+        manifest = json.loads(raw.decode("utf-8"))
+    except RecursionError:
+        return None, ["manifest.json: not valid JSON: nested too deeply"]
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        return None, [clip(f"manifest.json: not valid JSON: {e}")]
+    lines = []
+    try:
+        errors = sorted(jsonschema.Draft202012Validator(load_schema("manifest")).iter_errors(manifest),
+                        key=lambda err: [str(x) for x in err.absolute_path])
+        for err in errors:
+            where = [str(x) for x in err.absolute_path]
+            if not path_patterns and err.validator == "pattern" and len(where) == 3 and where[::2] == ["shards", "path"]:
+                continue
+            loc = "/".join(where)
+            lines.append(clip(f"manifest.json: {loc or '(root)'}: {err.message}"))
+    except RecursionError:
+        lines.append("manifest.json: nested too deeply")
+    return manifest, lines
 
 
 def validate_dataset(folder: Path) -> list[str]:
     """Problems of a dataset folder (manifest.json + shards/*.h5), one line each; [] if valid."""
     folder = Path(folder)
-    lines: list[str] = []
-    try:
-        manifest = json.loads((folder / "manifest.json").read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        return ["manifest.json: missing"]
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        return [f"manifest.json: not valid JSON: {e}"]
-    for err in jsonschema.Draft202012Validator(load_schema("manifest")).iter_errors(manifest):
-        loc = "/".join(str(x) for x in err.absolute_path)
-        lines.append(f"manifest.json: {loc or '(root)'}: {err.message}")
+    manifest, lines = load_manifest_json(folder)
+    if manifest is None:
+        return lines
     entries = manifest.get("shards") if isinstance(manifest, dict) else None
     if not isinstance(entries, list):
         return lines
@@ -418,7 +661,8 @@ def validate_dataset(folder: Path) -> list[str]:
         try:
             lines += _check_entry(folder, k, e, st)
         except Exception as ex:  # noqa: BLE001 - odd manifest values or files must not crash the validator
-            lines.append(f"{e['path']}: cannot check: {type(ex).__name__}: {ex}")
+            lines.append(clip(f"{e['path']}: cannot check: {type(ex).__name__}: {ex}"))
+    lines += shared_attr_problems(st.shared)
     shards_dir = folder / "shards"
     if shards_dir.is_dir():
         for p in sorted(shards_dir.rglob("*")):
