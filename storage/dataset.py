@@ -14,7 +14,8 @@ Usage (batched reads, the fast path: one read per dataset per shard for a whole 
 File handles are opened lazily in each process on first access and reopened when os.getpid()
 changes (DataLoader workers after fork); they are never pickled. Uncompressed contiguous datasets
 (compression "none") are read through a read-only memory map of the file, compressed ones through
-h5py fancy indexing (sorted unique rows).
+h5py fancy indexing (sorted unique rows). At most `max_open_shards` shards are open per process
+(LRU); a batch reads the open ones first, and a reopened uncompressed shard is one open + mmap.
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ from storage.validate import (
     clip,
     describe_shard,
     entry_attr_problems,
+    layout_signature,
     load_manifest_json,
     load_schema,
     shared_attrs,
@@ -59,7 +61,10 @@ SMALL_FIELDS = ("tile", "start", "goal", "n_faces", "n_segments", "ref_times", "
 BIG_FIELDS = {"native": ("hpolys", "coeffs"), "allocnet": ("hpolys",)}
 INT_FIELDS = ("tile", "n_faces", "n_segments")  # returned as int64
 RDCC_BYTES = 16 << 20  # HDF5 chunk cache per dataset (compressed shards)
-MAX_OPEN_SHARDS = 64  # open shards per process (2 file descriptors each: the HDF5 file and its memory map)
+# Open shards per process, at most 2 file descriptors each (its memory map, its HDF5 file). "auto": a
+# quarter of the process's open-file limit (64 under `ulimit -n 256`, 256 under 1024), at most 4096.
+MAX_OPEN_SHARDS = "auto"
+AUTO_OPEN = (64, 4096)
 VERIFY = (None, "sha256")
 
 
@@ -68,34 +73,63 @@ class ShardReadError(ValueError):
 
 
 class _ShardReader:
-    """Row access to the /samples datasets of one shard, opened in the current process."""
+    """Row access to the /samples datasets of one shard, opened in the current process.
 
-    def __init__(self, path: Path, size: int | None = None) -> None:
+    Contiguous uncompressed datasets are read through one read-only memory map of the file (one file
+    descriptor); the HDF5 file is opened only for what the map cannot serve (compressed data, finding
+    the datasets' offsets), so a shard reopened after eviction costs an open and an mmap. `layout` (name
+    -> (offset, dtype, shape) or None for "use HDF5") outlives the reader, so a reopen needs no HDF5.
+    `stamp` (size, inode, mtime) is the file's at dataset open: a file replaced since is refused.
+    """
+
+    def __init__(self, path: Path, stamp: tuple[int, int, int] | None, layout: dict[str, Any],
+                 populate: bool = True) -> None:
         self.path = path
-        if size is not None and os.stat(path).st_size != size:
-            raise ShardReadError(f"{path}: changed since the dataset was opened ({os.stat(path).st_size} bytes, "
-                                 f"was {size})")
-        self.file = h5py.File(path, "r", rdcc_nbytes=RDCC_BYTES, rdcc_nslots=10007)
+        self._file: h5py.File | None = None
         self._map: mmap.mmap | None = None
         self._arrays: dict[str, Any] = {}
+        self._layout = layout
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            st = os.fstat(fd)
+            if stamp is not None and (st.st_size, st.st_ino, st.st_mtime_ns) != stamp:
+                raise ShardReadError(f"{path}: changed since the dataset was opened")
+            if st.st_size:
+                # MAP_POPULATE (first open in a process): map the whole (immutable) shard at once instead
+                # of faulting per page; a reopen after eviction faults in only the pages it reads
+                flags = mmap.MAP_SHARED | (getattr(mmap, "MAP_POPULATE", 0) if populate else 0)
+                self._map = mmap.mmap(fd, 0, flags=flags, prot=mmap.PROT_READ)
+        finally:
+            os.close(fd)  # the map keeps its own descriptor
+
+    @property
+    def file(self) -> h5py.File:
+        if self._file is None:
+            self._file = h5py.File(self.path, "r", rdcc_nbytes=RDCC_BYTES, rdcc_nslots=10007)
+        return self._file
 
     def array(self, name: str) -> Any:
         """A numpy view (memory map) for contiguous uncompressed data, else the h5py dataset."""
         a = self._arrays.get(name)
         if a is None:
-            ds = self.file["samples"][name]
-            offset = ds.id.get_offset() if ds.chunks is None and ds.dtype.kind in "biuf" else None
-            if offset is not None and ds.size > 0:
-                if self._map is None:
-                    with open(self.path, "rb") as fh:
-                        # MAP_POPULATE: map the whole (immutable) shard at once instead of faulting per page
-                        flags = mmap.MAP_SHARED | getattr(mmap, "MAP_POPULATE", 0)
-                        self._map = mmap.mmap(fh.fileno(), 0, flags=flags, prot=mmap.PROT_READ)
-                a = np.frombuffer(self._map, dtype=ds.dtype, count=ds.size, offset=offset).reshape(ds.shape)
+            if name not in self._layout:
+                ds = self.file["samples"][name]
+                offset = ds.id.get_offset() if ds.chunks is None and ds.dtype.kind in "biuf" else None
+                mappable = offset is not None and ds.size > 0 and self._map is not None
+                self._layout[name] = (offset, ds.dtype, ds.shape) if mappable else None
+            lay = self._layout[name]
+            if lay is not None:
+                offset, dtype, shape = lay
+                a = np.frombuffer(self._map, dtype=dtype, count=int(np.prod(shape)), offset=offset).reshape(shape)
             else:
-                a = ds
+                a = self.file["samples"][name]
             self._arrays[name] = a
         return a
+
+    def read(self, name: str) -> np.ndarray:
+        """A whole /samples dataset, in memory."""
+        a = self.array(name)
+        return np.array(a) if isinstance(a, np.ndarray) else a[()]
 
     def take(self, name: str, rows: np.ndarray) -> np.ndarray:
         """Rows (sorted ascending, may repeat) of a /samples dataset."""
@@ -109,10 +143,12 @@ class _ShardReader:
 
     def close(self) -> None:
         self._arrays.clear()
-        try:
-            self.file.close()
-        except Exception:  # noqa: BLE001 - closing a handle of a dead process
-            pass
+        if self._file is not None:
+            try:
+                self._file.close()
+            except Exception:  # noqa: BLE001 - closing a handle of a dead process
+                pass
+            self._file = None
         if self._map is not None:
             try:
                 self._map.close()
@@ -165,32 +201,35 @@ class ShardDataset(Dataset):
     file; layout, and root attributes against the manifest entry and the other shards; ids and tile ids
     unique); `verify="sha256"` also reads every shard once to compare its checksum with the manifest.
     Any problem is a ShardReadError of one line naming manifest.json or the shard. At most
-    `max_open_shards` shards are open per process (least recently used closed first; None: no bound),
-    so any number of shards reads under an ordinary open-file limit.
+    `max_open_shards` shards are open per process (least recently used closed first; "auto": a quarter
+    of the process's open-file limit; None: no bound), so any number of shards reads under an ordinary
+    open-file limit.
     """
 
     def __init__(self, root: str | Path, layout: str = "native", environments: Sequence[str] | None = None,
                  indices: Sequence[int] | np.ndarray | None = None, verify: str | None = None,
-                 max_open_shards: int | None = MAX_OPEN_SHARDS) -> None:
+                 max_open_shards: int | str | None = MAX_OPEN_SHARDS) -> None:
         if layout not in ("native", "allocnet"):
             raise ValueError(f"layout {layout!r}: expected 'native' or 'allocnet'")
         if verify not in VERIFY:
             raise ValueError(f"verify {verify!r}: expected one of {list(VERIFY)}")
-        if max_open_shards is not None and max_open_shards < 1:
-            raise ValueError(f"max_open_shards {max_open_shards}: expected a positive number or None")
+        if max_open_shards != "auto" and max_open_shards is not None and (
+                not isinstance(max_open_shards, int) or max_open_shards < 1):
+            raise ValueError(f"max_open_shards {max_open_shards!r}: expected a positive number, 'auto' or None")
         self.root = Path(root)
         self.layout = layout
         self.environments = tuple(environments) if environments is not None else None
         self.max_open_shards = max_open_shards
         entries = _manifest_entries(self.root)
         self.paths: list[Path] = []
-        self._sizes: list[int] = []
+        self._stamps: list[tuple[int, int, int]] = []
         counts, tile_ids, tile_envs, sample_tiles, tile_first = [], [], [], [], []
         dims: tuple[int, int, int] | None = None
         seen_ids: dict[str, int] = {}
         seen_paths: dict[Path, int] = {}
         tile_owner: dict[str, str] = {}
         first: tuple[str, dict[str, Any]] | None = None
+        signatures: set[tuple] = set()  # layouts that passed the JSON Schema (shared attributes compared below)
         for k, e in enumerate(entries):
             rel = e["path"]
             if e["id"] in seen_ids:
@@ -204,7 +243,7 @@ class ShardDataset(Dataset):
                 raise ShardReadError(f"manifest.json: shards/{k}/path {rel!r}: listed twice "
                                      f"(also shards/{seen_paths[p.resolve()]})")
             seen_paths[p.resolve()] = k
-            h = _open_header(p, rel, e, verify)
+            h = _open_header(p, rel, e, verify, signatures)
             if first is None:
                 first = (rel, h.shared)
             elif h.shared != first[1]:
@@ -225,7 +264,7 @@ class ShardDataset(Dataset):
             tile_envs += h.tile_envs
             counts.append(len(h.sample_tile))
             self.paths.append(p)
-            self._sizes.append(h.size)
+            self._stamps.append(h.stamp)
         self.M_max, self.F_max, self.kappa = dims if dims is not None else (0, 0, 0)
         self.tile_ids: list[str] = tile_ids
         self.tile_environments: list[str] = tile_envs
@@ -246,27 +285,36 @@ class ShardDataset(Dataset):
         self._sel = sel
         self._pid: int | None = None
         self._readers: OrderedDict[int, _ShardReader] = OrderedDict()
+        self._layouts: dict[int, dict[str, Any]] = {}  # per shard: where its datasets are (kept across reopen)
+        self._max_open: int | None = None
         self._small: dict[str, np.ndarray] | None = None
 
     # -- process-local handles -------------------------------------------------------------------
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
-        state["_readers"], state["_pid"], state["_small"] = OrderedDict(), None, None
+        state["_readers"], state["_pid"], state["_small"], state["_layouts"] = OrderedDict(), None, None, {}
         return state
 
     def _reader(self, s: int) -> _ShardReader:
         """The open reader of shard s in this process; opening one may close the least recently used."""
         pid = os.getpid()
         if self._pid != pid:  # new process (fork): never use the parent's handles
-            self._readers, self._pid = OrderedDict(), pid
+            self._readers, self._pid, self._layouts = OrderedDict(), pid, {}
+            self._max_open = _resolve_max_open(self.max_open_shards)
         r = self._readers.get(s)
         if r is not None:
             self._readers.move_to_end(s)
             return r
-        while self.max_open_shards is not None and len(self._readers) >= self.max_open_shards:
+        while self._max_open is not None and len(self._readers) >= self._max_open:
             self._readers.popitem(last=False)[1].close()
-        r = self._readers[s] = _ShardReader(self.paths[s], self._sizes[s])
+        layout = self._layouts.setdefault(s, {})
+        r = self._readers[s] = _ShardReader(self.paths[s], self._stamps[s], layout, populate=not layout)
         return r
+
+    @property
+    def max_open(self) -> int | None:
+        """The bound on open shards in this process (max_open_shards, "auto" resolved)."""
+        return _resolve_max_open(self.max_open_shards)
 
     @property
     def open_shards(self) -> int:
@@ -305,8 +353,8 @@ class ShardDataset(Dataset):
             parts: dict[str, list[np.ndarray]] = {k: [] for k in SMALL_FIELDS}
             for s in range(len(self.paths)):
                 with _naming(self.paths[s]):
-                    grp = self._reader(s).file["samples"]
-                    fields = {k: grp[k][()] for k in SMALL_FIELDS}
+                    reader = self._reader(s)
+                    fields = {k: reader.read(k) for k in SMALL_FIELDS}
                     _check_small(fields, self.M_max, self.F_max)
                 for k, v in fields.items():
                     parts[k].append(v.astype(np.int64) + self._tile_first[s] if k == "tile" else v)
@@ -349,6 +397,9 @@ class ShardDataset(Dataset):
             if transpose:
                 shape = (shape[1], shape[2], shape[0])
             bufs[name] = np.empty((len(gs),) + shape, np.float32 if name == "hpolys" else np.float64)
+        # shards open in this process first: with more shards in a batch than max_open_shards, the ones
+        # a miss evicts are then those already read (a scan in shard order would miss every time)
+        runs.sort(key=lambda run: run[0] not in self._readers)
         for s, lo, hi, rows in runs:
             with _naming(self.paths[s]):
                 reader = self._reader(s)
@@ -379,6 +430,17 @@ class ShardDataset(Dataset):
         }
 
 
+def _resolve_max_open(value: int | str | None) -> int | None:
+    """max_open_shards for this process: "auto" from its open-file limit (soft RLIMIT_NOFILE)."""
+    if value != "auto":
+        return value  # type: ignore[return-value]
+    import resource
+
+    soft = resource.getrlimit(resource.RLIMIT_NOFILE)[0]
+    lo, hi = AUTO_OPEN
+    return hi if soft == resource.RLIM_INFINITY else min(hi, max(lo, soft // 4))
+
+
 def _manifest_entries(root: Path) -> list[dict[str, Any]]:
     """The shard entries of root/manifest.json, checked against its schema (one line naming the key)."""
     manifest, problems = load_manifest_json(root, path_patterns=False)
@@ -392,7 +454,7 @@ def _manifest_entries(root: Path) -> list[dict[str, Any]]:
 class _Header:
     """What opening checks and keeps of one shard (no per-sample data but the tile column)."""
 
-    size: int
+    stamp: tuple[int, int, int]  # size, inode, mtime (ns)
     dims: tuple[int, int, int]
     shared: dict[str, Any]
     tile_ids: list[str]
@@ -400,8 +462,11 @@ class _Header:
     sample_tile: np.ndarray
 
 
-def _open_header(p: Path, rel: str, e: dict[str, Any], verify: str | None) -> _Header:
-    """Open shard `rel` and run the cheap checks (ShardReadError naming it, the first problem found)."""
+def _open_header(p: Path, rel: str, e: dict[str, Any], verify: str | None, signatures: set[tuple]) -> _Header:
+    """Open shard `rel` and run the cheap checks (ShardReadError naming it, the first problem found).
+
+    The JSON Schema runs once per layout_signature (added to `signatures`); the caller compares every
+    shard's shared attributes with the first shard's, so the values the schema checks are covered."""
     try:
         st = os.stat(p)
     except FileNotFoundError:
@@ -422,15 +487,18 @@ def _open_header(p: Path, rel: str, e: dict[str, Any], verify: str | None) -> _H
         raise ShardReadError(clip(f"{rel}: cannot read shard: {exc}")) from None
     with f, _naming(rel):
         rep = _Report(rel)
-        for kind, line in check_structure(f, st.st_size):
+        datasets: dict[str, Any] = {}
+        for kind, line in check_structure(f, st.st_size, datasets):
             rep.add(line, kind)
         if not rep.lines:
-            desc = describe_shard(f)
+            desc = describe_shard(f, datasets)
             attrs = desc["attributes"]
             for a, v in attrs.items():
                 if not _finite(v):
                     rep.add(f"attribute {a}: {v} not finite")
-            _check_layout(desc, rep)
+            sig = layout_signature(desc)
+            if _check_layout(desc, rep, schema=sig not in signatures) and not rep.lines:
+                signatures.add(sig)
             for line in entry_attr_problems(e, attrs):
                 rep.add(line)
         if rep.lines:
@@ -440,7 +508,7 @@ def _open_header(p: Path, rel: str, e: dict[str, Any], verify: str | None) -> _H
         tile_ids = [str(x) for x in f["tiles/tile_id"].asstr()[()]]
         if len(tile) and (tile.min() < 0 or tile.max() >= len(tile_ids)):
             raise ShardReadError(f"/samples/tile outside 0..{len(tile_ids) - 1}")
-        return _Header(size=st.st_size, dims=(int(attrs["M_max"]), int(attrs["F_max"]), int(attrs["kappa"])),
+        return _Header(stamp=(st.st_size, st.st_ino, st.st_mtime_ns), dims=(int(attrs["M_max"]), int(attrs["F_max"]), int(attrs["kappa"])),
                        shared=shared_attrs(attrs), tile_ids=tile_ids,
                        tile_envs=[str(x) for x in f["tiles/environment"].asstr()[()]], sample_tile=tile)
 

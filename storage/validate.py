@@ -79,14 +79,14 @@ def clip(text: str, limit: int = MAX_LINE) -> str:
 _LINK_KINDS = {h5py.h5l.TYPE_SOFT: "soft link", h5py.h5l.TYPE_EXTERNAL: "external link"}
 
 
-def _link_problem(grp: h5py.Group, name: bytes, path: str) -> tuple[str, str] | None:
+def _link_problem(gid: Any, name: bytes, path: str) -> tuple[str, str] | None:
     """A problem line for a link that is not a hard link (never followed), else None."""
-    kind = grp.id.links.get_info(name).type
+    kind = gid.links.get_info(name).type
     if kind == h5py.h5l.TYPE_HARD:
         return None
     what = _LINK_KINDS.get(kind, f"user-defined link (type {kind})")
     try:
-        val = grp.id.links.get_val(name)
+        val = gid.links.get_val(name)
         target = ":".join(v.decode("utf-8", "replace") for v in val) if isinstance(val, tuple) else \
             val.decode("utf-8", "replace") if isinstance(val, bytes) else ""
     except Exception:  # noqa: BLE001 - a user-defined link has no value h5py can show
@@ -94,14 +94,14 @@ def _link_problem(grp: h5py.Group, name: bytes, path: str) -> tuple[str, str] | 
     return what, f"{path}: {what}{f' to {target}' if target else ''}: not allowed in a shard (only hard links; it is not followed)"
 
 
-def _attr_problems(obj: Any, path: str) -> list[tuple[str, str]]:
-    """Attributes of `obj` that are too many or too large, found before their values are read."""
+def _attr_problems(oid: Any, n: int, path: str) -> list[tuple[str, str]]:
+    """Attributes of object `oid` (n of them) that are too many or too large, found before their values
+    are read (a variable-length value lives in the file's heap, so reading it is bounded by the file)."""
     out: list[tuple[str, str]] = []
-    n = h5py.h5o.get_info(obj.id).num_attrs
     if n > MAX_ATTRS:
         return [("too many attributes", f"{path}: {n} attributes, at most {MAX_ATTRS} allowed")]
     for i in range(n):
-        aid = h5py.h5a.open(obj.id, index=i)
+        aid = h5py.h5a.open(oid, index=i)
         name = aid.get_name().decode("utf-8", "replace")
         where = f"{path.rstrip('/')}/@{name}" if path != "/" else f"attribute {name}"
         size = aid.get_storage_size()
@@ -109,7 +109,7 @@ def _attr_problems(obj: Any, path: str) -> list[tuple[str, str]]:
             out.append(("attribute too large", f"{where}: {size} bytes, at most {MAX_ATTR_BYTES} allowed; not read"))
             continue
         if h5py.check_vlen_dtype(aid.dtype) is not None or h5py.check_string_dtype(aid.dtype) is not None:
-            v = obj.attrs[name]  # variable-length data sits in the file's heap: bounded by the file size
+            v = h5py.AttributeManager(_high_level(oid))[name]
             length = sum(len(x) for x in np.ravel(v) if isinstance(x, (str, bytes))) if isinstance(v, np.ndarray) \
                 else len(v) if isinstance(v, (str, bytes)) else 0
             if length > MAX_ATTR_BYTES:
@@ -117,28 +117,33 @@ def _attr_problems(obj: Any, path: str) -> list[tuple[str, str]]:
     return out
 
 
-def _dataset_problems(ds: h5py.Dataset, path: str, file_size: int) -> list[tuple[str, str]]:
+def _high_level(oid: Any) -> Any:
+    if isinstance(oid, h5py.h5f.FileID):
+        return h5py.File(oid)
+    return h5py.Dataset(oid) if isinstance(oid, h5py.h5d.DatasetID) else h5py.Group(oid)
+
+
+def _dataset_problems(did: Any, path: str, file_size: int, sizeof_addr: int) -> list[tuple[str, str]]:
     """Storage of one dataset that a reader could not serve as stored data: virtual, external, unwritten
     (read as fill value), larger than the file, or filters the writer never uses."""
-    dcpl = ds.id.get_create_plist()
+    dcpl = did.get_create_plist()
     layout = dcpl.get_layout()
     if layout == h5py.h5d.VIRTUAL:
         return [("virtual dataset", f"{path}: virtual dataset (data mapped from other files): not allowed in a shard")]
     if dcpl.get_external_count() > 0:
         files = ", ".join(dcpl.get_external(i)[0].decode("utf-8", "replace") for i in range(dcpl.get_external_count()))
         return [("external storage", f"{path}: data stored in external file(s) {files}: not allowed in a shard")]
-    if ds.shape is None:
-        return [("null dataspace", f"{path}: dataset without a dataspace (no shape)")]
-    dt = ds.dtype
+    if did.get_space().get_simple_extent_type() != h5py.h5s.SIMPLE:
+        return [("dataspace", f"{path}: dataset without a simple dataspace (no shape)")]
+    dt, shape = did.dtype, did.shape
     if h5py.check_string_dtype(dt) is None and (dt.kind not in "biufc" or dt.names is not None or dt.subdtype is not None):
         return [("dtype", f"{path}: dtype {dt} not allowed (numbers, booleans, UTF-8 strings)")]
-    size = int(np.prod(ds.shape, dtype=object))
-    tid = ds.id.get_type()
+    size = int(np.prod(shape, dtype=object))
+    tid = did.get_type()
     variable = tid.get_class() == h5py.h5t.VLEN or (tid.get_class() == h5py.h5t.STRING and tid.is_variable_str())
     # a variable-length element is stored as a heap reference: length (4), heap address, object index (4)
-    elem = 8 + ds.file.id.get_create_plist().get_sizes()[0] if variable else tid.get_size()
-    declared = size * elem
-    stored = ds.id.get_storage_size()
+    declared = size * (8 + sizeof_addr if variable else tid.get_size())
+    stored = did.get_storage_size()
     out: list[tuple[str, str]] = []
     for i in range(dcpl.get_nfilters()):
         fid = dcpl.get_filter(i)[0]
@@ -149,41 +154,45 @@ def _dataset_problems(ds: h5py.Dataset, path: str, file_size: int) -> list[tuple
     if stored > file_size:
         out.append(("oversize", f"{path}: {stored} bytes of storage in a file of {file_size} bytes"))
     elif layout == h5py.h5d.CHUNKED:
-        chunks = ds.chunks
-        want = int(np.prod([-(-n // c) for n, c in zip(ds.shape, chunks)], dtype=object))
-        have = ds.id.get_num_chunks()
+        chunks = dcpl.get_chunk()
+        want = int(np.prod([-(-n // c) for n, c in zip(shape, chunks)], dtype=object))
+        have = did.get_num_chunks()
         if have != want:
-            out.append(("unwritten", f"{path}: shape {ds.shape} needs {want} chunks, {have} stored "
+            out.append(("unwritten", f"{path}: shape {shape} needs {want} chunks, {have} stored "
                                      "(unwritten data reads as the fill value)"))
         elif declared > MAX_EXPANSION * max(stored, 1):
-            out.append(("oversize", f"{path}: shape {ds.shape} ({declared} bytes) from {stored} stored bytes "
+            out.append(("oversize", f"{path}: shape {shape} ({declared} bytes) from {stored} stored bytes "
                                     f"(more than {MAX_EXPANSION}x expansion)"))
     elif stored != declared:
-        out.append(("unwritten", f"{path}: shape {ds.shape} declares {declared} bytes, {stored} stored "
+        out.append(("unwritten", f"{path}: shape {shape} declares {declared} bytes, {stored} stored "
                                  "(unwritten data reads as the fill value)"))
-    elif layout == h5py.h5d.CONTIGUOUS and (ds.id.get_offset() or 0) + stored > file_size:
-        out.append(("oversize", f"{path}: data at bytes {ds.id.get_offset()}..{ds.id.get_offset() + stored} "
+    elif layout == h5py.h5d.CONTIGUOUS and (did.get_offset() or 0) + stored > file_size:
+        out.append(("oversize", f"{path}: data at bytes {did.get_offset()}..{did.get_offset() + stored} "
                                 f"past the end of the file ({file_size} bytes)"))
     return out
 
 
-def check_structure(f: h5py.File, file_size: int) -> list[tuple[str, str]]:
+def check_structure(f: h5py.File, file_size: int, datasets: dict[str, Any] | None = None) -> list[tuple[str, str]]:
     """(kind, line) for everything in the file a shard may not hold, from metadata only.
 
     Links other than hard links (soft, external, user-defined) are reported and never followed; so
     are objects reachable by two names, virtual datasets, external storage, datasets whose storage is
     not fully written or larger than the file (or than MAX_EXPANSION times their compressed bytes),
     unknown filters, and oversized or too many attributes. Work is bounded by MAX_OBJECTS objects.
+    `datasets`, if given, receives describe_shard's {"/path": {"dtype", "shape"}} of every dataset.
     """
-    out: list[tuple[str, str]] = _attr_problems(f, "/")
-    seen: dict[int, str] = {h5py.h5o.get_info(f.id).addr: "/"}
-    stack: list[tuple[str, h5py.Group]] = [("", f)]
+    root = h5py.h5g.open(f.id, b"/")
+    info = h5py.h5o.get_info(root)
+    out: list[tuple[str, str]] = _attr_problems(f.id, info.num_attrs, "/")
+    sizeof_addr = f.id.get_create_plist().get_sizes()[0]
+    seen: dict[int, str] = {info.addr: "/"}
+    stack: list[tuple[str, Any]] = [("", root)]
     count = 0
     while stack:
-        prefix, grp = stack.pop()
-        for name in grp.id.__iter__():
+        prefix, gid = stack.pop()
+        for name in gid:
             path = f"{prefix}/{name.decode('utf-8', 'replace')}"
-            problem = _link_problem(grp, name, path)
+            problem = _link_problem(gid, name, path)
             if problem is not None:
                 out.append(problem)
                 continue
@@ -191,19 +200,22 @@ def check_structure(f: h5py.File, file_size: int) -> list[tuple[str, str]]:
             if count > MAX_OBJECTS:
                 out.append(("too many objects", f"more than {MAX_OBJECTS} groups and datasets; not checked further"))
                 return out
-            obj = grp[name]
-            addr = h5py.h5o.get_info(obj.id).addr
-            if addr in seen:
-                out.append(("alias", f"{path}: the same object as {seen[addr]} (a second hard link): not allowed"))
+            oid = h5py.h5o.open(gid, name)
+            info = h5py.h5o.get_info(oid)
+            if info.addr in seen:
+                out.append(("alias", f"{path}: the same object as {seen[info.addr]} (a second hard link): not allowed"))
                 continue
-            seen[addr] = path
-            out += _attr_problems(obj, path)
-            if isinstance(obj, h5py.Group):
-                stack.append((path, obj))
-            elif isinstance(obj, h5py.Dataset):
-                out += _dataset_problems(obj, path, file_size)
+            seen[info.addr] = path
+            out += _attr_problems(oid, info.num_attrs, path)
+            if info.type == h5py.h5o.TYPE_GROUP:
+                stack.append((path, oid))
+            elif info.type == h5py.h5o.TYPE_DATASET:
+                problems = _dataset_problems(oid, path, file_size, sizeof_addr)
+                out += problems
+                if datasets is not None and not problems:
+                    datasets[path] = {"dtype": _dtype_name(oid.dtype), "shape": list(oid.shape)}
             else:
-                out.append(("object", f"{path}: {type(obj).__name__} not allowed in a shard"))
+                out.append(("object", f"{path}: object type {info.type} (not a group or dataset) not allowed in a shard"))
     return out
 
 
@@ -220,26 +232,52 @@ def _dtype_name(dt: np.dtype) -> str:
     return str(dt)
 
 
-def describe_shard(f: h5py.File) -> dict[str, Any]:
-    """The JSON description of a shard that schemas/shard.schema.json validates."""
-    datasets: dict[str, Any] = {}
+def describe_shard(f: h5py.File, datasets: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The JSON description of a shard that schemas/shard.schema.json validates (`datasets`: as collected
+    by check_structure, else found by visiting the file)."""
+    if datasets is None:
+        datasets = {}
 
-    def visit(name: str, obj: Any) -> None:
-        if isinstance(obj, h5py.Dataset):
-            datasets["/" + name] = {"dtype": _dtype_name(obj.dtype), "shape": list(obj.shape)}
+        def visit(name: str, obj: Any) -> None:
+            if isinstance(obj, h5py.Dataset):
+                datasets["/" + name] = {"dtype": _dtype_name(obj.dtype), "shape": list(obj.shape)}
 
-    f.visititems(visit)
+        f.visititems(visit)
     return {"attributes": {k: jsonable(v) for k, v in f.attrs.items()}, "datasets": datasets}
 
 
 _EXPR = re.compile(r"^(?:(\d+)\*)?([A-Za-z_][A-Za-z_0-9]*)(?:\+(\d+))?$")
 
 
-def _check_layout(desc: dict[str, Any], rep: _Report) -> bool:
-    """Schema validation plus symbolic shapes; True when the layout is sound enough for invariants."""
-    schema = load_schema("shard")
+def layout_signature(desc: dict[str, Any]) -> tuple:
+    """What JSON Schema validation of a description depends on besides attribute values and shape sizes:
+    attribute names and types, dataset names, dtypes and ranks."""
+    return (tuple(sorted((k, type(v).__name__) for k, v in desc["attributes"].items())),
+            tuple(sorted((k, d["dtype"], len(d["shape"])) for k, d in desc["datasets"].items())))
+
+
+_VALIDATORS: dict[str, jsonschema.Draft202012Validator] = {}
+
+
+def _schema_validator(name: str) -> jsonschema.Draft202012Validator:
+    """A validator of load_schema(name), rebuilt when that (cached) document changes."""
+    schema = load_schema(name)
+    v = _VALIDATORS.get(name)
+    if v is None or v.schema is not schema:
+        v = _VALIDATORS[name] = jsonschema.Draft202012Validator(schema)
+    return v
+
+
+def _check_layout(desc: dict[str, Any], rep: _Report, schema: bool = True) -> bool:
+    """Schema validation plus symbolic shapes; True when the layout is sound enough for invariants.
+
+    `schema=False` skips the JSON Schema part, for a description with the layout_signature of one that
+    passed it and whose attribute values are compared with that one's (the reader's fast path).
+    """
     ok = True
-    for err in sorted(jsonschema.Draft202012Validator(schema).iter_errors(desc), key=lambda e: list(map(str, e.path))):
+    errors = _schema_validator("shard").iter_errors(desc) if schema else ()
+    schema = load_schema("shard")
+    for err in sorted(errors, key=lambda e: list(map(str, e.path))):
         ok = False
         p = [str(x) for x in err.absolute_path]
         if err.validator == "required" and p in (["datasets"], ["attributes"]):
@@ -453,13 +491,14 @@ def _validate_shard(path: Path, expect_sha256: str | None, name: str) -> tuple[l
         return rep.finish(), info
     try:
         with f:
-            structure = check_structure(f, st.st_size)
+            datasets: dict[str, Any] = {}
+            structure = check_structure(f, st.st_size, datasets)
             for kind, line in structure:
                 rep.add(line, kind)
             if structure:
                 rep.add("not read further (structure problems above)")
                 return rep.finish(), info
-            desc = describe_shard(f)
+            desc = describe_shard(f, datasets)
             info["attrs"] = desc["attributes"]
             for k, v in desc["attributes"].items():
                 if not _finite(v):
@@ -631,7 +670,7 @@ def load_manifest_json(folder: Path, path_patterns: bool = True) -> tuple[Any, l
         return None, [clip(f"manifest.json: not valid JSON: {e}")]
     lines = []
     try:
-        errors = sorted(jsonschema.Draft202012Validator(load_schema("manifest")).iter_errors(manifest),
+        errors = sorted(_schema_validator("manifest").iter_errors(manifest),
                         key=lambda err: [str(x) for x in err.absolute_path])
         for err in errors:
             where = [str(x) for x in err.absolute_path]

@@ -2,17 +2,25 @@
 
 from __future__ import annotations
 
+import os
 import pickle
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
 import torch
 from torch.utils.data import BatchSampler, DataLoader, RandomSampler
 
 from storage.dataset import SampleBatch, ShardDataset, collate_batch, split_by_tile
-from storage.shard import read_shard
+from storage.manifest import Manifest
+from storage.shard import STR_DTYPE, read_shard, sha256_file
 from synthetic import make_dataset
+
+REPO = Path(__file__).resolve().parent.parent
 
 N_SHARDS, N_TILES, PER_TILE = 4, 3, 10  # 120 samples, 12 tiles
 
@@ -145,3 +153,75 @@ def test_pickle_drops_handles(root: Path) -> None:
     after = clone.get_batch([1, 2, 3])
     for k in before:
         assert torch.equal(before[k], after[k])
+
+
+# ----------------------------------------------------------------------------- bounded open files
+
+N_MANY = 300
+
+
+def many_shards(folder: Path, n: int) -> None:
+    """n valid 2-sample shards: one written by the writer, the rest copies given their own id and tile ids."""
+    make_dataset(folder, n_shards=1, n_tiles=1, per_tile=2, M_max=3, F_max=8, seed=9)
+    m = Manifest.load(folder)
+    first = m.shards[0]
+    for k in range(1, n):
+        sid = f"s{k:04d}"
+        p = folder / "shards" / f"{sid}.h5"
+        shutil.copy(folder / first["path"], p)
+        with h5py.File(p, "r+") as f:
+            f.attrs["shard_id"] = sid
+            del f["tiles/tile_id"]
+            f["tiles"].create_dataset("tile_id", data=np.array([f"{sid}-t000"], dtype=object), dtype=STR_DTYPE)
+        m.shards.append(dict(first, id=sid, path=f"shards/{sid}.h5", tiles=[f"{sid}-t000"], sha256=sha256_file(p),
+                             bytes=p.stat().st_size))
+    m.save(folder)
+
+
+@pytest.fixture(scope="module")
+def many(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    folder = tmp_path_factory.mktemp("many") / "ds"
+    many_shards(folder, N_MANY)
+    return folder
+
+
+def _open_fds() -> int:
+    return len(os.listdir("/proc/self/fd"))
+
+
+def test_open_shards_are_bounded(many: Path) -> None:
+    """Reading every shard keeps at most max_open_shards open (2 descriptors each), least recently used
+    closed first, and serves the stored values (every shard holds the first one's two samples)."""
+    stored = read_shard(many / "shards" / "s0000.h5")["samples"]
+    base = _open_fds()
+    ds = ShardDataset(many, max_open_shards=8)
+    assert _open_fds() == base  # opening checks every shard and keeps none open
+    order = np.random.default_rng(0).permutation(len(ds))
+    for i in range(0, len(ds), 50):
+        b = ds.get_batch(order[i:i + 50])
+        assert ds.open_shards <= 8 and _open_fds() <= base + 2 * 8
+        for k in ("hpolys", "coeffs", "ref_times", "n_segments"):
+            np.testing.assert_array_equal(b[k].numpy(), stored[k][order[i:i + 50] % 2], err_msg=k)
+    assert ds.open_shards == 8
+    ds.close()
+    assert _open_fds() == base
+
+
+def test_dataloader_reads_any_number_of_shards_under_a_low_file_limit(many: Path) -> None:
+    """300 shards through DataLoader(num_workers=2) with RLIMIT_NOFILE 256 (unbounded: 600 descriptors a
+    worker, and the workers hang or fail): the epoch completes and sees every sample once."""
+    code = f"""
+import resource, sys
+resource.setrlimit(resource.RLIMIT_NOFILE, (256, 256))
+import numpy as np, torch
+from torch.utils.data import DataLoader
+from storage.dataset import ShardDataset, collate_batch
+ds = ShardDataset(sys.argv[1])
+seen = torch.cat([b["index"] for b in DataLoader(ds, batch_size=64, shuffle=True, num_workers=2,
+                                                    collate_fn=collate_batch, timeout=60)])
+assert sorted(seen.tolist()) == list(range(len(ds))) == list(range({2 * N_MANY})), len(seen)
+print("read", len(seen))
+"""
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
+    r = subprocess.run([sys.executable, "-c", code, str(many)], capture_output=True, text=True, timeout=240, env=env)
+    assert r.returncode == 0 and f"read {2 * N_MANY}" in r.stdout, r.stderr[-2000:]

@@ -6,7 +6,9 @@ implemented here on the same data, in the same run.
 
     python tests/bench/bench_reader.py [--folder DIR] [--n 100000] [--compressions none,gzip] [--chunk-rows 64]
 
-Prints samples/s of both, the ratio, and bytes per sample on disk. Data is generated once into
+Prints samples/s of both, the ratio, and bytes per sample on disk; also the cost of a bounded number of
+open shards (max_open_shards = 64 and --max-open, both below the shard count, against unbounded, the same
+random batches) and the open time with verify="sha256". Data is generated once into
 --folder (default: a temp folder, deleted afterwards) and reused when present. Figures are for a warm
 page cache (the files were just written or read).
 """
@@ -99,6 +101,7 @@ def main() -> None:
     ap.add_argument("--chunk-rows", type=int, default=64, help="chunk rows along N of compressed datasets")
     ap.add_argument("--batches", type=int, default=100, help="random batches of 256 timed per configuration")
     ap.add_argument("--seed-items", type=int, default=3000, help="items timed with the seed pattern")
+    ap.add_argument("--max-open", type=int, default=16, help="a max_open_shards smaller than the shard count")
     args = ap.parse_args()
     base = args.folder or Path(tempfile.mkdtemp(prefix="bench_reader_"))
     rng = np.random.default_rng(0)
@@ -125,6 +128,23 @@ def main() -> None:
                 r = rate(lambda: [ds.get_batch(b) for b in batches], args.batches * BATCH)
                 results[comp][layout] = r
                 print(f"[{comp}] get_batch random {BATCH} ({layout}): {r:,.0f} samples/s")
+            # the cost of bounded open files: the same random batches with at most `max_open` shards open
+            # (least recently used closed) against unbounded, same run
+            perm = rng.permutation(n)
+            batches = [perm[k * BATCH : (k + 1) * BATCH] for k in range(args.batches)]
+            bounded = {}
+            for max_open in (None, 64, args.max_open):
+                ds_m = ShardDataset(folder, max_open_shards=max_open)
+                ds_m.get_batch(np.arange(0, len(ds_m), 100))
+                bounded[max_open] = rate(lambda: [ds_m.get_batch(b) for b in batches], args.batches * BATCH)
+                ds_m.close()
+            for max_open in (64, args.max_open):
+                print(f"[{comp}] get_batch random {BATCH} (native), max_open_shards={max_open} of {len(files)} shards: "
+                      f"{bounded[max_open]:,.0f} samples/s, unbounded {bounded[None]:,.0f} samples/s "
+                      f"(ratio {bounded[max_open] / bounded[None]:.2f})")
+            t0 = time.perf_counter()
+            ShardDataset(folder, verify="sha256")
+            print(f"[{comp}] dataset open with verify='sha256': {time.perf_counter() - t0:.2f} s")
             from torch.utils.data import DataLoader
 
             dl = DataLoader(ds, batch_size=BATCH, shuffle=True, collate_fn=collate_batch)
