@@ -405,3 +405,44 @@ def test_reader_names_manifest_and_key(ds: Path, case: str, phrase: str) -> None
     assert phrase in msg and "\n" not in msg, msg
     rc, lines, _ = _validate(ds)
     assert rc == 1 and any(line.startswith("manifest.json:") for line in lines), lines
+
+
+# ----------------------------------------------------------------------------- after open; layout
+
+def test_reader_refuses_a_shard_replaced_after_open(ds: Path) -> None:
+    """A shard file replaced (another inode) after the dataset was opened is refused when next opened,
+    not read through offsets found in the old file."""
+    d = ShardDataset(ds, max_open_shards=1)
+    d.get_batch(np.arange(len(d)))
+    tmp = ds / "shards" / "new.tmp"
+    shutil.copy(ds / "shards/s0002.h5", tmp)
+    os.replace(tmp, ds / SHARD)
+    d.get_batch(np.arange(0, 12))  # s0000 (12 samples a shard): the only open one
+    with pytest.raises(ShardReadError, match=f"{SHARD}: changed since the dataset was opened"):
+        d.get_batch(np.arange(12, 24))
+
+
+def _layout_damage(kind: str) -> Callable[[Path], None]:
+    def edit(f: h5py.File, folder: Path) -> str:
+        if kind == "wrong_shape":
+            f["samples/hpolys_"] = _moved(f, "samples/hpolys")[:, :, :-1]
+            f.move("samples/hpolys_", "samples/hpolys")
+        elif kind == "wrong_dtype":
+            f["samples/coeffs"] = _moved(f, "samples/coeffs").astype(np.float32)
+        elif kind == "missing_dataset":
+            del f["samples/coeffs"]
+        elif kind == "wrong_rows":
+            f["samples/n_faces"] = _moved(f, "samples/n_faces")[:-1]
+        elif kind == "bad_kappa":
+            f.attrs["kappa"] = 5
+        return kind
+    return _h5(edit)
+
+
+@pytest.mark.parametrize("kind", ["wrong_shape", "wrong_dtype", "missing_dataset", "wrong_rows", "bad_kappa"])
+def test_reader_refuses_layout_damage_in_a_later_shard(ds: Path, kind: str) -> None:
+    """The JSON Schema runs once per layout at open; a later shard with the first one's layout signature
+    still gets its shapes and attribute values checked (here s0001, after a clean s0000)."""
+    _layout_damage(kind)(ds)
+    with pytest.raises(ShardReadError, match=SHARD):
+        ShardDataset(ds)
