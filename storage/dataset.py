@@ -537,6 +537,21 @@ def _check_small(fields: dict[str, np.ndarray], M_max: int, F_max: int) -> None:
     for k, v in fields.items():
         if v.dtype.kind == "f" and not np.isfinite(v).all():
             raise ShardReadError(f"non-finite values in /samples/{k}")
+    # the masks and labels a training job uses, as validate checks them (vectorised over the shard)
+    used = np.arange(M_max)[None, :] < M[:, None]
+    checks = (("/samples/n_faces", np.where(used, nf >= 4, nf == 0), "< 4 faces in a polytope or not 0 past n_segments"),
+              ("/samples/ref_times", np.where(used, fields["ref_times"] > 0, fields["ref_times"] == 0),
+               "not > 0 before n_segments or not 0 past it"),
+              ("/samples/stop_tokens", fields["stop_tokens"] == (np.arange(M_max)[None, :] >= M[:, None] - 1),
+               "inconsistent with n_segments"))
+    for name, ok, what in checks:
+        bad = np.flatnonzero(~ok.all(axis=1))
+        if len(bad):
+            raise ShardReadError(f"{name} row {bad[0]}: {what}")
+    s = np.where(used, fields["ref_times"], 0).astype(np.float64).sum(axis=1)
+    bad = np.flatnonzero(np.abs(fields["total_time"] - s) > 1e-3 * np.maximum(1.0, s))
+    if len(bad):
+        raise ShardReadError(f"/samples/total_time row {bad[0]}: {fields['total_time'][bad[0]]}, sum of ref_times {s[bad[0]]:.6g}")
 
 
 def split_by_tile(dataset: ShardDataset, fractions: Sequence[float] = (0.8, 0.1, 0.1), seed: int = 0

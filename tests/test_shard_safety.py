@@ -446,3 +446,32 @@ def test_reader_refuses_layout_damage_in_a_later_shard(ds: Path, kind: str) -> N
     _layout_damage(kind)(ds)
     with pytest.raises(ShardReadError, match=SHARD):
         ShardDataset(ds)
+
+
+def _label_damage(kind: str) -> Callable[[Path], None]:
+    def edit(f: h5py.File, folder: Path) -> str:
+        s = f["samples"]
+        M = s["n_segments"][()]
+        r = int(np.flatnonzero((M >= 2) & (M < 5))[0])
+        name, index, value = {
+            "stop_token": ("stop_tokens", (r, 0), 1),
+            "time_past_m": ("ref_times", (r, 4), 0.5),
+            "time_not_positive": ("ref_times", (r, 0), -0.1),
+            "faces_past_m": ("n_faces", (r, 4), 6),
+            "total_time": ("total_time", (r,), 99.0),
+        }[kind]
+        a = s[name][()]
+        a[index] = value
+        s[name][...] = a
+        return f"/samples/{name} row {r}"
+    return _h5(edit)
+
+
+@pytest.mark.parametrize("kind", ["stop_token", "time_past_m", "time_not_positive", "faces_past_m", "total_time"])
+def test_reader_refuses_inconsistent_masks_and_labels(ds: Path, kind: str) -> None:
+    """What a training job uses besides the big arrays (stop tokens, times, face counts, total time) is
+    checked against n_segments when first read (the checksum was updated: only the values tell)."""
+    phrase = _label_damage(kind)(ds)
+    d = ShardDataset(ds)
+    with pytest.raises(ShardReadError, match=f"{SHARD}: {phrase}"):
+        d.get_batch([0])
