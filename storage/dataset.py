@@ -61,10 +61,12 @@ SMALL_FIELDS = ("tile", "start", "goal", "n_faces", "n_segments", "ref_times", "
 BIG_FIELDS = {"native": ("hpolys", "coeffs"), "allocnet": ("hpolys",)}
 INT_FIELDS = ("tile", "n_faces", "n_segments")  # returned as int64
 RDCC_BYTES = 16 << 20  # HDF5 chunk cache per dataset (compressed shards)
-# Open shards per process, at most 2 file descriptors each (its memory map, its HDF5 file). "auto": a
-# quarter of the process's open-file limit (64 under `ulimit -n 256`, 256 under 1024), at most 4096.
+# Open shards per process, one file descriptor each once read (its memory map or its HDF5 file; both
+# while a shard is first read). "auto": half of what the process's open-file limit leaves after 128 for
+# everything else (64 under `ulimit -n 256`, 448 under 1024), at least 16, at most 4096.
 MAX_OPEN_SHARDS = "auto"
-AUTO_OPEN = (64, 4096)
+AUTO_OPEN = (16, 4096)
+AUTO_RESERVE = 128
 VERIFY = (None, "sha256")
 
 
@@ -75,38 +77,61 @@ class ShardReadError(ValueError):
 class _ShardReader:
     """Row access to the /samples datasets of one shard, opened in the current process.
 
-    Contiguous uncompressed datasets are read through one read-only memory map of the file (one file
-    descriptor); the HDF5 file is opened only for what the map cannot serve (compressed data, finding
-    the datasets' offsets), so a shard reopened after eviction costs an open and an mmap. `layout` (name
-    -> (offset, dtype, shape) or None for "use HDF5") outlives the reader, so a reopen needs no HDF5.
-    `stamp` (size, inode, mtime) is the file's at dataset open: a file replaced since is refused.
+    Contiguous uncompressed datasets are read through a read-only memory map of the file, the rest
+    through the HDF5 file; each is opened on first need, and `settle` closes the one a shard does not
+    need, so an open shard holds one file descriptor. `layout` (name -> (offset, dtype, shape), or None
+    for "use HDF5") outlives the reader, so reopening an uncompressed shard after eviction is one open
+    and one mmap. `stamp` (size, inode, mtime) is the file's at dataset open: a file replaced since is
+    refused.
     """
 
     def __init__(self, path: Path, stamp: tuple[int, int, int] | None, layout: dict[str, Any],
                  populate: bool = True) -> None:
         self.path = path
+        self._stamp = stamp
+        self._populate = populate
         self._file: h5py.File | None = None
         self._map: mmap.mmap | None = None
         self._arrays: dict[str, Any] = {}
         self._layout = layout
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            st = os.fstat(fd)
-            if stamp is not None and (st.st_size, st.st_ino, st.st_mtime_ns) != stamp:
-                raise ShardReadError(f"{path}: changed since the dataset was opened")
-            if st.st_size:
-                # MAP_POPULATE (first open in a process): map the whole (immutable) shard at once instead
-                # of faulting per page; a reopen after eviction faults in only the pages it reads
-                flags = mmap.MAP_SHARED | (getattr(mmap, "MAP_POPULATE", 0) if populate else 0)
-                self._map = mmap.mmap(fd, 0, flags=flags, prot=mmap.PROT_READ)
-        finally:
-            os.close(fd)  # the map keeps its own descriptor
+        self._check(os.stat(path))
+
+    def _check(self, st: os.stat_result) -> None:
+        if self._stamp is not None and (st.st_size, st.st_ino, st.st_mtime_ns) != self._stamp:
+            raise ShardReadError(f"{self.path}: changed since the dataset was opened")
 
     @property
     def file(self) -> h5py.File:
         if self._file is None:
             self._file = h5py.File(self.path, "r", rdcc_nbytes=RDCC_BYTES, rdcc_nslots=10007)
         return self._file
+
+    def _mapped(self) -> mmap.mmap:
+        if self._map is None:
+            fd = os.open(self.path, os.O_RDONLY)
+            try:
+                self._check(os.fstat(fd))
+                # MAP_POPULATE (first open in a process): map the whole (immutable) shard at once instead
+                # of faulting per page; a reopen after eviction faults in only the pages it reads
+                flags = mmap.MAP_SHARED | (getattr(mmap, "MAP_POPULATE", 0) if self._populate else 0)
+                self._map = mmap.mmap(fd, 0, flags=flags, prot=mmap.PROT_READ)
+            finally:
+                os.close(fd)  # the map keeps its own descriptor
+        return self._map
+
+    def settle(self, names: Sequence[str]) -> None:
+        """Keep open only what reading `names` needs (the map, the HDF5 file, or both)."""
+        lays = [self._layout.get(n, "unknown") for n in names]
+        for n, lay in zip(names, lays):
+            if lay == "unknown":
+                self.array(n)
+        lays = [self._layout[n] for n in names]
+        if all(lay is not None for lay in lays) and self._file is not None:
+            self._arrays = {k: v for k, v in self._arrays.items() if isinstance(v, np.ndarray)}
+            self._close_file()
+        elif all(lay is None for lay in lays) and self._map is not None:
+            self._arrays = {k: v for k, v in self._arrays.items() if not isinstance(v, np.ndarray)}
+            self._close_map()
 
     def array(self, name: str) -> Any:
         """A numpy view (memory map) for contiguous uncompressed data, else the h5py dataset."""
@@ -115,12 +140,12 @@ class _ShardReader:
             if name not in self._layout:
                 ds = self.file["samples"][name]
                 offset = ds.id.get_offset() if ds.chunks is None and ds.dtype.kind in "biuf" else None
-                mappable = offset is not None and ds.size > 0 and self._map is not None
+                mappable = offset is not None and ds.size > 0
                 self._layout[name] = (offset, ds.dtype, ds.shape) if mappable else None
             lay = self._layout[name]
             if lay is not None:
                 offset, dtype, shape = lay
-                a = np.frombuffer(self._map, dtype=dtype, count=int(np.prod(shape)), offset=offset).reshape(shape)
+                a = np.frombuffer(self._mapped(), dtype=dtype, count=int(np.prod(shape)), offset=offset).reshape(shape)
             else:
                 a = self.file["samples"][name]
             self._arrays[name] = a
@@ -141,20 +166,26 @@ class _ShardReader:
         block = a[lo:hi][uniq - lo] if hi - lo <= 4 * len(uniq) else a[uniq]
         return block[inv]
 
-    def close(self) -> None:
-        self._arrays.clear()
+    def _close_file(self) -> None:
         if self._file is not None:
             try:
                 self._file.close()
             except Exception:  # noqa: BLE001 - closing a handle of a dead process
                 pass
             self._file = None
+
+    def _close_map(self) -> None:
         if self._map is not None:
             try:
                 self._map.close()
             except BufferError:  # views still alive: the map closes when they go
                 pass
             self._map = None
+
+    def close(self) -> None:
+        self._arrays.clear()
+        self._close_file()
+        self._close_map()
 
 
 class SampleBatch(Sequence):
@@ -201,9 +232,9 @@ class ShardDataset(Dataset):
     file; layout, and root attributes against the manifest entry and the other shards; ids and tile ids
     unique); `verify="sha256"` also reads every shard once to compare its checksum with the manifest.
     Any problem is a ShardReadError of one line naming manifest.json or the shard. At most
-    `max_open_shards` shards are open per process (least recently used closed first; "auto": a quarter
-    of the process's open-file limit; None: no bound), so any number of shards reads under an ordinary
-    open-file limit.
+    `max_open_shards` shards are open per process (least recently used closed first; "auto": from the
+    process's open-file limit, see MAX_OPEN_SHARDS; None: no bound), so any number of shards reads
+    under an ordinary open-file limit.
     """
 
     def __init__(self, root: str | Path, layout: str = "native", environments: Sequence[str] | None = None,
@@ -356,6 +387,7 @@ class ShardDataset(Dataset):
                     reader = self._reader(s)
                     fields = {k: reader.read(k) for k in SMALL_FIELDS}
                     _check_small(fields, self.M_max, self.F_max)
+                    reader.settle(BIG_FIELDS[self.layout])
                 for k, v in fields.items():
                     parts[k].append(v.astype(np.int64) + self._tile_first[s] if k == "tile" else v)
             self._small = {k: np.concatenate(v) for k, v in parts.items()}
@@ -438,7 +470,7 @@ def _resolve_max_open(value: int | str | None) -> int | None:
 
     soft = resource.getrlimit(resource.RLIMIT_NOFILE)[0]
     lo, hi = AUTO_OPEN
-    return hi if soft == resource.RLIM_INFINITY else min(hi, max(lo, soft // 4))
+    return hi if soft == resource.RLIM_INFINITY else min(hi, max(lo, (soft - AUTO_RESERVE) // 2))
 
 
 def _manifest_entries(root: Path) -> list[dict[str, Any]]:

@@ -190,7 +190,7 @@ def _open_fds() -> int:
 
 
 def test_open_shards_are_bounded(many: Path) -> None:
-    """Reading every shard keeps at most max_open_shards open (2 descriptors each), least recently used
+    """Reading every shard keeps at most max_open_shards open (1 descriptor each), least recently used
     closed first, and serves the stored values (every shard holds the first one's two samples)."""
     stored = read_shard(many / "shards" / "s0000.h5")["samples"]
     base = _open_fds()
@@ -199,7 +199,7 @@ def test_open_shards_are_bounded(many: Path) -> None:
     order = np.random.default_rng(0).permutation(len(ds))
     for i in range(0, len(ds), 50):
         b = ds.get_batch(order[i:i + 50])
-        assert ds.open_shards <= 8 and _open_fds() <= base + 2 * 8
+        assert ds.open_shards <= 8 and _open_fds() <= base + 8  # one descriptor per open shard
         for k in ("hpolys", "coeffs", "ref_times", "n_segments"):
             np.testing.assert_array_equal(b[k].numpy(), stored[k][order[i:i + 50] % 2], err_msg=k)
     assert ds.open_shards == 8
@@ -217,6 +217,7 @@ import numpy as np, torch
 from torch.utils.data import DataLoader
 from storage.dataset import ShardDataset, collate_batch
 ds = ShardDataset(sys.argv[1])
+assert ds.max_open == 64, ds.max_open  # "auto" under this limit
 seen = torch.cat([b["index"] for b in DataLoader(ds, batch_size=64, shuffle=True, num_workers=2,
                                                     collate_fn=collate_batch, timeout=60)])
 assert sorted(seen.tolist()) == list(range(len(ds))) == list(range({2 * N_MANY})), len(seen)
