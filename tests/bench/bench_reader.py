@@ -132,11 +132,18 @@ def main() -> None:
             # (least recently used closed) against unbounded, same run
             perm = rng.permutation(n)
             batches = [perm[k * BATCH : (k + 1) * BATCH] for k in range(args.batches)]
-            bounded = {}
-            for max_open in (None, 64, args.max_open):
-                ds_m = ShardDataset(folder, max_open_shards=max_open)
+            # interleaved batch by batch, so a change in machine load hits every configuration alike
+            readers = {m: ShardDataset(folder, max_open_shards=m) for m in (None, 64, args.max_open)}
+            seconds = dict.fromkeys(readers, 0.0)
+            for ds_m in readers.values():
                 ds_m.get_batch(np.arange(0, len(ds_m), 100))
-                bounded[max_open] = rate(lambda: [ds_m.get_batch(b) for b in batches], args.batches * BATCH)
+            for b in batches:
+                for m, ds_m in readers.items():
+                    t0 = time.perf_counter()
+                    ds_m.get_batch(b)
+                    seconds[m] += time.perf_counter() - t0
+            bounded = {m: args.batches * BATCH / sec for m, sec in seconds.items()}
+            for ds_m in readers.values():
                 ds_m.close()
             for max_open in (64, args.max_open):
                 print(f"[{comp}] get_batch random {BATCH} (native), max_open_shards={max_open} of {len(files)} shards: "
