@@ -14,7 +14,8 @@ Usage (batched reads, the fast path: one read per dataset per shard for a whole 
 File handles are opened lazily in each process on first access and reopened when os.getpid()
 changes (DataLoader workers after fork); they are never pickled. Uncompressed contiguous datasets
 (compression "none") are read through a read-only memory map of the file, compressed ones through
-h5py fancy indexing (sorted unique rows).
+h5py fancy indexing (sorted unique rows). At most `max_open_shards` shards are open per process
+(LRU); a batch reads the open ones first, and a reopened uncompressed shard is one open + mmap.
 """
 
 from __future__ import annotations
@@ -23,7 +24,10 @@ import contextlib
 import copy
 import mmap
 import os
+import stat
+from collections import OrderedDict
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -39,8 +43,21 @@ except ImportError:  # pragma: no cover - exercised by tests/test_packaging.py's
     Dataset = object  # type: ignore[assignment,misc]
     default_collate = None  # type: ignore[assignment]
 
-from storage.manifest import Manifest
-from storage.validate import _safe_shard_path, load_schema
+from storage.shard import sha256_file
+from storage.validate import (
+    _check_layout,
+    _finite,
+    _Report,
+    _safe_shard_path,
+    check_structure,
+    clip,
+    describe_shard,
+    entry_attr_problems,
+    layout_signature,
+    load_manifest_json,
+    load_schema,
+    shared_attrs,
+)
 
 # per-sample fields of at most a few hundred bytes: read once per process into RAM (about 230 bytes a
 # sample, 60 MB for 260,000), so a batch gathers them in one numpy call; hpolys and coeffs (kB a
@@ -51,6 +68,13 @@ LAYOUTS = ("native", "allocnet", "allocnet-tuple")
 BIG_FIELDS = {"native": ("hpolys", "coeffs"), "allocnet": ("hpolys",), "allocnet-tuple": ("hpolys",)}
 INT_FIELDS = ("tile", "n_faces", "n_segments")  # returned as int64
 RDCC_BYTES = 16 << 20  # HDF5 chunk cache per dataset (compressed shards)
+# Open shards per process, one file descriptor each once read (its memory map or its HDF5 file; both
+# while a shard is first read). "auto": half of what the process's open-file limit leaves after 128 for
+# everything else (64 under `ulimit -n 256`, 448 under 1024), at least 16, at most 4096.
+MAX_OPEN_SHARDS = "auto"
+AUTO_OPEN = (16, 4096)
+AUTO_RESERVE = 128
+VERIFY = (None, "sha256")
 
 
 class ShardReadError(ValueError):
@@ -58,31 +82,86 @@ class ShardReadError(ValueError):
 
 
 class _ShardReader:
-    """Row access to the /samples datasets of one shard, opened in the current process."""
+    """Row access to the /samples datasets of one shard, opened in the current process.
 
-    def __init__(self, path: Path) -> None:
+    Contiguous uncompressed datasets are read through a read-only memory map of the file, the rest
+    through the HDF5 file; each is opened on first need, and `settle` closes the one a shard does not
+    need, so an open shard holds one file descriptor. `layout` (name -> (offset, dtype, shape), or None
+    for "use HDF5") outlives the reader, so reopening an uncompressed shard after eviction is one open
+    and one mmap. `stamp` (size, inode, mtime) is the file's at dataset open: a file replaced since is
+    refused.
+    """
+
+    def __init__(self, path: Path, stamp: tuple[int, int, int] | None, layout: dict[str, Any],
+                 populate: bool = True) -> None:
         self.path = path
-        self.file = h5py.File(path, "r", rdcc_nbytes=RDCC_BYTES, rdcc_nslots=10007)
+        self._stamp = stamp
+        self._populate = populate
+        self._file: h5py.File | None = None
         self._map: mmap.mmap | None = None
         self._arrays: dict[str, Any] = {}
+        self._layout = layout
+        self._check(os.stat(path))
+
+    def _check(self, st: os.stat_result) -> None:
+        if self._stamp is not None and (st.st_size, st.st_ino, st.st_mtime_ns) != self._stamp:
+            raise ShardReadError(f"{self.path}: changed since the dataset was opened")
+
+    @property
+    def file(self) -> h5py.File:
+        if self._file is None:
+            self._file = h5py.File(self.path, "r", rdcc_nbytes=RDCC_BYTES, rdcc_nslots=10007)
+        return self._file
+
+    def _mapped(self) -> mmap.mmap:
+        if self._map is None:
+            fd = os.open(self.path, os.O_RDONLY)
+            try:
+                self._check(os.fstat(fd))
+                # MAP_POPULATE (first open in a process): map the whole (immutable) shard at once instead
+                # of faulting per page; a reopen after eviction faults in only the pages it reads
+                flags = mmap.MAP_SHARED | (getattr(mmap, "MAP_POPULATE", 0) if self._populate else 0)
+                self._map = mmap.mmap(fd, 0, flags=flags, prot=mmap.PROT_READ)
+            finally:
+                os.close(fd)  # the map keeps its own descriptor
+        return self._map
+
+    def settle(self, names: Sequence[str]) -> None:
+        """Keep open only what reading `names` needs (the map, the HDF5 file, or both)."""
+        lays = [self._layout.get(n, "unknown") for n in names]
+        for n, lay in zip(names, lays):
+            if lay == "unknown":
+                self.array(n)
+        lays = [self._layout[n] for n in names]
+        if all(lay is not None for lay in lays) and self._file is not None:
+            self._arrays = {k: v for k, v in self._arrays.items() if isinstance(v, np.ndarray)}
+            self._close_file()
+        elif all(lay is None for lay in lays) and self._map is not None:
+            self._arrays = {k: v for k, v in self._arrays.items() if not isinstance(v, np.ndarray)}
+            self._close_map()
 
     def array(self, name: str) -> Any:
         """A numpy view (memory map) for contiguous uncompressed data, else the h5py dataset."""
         a = self._arrays.get(name)
         if a is None:
-            ds = self.file["samples"][name]
-            offset = ds.id.get_offset() if ds.chunks is None and ds.dtype.kind in "biuf" else None
-            if offset is not None and ds.size > 0:
-                if self._map is None:
-                    with open(self.path, "rb") as fh:
-                        # MAP_POPULATE: map the whole (immutable) shard at once instead of faulting per page
-                        flags = mmap.MAP_SHARED | getattr(mmap, "MAP_POPULATE", 0)
-                        self._map = mmap.mmap(fh.fileno(), 0, flags=flags, prot=mmap.PROT_READ)
-                a = np.frombuffer(self._map, dtype=ds.dtype, count=ds.size, offset=offset).reshape(ds.shape)
+            if name not in self._layout:
+                ds = self.file["samples"][name]
+                offset = ds.id.get_offset() if ds.chunks is None and ds.dtype.kind in "biuf" else None
+                mappable = offset is not None and ds.size > 0
+                self._layout[name] = (offset, ds.dtype, ds.shape) if mappable else None
+            lay = self._layout[name]
+            if lay is not None:
+                offset, dtype, shape = lay
+                a = np.frombuffer(self._mapped(), dtype=dtype, count=int(np.prod(shape)), offset=offset).reshape(shape)
             else:
-                a = ds
+                a = self.file["samples"][name]
             self._arrays[name] = a
         return a
+
+    def read(self, name: str) -> np.ndarray:
+        """A whole /samples dataset, in memory."""
+        a = self.array(name)
+        return np.array(a) if isinstance(a, np.ndarray) else a[()]
 
     def take(self, name: str, rows: np.ndarray) -> np.ndarray:
         """Rows (sorted ascending, may repeat) of a /samples dataset."""
@@ -94,18 +173,26 @@ class _ShardReader:
         block = a[lo:hi][uniq - lo] if hi - lo <= 4 * len(uniq) else a[uniq]
         return block[inv]
 
-    def close(self) -> None:
-        self._arrays.clear()
-        try:
-            self.file.close()
-        except Exception:  # noqa: BLE001 - closing a handle of a dead process
-            pass
+    def _close_file(self) -> None:
+        if self._file is not None:
+            try:
+                self._file.close()
+            except Exception:  # noqa: BLE001 - closing a handle of a dead process
+                pass
+            self._file = None
+
+    def _close_map(self) -> None:
         if self._map is not None:
             try:
                 self._map.close()
             except BufferError:  # views still alive: the map closes when they go
                 pass
             self._map = None
+
+    def close(self) -> None:
+        self._arrays.clear()
+        self._close_file()
+        self._close_map()
 
 
 def _tensor(a: np.ndarray) -> Any:
@@ -164,39 +251,76 @@ class ShardDataset(Dataset):
     Values are torch tensors, or numpy arrays when torch is not installed.
     `environments`: keep only samples of tiles in these environments. `indices`: keep only these
     global sample numbers (positions in the concatenation of the manifest's shards), in this order.
+
+    Opening checks what is cheap for every shard (the manifest against its schema, path, size in bytes,
+    HDF5 structure: no links leaving the file, no virtual or external data, declared sizes within the
+    file; layout, and root attributes against the manifest entry and the other shards; ids and tile ids
+    unique); `verify="sha256"` also reads every shard once to compare its checksum with the manifest.
+    Any problem is a ShardReadError of one line naming manifest.json or the shard. At most
+    `max_open_shards` shards are open per process (least recently used closed first; "auto": from the
+    process's open-file limit, see MAX_OPEN_SHARDS; None: no bound), so any number of shards reads
+    under an ordinary open-file limit.
     """
 
     def __init__(self, root: str | Path, layout: str = "native", environments: Sequence[str] | None = None,
-                 indices: Sequence[int] | np.ndarray | None = None) -> None:
+                 indices: Sequence[int] | np.ndarray | None = None, verify: str | None = None,
+                 max_open_shards: int | str | None = MAX_OPEN_SHARDS) -> None:
         if layout not in LAYOUTS:
             raise ValueError(f"layout {layout!r}: expected one of {', '.join(LAYOUTS)}")
+        if verify not in VERIFY:
+            raise ValueError(f"verify {verify!r}: expected one of {list(VERIFY)}")
+        if max_open_shards != "auto" and max_open_shards is not None and (
+                not isinstance(max_open_shards, int) or max_open_shards < 1):
+            raise ValueError(f"max_open_shards {max_open_shards!r}: expected a positive number, 'auto' or None")
         self.root = Path(root)
         self.layout = layout
         self.environments = tuple(environments) if environments is not None else None
-        manifest = Manifest.load(self.root)
+        self.max_open_shards = max_open_shards
+        entries = _manifest_entries(self.root)
         self.paths: list[Path] = []
+        self._stamps: list[tuple[int, int, int]] = []
         counts, tile_ids, tile_envs, sample_tiles, tile_first = [], [], [], [], []
         dims: tuple[int, int, int] | None = None
-        for e in manifest.shards:
-            p, why = _safe_shard_path(self.root, e["path"])
+        seen_ids: dict[str, int] = {}
+        seen_paths: dict[Path, int] = {}
+        tile_owner: dict[str, str] = {}
+        first: tuple[str, dict[str, Any]] | None = None
+        signatures: set[tuple] = set()  # layouts that passed the JSON Schema (shared attributes compared below)
+        for k, e in enumerate(entries):
+            rel = e["path"]
+            if e["id"] in seen_ids:
+                raise ShardReadError(f"manifest.json: shards/{k}: duplicate shard id {e['id']!r} "
+                                     f"(also shards/{seen_ids[e['id']]})")
+            seen_ids[e["id"]] = k
+            p, why = _safe_shard_path(self.root, rel)
             if p is None:
-                raise ValueError(f"{e['path']}: {why}")
-            try:
-                f = h5py.File(p, "r")
-            except OSError as exc:
-                raise ShardReadError(f"{e['path']}: cannot read shard: {exc}") from None
-            with f, _naming(e["path"]):
-                d = (int(f.attrs["M_max"]), int(f.attrs["F_max"]), int(f.attrs["kappa"]))
-                if dims is not None and d != dims:
-                    raise ValueError(f"{e['path']}: (M_max, F_max, kappa) {d} differs from {dims} of earlier shards")
-                dims = d
-                tile = f["samples/tile"][()].astype(np.int64)
-                tile_first.append(len(tile_ids))
-                sample_tiles.append(tile + len(tile_ids))
-                tile_ids += [str(x) for x in f["tiles/tile_id"].asstr()[()]]
-                tile_envs += [str(x) for x in f["tiles/environment"].asstr()[()]]
-                counts.append(len(tile))
+                raise ShardReadError(f"manifest.json: shards/{k}/path {clip(rel, 200)!r}: {why}")
+            if p.resolve() in seen_paths:
+                raise ShardReadError(f"manifest.json: shards/{k}/path {rel!r}: listed twice "
+                                     f"(also shards/{seen_paths[p.resolve()]})")
+            seen_paths[p.resolve()] = k
+            h = _open_header(p, rel, e, verify, signatures)
+            if first is None:
+                first = (rel, h.shared)
+            elif h.shared != first[1]:
+                differ = sorted(a for a in set(h.shared) | set(first[1]) if h.shared.get(a) != first[1].get(a))
+                a = differ[0]
+                have = f"= {h.shared[a]}" if a in h.shared else "missing"
+                other = f"{first[1][a]}" if a in first[1] else "no such attribute"
+                raise ShardReadError(clip(f"{rel}: attribute {a} {have}, {first[0]} has {other}: "
+                                          "not from the same build"))
+            for t in h.tile_ids:
+                if t in tile_owner:
+                    raise ShardReadError(clip(f"{rel}: tile id {t!r} also in {tile_owner[t]}"))
+                tile_owner[t] = rel
+            dims = h.dims
+            tile_first.append(len(tile_ids))
+            sample_tiles.append(h.sample_tile + len(tile_ids))
+            tile_ids += h.tile_ids
+            tile_envs += h.tile_envs
+            counts.append(len(h.sample_tile))
             self.paths.append(p)
+            self._stamps.append(h.stamp)
         self.M_max, self.F_max, self.kappa = dims if dims is not None else (0, 0, 0)
         self.tile_ids: list[str] = tile_ids
         self.tile_environments: list[str] = tile_envs
@@ -216,29 +340,48 @@ class ShardDataset(Dataset):
             sel = sel[keep_tile[self._sample_tile[sel]]] if len(sel) else sel
         self._sel = sel
         self._pid: int | None = None
-        self._readers: dict[int, _ShardReader] = {}
+        self._readers: OrderedDict[int, _ShardReader] = OrderedDict()
+        self._layouts: dict[int, dict[str, Any]] = {}  # per shard: where its datasets are (kept across reopen)
+        self._max_open: int | None = None
         self._small: dict[str, np.ndarray] | None = None
 
     # -- process-local handles -------------------------------------------------------------------
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
-        state["_readers"], state["_pid"], state["_small"] = {}, None, None
+        state["_readers"], state["_pid"], state["_small"], state["_layouts"] = OrderedDict(), None, None, {}
         return state
 
     def _reader(self, s: int) -> _ShardReader:
+        """The open reader of shard s in this process; opening one may close the least recently used."""
         pid = os.getpid()
         if self._pid != pid:  # new process (fork): never use the parent's handles
-            self._readers, self._pid = {}, pid
+            self._readers, self._pid, self._layouts = OrderedDict(), pid, {}
+            self._max_open = _resolve_max_open(self.max_open_shards)
         r = self._readers.get(s)
-        if r is None:
-            r = self._readers[s] = _ShardReader(self.paths[s])
+        if r is not None:
+            self._readers.move_to_end(s)
+            return r
+        while self._max_open is not None and len(self._readers) >= self._max_open:
+            self._readers.popitem(last=False)[1].close()
+        layout = self._layouts.setdefault(s, {})
+        r = self._readers[s] = _ShardReader(self.paths[s], self._stamps[s], layout, populate=not layout)
         return r
+
+    @property
+    def max_open(self) -> int | None:
+        """The bound on open shards in this process (max_open_shards, "auto" resolved)."""
+        return _resolve_max_open(self.max_open_shards)
+
+    @property
+    def open_shards(self) -> int:
+        """Shards open in this process now (at most max_open_shards)."""
+        return len(self._readers) if self._pid == os.getpid() else 0
 
     def close(self) -> None:
         if self._pid == os.getpid():
             for r in self._readers.values():
                 r.close()
-        self._readers = {}
+        self._readers = OrderedDict()
 
     # -- indexing --------------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -257,7 +400,7 @@ class ShardDataset(Dataset):
         """A dataset of the given global sample numbers sharing this one's metadata (no re-scan)."""
         new = copy.copy(self)
         new._sel = np.asarray(indices, np.int64)
-        new._readers, new._pid = {}, None
+        new._readers, new._pid = OrderedDict(), None
         return new
 
     def _small_fields(self) -> dict[str, np.ndarray]:
@@ -266,9 +409,10 @@ class ShardDataset(Dataset):
             parts: dict[str, list[np.ndarray]] = {k: [] for k in SMALL_FIELDS}
             for s in range(len(self.paths)):
                 with _naming(self.paths[s]):
-                    grp = self._reader(s).file["samples"]
-                    fields = {k: grp[k][()] for k in SMALL_FIELDS}
+                    reader = self._reader(s)
+                    fields = {k: reader.read(k) for k in SMALL_FIELDS}
                     _check_small(fields, self.M_max, self.F_max)
+                    reader.settle(BIG_FIELDS[self.layout])
                 for k, v in fields.items():
                     parts[k].append(v.astype(np.int64) + self._tile_first[s] if k == "tile" else v)
             self._small = {k: np.concatenate(v) for k, v in parts.items()}
@@ -303,18 +447,26 @@ class ShardDataset(Dataset):
         inverse = np.empty_like(order)
         inverse[order] = np.arange(len(order))
         transpose = self.layout != "native"  # hpolys (B,M,F,4) -> (B,F,4,M)
+        # gathered in sorted order into contiguous slices, then one permutation to the requested order;
+        # shard by shard (all fields of a shard at once), so a bounded set of open shards is not thrashed
+        bufs: dict[str, np.ndarray] = {}
         for name in BIG_FIELDS[self.layout]:
             shape = {"hpolys": (self.M_max, self.F_max, 4), "coeffs": (self.M_max, 3, 2 * self.kappa)}[name]
             if transpose:
                 shape = (shape[1], shape[2], shape[0])
-            # gathered in sorted order into contiguous slices, then one permutation to the requested order
-            buf = np.empty((len(gs),) + shape, np.float32 if name == "hpolys" else np.float64)
-            for s, lo, hi, rows in runs:
-                with _naming(self.paths[s]):
-                    vals = self._reader(s).take(name, rows)
+            bufs[name] = np.empty((len(gs),) + shape, np.float32 if name == "hpolys" else np.float64)
+        # shards open in this process first: with more shards in a batch than max_open_shards, the ones
+        # a miss evicts are then those already read (a scan in shard order would miss every time)
+        runs.sort(key=lambda run: run[0] not in self._readers)
+        for s, lo, hi, rows in runs:
+            with _naming(self.paths[s]):
+                reader = self._reader(s)
+                for name, buf in bufs.items():
+                    vals = reader.take(name, rows)
                     if not np.isfinite(vals).all():
                         raise ShardReadError(f"non-finite values in /samples/{name}")
-                buf[lo:hi] = vals.transpose(0, 2, 3, 1) if transpose else vals
+                    buf[lo:hi] = vals.transpose(0, 2, 3, 1) if transpose else vals
+        for name, buf in bufs.items():
             out[name] = buf[inverse]
         return self._native(out, g) if self.layout == "native" else self._allocnet(out, g)
 
@@ -348,6 +500,89 @@ class ShardDataset(Dataset):
         }
 
 
+def _resolve_max_open(value: int | str | None) -> int | None:
+    """max_open_shards for this process: "auto" from its open-file limit (soft RLIMIT_NOFILE)."""
+    if value != "auto":
+        return value  # type: ignore[return-value]
+    import resource
+
+    soft = resource.getrlimit(resource.RLIMIT_NOFILE)[0]
+    lo, hi = AUTO_OPEN
+    return hi if soft == resource.RLIM_INFINITY else min(hi, max(lo, (soft - AUTO_RESERVE) // 2))
+
+
+def _manifest_entries(root: Path) -> list[dict[str, Any]]:
+    """The shard entries of root/manifest.json, checked against its schema (one line naming the key)."""
+    manifest, problems = load_manifest_json(root, path_patterns=False)
+    if problems:
+        more = f" (and {len(problems) - 1} more; see `allocgen validate {root}`)" if len(problems) > 1 else ""
+        raise ShardReadError(f"{root}/{problems[0]}{more}")
+    return manifest["shards"]
+
+
+@dataclass
+class _Header:
+    """What opening checks and keeps of one shard (no per-sample data but the tile column)."""
+
+    stamp: tuple[int, int, int]  # size, inode, mtime (ns)
+    dims: tuple[int, int, int]
+    shared: dict[str, Any]
+    tile_ids: list[str]
+    tile_envs: list[str]
+    sample_tile: np.ndarray
+
+
+def _open_header(p: Path, rel: str, e: dict[str, Any], verify: str | None, signatures: set[tuple]) -> _Header:
+    """Open shard `rel` and run the cheap checks (ShardReadError naming it, the first problem found).
+
+    The JSON Schema runs once per layout_signature (added to `signatures`); the caller compares every
+    shard's shared attributes with the first shard's, so the values the schema checks are covered."""
+    try:
+        st = os.stat(p)
+    except FileNotFoundError:
+        raise ShardReadError(f"{rel}: listed in manifest but missing") from None
+    except OSError as exc:
+        raise ShardReadError(f"{rel}: cannot read shard: {exc}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise ShardReadError(f"{rel}: not a regular file")
+    if isinstance(e.get("bytes"), int) and st.st_size != e["bytes"]:
+        raise ShardReadError(f"{rel}: {st.st_size} bytes, manifest says {e['bytes']} (changed since it was listed)")
+    if verify == "sha256":
+        got = sha256_file(p)
+        if got != e["sha256"]:
+            raise ShardReadError(f"{rel}: checksum mismatch: file sha256 {got}, manifest {e['sha256']}")
+    try:
+        f = h5py.File(p, "r")
+    except OSError as exc:
+        raise ShardReadError(clip(f"{rel}: cannot read shard: {exc}")) from None
+    with f, _naming(rel):
+        rep = _Report(rel)
+        datasets: dict[str, Any] = {}
+        for kind, line in check_structure(f, st.st_size, datasets):
+            rep.add(line, kind)
+        if not rep.lines:
+            desc = describe_shard(f, datasets)
+            attrs = desc["attributes"]
+            for a, v in attrs.items():
+                if not _finite(v):
+                    rep.add(f"attribute {a}: {v} not finite")
+            sig = layout_signature(desc)
+            if _check_layout(desc, rep, schema=sig not in signatures) and not rep.lines:
+                signatures.add(sig)
+            for line in entry_attr_problems(e, attrs):
+                rep.add(line)
+        if rep.lines:
+            more = f" (and {len(rep.lines) - 1} more; see `allocgen validate`)" if len(rep.lines) > 1 else ""
+            raise ShardReadError(clip(rep.lines[0]) + more)
+        tile = f["samples/tile"][()].astype(np.int64)
+        tile_ids = [str(x) for x in f["tiles/tile_id"].asstr()[()]]
+        if len(tile) and (tile.min() < 0 or tile.max() >= len(tile_ids)):
+            raise ShardReadError(f"/samples/tile outside 0..{len(tile_ids) - 1}")
+        return _Header(stamp=(st.st_size, st.st_ino, st.st_mtime_ns), dims=(int(attrs["M_max"]), int(attrs["F_max"]), int(attrs["kappa"])),
+                       shared=shared_attrs(attrs), tile_ids=tile_ids,
+                       tile_envs=[str(x) for x in f["tiles/environment"].asstr()[()]], sample_tile=tile)
+
+
 @contextlib.contextmanager
 def _naming(path: str | Path):
     """Turn any read failure inside into a ShardReadError naming the shard (never garbage, never a bare h5py error)."""
@@ -356,9 +591,9 @@ def _naming(path: str | Path):
     except ShardReadError as exc:
         if str(path) in str(exc):
             raise
-        raise ShardReadError(f"{path}: {exc}") from None
-    except (OSError, KeyError, ValueError, TypeError) as exc:
-        raise ShardReadError(f"{path}: cannot read shard: {type(exc).__name__}: {exc}") from None
+        raise ShardReadError(clip(f"{path}: {exc}")) from None
+    except (OSError, KeyError, ValueError, TypeError, IndexError, RuntimeError) as exc:
+        raise ShardReadError(clip(f"{path}: cannot read shard: {type(exc).__name__}: {exc}")) from None
 
 
 def _check_small(fields: dict[str, np.ndarray], M_max: int, F_max: int) -> None:
@@ -372,6 +607,21 @@ def _check_small(fields: dict[str, np.ndarray], M_max: int, F_max: int) -> None:
     for k, v in fields.items():
         if v.dtype.kind == "f" and not np.isfinite(v).all():
             raise ShardReadError(f"non-finite values in /samples/{k}")
+    # the masks and labels a training job uses, as validate checks them (vectorised over the shard)
+    used = np.arange(M_max)[None, :] < M[:, None]
+    checks = (("/samples/n_faces", np.where(used, nf >= 4, nf == 0), "< 4 faces in a polytope or not 0 past n_segments"),
+              ("/samples/ref_times", np.where(used, fields["ref_times"] > 0, fields["ref_times"] == 0),
+               "not > 0 before n_segments or not 0 past it"),
+              ("/samples/stop_tokens", fields["stop_tokens"] == (np.arange(M_max)[None, :] >= M[:, None] - 1),
+               "inconsistent with n_segments"))
+    for name, ok, what in checks:
+        bad = np.flatnonzero(~ok.all(axis=1))
+        if len(bad):
+            raise ShardReadError(f"{name} row {bad[0]}: {what}")
+    s = np.where(used, fields["ref_times"], 0).astype(np.float64).sum(axis=1)
+    bad = np.flatnonzero(np.abs(fields["total_time"] - s) > 1e-3 * np.maximum(1.0, s))
+    if len(bad):
+        raise ShardReadError(f"/samples/total_time row {bad[0]}: {fields['total_time'][bad[0]]}, sum of ref_times {s[bad[0]]:.6g}")
 
 
 from storage.splits import split_by_tile  # noqa: E402,F401 - kept importable from here (moved to storage.splits)
