@@ -140,7 +140,7 @@ def run_shard(wf_data: dict[str, Any], plan: ShardPlan, folder: str, until: str 
 
     wf = workflow_from_dict(wf_data)
     spec = plan.spec
-    out: dict[str, Any] = {"id": plan.shard_id, "source": spec.source.name}
+    out: dict[str, Any] = {"id": plan.shard_id, "source": spec.source.name, "warnings": []}
     try:
         if plan.action == "relabel":
             res = label_candidates(wf, stored_candidates(Path(folder) / plan.old_path))
@@ -149,12 +149,17 @@ def run_shard(wf_data: dict[str, Any], plan: ShardPlan, folder: str, until: str 
             cloud = None
             if spec.source.kind != "random":
                 cloud = _cloud(spec.source, wf.base_dir, plan.source_hash)  # unreadable at plan time: raises SourceError here
+                from pipeline.tiles import map_tile_warnings
+
+                out["warnings"] = list(cloud.warnings) + map_tile_warnings(cloud, wf.tile)
             res = compute_shard(wf, spec, cloud, until=until)
     except SourceError as exc:
         out["error"] = str(exc)
         return out
     out.update(
-        rejects=Counter(f"{r.stage}:{r.reason}" for r in res.rejects),
+        rejects=Counter(f"{r.stage}:{r.reason.split(':', 1)[0]}" for r in res.rejects),  # by code; details stay in the shard
+        reject_examples={f"{r.stage}:{r.reason.split(':', 1)[0]}": r.reason.split(":", 1)[1].strip()
+                         for r in res.rejects if ":" in r.reason},
         seconds=res.seconds,
         entered=dict(res.entered),
         n_samples=len(res.samples),
@@ -343,7 +348,7 @@ def _execute(wf: Workflow, folder: Path, plans: list[ShardPlan], args: argparse.
 
     writing = until == "labels"
     summary: dict[str, Any] = {"samples": 0, "rejects": Counter(), "seconds": Counter(), "failed": [], "entered": Counter(),
-                               "environments": Counter()}
+                               "environments": Counter(), "warnings": {}, "by_source": {}}
     todo = [p for p in plans if p.action in ("build", "relabel")]
     keeper = None
     if writing:
@@ -372,9 +377,16 @@ def _execute(wf: Workflow, folder: Path, plans: list[ShardPlan], args: argparse.
             except Exception as exc:  # noqa: BLE001 - a crashed shard is recorded, the others go on
                 result = {"id": plan.shard_id, "crashed": True,
                           "error": f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"}
+            src_name = plan.spec.source.name if plan.spec else plan.shard_id
+            for w in result.get("warnings", []):
+                summary["warnings"].setdefault(src_name, {}).setdefault(w, None)  # once per source, in order
+            per = summary["by_source"].setdefault(src_name, {"samples": 0, "rejects": Counter(), "examples": {}})
             if "error" in result:
+                result.setdefault("source", src_name)
+                first = not any(f.get("source") == src_name and f["error"] == result["error"] for f in summary["failed"])
                 summary["failed"].append(result)
-                log.error("shard %s failed: %s", plan.shard_id, result["error"])
+                if first:  # every shard of an unreadable source fails the same way: say it once
+                    log.error("shard %s failed: %s", plan.shard_id, result["error"])
                 if keeper:
                     keeper.fail(plan, result["error"])
                 # A bad source never sinks the others; a crash (a bug) stops the build unless --keep-going.
@@ -388,6 +400,9 @@ def _execute(wf: Workflow, folder: Path, plans: list[ShardPlan], args: argparse.
                 summary["samples"] += result["n_samples"]
                 for key in ("rejects", "seconds", "entered", "environments"):
                     summary[key].update(result[key])
+                per["samples"] += result["n_samples"]
+                per["rejects"].update(result["rejects"])
+                per["examples"].update(result.get("reject_examples", {}))
             progress.update(result)
     finally:
         client.close()
@@ -410,8 +425,47 @@ def _print_summary(summary: dict[str, Any], folder: Path, seconds: float, until:
             print(f"    {key:<40} {n}")
     if summary["environments"]:
         print("  tiles by environment: " + ", ".join(f"{k}={v}" for k, v in sorted(summary["environments"].items())))
-    for failure in summary["failed"]:
-        print(f"  FAILED shard {failure['id']}: {failure['error']}")
+    for source, warnings in summary.get("warnings", {}).items():
+        for w in warnings:
+            print(f"  WARNING source {source}: {w}")
+    groups: dict[tuple[str, str], list[str]] = {}
+    for failure in summary["failed"]:  # one line per source and error, not one per shard
+        groups.setdefault((failure.get("source", ""), failure["error"]), []).append(failure["id"])
+    for (source, error), ids in groups.items():
+        more = f" (and {len(ids) - 1} more shards of source {source})" if len(ids) > 1 else ""
+        print(f"  FAILED shard {ids[0]}: {error}{more}")
+
+
+def no_samples_summary(summary: dict[str, Any]) -> list[str]:
+    """Why a build produced no sample, one line per source: its failure, or its rejects by code with an example."""
+    lines = []
+    failed = {f.get("source"): f["error"] for f in summary["failed"]}
+    for source in sorted(set(summary.get("by_source", {})) | set(failed)):
+        if source in failed:
+            lines.append(f"  source {source}: unreadable: {failed[source]}")
+            continue
+        per = summary["by_source"][source]
+        if per["rejects"]:
+            top = per["rejects"].most_common(3)
+            why = "; ".join(f"{n} x {key}" + (f" (e.g. {per['examples'][key]})" if key in per["examples"] else "")
+                            for key, n in top)
+            lines.append(f"  source {source}: 0 samples: {why}")
+        else:
+            lines.append(f"  source {source}: 0 samples")
+    return lines
+
+
+def _exit_code(summary: dict[str, Any], folder: Path | None) -> int:
+    """1 when a shard failed, or when the dataset ends with no sample at all (printing why, per source)."""
+    if folder is not None and summary.get("by_source") and (folder / "manifest.json").exists():
+        from storage.manifest import Manifest
+
+        if sum(int(s.get("n_samples", 0)) for s in Manifest.load(folder).shards) == 0:
+            print("the dataset has 0 samples:")
+            for line in no_samples_summary(summary):
+                print(line)
+            return EXIT_PROBLEMS
+    return EXIT_PROBLEMS if summary["failed"] else EXIT_OK
 
 
 def _dataset_folder(args: argparse.Namespace, wf: Workflow) -> Path:
@@ -456,7 +510,7 @@ def cmd_build(args: argparse.Namespace) -> int:
     with FolderLock(folder):
         summary = _execute(wf, folder, plan_build(wf, folder), args, until)
     _print_summary(summary, folder, time.monotonic() - t0, until)
-    return EXIT_PROBLEMS if summary["failed"] else EXIT_OK
+    return _exit_code(summary, folder)
 
 
 def cmd_plan(args: argparse.Namespace) -> int:

@@ -196,8 +196,9 @@ def gather(folder: Path, manifest: dict[str, Any]) -> tuple[dict[str, Any], dict
     rejects: dict[str, dict[str, int]] = {}
     for p in parts:
         for st, reason in p["rejects"]:
-            rejects.setdefault(st, {}).setdefault(reason, 0)
-            rejects[st][reason] += 1
+            code = reason.split(":", 1)[0]  # "too_few_points: 28 points < min_points 500" groups as too_few_points
+            rejects.setdefault(st, {}).setdefault(code, 0)
+            rejects[st][code] += 1
 
     # stage time: what the build recorded per shard (manifest), per stored sample and per shard
     seconds: dict[str, list[float]] = {s: [] for s in STAGES}

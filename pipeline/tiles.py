@@ -17,8 +17,15 @@ Tile i of a source is a pure function of (tile config, source, map, seed, i):
   grid (`pipeline.collision.CollisionModel`) of at least `min_free_fraction`
   ("too_little_free_space"), and a largest connected free component whose bounding box spans at
   least half the tile diagonal ("fragmented_free_space"). A tile whose attempts all fail is one
-  Reject(tile=-1, query=i, "tiles", reason) with the most frequent attempt reason (ties: latest):
+  Reject(tile=-1, query=i, "tiles", reason) with the most frequent attempt code (ties: latest):
   the tile never reaches /tiles, so `query` carries its number in the source.
+- Reasons are "code: measured value vs threshold", e.g. "too_few_points: 28 points < min_points 500
+  (20 of 20 attempts)": the stable snake_case code before the colon is what summaries group by
+  (`reason_code`), the rest tells the user which setting to change and by how much.
+- A map smaller than the tile in x or y is refused before any attempt ("map_smaller_than_tile",
+  with both extents): a crop would be mostly space the map says nothing about.
+- Map frame: crops are cut from the re-centred float32 map (`MapCloud.points`); each tile's origin
+  is returned in the map frame in float64 (crop origin + `MapCloud.offset`).
 - Random sources: every attempt generates a new map at tile size from the tile's rng; origin 0.
 
 Tile-related options read from SourceConfig.options (pcd, rosbag, mesh sources):
@@ -73,24 +80,61 @@ def tile_collision_model(points: np.ndarray, tile_cfg: TileConfig) -> CollisionM
                                 tile_cfg.safety_radius)
 
 
+def reason_code(reason: str) -> str:
+    """The stable snake_case code of a reject reason ("too_few_points: 28 points < ..." -> "too_few_points")."""
+    return reason.split(":", 1)[0].strip()
+
+
 def free_space_reason(points: np.ndarray, tile_cfg: TileConfig, model: CollisionModel | None = None) -> str | None:
-    """Why a tile (tile-frame points, with its collision model if already built) is not flyable, or None."""
+    """Why a tile (tile-frame points, with its collision model if already built) is not flyable, or None.
+    The reason is "code: measured value vs threshold"."""
     if len(points) < tile_cfg.min_points:
-        return "too_few_points"
+        return f"too_few_points: {len(points)} points < min_points {tile_cfg.min_points}"
     size = np.asarray(tile_cfg.size, dtype=float)
     model = model if model is not None else tile_collision_model(points, tile_cfg)
     free = model.free
-    if free.mean() < tile_cfg.min_free_fraction:
-        return "too_little_free_space"
+    fraction = float(free.mean())
+    if fraction < tile_cfg.min_free_fraction:
+        return (f"too_little_free_space: free fraction {fraction:.3f} < min_free_fraction {tile_cfg.min_free_fraction:g} "
+                f"(after safety_radius {tile_cfg.safety_radius:g} m)")
     labels, n = model.components()
     if n == 0:
-        return "too_little_free_space"
+        return f"too_little_free_space: no free cell after safety_radius {tile_cfg.safety_radius:g} m"
     largest = int(np.argmax(np.bincount(labels.ravel())[1:])) + 1
     box = ndimage.find_objects(labels, max_label=largest)[largest - 1]
     span = np.array([s.stop - s.start for s in box], dtype=float) * model.resolution
-    if np.linalg.norm(span) < 0.5 * np.linalg.norm(size):
-        return "fragmented_free_space"
+    need = 0.5 * float(np.linalg.norm(size))
+    if np.linalg.norm(span) < need:
+        return (f"fragmented_free_space: largest free component spans {float(np.linalg.norm(span)):.1f} m "
+                f"< {need:.1f} m (half the tile diagonal)")
     return None
+
+
+def map_extent(cloud: MapCloud) -> np.ndarray:
+    """(3,) extent of a loaded map [m]."""
+    pts = cloud.points
+    return np.ptp(pts, axis=0).astype(np.float64) if len(pts) else np.zeros(3)
+
+
+def _fmt3(v) -> str:
+    return " x ".join(f"{float(x):.3g}" for x in v)
+
+
+def map_size_reason(cloud: MapCloud, tile_cfg: TileConfig) -> str | None:
+    """Refusal of a map smaller than the tile in x or y (a crop would be mostly unmapped space), else None."""
+    ext, size = map_extent(cloud), np.asarray(tile_cfg.size, dtype=float)
+    if np.any(ext[:2] < size[:2]):
+        return f"map_smaller_than_tile: map extent {_fmt3(ext)} m < tile {_fmt3(size)} m in x or y"
+    return None
+
+
+def map_tile_warnings(cloud: MapCloud, tile_cfg: TileConfig) -> list[str]:
+    """Warnings about a map against the tile size (both extents): lower than the tile's height."""
+    ext, size = map_extent(cloud), np.asarray(tile_cfg.size, dtype=float)
+    if np.all(ext[:2] >= size[:2]) and ext[2] < size[2]:
+        return [f"source {cloud.source!r}: map height {ext[2]:.3g} m < tile height {size[2]:.3g} m "
+                f"(map extent {_fmt3(ext)} m, tile {_fmt3(size)} m): tiles reach above everything scanned"]
+    return []
 
 
 @dataclass
@@ -185,9 +229,12 @@ def crop(index: CropIndex, centre_xy: np.ndarray, tile_cfg: TileConfig, options:
 
 
 def _final_reason(reasons: list[str]) -> str:
-    counts = Counter(reasons)
+    """The most frequent attempt code (ties: latest), with the latest detail of that code and the attempt count."""
+    codes = [reason_code(r) for r in reasons]
+    counts = Counter(codes)
     top = max(counts.values())
-    return [r for r in reversed(reasons) if counts[r] == top][0]
+    last = [r for r, c in zip(reversed(reasons), reversed(codes)) if counts[c] == top][0]
+    return last if len(reasons) == 1 else f"{last} ({top} of {len(reasons)} attempts)"
 
 
 def make_tiles(
@@ -206,10 +253,14 @@ def make_tiles(
         if cloud is None:
             raise ValueError(f"source {source.name!r} ({source.kind}) needs a loaded MapCloud")
         environment, source_name = cloud.environment, source.name
+        too_small = map_size_reason(cloud, tile_cfg)
+        if too_small is not None:
+            return [], [Reject(tile=-1, query=i, stage=STAGE, reason=too_small) for i in range(first_index, first_index + count)]
         index = crop_index(cloud, tile_cfg)
         n_primary = max(source.n_tiles, first_index + count)
         centres = primary_centres(index, source, tile_cfg, seed, n_primary) if len(index.occupied) else None
         sep = min(size[0], size[1]) / 4.0
+    offset = np.zeros(3) if is_random else np.asarray(cloud.offset, dtype=np.float64)
     for i in range(first_index, first_index + count):
         rng = stream(seed, source.name, i, STAGE)
         reasons: list[str] = []
@@ -218,7 +269,7 @@ def make_tiles(
             if is_random:
                 pts, origin = generate_random_map(size, rng, source.options), np.zeros(3)
             elif centres is None:
-                reasons.append("empty_map")
+                reasons.append("empty_map: no map cell holds points")
                 break
             else:
                 if attempt == 0:
@@ -243,7 +294,7 @@ def make_tiles(
                 tile_id=tile_id(source.name, i),
                 environment=environment,
                 source=source_name,
-                origin=np.asarray(origin, dtype=np.float64),
+                origin=np.asarray(origin, dtype=np.float64) + offset,  # map frame
                 points=pts,
                 model=model,
             )

@@ -15,7 +15,7 @@ import make_fixtures as fx  # noqa: E402
 
 from pipeline.config import SourceConfig, TileConfig  # noqa: E402
 from pipeline.sources import MapCloud, load_source  # noqa: E402
-from pipeline.tiles import free_space_reason, make_tiles, voxel_downsample  # noqa: E402
+from pipeline.tiles import free_space_reason, make_tiles, reason_code, voxel_downsample  # noqa: E402
 
 TC = TileConfig()
 HALF = np.asarray(TC.size) / 2
@@ -66,12 +66,13 @@ def test_origin_round_trip_recovers_the_map_crop(forest):
     src, cloud = forest
     cfg = dataclasses.replace(TC, voxel=0.0)  # no downsampling: tile points are exactly the crop
     tiles, _ = make_tiles(cfg, src, cloud, 11, 0, 2)
-    tree = cKDTree(cloud.points.astype(np.float64))
+    world = cloud.points.astype(np.float64) + cloud.offset  # map frame
+    tree = cKDTree(world)
     for t in tiles:
         back = t.points.astype(np.float64) + t.origin
         d, _ = tree.query(back)
         assert d.max() < 1e-4
-        inner = cloud.points[np.all(np.abs(cloud.points - t.origin) < HALF - 1e-3, axis=1)]
+        inner = world[np.all(np.abs(world - t.origin) < HALF - 1e-3, axis=1)]
         assert abs(len(t.points) - len(inner)) <= 0.01 * len(inner)  # only box-boundary points may differ
         d, _ = cKDTree(back).query(inner.astype(np.float64))
         assert d.max() < 1e-4
@@ -127,13 +128,19 @@ def test_near_empty_map_rejects_every_tile_with_reason():
     src = SourceConfig(kind="pcd", name="sparse", path="sparse.pcd", n_tiles=3)
     tiles, rejects = make_tiles(dataclasses.replace(TC, max_attempts=3), src, sparse, 0, 0, 3)
     assert tiles == []
-    assert [(r.tile, r.query, r.stage, r.reason) for r in rejects] == [(-1, i, "tiles", "too_few_points") for i in range(3)]
+    assert [(r.tile, r.query, r.stage, reason_code(r.reason)) for r in rejects] == [(-1, i, "tiles", "too_few_points") for i in range(3)]
+    for r in rejects:  # the measured value and the threshold, so the user knows what to change
+        n = int(r.reason.split("too_few_points: ")[1].split(" points")[0])
+        assert 0 <= n < TC.min_points and r.reason.endswith(f"< min_points {TC.min_points} (3 of 3 attempts)"), r.reason
 
 
 def test_crowded_random_maps_rejected_for_free_space():
     cfg = dataclasses.replace(TC, min_free_fraction=0.99, max_attempts=2)
     tiles, rejects = make_tiles(cfg, RANDOM, None, 5, 0, 2)
-    assert tiles == [] and [r.reason for r in rejects] == ["too_little_free_space"] * 2
+    assert tiles == [] and [reason_code(r.reason) for r in rejects] == ["too_little_free_space"] * 2
+    for r in rejects:
+        frac = float(r.reason.split("free fraction ")[1].split(" ")[0])
+        assert 0 < frac < 0.99 and "< min_free_fraction 0.99" in r.reason, r.reason
 
 
 def _walls(xs, ys) -> np.ndarray:
@@ -149,13 +156,53 @@ def _walls(xs, ys) -> np.ndarray:
 def test_fragmented_free_space_detected():
     cells = _walls([-6, -2, 2, 6], [-6, -2, 2, 6])  # free space boxed into 4 m cells
     cfg = dataclasses.replace(TC, min_free_fraction=0.1)
-    assert free_space_reason(cells, cfg) == "fragmented_free_space"
+    why = free_space_reason(cells, cfg)
+    assert reason_code(why) == "fragmented_free_space"
+    span = float(why.split("spans ")[1].split(" m")[0])
+    assert 4.0 < span < 9.2 and why.endswith("< 9.2 m (half the tile diagonal)"), why  # 4 m cells, 5 m tall
     corridor = _walls([-2, 2], [])  # a 4 m wide corridor along y spans the tile
     assert free_space_reason(corridor, cfg) is None
-    assert free_space_reason(corridor[:100], cfg) == "too_few_points"
+    assert free_space_reason(corridor[:100], cfg) == "too_few_points: 100 points < min_points 500"
 
 
 def test_voxel_downsample_means():
     pts = np.array([[0.01, 0.01, 0.01], [0.03, 0.05, 0.07], [0.5, 0.5, 0.5]])
     out = voxel_downsample(pts, 0.1, np.zeros(3))
     np.testing.assert_allclose(out, [[0.02, 0.03, 0.04], [0.5, 0.5, 0.5]])
+
+
+def _write_pcd64(path: str, pts: np.ndarray) -> None:
+    n = len(pts)
+    with open(path, "wb") as f:
+        f.write(f"VERSION 0.7\nFIELDS x y z\nSIZE 8 8 8\nTYPE F F F\nCOUNT 1 1 1\nWIDTH {n}\nHEIGHT 1\nPOINTS {n}\n"
+                "DATA binary\n".encode())
+        f.write(np.ascontiguousarray(pts, dtype="<f8").tobytes())
+
+
+def test_georeferenced_map_gives_the_same_tiles(tmp_path):
+    """The same float64 scene with and without a UTM-like offset (y = 4.4e6 m, where float32 steps are 0.5 m)
+    gives the same tiles to 1 mm: points, and origins in float64, through the shard file."""
+    from pathlib import Path
+
+    from storage.shard import ShardMeta, read_shard, tile_records, write_shard
+
+    geo = np.array([5e5, 4.4e6, 80.0])
+    scene = fx.forest_points(200_000, 6)
+    stored = {}
+    for name, shift in (("plain", np.zeros(3)), ("geo", geo)):
+        path = str(tmp_path / f"{name}.pcd")
+        _write_pcd64(path, scene + shift)
+        src = SourceConfig(kind="pcd", name="forest", path=path, n_tiles=3)
+        cloud = load_source(src, "/")
+        tiles, rejects = make_tiles(TC, src, cloud, 11, 0, 3)
+        assert len(tiles) == 3 and not rejects
+        meta = ShardMeta(shard_id=name, M_max=5, F_max=50, kappa=3, tile_size=TC.size, v_max=4.0, a_max=6.0,
+                         j_max=8.0, w_t=17.5, keys={})
+        write_shard(Path(tmp_path / f"{name}.h5"), meta, tiles, [], [])
+        stored[name] = tile_records(read_shard(Path(tmp_path / f"{name}.h5")))
+    for a, b in zip(stored["plain"], stored["geo"], strict=True):
+        assert b.origin.dtype == np.float64
+        np.testing.assert_allclose(b.origin - geo, a.origin, rtol=0, atol=1e-3)
+        assert a.points.shape == b.points.shape
+        np.testing.assert_allclose(b.points, a.points, rtol=0, atol=1e-3)
+        assert len(np.unique(b.points[:, 1])) > 1000  # trunks keep their shape (21 distinct y values when rounded)

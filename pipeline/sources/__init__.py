@@ -9,8 +9,21 @@ Options read for every loaded kind (SourceConfig.options):
   this resolution right after loading, so 20M+ point maps fit in memory; tiles are downsampled
   again to TileConfig.voxel. 0 or null keeps every point.
 
+- `scale` (float, default 1.0) and `up_axis` ("z" | "y", default "z"), for pcd and rosbag sources (the
+  mesh source reads the same keys): coordinates are multiplied by `scale` (0.001 for a map in
+  millimetres) and a y-up map is rotated to z-up, (x, y, z) -> (x, -z, y), in float64.
+
 Non-finite points (NaN/inf coordinates) are dropped with a logged warning and counted in
 `MapCloud.dropped_points`; a file with no finite point at all is a `SourceError`.
+
+Precision: readers return float64 and the map is re-centred in float64 before anything becomes
+float32: `MapCloud.points` are float32 coordinates relative to `MapCloud.offset` (float64, the
+bounding-box centre rounded to whole metres), so a georeferenced map (UTM northings of 4.4e6 m,
+where float32 steps are 0.5 m) keeps millimetres. Map-frame coordinates are points + offset.
+
+Plausibility (`MapCloud.warnings`, printed once per source by the build): a map whose extent or
+median point spacing does not look like metres, or whose largest plane is not horizontal (a y-up
+map), is loaded with a warning that gives the numbers and the option that fixes it.
 
 Environment: SourceConfig.environment when set, else inferred from the file name
 (M3ED sequence names: *forest* -> forest, *urban* -> urban, *indoor* -> indoor,
@@ -24,6 +37,7 @@ import json
 import logging
 import os
 import re
+import stat
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -44,13 +58,15 @@ class SourceError(Exception):
 
 @dataclass
 class MapCloud:
-    """A loaded map: (P,3) float32 points in the map frame plus where they came from."""
+    """A loaded map: (P,3) float32 points relative to `offset` (map frame = points + offset), and where they came from."""
 
     points: np.ndarray
     environment: str
     source: str
     content_hash: str
     dropped_points: int = 0  # non-finite points removed at load
+    offset: np.ndarray = field(default_factory=lambda: np.zeros(3))  # (3,) float64 map-frame position of points' 0
+    warnings: list[str] = field(default_factory=list)  # plausibility warnings (units, orientation), one line each
     _index: Any = field(default=None, repr=False, compare=False)  # tiles' crop index, built lazily
 
 
@@ -73,7 +89,18 @@ def resolve_path(cfg: SourceConfig, base_dir: str) -> str:
         raise SourceError(f"{display_path(path)}: file not found (source {cfg.name!r})")
     if os.path.isdir(path) and cfg.kind != "rosbag":  # ROS2 bags are folders; every other kind is a file
         raise SourceError(f"{display_path(path)}: is a folder, not a {cfg.kind} file (source {cfg.name!r})")
+    if not os.path.isdir(path):
+        check_regular_file(path)
     return path
+
+
+def check_regular_file(path: str) -> None:
+    """SourceError unless path is a regular file: a FIFO or device would block a reader or never end."""
+    mode = os.stat(path).st_mode  # follows symlinks: a link to /dev/zero is a device
+    if not stat.S_ISREG(mode):
+        what = ("a FIFO" if stat.S_ISFIFO(mode) else "a character device" if stat.S_ISCHR(mode)
+                else "a block device" if stat.S_ISBLK(mode) else "a socket" if stat.S_ISSOCK(mode) else "special")
+        raise SourceError(f"{display_path(path)}: not a regular file ({what})")
 
 
 def infer_environment(cfg: SourceConfig, path: str | None = None) -> str:
@@ -115,6 +142,7 @@ def path_sha256(path: str) -> str:
         dirs.sort()
         for name in sorted(files):
             full = os.path.join(root, name)
+            check_regular_file(full)  # a FIFO inside a bag folder would block the hash
             h.update(os.path.relpath(full, path).encode() + b"\0" + _file_sha256(full).encode())
     return h.hexdigest()
 
@@ -163,8 +191,103 @@ def map_voxel(cfg: SourceConfig) -> float | None:
     return None if v is None else float(v)
 
 
+def orient(points: np.ndarray, options: dict[str, Any], where: str) -> np.ndarray:
+    """Apply options.scale and options.up_axis to (P,3) float64 points (in place when possible)."""
+    scale = float(options.get("scale", 1.0))
+    if not np.isfinite(scale) or scale <= 0:
+        raise SourceError(f"{where}: options.scale must be a positive number, not {scale!r}")
+    if scale != 1.0:
+        points *= scale
+    up = str(options.get("up_axis", "z")).lower()
+    if up == "y":
+        points = points[:, [0, 2, 1]]
+        points[:, 1] *= -1.0  # (x, y, z)_yup -> (x, -z, y): right-handed, z up
+    elif up != "z":
+        raise SourceError(f"{where}: options.up_axis must be 'z' or 'y', not {up!r}")
+    return points
+
+
+def map_offset(points: np.ndarray) -> np.ndarray:
+    """Re-centring offset of a float64 map: its bounding-box centre rounded to whole metres."""
+    return np.round((points.min(axis=0) + points.max(axis=0)) / 2.0)
+
+
+# plausibility of a map in metres (warnings, not errors: the numbers let the user decide)
+MAX_PLAUSIBLE_EXTENT = 10_000.0  # [m] a flight map larger than 10 km is more likely in mm or cm
+MIN_PLAUSIBLE_EXTENT = 1.0  # [m]
+MAX_PLAUSIBLE_SPACING = 2.0  # [m] median distance between neighbouring points
+MAX_GROUND_TILT = 30.0  # [deg] the largest plane's tilt from horizontal
+SPACING_SAMPLE = 100_000
+PLANE_SAMPLE = 20_000
+
+
+def median_spacing(points: np.ndarray, rng: np.random.Generator) -> float:
+    """Median nearest-neighbour distance, estimated on a sample and rescaled as for a surface (d ~ density^-1/2)."""
+    from scipy.spatial import cKDTree
+
+    n = len(points)
+    if n < 2:
+        return float("nan")
+    sample = points if n <= SPACING_SAMPLE else points[np.unique(rng.integers(0, n, SPACING_SAMPLE))]
+    d, _ = cKDTree(np.asarray(sample, dtype=np.float64)).query(sample, k=2)
+    d = d[:, 1][d[:, 1] > 0]  # duplicates say nothing about spacing
+    if len(d) == 0:
+        return 0.0
+    return float(np.median(d) * np.sqrt(len(sample) / n))
+
+
+def largest_plane(points: np.ndarray, rng: np.random.Generator, iterations: int = 200) -> tuple[np.ndarray, float]:
+    """RANSAC plane of a point sample (seeded, deterministic): (unit normal with nz >= 0, inlier fraction)."""
+    pts = np.asarray(points if len(points) <= PLANE_SAMPLE else points[rng.integers(0, len(points), PLANE_SAMPLE)],
+                     dtype=np.float64)
+    if len(pts) < 3:
+        return np.array([0.0, 0.0, 1.0]), 0.0
+    thr = float(np.clip(0.01 * np.ptp(pts, axis=0).max(), 0.05, 1.0))
+    best, best_n = np.array([0.0, 0.0, 1.0]), -1
+    tri = rng.integers(0, len(pts), (iterations, 3))
+    for a, b, c in tri:
+        n = np.cross(pts[b] - pts[a], pts[c] - pts[a])
+        norm = np.linalg.norm(n)
+        if norm < 1e-12:
+            continue
+        n /= norm
+        count = int(np.count_nonzero(np.abs((pts - pts[a]) @ n) < thr))
+        if count > best_n:
+            best, best_n = n, count
+    return (best if best[2] >= 0 else -best), max(best_n, 0) / len(pts)
+
+
+def plausibility_warnings(points: np.ndarray, where: str) -> list[str]:
+    """One-line warnings about a loaded map (float coordinates in metres, z up) whose numbers look wrong."""
+    out: list[str] = []
+    if len(points) == 0:
+        return out
+    rng = np.random.default_rng(0)
+    ext = np.ptp(points, axis=0).astype(np.float64)
+    dims = " x ".join(f"{e:.4g}" for e in ext)
+    spacing = median_spacing(points, rng)
+    if ext.max() > MAX_PLAUSIBLE_EXTENT:
+        out.append(f"{where}: map extent {dims} m is implausible for a flight map in metres "
+                   f"(> {MAX_PLAUSIBLE_EXTENT:.0f} m; median point spacing {spacing:.3g} m): millimetres or "
+                   "centimetres? set options.scale (0.001 or 0.01)")
+    elif ext.max() < MIN_PLAUSIBLE_EXTENT:
+        out.append(f"{where}: map extent {dims} m is implausible for a flight map in metres "
+                   f"(< {MIN_PLAUSIBLE_EXTENT:.0f} m; median point spacing {spacing:.3g} m): kilometres? set options.scale")
+    elif spacing > MAX_PLAUSIBLE_SPACING:
+        out.append(f"{where}: median point spacing {spacing:.3g} m (> {MAX_PLAUSIBLE_SPACING:g} m; extent {dims} m): "
+                   "too sparse to show obstacles, or not in metres? (options.scale)")
+    normal, share = largest_plane(points, rng)
+    tilt = float(np.degrees(np.arccos(np.clip(normal[2], -1.0, 1.0))))
+    if share >= 0.15 and tilt > MAX_GROUND_TILT:
+        out.append(f"{where}: the largest plane ({share:.0%} of points, normal ({normal[0]:.2f}, {normal[1]:.2f}, "
+                   f"{normal[2]:.2f})) is {tilt:.0f} deg from horizontal: is the map y-up? set options.up_axis: y")
+    for w in out:
+        log.warning("%s", w)
+    return out
+
+
 def load_source(cfg: SourceConfig, base_dir: str) -> MapCloud:
-    """Load a pcd / rosbag / mesh source into a MapCloud (map frame, float32); raises SourceError."""
+    """Load a pcd / rosbag / mesh source into a MapCloud (re-centred in float64, float32 points); raises SourceError."""
     if cfg.kind == "random":
         raise SourceError(f"source {cfg.name!r}: random sources have no map to load (tiles generate them)")
     path = resolve_path(cfg, base_dir) if cfg.kind in KINDS else None
@@ -182,13 +305,19 @@ def load_source(cfg: SourceConfig, base_dir: str) -> MapCloud:
         raw = read_mesh(path, cfg.options)
     else:
         raise SourceError(f"source {cfg.name!r}: unknown kind {cfg.kind!r} (expected one of {KINDS})")
+    where = display_path(path)
     pts, dropped = finite_points(raw, path)
     del raw
+    pts = np.asarray(pts, dtype=np.float64)
+    if cfg.kind != "mesh":  # the mesh reader scales and orients its vertices itself
+        pts = orient(pts, cfg.options, where)
     voxel = map_voxel(cfg)
     extent = float(np.ptp(pts, axis=0).max())
     if extent > MAX_MAP_EXTENT:  # also what Open3D's voxel grid index cannot hold
-        raise SourceError(f"{display_path(path)}: map extent {extent:.3g} m is larger than {MAX_MAP_EXTENT:.0f} m "
-                          "(wrong units or stray points?)")
+        raise SourceError(f"{where}: map extent {extent:.3g} m is larger than {MAX_MAP_EXTENT:.0f} m "
+                          "(wrong units or stray points? options.scale)")
+    offset = map_offset(pts)
+    pts -= offset  # in float64: only coordinates relative to the map centre become float32
     pts = voxel_downsample_map(pts, voxel)
     return MapCloud(
         points=pts,
@@ -196,4 +325,6 @@ def load_source(cfg: SourceConfig, base_dir: str) -> MapCloud:
         source=cfg.name,
         content_hash=path_sha256(path),
         dropped_points=dropped,
+        offset=offset,
+        warnings=plausibility_warnings(pts, where),
     )
