@@ -14,6 +14,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "bad_inputs"))
@@ -109,7 +110,7 @@ def test_bad_map_file_is_a_source_error_naming_it(corpus, name: str) -> None:
     kind, _ = bad.SOURCES[name]
     path = corpus["sources"][name]
     with pytest.raises(SourceError) as info:
-        load_source(SourceConfig(kind=kind, name="s", path=path), "/")
+        load_source(SourceConfig(kind=kind, name="s", path=path, options=bad.SOURCE_OPTIONS.get(name, {})), "/")
     msg = str(info.value)
     assert "\n" not in msg and name in msg, msg
 
@@ -121,7 +122,8 @@ def _bad_sources_workflow(corpus, folder: Path) -> tuple[Path, dict[str, str]]:
     entries = [(n, bad.SOURCES[n][0], corpus["sources"][n]) for n in sorted(bad.SOURCES) if n not in bad.SOURCES_NEEDING_FIX and n not in bad.SOURCES_NONDETERMINISTIC]
     for i, (name, kind, path) in enumerate(entries):
         sname = f"bad{i:02d}"
-        sources.append(f"  - kind: {kind}\n    name: {sname}\n    n_tiles: 1\n    path: {json.dumps(path)}\n")
+        options = f"    options: {json.dumps(bad.SOURCE_OPTIONS[name])}\n" if name in bad.SOURCE_OPTIONS else ""
+        sources.append(f"  - kind: {kind}\n    name: {sname}\n    n_tiles: 1\n    path: {json.dumps(path)}\n" + options)
         expect[sname] = name
     passwd = corpus["sources"]["passwd_as_map"]
     rel = os.path.relpath(passwd, folder)  # ../../.../passwd_as_map: outside the workflow's folder
@@ -168,3 +170,38 @@ def test_build_records_a_missing_source_file(tmp_path: Path) -> None:
     m = Manifest.load(out)
     assert [s["id"] for s in m.shards] == ["good-0000"] and {f["source"] for f in m.failed} == {"gone"}  # one record per failed shard
     assert validate_dataset(out) == []
+
+
+def test_build_with_no_usable_map_exits_1_and_says_why_once_per_source(tmp_path: Path) -> None:
+    """Maps a user can get wrong: a room smaller than the tile, a map in millimetres, an unreadable file; two
+    shards each. The build exits 1 with 0 samples, each source's reason (with the numbers) and warning once."""
+    rng = np.random.default_rng(0)
+    room = np.concatenate([rng.uniform([0, 0, 0], [8, 6, 0.01], (4000, 3)), rng.uniform([0, 0, 0], [0.01, 6, 3], (2000, 3))])
+    np.savetxt(tmp_path / "room.xyz", room, fmt="%.4f")
+    forest = np.concatenate([rng.uniform([0, 0, 0], [60, 60, 0.05], (30000, 3)), rng.uniform([0, 0, 0], [60, 60, 8], (5000, 3))])
+    np.savetxt(tmp_path / "forest_mm.xyz", forest * 1000.0, fmt="%.1f")
+    (tmp_path / "broken.pcd").write_bytes(b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 10\nHEIGHT 1\n"
+                                          b"POINTS 10\nDATA binary\n" + bytes(12))
+    wf = tmp_path / "maps.yaml"
+    wf.write_text("name: maps\nseed: 1\nsources:\n"
+                  "  - {kind: pcd, name: room, path: room.xyz, n_tiles: 4}\n"
+                  "  - {kind: pcd, name: mm, path: forest_mm.xyz, n_tiles: 4}\n"
+                  "  - {kind: pcd, name: broken, path: broken.pcd, n_tiles: 4}\n"
+                  "tile:\n  max_attempts: 2\nshards:\n  tiles_per_shard: 2\nqueries:\n  per_tile: 2\n")
+    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "build", str(wf), "--out", str(tmp_path / "ds"), "--workers", "1"],
+                       cwd=REPO, capture_output=True, text=True, timeout=300)
+    out = r.stdout
+    assert r.returncode == 1, (r.returncode, out, r.stderr)
+    assert "Traceback" not in out + r.stderr
+    assert "the dataset has 0 samples:" in out, out
+    room_line = [line for line in out.splitlines() if line.startswith("  source room:")]
+    assert len(room_line) == 1 and "map_smaller_than_tile" in room_line[0] and "8 x 6" in room_line[0] \
+        and "12.5 x 12.5 x 5" in room_line[0], out
+    mm_warn = [line for line in out.splitlines() if line.startswith("  WARNING source mm:")]
+    assert len(mm_warn) == 1 and "6e+04 x 6e+04" in mm_warn[0] and "options.scale" in mm_warn[0], out
+    mm_line = [line for line in out.splitlines() if line.startswith("  source mm:")]
+    assert len(mm_line) == 1 and "min_points 500" in mm_line[0], out
+    failed = [line for line in out.splitlines() if "FAILED shard broken" in line]
+    assert len(failed) == 1 and "broken.pcd" in failed[0] and "(and 1 more shards of source broken)" in failed[0], out
+    assert sum("broken.pcd" in line for line in r.stderr.splitlines()) <= 1, r.stderr  # logged once, not per shard
+    assert validate_dataset(tmp_path / "ds") == []

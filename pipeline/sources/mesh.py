@@ -35,6 +35,28 @@ def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int, rng: np.rand
     return t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
 
 
+def check_obj_order(path: str) -> None:
+    """SourceError for an OBJ face that names a vertex not defined before it (trimesh loads such files
+    silently, with faces on the wrong vertices): OBJ indices count the `v` lines read so far, from 1."""
+    where = display_path(path)
+    n_vertices = 0
+    with open(path, "rb") as f:
+        for lineno, line in enumerate(f, 1):
+            if line.startswith(b"v ") or line.startswith(b"v\t"):
+                n_vertices += 1
+            elif line.startswith(b"f ") or line.startswith(b"f\t"):
+                for token in line.split()[1:]:
+                    head = token.split(b"/", 1)[0]
+                    try:
+                        k = int(head)
+                    except ValueError:
+                        raise SourceError(f"{where}: line {lineno}: face index {head.decode('latin-1')!r} "
+                                          "is not a number") from None
+                    if k == 0 or k > n_vertices or -k > n_vertices:
+                        raise SourceError(f"{where}: line {lineno}: face refers to vertex {k}, but only "
+                                          f"{n_vertices} vertices are defined before it")
+
+
 def read_mesh(path: str, options: dict[str, Any]) -> np.ndarray:
     """(P,3) float64 surface samples of a mesh file; SourceError for unreadable files or no faces."""
     import trimesh
@@ -42,6 +64,8 @@ def read_mesh(path: str, options: dict[str, Any]) -> np.ndarray:
     where = display_path(path)
     if os.path.getsize(path) == 0:
         raise SourceError(f"{where}: empty file")
+    if path.lower().endswith(".obj"):
+        check_obj_order(path)
     try:
         loaded = trimesh.load(path, force="mesh", process=False)
     except Exception as err:  # trimesh raises many types (ValueError, KeyError, struct.error, ...)

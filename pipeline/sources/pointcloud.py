@@ -1,6 +1,14 @@
 """Point-cloud files (kind `pcd`): PCD (ascii, binary, binary_compressed; extra fields such as
-M3ED's intensity/normal_*/curvature are ignored), PLY and XYZ, read with Open3D, except binary
-PCD (the M3ED format), whose x y z columns are memory-mapped with numpy after the header check.
+M3ED's intensity/normal_*/curvature are ignored), PLY, LAS/LAZ (`pipeline.sources.las`) and XYZ.
+PCD and PLY are read here (binary x y z columns memory-mapped with numpy after the header check,
+binary_compressed decoded by a bounded LZF decoder), the XYZ family with Open3D; every reader
+returns float64, so georeferenced coordinates keep their digits until the map is re-centred.
+
+binary_compressed: the header's sizes are claims. The uncompressed size must equal POINTS x the
+point size, the compressed bytes must be in the file, and LZF cannot expand more than 88-fold
+(a 3-byte back-reference copies at most 264 bytes), so a 96-byte file declaring gigabytes is
+refused before anything is allocated; a payload that does not decode to exactly the declared size
+(a back-reference before the start, a run past the end, trailing bytes) is an error, not zeros.
 
 Open3D returns an empty cloud (or garbage) on many broken files without raising, so the PCD and
 PLY headers are validated here first (fields, sizes, types, counts, point count, data length)
@@ -15,11 +23,13 @@ import os
 import struct
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from pipeline.sources import SourceError, display_path
 
-POINT_EXTENSIONS: tuple[str, ...] = (".pcd", ".ply", ".xyz", ".xyzn", ".xyzrgb", ".pts")
+POINT_EXTENSIONS: tuple[str, ...] = (".pcd", ".ply", ".las", ".laz", ".xyz", ".xyzn", ".xyzrgb", ".pts")
+LZF_MAX_RATIO = 88  # a 3-byte LZF back-reference copies at most 264 bytes
 _PCD_TYPES = {("F", 4), ("F", 8), ("I", 1), ("I", 2), ("I", 4), ("I", 8), ("U", 1), ("U", 2), ("U", 4), ("U", 8)}
 _MAX_HEADER = 1 << 16
 
@@ -134,6 +144,11 @@ def _check_pcd_data(path: str, hdr: PcdHeader, file_size: int) -> None:
             raise SourceError(
                 f"{where}: broken binary_compressed PCD: uncompressed size {uncompressed} != "
                 f"POINTS*point size {expected}"
+            )
+        if uncompressed > LZF_MAX_RATIO * compressed:
+            raise SourceError(
+                f"{where}: broken binary_compressed PCD: {compressed} compressed bytes cannot hold the declared "
+                f"{uncompressed} bytes (LZF expands at most {LZF_MAX_RATIO}-fold; POINTS {hdr.points})"
             )
         if available - 8 < compressed:
             raise SourceError(
@@ -286,32 +301,105 @@ def _read_ascii_pcd_xyz(path: str, hdr: PcdHeader) -> np.ndarray:
     return rows[:, cols]
 
 
+@numba.njit(cache=True)
+def _lzf_decode(src: np.ndarray, dst: np.ndarray) -> int:
+    """Decode an LZF stream into dst (its exact expected size): bytes written, or a negative error code
+    (-1 input ends inside a token, -2 output would overflow, -3 back-reference before the start)."""
+    ip, op = 0, 0
+    n_in, n_out = src.shape[0], dst.shape[0]
+    while ip < n_in:
+        ctrl = np.int64(src[ip])
+        ip += 1
+        if ctrl < 32:  # literal run of ctrl + 1 bytes
+            run = ctrl + 1
+            if ip + run > n_in:
+                return -1
+            if op + run > n_out:
+                return -2
+            dst[op:op + run] = src[ip:ip + run]
+            ip += run
+            op += run
+        else:  # back-reference
+            length = ctrl >> 5
+            if length == 7:
+                if ip >= n_in:
+                    return -1
+                length += np.int64(src[ip])
+                ip += 1
+            if ip >= n_in:
+                return -1
+            ref = op - ((ctrl & 0x1F) << 8) - np.int64(src[ip]) - 1
+            ip += 1
+            length += 2
+            if ref < 0:
+                return -3
+            if op + length > n_out:
+                return -2
+            for k in range(length):  # may overlap its own output: byte by byte
+                dst[op + k] = dst[ref + k]
+            op += length
+    return op
+
+
+_LZF_ERRORS = {-1: "the stream ends inside a token", -2: "it expands past the declared size",
+               -3: "a back-reference points before the start"}
+
+
+def _read_compressed_pcd_xyz(path: str, hdr: PcdHeader) -> np.ndarray:
+    """x y z of a validated binary_compressed PCD: LZF-decoded here (bounded, checked), columns are field-major."""
+    where = display_path(path)
+    with open(path, "rb") as f:
+        f.seek(hdr.data_offset)
+        compressed, uncompressed = struct.unpack("<II", f.read(8))
+        src = np.frombuffer(f.read(compressed), dtype=np.uint8)
+    dst = np.empty(uncompressed, dtype=np.uint8)
+    n = _lzf_decode(src, dst)
+    if n < 0:
+        raise SourceError(f"{where}: corrupt binary_compressed PCD: LZF payload is invalid ({_LZF_ERRORS[n]})")
+    if n != uncompressed:
+        raise SourceError(f"{where}: corrupt binary_compressed PCD: LZF payload decodes to {n} bytes, "
+                          f"the header declares {uncompressed}")
+    out = np.empty((hdr.points, 3), dtype=np.float64)
+    start = 0
+    for name, t, size, count in zip(hdr.fields, hdr.type, hdr.size, hdr.count):
+        nbytes = hdr.points * size * count
+        if name in ("x", "y", "z"):
+            if count != 1:
+                raise SourceError(f"{where}: broken PCD header: field {name} has COUNT {count}")
+            col = np.frombuffer(dst, dtype="<" + {"F": "f", "I": "i", "U": "u"}[t] + str(size), count=hdr.points,
+                                offset=start)
+            out[:, "xyz".index(name)] = col
+        start += nbytes
+    return out
+
+
 def read_point_file(path: str) -> np.ndarray:
-    """(P,3) float64 points of a PCD/PLY/XYZ file (non-finite rows kept; the caller filters them)."""
+    """(P,3) float64 points of a PCD/PLY/LAS/LAZ/XYZ file (non-finite rows kept; the caller filters them)."""
     where = display_path(path)
     ext = os.path.splitext(path)[1].lower()
     if ext not in POINT_EXTENSIONS:
         raise SourceError(f"{where}: unknown point-cloud extension {ext!r} (expected one of {POINT_EXTENSIONS})")
     if os.path.getsize(path) == 0:
         raise SourceError(f"{where}: empty file")
-    expected = None
     if ext == ".pcd":
         hdr = read_pcd_header(path)
         if hdr.data == "binary":
             return _read_binary_pcd_xyz(path, hdr)
         if hdr.data == "ascii":
             return _read_ascii_pcd_xyz(path, hdr)
-        expected = hdr.points
-    elif ext == ".ply":
+        return _read_compressed_pcd_xyz(path, hdr)
+    if ext == ".ply":
         return _read_ply_xyz(path, check_ply_header(path))
+    if ext in (".las", ".laz"):
+        from pipeline.sources.las import read_las
+
+        return read_las(path)
     import open3d as o3d
 
     pcd = o3d.io.read_point_cloud(path, format="auto", remove_nan_points=False, remove_infinite_points=False)
     pts = np.asarray(pcd.points)
     if len(pts) == 0:
         raise SourceError(f"{where}: Open3D read no points (unreadable or empty {ext[1:].upper()} data)")
-    if expected is not None and len(pts) != expected:
-        raise SourceError(f"{where}: header promises {expected} points, Open3D read {len(pts)}")
     out = np.array(pts, dtype=np.float64)  # own the memory, drop normals/colors with the Open3D cloud
     del pcd, pts
     return out

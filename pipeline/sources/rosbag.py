@@ -68,10 +68,31 @@ def cloud_xyz(msg: Any) -> np.ndarray:
     return np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(np.float64)
 
 
+def check_poses(times: list[float], pos: list[np.ndarray], quat: list[np.ndarray], where: str, topic: str) -> None:
+    """SourceError naming the file, topic and message for a pose that is not a pose: a NaN/inf stamp or
+    position, or an orientation quaternion that is zero or NaN (scipy would raise 'zero norm quaternions')."""
+    t = np.asarray(times, dtype=float)
+    p = np.asarray(pos, dtype=float).reshape(-1, 3)
+    q = np.asarray(quat, dtype=float).reshape(-1, 4)
+    norm = np.linalg.norm(q, axis=1)
+    bad_q = ~np.isfinite(q).all(axis=1) | ~(norm > 1e-9)
+    bad_p = ~np.isfinite(p).all(axis=1) | ~np.isfinite(t)
+    for what, bad in (("orientation quaternion", bad_q), ("position or stamp", bad_p)):
+        idx = np.nonzero(bad)[0]
+        if len(idx):
+            i = int(idx[0])
+            value = q[i] if what.startswith("orientation") else np.append(p[i], t[i])
+            shown = "(" + ", ".join(f"{v:g}" for v in value) + ")"
+            raise SourceError(f"{where}: pose topic {topic} message {i}: invalid {what} {shown} "
+                              f"({len(idx)} of {len(t)} poses)")
+
+
 class _Poses:
     """Sensor poses over time: position (T,3) and orientation, queried nearest or interpolated."""
 
-    def __init__(self, times: list[float], pos: list[np.ndarray], quat: list[np.ndarray]):
+    def __init__(self, times: list[float], pos: list[np.ndarray], quat: list[np.ndarray], where: str = "",
+                 topic: str = ""):
+        check_poses(times, pos, quat, where, topic)
         order = np.argsort(times, kind="stable")
         t = np.asarray(times, dtype=float)[order]
         keep = np.concatenate([[True], np.diff(t) > 0])  # Slerp needs strictly increasing times
@@ -184,7 +205,7 @@ def read_bag(path: str, options: dict[str, Any]) -> np.ndarray:
         times, pos, quat = [m[0] for m in tf_msgs], [m[2] for m in tf_msgs], [m[3] for m in tf_msgs]
     if not times:
         raise SourceError(f"{where}: no poses for cloud frame(s) {', '.join(sorted(frames))}")
-    poses = _Poses(times, pos, quat)
+    poses = _Poses(times, pos, quat, where, pose_topic or "/tf")
     out, skipped = [], 0
     for t, _, xyz in clouds:
         pose = poses.at(t, interpolate, max_gap)

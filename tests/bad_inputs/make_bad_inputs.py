@@ -87,11 +87,101 @@ def _ply(body: bytes, n: str = "3", fmt: str = "binary_little_endian", props: st
     return head + b"end_header\n" + body
 
 
+def _bag_with_orientation(q: tuple[float, float, float, float]):
+    """A ROS1 bag writer: one /points cloud and two /odom poses whose orientation quaternion is q (x, y, z, w)."""
+    def write(path: str) -> None:
+        from rosbags.rosbag1 import Writer
+        from rosbags.typesys import Stores, get_typestore
+
+        ts = get_typestore(Stores.ROS1_NOETIC)
+        T = ts.types
+        stamp = lambda t: T["builtin_interfaces/msg/Time"](sec=int(t), nanosec=0)  # noqa: E731
+        header = lambda t, seq, frame: T["std_msgs/msg/Header"](seq=seq, stamp=stamp(t), frame_id=frame)  # noqa: E731
+        pts = np.random.default_rng(5).uniform(-5, 5, (50, 3)).astype("<f4")
+        PF = T["sensor_msgs/msg/PointField"]
+        cloud = T["sensor_msgs/msg/PointCloud2"](
+            header=header(2, 0, "lidar"), height=1, width=len(pts),
+            fields=[PF(name=n, offset=4 * i, datatype=7, count=1) for i, n in enumerate("xyz")],
+            is_bigendian=False, point_step=12, row_step=12 * len(pts), data=np.frombuffer(pts.tobytes(), np.uint8),
+            is_dense=True)
+        v3 = T["geometry_msgs/msg/Vector3"]
+
+        def odom(t: float, seq: int):
+            pose = T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=float(t), y=0.0, z=1.0),
+                                               orientation=T["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]))
+            twist = T["geometry_msgs/msg/Twist"](linear=v3(x=0.0, y=0.0, z=0.0), angular=v3(x=0.0, y=0.0, z=0.0))
+            return T["nav_msgs/msg/Odometry"](
+                header=header(t, seq, "map"), child_frame_id="lidar",
+                pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36)),
+                twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=np.zeros(36)))
+
+        with Writer(path) as w:
+            c_cloud = w.add_connection("/points", "sensor_msgs/msg/PointCloud2", typestore=ts)
+            c_odom = w.add_connection("/odom", "nav_msgs/msg/Odometry", typestore=ts)
+            w.write(c_odom, 1 * 10**9, ts.serialize_ros1(odom(1, 0), "nav_msgs/msg/Odometry"))
+            w.write(c_cloud, 2 * 10**9, ts.serialize_ros1(cloud, "sensor_msgs/msg/PointCloud2"))
+            w.write(c_odom, 3 * 10**9, ts.serialize_ros1(odom(3, 1), "nav_msgs/msg/Odometry"))
+    return write
+
+
+def _fifo(path: str) -> None:
+    os.mkfifo(path)  # a reader that opens it blocks until a writer appears: it must be refused unopened
+
+
+def _link_to(target: str):
+    def write(path: str) -> None:
+        os.symlink(target, path)
+    return write
+
+
+def _las(mutate=None, laz: bool = False):
+    """A real LAS/LAZ file of 200 points written by laspy, optionally with its bytes changed by mutate."""
+    def write(path: str) -> None:
+        import laspy
+
+        h = laspy.LasHeader(point_format=3, version="1.2")
+        h.scales, h.offsets = np.array([0.001] * 3), np.array([5e5, 4.4e6, 0.0])
+        las = laspy.LasData(h)
+        pts = np.random.default_rng(3).uniform(0, 30, (200, 3)) + [5e5, 4.4e6, 0.0]
+        las.x, las.y, las.z = pts[:, 0], pts[:, 1], pts[:, 2]
+        las.write(path, laz_backend=laspy.LazBackend.Lazrs if laz else None)
+        if mutate is not None:
+            with open(path, "rb") as f:
+                data = bytearray(f.read())
+            with open(path, "wb") as f:
+                f.write(mutate(data))
+    return write
+
+
+def _set_u32(offset: int, value: int):
+    def mutate(data: bytearray) -> bytes:
+        data[offset:offset + 4] = np.uint32(value).tobytes()
+        return bytes(data)
+    return mutate
+
+
+def _lzf_literal(data: bytes) -> bytes:
+    """Literal-only LZF (runs of 32 bytes): a valid binary_compressed payload."""
+    return b"".join(bytes([len(data[i:i + 32]) - 1]) + data[i:i + 32] for i in range(0, len(data), 32))
+
+
+_XYZ10 = np.arange(30, dtype="<f4").tobytes()  # 10 points, column-major x y z: 120 bytes
+_LZF10 = _lzf_literal(_XYZ10)
+# a back-reference (length 9+, offset 1) as the first token: it points before the start of the output
+_LZF_BACKREF_FIRST = bytes([0xE0, 0x00, 0x00]) + _LZF10[3:]
+_LZF_SHORT = _lzf_literal(_XYZ10[:100])  # decodes to 100 bytes, 120 declared
+
+
+def _compressed(payload: bytes, uncompressed: int = 120, **kw: str) -> bytes:
+    return _pcd_header(D="binary_compressed", **kw) + np.array([len(payload), uncompressed], "<u4").tobytes() + payload
+
+
 _RNG = np.random.default_rng(11)
 _NOISE = _RNG.bytes(600)
 _PASSWD = b"root:x:0:0:root:/root:/bin/bash\ndaemon:x:1:1:daemon:/usr/sbin:/usr/sbin/nologin\n"
 
-# file name -> (source kind, content); None: an empty folder, {"name": bytes}: a folder with files
+# file name -> (source kind, content); None: an empty folder, {"name": bytes}: a folder with files,
+# a callable: writes the file at the path it is given (bags, LAS, FIFOs, links to devices)
 SOURCES: dict[str, tuple[str, object]] = {
     "empty.pcd": ("pcd", b""),
     "no_data_line.pcd": ("pcd", _pcd_header()[:-12] + bytes(120)),
@@ -130,7 +220,28 @@ SOURCES: dict[str, tuple[str, object]] = {
     "faces_before_vertices.ply": ("pcd", _ply(bytes(10), before=b"element face 2\nproperty list uchar int vertex_indices\n")),
     "not_ply.ply": ("pcd", _NOISE),
     "garbage.xyz": ("pcd", b"hello world\nthis is not a point cloud\n"),
-    "unknown_extension.las": ("pcd", _NOISE),
+    "unknown_extension.e57": ("pcd", _NOISE),
+    "garbage.las": ("pcd", _NOISE),
+    "garbage.laz": ("pcd", b"LASF" + _NOISE[:400]),
+    "truncated.las": ("pcd", _las(lambda d: bytes(d[: len(d) // 2]))),
+    "truncated.laz": ("pcd", _las(lambda d: bytes(d[: len(d) - 300]), laz=True)),
+    "count_lies.las": ("pcd", _las(_set_u32(107, 1_000_000_000))),  # LAS 1.2 legacy point count
+    "count_lies.laz": ("pcd", _las(_set_u32(107, 1_000_000_000), laz=True)),
+    "zero_points.las": ("pcd", _las(_set_u32(107, 0))),
+    "data_offset_past_end.las": ("pcd", _las(_set_u32(96, 10_000_000))),
+    "compressed_huge_width.pcd": ("pcd", _compressed(_LZF10[:12], 4294967295, S="1 1 1", T="U U U", W="1431655765",
+                                                     P="1431655765")),
+    "corrupt_lzf_backref.pcd": ("pcd", _compressed(_LZF_BACKREF_FIRST)),
+    "corrupt_lzf_short.pcd": ("pcd", _compressed(_LZF_SHORT)),
+    "corrupt_lzf_overrun.pcd": ("pcd", _compressed(_LZF10 + _LZF10[:33])),
+    "fifo.pcd": ("pcd", _fifo),
+    "fifo.obj": ("mesh", _fifo),
+    "fifo.bag": ("rosbag", _fifo),
+    "dev_zero_link.pcd": ("pcd", _link_to("/dev/zero")),
+    "dev_null_link.obj": ("mesh", _link_to("/dev/null")),
+    "fifo_in_bag_folder": ("rosbag", {"metadata.yaml": b"rosbag2_bagfile_information: {version: 5}\n", "data.db3": _fifo}),
+    "zero_quaternion.bag": ("rosbag", _bag_with_orientation((0.0, 0.0, 0.0, 0.0))),
+    "nan_quaternion.bag": ("rosbag", _bag_with_orientation((float("nan"), 0.0, 0.0, 1.0))),
     "passwd_as_map": ("pcd", _PASSWD),
     "folder.pcd": ("pcd", None),
     "garbage.bag": ("rosbag", _NOISE),
@@ -147,6 +258,8 @@ SOURCES: dict[str, tuple[str, object]] = {
     "index_out_of_range.obj": ("mesh", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n"),
     "negative_index.obj": ("mesh", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf -1 -2 -9\n"),
     "zero_area.obj": ("mesh", b"v 0 0 0\nv 0 0 0\nv 0 0 0\nf 1 2 3\n"),
+    "face_before_vertices.obj": ("mesh", b"f 1 2 3\nv 0 0 0\nv 1 0 0\nv 0 1 0\n"),
+    "face_before_its_vertex.obj": ("mesh", b"v 0 0 0\nv 1 0 0\nf 1 2 3\nv 0 1 0\nf 1 2 3\n"),
     "huge_coordinates.obj": ("mesh", b"v 0 0 0\nv 1e12 0 0\nv 1e12 1e-12 0\nf 1 2 3\n"),  # 0.5 m^2, 1e12 m long
     "garbage.obj": ("mesh", _NOISE),
     "zero_triangles.stl": ("mesh", b"\0" * 80 + np.uint32(0).tobytes()),
@@ -154,6 +267,11 @@ SOURCES: dict[str, tuple[str, object]] = {
     "garbage.glb": ("mesh", b"glTF" + _NOISE[:100]),
     "passwd_as_mesh": ("mesh", _PASSWD),
     "folder_as_mesh": ("mesh", None),
+}
+# source options a file needs to reach its defect (name -> SourceConfig.options)
+SOURCE_OPTIONS: dict[str, dict] = {
+    "zero_quaternion.bag": {"pose_topic": "/odom"},
+    "nan_quaternion.bag": {"pose_topic": "/odom"},
 }
 # files that crash the loader or load garbage, pending a fix (xfail in tests/test_bad_inputs.py); none today
 SOURCES_NEEDING_FIX: dict[str, str] = {}
@@ -177,8 +295,13 @@ def write_bad_inputs(outdir: str) -> dict[str, dict[str, str]]:
         if content is None or isinstance(content, dict):
             os.makedirs(p, exist_ok=True)
             for fname, data in (content or {}).items():
+                if callable(data):
+                    data(os.path.join(p, fname))
+                    continue
                 with open(os.path.join(p, fname), "wb") as f:
                     f.write(data)
+        elif callable(content):  # a writer (real bags and LAS files, FIFOs, links to devices)
+            content(p)
         else:
             with open(p, "wb") as f:
                 f.write(content)
