@@ -39,7 +39,7 @@ def _same_set(a: np.ndarray, b: np.ndarray, tol: float) -> None:
 
 def _world(cloud) -> np.ndarray:
     """Map-frame float64 coordinates of a loaded cloud (its float32 points are relative to its offset)."""
-    return cloud.points.astype(np.float64) + cloud.offset
+    return cloud.points.astype(np.float64) + getattr(cloud, "offset", np.zeros(3))
 
 
 def _load(kind: str, path: str, **options) -> "object":
@@ -271,9 +271,9 @@ def test_georeferenced_maps_keep_millimetres(tmp_path, fmt):
     write_scene(fmt, plain, scene)
     write_scene(fmt, geo, scene + GEO)
     a, b = _load("pcd", plain, voxel=0), _load("pcd", geo, voxel=0)
-    assert b.offset.dtype == np.float64
     np.testing.assert_allclose(_world(b) - GEO, _world(a), rtol=0, atol=1e-3)
     np.testing.assert_allclose(_world(b), scene + GEO, rtol=0, atol=1e-3)
+    assert b.offset.dtype == np.float64
     assert len(np.unique(np.round(_world(b)[:, 1], 3))) > 0.9 * len(np.unique(scene[:, 1]))  # not 0.5 m steps
 
 

@@ -15,7 +15,7 @@ import make_fixtures as fx  # noqa: E402
 
 from pipeline.config import SourceConfig, TileConfig  # noqa: E402
 from pipeline.sources import MapCloud, load_source  # noqa: E402
-from pipeline.tiles import free_space_reason, make_tiles, reason_code, voxel_downsample  # noqa: E402
+from pipeline.tiles import free_space_reason, make_tiles, map_tile_warnings, reason_code, voxel_downsample  # noqa: E402
 
 TC = TileConfig()
 HALF = np.asarray(TC.size) / 2
@@ -206,3 +206,20 @@ def test_georeferenced_map_gives_the_same_tiles(tmp_path):
         assert a.points.shape == b.points.shape
         np.testing.assert_allclose(b.points, a.points, rtol=0, atol=1e-3)
         assert len(np.unique(b.points[:, 1])) > 1000  # trunks keep their shape (21 distinct y values when rounded)
+
+
+def test_map_smaller_than_the_tile_is_refused_with_both_extents():
+    rng = np.random.default_rng(1)
+    room = MapCloud(points=rng.uniform([0, 0, 0], [8.0, 30.0, 3.0], (5000, 3)).astype(np.float32), environment="indoor",
+                    source="room", content_hash="x")
+    src = SourceConfig(kind="pcd", name="room", path="room.pcd", n_tiles=2)
+    tiles, rejects = make_tiles(TC, src, room, 0, 0, 2)
+    assert tiles == [] and len(rejects) == 2
+    for r in rejects:
+        assert reason_code(r.reason) == "map_smaller_than_tile"
+        assert "map extent 8 x 30 x 3 m < tile 12.5 x 12.5 x 5 m" in r.reason, r.reason
+    assert map_tile_warnings(room, TC) == []  # refused, not also warned
+    flat = MapCloud(points=rng.uniform([0, 0, 0], [40.0, 40.0, 2.0], (5000, 3)).astype(np.float32), environment="other",
+                    source="flat", content_hash="x")
+    (warning,) = map_tile_warnings(flat, TC)
+    assert "map height 2 m < tile height 5 m" in warning and "40 x 40 x 2" in warning, warning

@@ -14,7 +14,7 @@ Open3D returns an empty cloud (or garbage) on many broken files without raising,
 PLY headers are validated here first (fields, sizes, types, counts, point count, data length)
 and the number of points Open3D returns is checked against the header.
 
-Options: only the shared `voxel` (see `pipeline.sources`).
+Options: the shared `voxel`, `scale` and `up_axis` (see `pipeline.sources`).
 """
 
 from __future__ import annotations

@@ -15,7 +15,7 @@ Options (SourceConfig.options):
   the pose time range when interpolating) are skipped (logged with the count).
 - `stride` (int, default 1): use every stride-th cloud.
 - `max_range` (float or null, default null): drop points farther than this from the sensor [m].
-- `voxel`: shared, see `pipeline.sources`.
+- `voxel`, `scale`, `up_axis`: shared, see `pipeline.sources` (applied to the map-frame points).
 """
 
 from __future__ import annotations

@@ -49,7 +49,7 @@ def run(wf: Workflow, source: SourceConfig, cloud, n_tiles: int) -> None:
     counts, rejects, segs, faces, vol_per_m = Counter(), Counter(), Counter(), [], []
     totals, efforts, feasible = [], [], []
     tiles, tile_rejects = make_tiles(wf.tile, source, cloud, wf.seed, 0, n_tiles)
-    rejects.update(f"tiles:{r.reason}" for r in tile_rejects)
+    rejects.update(f"tiles:{r.reason.split(':')[0]}" for r in tile_rejects)
     for row, tile in enumerate(tiles):
         model = CollisionModel.build(tile.points, size, wf.tile.grid_resolution, wf.tile.safety_radius)
         queries, qrej = sample_queries(wf.queries, model, 3, wf.label.v_max, wf.label.a_max, stream(wf.seed, tile.tile_id, "queries"), row)

@@ -80,7 +80,7 @@ def main() -> None:
                 load_s = time.perf_counter() - t0
             rate, tiles, rejects = _rate(tc, src, cloud, args.tiles)
             print(f"  {label:24s} {rate:6.2f} tiles/s  (load {load_s:.2f} s, {len(tiles)} tiles, "
-                  f"rejects {dict(Counter(r.reason for r in rejects))})")
+                  f"rejects {dict(Counter(r.reason.split(':')[0] for r in rejects))})")
 
         print("reject reasons on small sets (20 tiles each):")
         cloud = load_source(sources["pcd (2M-point forest)"], "/")
@@ -89,7 +89,7 @@ def main() -> None:
             for name, src, cl in (("random", sources["random"][0], None),
                                   ("forest", dataclasses.replace(sources["pcd (2M-point forest)"], n_tiles=20), cloud)):
                 tiles, rejects = make_tiles(dataclasses.replace(cfg, max_attempts=5), src, cl, 0, 0, 20)
-                print(f"  {label:22s} {name:7s} tiles {len(tiles):2d}  rejects {dict(Counter(r.reason for r in rejects))}")
+                print(f"  {label:22s} {name:7s} tiles {len(tiles):2d}  rejects {dict(Counter(r.reason.split(':')[0] for r in rejects))}")
 
     if args.skip_big:
         return
