@@ -139,13 +139,16 @@ def map_tile_warnings(cloud: MapCloud, tile_cfg: TileConfig) -> list[str]:
 
 @dataclass
 class CropIndex:
-    """A map's points sorted once by xy cell, so a crop reads a few contiguous slices (no full copy)."""
+    """A map's points sorted once by xy cell, so a crop reads a few contiguous slices (no full copy). Only
+    cells holding points are indexed (memory grows with the map's footprint, not its bounding box: a
+    40 km map in millimetres made a dense 1.7e8-cell grid that took 36 s and GBs to build)."""
 
     lo: np.ndarray  # (2,) xy corner of cell (0, 0)
     cell: float
     shape: tuple[int, int]
     points: np.ndarray  # (P,3) float32 sorted by cell id ix * ny + iy
-    offsets: np.ndarray  # (nx*ny + 1,) int64
+    cells: np.ndarray  # (C,) sorted ids of the cells holding points
+    offsets: np.ndarray  # (C + 1,) int64: cells[k]'s points are points[offsets[k]:offsets[k + 1]]
     occupied: np.ndarray  # flat ids of cells with >= MIN_CELL_POINTS points
     centres: dict = field(default_factory=dict)  # (seed, n) -> (n,2) accepted centres, memo
 
@@ -157,12 +160,12 @@ class CropIndex:
         shape = tuple(int(v) for v in (ij.max(axis=0) + 1)) if len(pts) else (1, 1)
         cid = ij[:, 0] * shape[1] + ij[:, 1]
         order = np.argsort(cid, kind="stable")
-        counts = np.bincount(cid, minlength=shape[0] * shape[1])
-        offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-        occupied = np.nonzero(counts >= MIN_CELL_POINTS)[0]
+        cells, starts, counts = np.unique(cid[order], return_index=True, return_counts=True)
+        offsets = np.append(starts, len(pts)).astype(np.int64)
+        occupied = cells[counts >= MIN_CELL_POINTS]
         if len(occupied) == 0:  # a near-empty map: any cell with points is footprint
-            occupied = np.nonzero(counts)[0]
-        return cls(lo, float(cell), shape, pts[order], offsets, occupied)
+            occupied = cells
+        return cls(lo, float(cell), shape, pts[order], cells, offsets, occupied)
 
     def window(self, x0: float, x1: float, y0: float, y1: float) -> np.ndarray:
         """Points with x0 <= x < x1 and y0 <= y < y1 (all z), float32."""
@@ -172,7 +175,12 @@ class CropIndex:
         i0, j0, i1, j1 = max(i0, 0), max(j0, 0), min(i1, nx - 1), min(j1, ny - 1)
         if i0 > i1 or j0 > j1:
             return np.zeros((0, 3), np.float32)
-        parts = [self.points[self.offsets[i * ny + j0] : self.offsets[i * ny + j1 + 1]] for i in range(i0, i1 + 1)]
+        rows = np.arange(i0, i1 + 1, dtype=np.int64) * ny
+        a = np.searchsorted(self.cells, rows + j0, side="left")  # the row's cells j0..j1 are contiguous in cells
+        b = np.searchsorted(self.cells, rows + j1, side="right")
+        parts = [self.points[self.offsets[s] : self.offsets[e]] for s, e in zip(a, b) if e > s]
+        if not parts:
+            return np.zeros((0, 3), np.float32)
         pts = np.concatenate(parts)
         keep = (pts[:, 0] >= x0) & (pts[:, 0] < x1) & (pts[:, 1] >= y0) & (pts[:, 1] < y1)
         return pts[keep]

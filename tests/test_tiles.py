@@ -223,3 +223,21 @@ def test_map_smaller_than_the_tile_is_refused_with_both_extents():
                     source="flat", content_hash="x")
     (warning,) = map_tile_warnings(flat, TC)
     assert "map height 2 m < tile height 5 m" in warning and "40 x 40 x 2" in warning, warning
+
+
+def test_crop_index_grows_with_the_footprint_not_the_bounding_box():
+    """Two 40 m plots 30 km apart (or a map in millimetres): the index holds the cells with points only
+    (a dense grid would be 9.2e7 cells, 0.7 GB), and crops still find every point."""
+    plot = fx.forest_points(40_000, 3) - fx.MAP_OFFSET
+    pts = np.concatenate([plot, plot + [30_000.0, 30_000.0, 0.0]]).astype(np.float32)
+    cloud = MapCloud(points=pts, environment="forest", source="plots", content_hash="x")
+    src = SourceConfig(kind="pcd", name="plots", path="plots.pcd", n_tiles=4)
+    tiles, rejects = make_tiles(TC, src, cloud, 3, 0, 4)
+    index = cloud._index
+    assert index.offsets.nbytes + index.cells.nbytes < 1e5 and index.shape[0] * index.shape[1] > 9e7
+    assert len(tiles) == 4 and not rejects
+    for t in tiles:
+        x0, y0 = t.origin[:2] - HALF[:2]
+        got = index.window(x0, x0 + TC.size[0], y0, y0 + TC.size[1])
+        want = pts[(pts[:, 0] >= x0) & (pts[:, 0] < x0 + TC.size[0]) & (pts[:, 1] >= y0) & (pts[:, 1] < y0 + TC.size[1])]
+        assert len(got) == len(want) > 0
