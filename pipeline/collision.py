@@ -4,6 +4,11 @@ Built once per tile from its points and shared by the queries, paths and corrido
 Cell (i,j,k) has its centre at origin + (i+0.5, j+0.5, k+0.5) * resolution, origin = -n*resolution/2,
 so the grid covers the box [-size/2, size/2] (slightly more when size is not a multiple of the
 resolution). The box faces are not obstacles; anything outside the box is not free.
+
+Unknown space (`unknown`, the cells no sensor observed, `pipeline.observed`) is an obstacle: its
+cells are occupied in the distance field, and the centres of unknown cells next to observed space
+join `obstacles`, the point set corridor inflation keeps its polytopes away from. So every stage
+that asks this model (queries, paths, corridors) stays in observed space without knowing about it.
 """
 
 from __future__ import annotations
@@ -30,8 +35,9 @@ class CollisionModel:
     safety_radius: float  # inflation [m]
     distance: np.ndarray  # (nx,ny,nz) float32: distance from each cell centre to the nearest obstacle point [m]
     free: np.ndarray  # (nx,ny,nz) bool: distance > safety_radius
-    obstacles: np.ndarray  # (P,3) float64 obstacle points (the tile points)
+    obstacles: np.ndarray  # (P,3) float64 obstacle points (the tile points, then the unknown-space boundary)
     origin: np.ndarray = field(default=None)  # (3,) corner of cell (0,0,0)
+    observed_fraction: float = 1.0  # fraction of grid cells observed (1: fully known map)
     _free_flat: np.ndarray = field(default=None, repr=False, compare=False)
     _scalar: "ScalarLookup | None" = field(default=None, repr=False, compare=False)
     _components: tuple | None = field(default=None, repr=False, compare=False)
@@ -58,9 +64,11 @@ class CollisionModel:
         return self._components
 
     @classmethod
-    def build(cls, points: np.ndarray, size, resolution: float, safety_radius: float) -> "CollisionModel":
-        """Mark the cells holding points, Euclidean distance transform, then exact distances near the
-        inflation surface (cKDTree) so that `free` does not depend on where points sit in their cells."""
+    def build(cls, points: np.ndarray, size, resolution: float, safety_radius: float,
+              unknown: np.ndarray | None = None) -> "CollisionModel":
+        """Mark the cells holding points (and the `unknown` cells, a bool grid of the model's shape),
+        Euclidean distance transform, then exact distances near the inflation surface (cKDTree) so that
+        `free` does not depend on where points sit in their cells."""
         size = np.asarray(size, dtype=float)
         points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         res = float(resolution)
@@ -73,6 +81,18 @@ class CollisionModel:
             idx = np.floor((points - origin) / res).astype(np.int64) + pad
             ok = np.all((idx >= 0) & (idx < occ.shape), axis=1)
             occ[tuple(idx[ok].T)] = True
+        observed_fraction = 1.0
+        if unknown is not None and unknown.any():
+            unknown = np.asarray(unknown, dtype=bool)
+            if unknown.shape != tuple(shape):
+                raise ValueError(f"unknown grid has shape {unknown.shape}, the collision grid {tuple(shape)}")
+            observed_fraction = float(1.0 - unknown.mean())
+            inner = (slice(pad, -pad),) * 3
+            # boundary: unknown cells with an observed cell among their 26 neighbours
+            near_known = ndimage.binary_dilation(~unknown, structure=np.ones((3, 3, 3), bool))
+            boundary = origin + (np.argwhere(unknown & near_known) + 0.5) * res
+            occ[inner] |= unknown
+            points = np.concatenate([points, boundary]) if len(boundary) else points
         if occ.any():
             dist = ndimage.distance_transform_edt(~occ).astype(np.float32) * np.float32(res)
         else:
@@ -99,6 +119,7 @@ class CollisionModel:
             free=free,
             obstacles=points,
             origin=origin,
+            observed_fraction=observed_fraction,
         )
 
     # ---- lookups -------------------------------------------------------------------------------

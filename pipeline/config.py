@@ -12,11 +12,11 @@ from typing import Any
 
 @dataclass(frozen=True)
 class SourceConfig:
-    """One map source. `kind`: random | pcd | rosbag | mesh. Kind-specific options live in `options`."""
+    """One map source. `kind`: random | pcd | m3ed | rosbag | mesh. Kind-specific options live in `options`."""
 
     kind: str
     name: str
-    path: str | None = None  # file or bag folder (pcd, rosbag, mesh), relative to the workflow file
+    path: str | None = None  # file or folder (pcd, mesh: file; rosbag: bag; m3ed: sequence folder), relative to the workflow file
     environment: str | None = None  # sim, forest, urban, indoor, other; inferred when None
     n_tiles: int = 10  # tiles drawn from this source
     options: dict[str, Any] = field(default_factory=dict)
@@ -31,6 +31,8 @@ class TileConfig:
     min_points: int = 500
     min_free_fraction: float = 0.2  # free volume fraction after inflation
     max_attempts: int = 20  # crop positions tried per requested tile
+    unknown: str = "occupied"  # occupied | free: how scanned maps treat space no sensor observed
+    min_observed: float = 0.2  # least observed fraction of a scanned tile's grid
 
 
 @dataclass(frozen=True)

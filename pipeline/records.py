@@ -35,6 +35,7 @@ class Tile:
     # The tiles stage's collision model of `points` (pipeline.collision.CollisionModel), for the later
     # stages of the same shard; never stored (None for tiles read back from a shard).
     model: Any = field(default=None, repr=False, compare=False)
+    observed_fraction: float = 1.0  # fraction of the tile's collision grid a sensor observed (pipeline.observed)
 
 
 @dataclass

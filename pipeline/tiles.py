@@ -20,6 +20,16 @@ Tile i of a source is a pure function of (tile config, source, map, seed, i):
   Reject(tile=-1, query=i, "tiles", reason) with the most frequent attempt reason (ties: latest):
   the tile never reaches /tiles, so `query` carries its number in the source.
 - Random sources: every attempt generates a new map at tile size from the tile's rng; origin 0.
+- Trajectory centres. A map with sensor positions (M3ED poses, ROS bag poses) draws its candidate
+  centres along the flown trajectory instead: a thinned sensor position uniformly, plus a uniform xy
+  jitter of +-TRAJECTORY_JITTER, with the separation raised to half a tile, so tiles sit where the map
+  is observed and a quadrotor flies, and neighbouring tiles share at most about half their area.
+- Observed space (`pipeline.observed`): scanned sources (pcd, rosbag, m3ed) get each attempt's
+  observed grid, from ray casting when the map has sensor positions, else from the returns' fallback
+  rule. An attempt observing less than `tile.min_observed` of its grid is
+  "too_little_observed_space: ..." (with both numbers). With `tile.unknown: occupied` (default) the
+  unobserved cells are obstacles of the collision model; with `free` they are only measured.
+  Every tile records its observed fraction (1 for random and mesh maps).
 
 Tile-related options read from SourceConfig.options (pcd, rosbag, mesh sources):
 - `floor_percentile` (float, default 2.0): percentile of z in the window taken as the ground.
@@ -36,6 +46,7 @@ from scipy import ndimage
 
 from pipeline.collision import CollisionModel
 from pipeline.config import SourceConfig, TileConfig
+from pipeline import observed as obs
 from pipeline.records import Reject, Tile
 from pipeline.rng import stream
 from pipeline.sources import MapCloud, infer_environment
@@ -44,6 +55,8 @@ from pipeline.sources.random_maps import generate_random_map
 STAGE = "tiles"
 CENTRE_DRAWS = 64  # draws per centre before the separation rule gives way
 MIN_CELL_POINTS = 10  # a map cell with fewer points does not count as map footprint
+TRAJECTORY_JITTER = 1.0  # [m] xy jitter of a trajectory-drawn centre around its sensor position
+SCANNED_KINDS = ("pcd", "rosbag", "m3ed")
 
 
 def tile_id(source_name: str, i: int) -> str:
@@ -67,10 +80,39 @@ def voxel_downsample(points: np.ndarray, voxel: float, lo: np.ndarray) -> np.nda
     return out
 
 
-def tile_collision_model(points: np.ndarray, tile_cfg: TileConfig) -> CollisionModel:
-    """The inflated collision model of a tile's points, which every later stage queries."""
-    return CollisionModel.build(points, np.asarray(tile_cfg.size, dtype=float), tile_cfg.grid_resolution,
-                                tile_cfg.safety_radius)
+def tile_collision_model(points: np.ndarray, tile_cfg: TileConfig, observed: np.ndarray | None = None) -> CollisionModel:
+    """The inflated collision model of a tile's points, which every later stage queries; with an observed
+    grid and `tile.unknown: occupied`, unobserved cells are obstacles."""
+    unknown = None
+    if observed is not None and tile_cfg.unknown == "occupied":
+        unknown = ~observed
+    model = CollisionModel.build(points, np.asarray(tile_cfg.size, dtype=float), tile_cfg.grid_resolution,
+                                 tile_cfg.safety_radius, unknown=unknown)
+    if observed is not None:
+        model.observed_fraction = float(observed.mean())
+    return model
+
+
+def observed_reason(fraction: float, tile_cfg: TileConfig) -> str | None:
+    """The reject reason of a tile observing too little of its grid, with both numbers, or None."""
+    if fraction < tile_cfg.min_observed:
+        return (f"too_little_observed_space: observed fraction {fraction:.3f} < tile.min_observed "
+                f"{tile_cfg.min_observed:g}")
+    return None
+
+
+def tile_observed(index: "CropIndex", origin: np.ndarray, tile_cfg: TileConfig, source: SourceConfig) -> np.ndarray:
+    """(nx,ny,nz) bool observed grid of the tile box centred at `origin` (map frame)."""
+    size = np.asarray(tile_cfg.size, dtype=float)
+    w = obs.RAY_WINDOW
+    cx, cy, cz = (float(v) for v in origin)
+    near = index.window(cx - size[0] / 2 - w, cx + size[0] / 2 + w, cy - size[1] / 2 - w, cy + size[1] / 2 + w)
+    near = near.astype(np.float64) - origin
+    if index.positions is None:
+        inside = near[np.all(np.abs(near) <= size / 2, axis=1)]
+        return obs.observed_from_returns(inside, size, tile_cfg.grid_resolution)
+    near = near[np.abs(near[:, 2]) <= size[2] / 2 + w]
+    return obs.observed_from_rays(near, index.positions - origin, size, tile_cfg.grid_resolution, index.ray_options)
 
 
 def free_space_reason(points: np.ndarray, tile_cfg: TileConfig, model: CollisionModel | None = None) -> str | None:
@@ -104,6 +146,13 @@ class CropIndex:
     offsets: np.ndarray  # (nx*ny + 1,) int64
     occupied: np.ndarray  # flat ids of cells with >= MIN_CELL_POINTS points
     centres: dict = field(default_factory=dict)  # (seed, n) -> (n,2) accepted centres, memo
+    positions: np.ndarray | None = None  # (T,3) thinned sensor positions (map frame), or None
+    ray_options: obs.RayOptions = field(default_factory=obs.RayOptions)
+
+    @property
+    def separation(self) -> float:
+        """Least distance between first-attempt centres: a quarter tile side, half along a trajectory."""
+        return self.cell * (2.0 if self.positions is not None else 1.0)
 
     @classmethod
     def build(cls, points: np.ndarray, cell: float) -> "CropIndex":
@@ -134,17 +183,25 @@ class CropIndex:
         return pts[keep]
 
     def draw(self, rng: np.random.Generator, k: int) -> np.ndarray:
-        """k candidate xy centres: a footprint cell uniformly, then uniformly inside it."""
+        """k candidate xy centres: a footprint cell uniformly, then uniformly inside it; with sensor
+        positions, a position uniformly plus a uniform jitter."""
+        if self.positions is not None:
+            at = self.positions[rng.integers(0, len(self.positions), k), :2]
+            return at + rng.uniform(-TRAJECTORY_JITTER, TRAJECTORY_JITTER, size=(k, 2))
         cells = self.occupied[rng.integers(0, len(self.occupied), k)]
         ij = np.stack([cells // self.shape[1], cells % self.shape[1]], axis=1)
         return self.lo + (ij + rng.uniform(size=(k, 2))) * self.cell
 
 
-def crop_index(cloud: MapCloud, tile_cfg: TileConfig) -> CropIndex:
-    """The cloud's crop index for this tile size (built once, kept on the cloud)."""
+def crop_index(cloud: MapCloud, tile_cfg: TileConfig, options: dict | None = None) -> CropIndex:
+    """The cloud's crop index for this tile size (built once, kept on the cloud); `options` are the
+    source's (ray casting settings)."""
     cell = float(min(tile_cfg.size[0], tile_cfg.size[1])) / 4.0
     if cloud._index is None or cloud._index.cell != cell:
         cloud._index = CropIndex.build(cloud.points, cell)
+        if cloud.sensor_positions is not None and len(cloud.sensor_positions):
+            cloud._index.ray_options = obs.RayOptions.from_options(options or {})
+            cloud._index.positions = obs.thin_positions(cloud.sensor_positions, cloud._index.ray_options.pose_spacing)
     return cloud._index
 
 
@@ -159,7 +216,7 @@ def _farthest_ok(cands: np.ndarray, others: np.ndarray, sep: float) -> np.ndarra
 
 def primary_centres(index: CropIndex, source: SourceConfig, tile_cfg: TileConfig, seed: int, n: int) -> np.ndarray:
     """(n,2) first-attempt xy centres of tiles 0..n-1 of a source, drawn in sequence."""
-    sep = min(tile_cfg.size[0], tile_cfg.size[1]) / 4.0
+    sep = index.separation
     key = (seed, source.name, n, sep)
     if key not in index.centres:
         rng = stream(seed, source.name, "centres")
@@ -206,10 +263,11 @@ def make_tiles(
         if cloud is None:
             raise ValueError(f"source {source.name!r} ({source.kind}) needs a loaded MapCloud")
         environment, source_name = cloud.environment, source.name
-        index = crop_index(cloud, tile_cfg)
+        index = crop_index(cloud, tile_cfg, source.options)
         n_primary = max(source.n_tiles, first_index + count)
         centres = primary_centres(index, source, tile_cfg, seed, n_primary) if len(index.occupied) else None
-        sep = min(size[0], size[1]) / 4.0
+        sep = index.separation
+        scanned = cloud.scanned and source.kind in SCANNED_KINDS
     for i in range(first_index, first_index + count):
         rng = stream(seed, source.name, i, STAGE)
         reasons: list[str] = []
@@ -228,8 +286,14 @@ def make_tiles(
                 pts, origin = crop(index, centre, tile_cfg, source.options)
             pts = pts[np.all(np.abs(pts) <= half, axis=1)]
             pts = np.clip(voxel_downsample(pts, tile_cfg.voxel, lo), -half, half).astype(np.float32)  # as stored
-            model = tile_collision_model(pts, tile_cfg) if len(pts) >= tile_cfg.min_points else None
-            reason = free_space_reason(pts, tile_cfg, model)
+            model, reason = None, None
+            if len(pts) >= tile_cfg.min_points:
+                seen = tile_observed(index, origin, tile_cfg, source) if not is_random and scanned else None
+                if seen is not None:
+                    reason = observed_reason(float(seen.mean()), tile_cfg)
+                if reason is None:
+                    model = tile_collision_model(pts, tile_cfg, seen)
+            reason = reason or free_space_reason(pts, tile_cfg, model)
             if reason is None:
                 accepted = (pts, origin, model)
                 break
@@ -246,6 +310,7 @@ def make_tiles(
                 origin=np.asarray(origin, dtype=np.float64),
                 points=pts,
                 model=model,
+                observed_fraction=float(model.observed_fraction),
             )
         )
     return tiles, rejects

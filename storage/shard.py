@@ -101,6 +101,7 @@ def tiles_to_arrays(tiles: list[Tile]) -> dict[str, np.ndarray]:
         "origin": np.array([np.asarray(t.origin, np.float64).reshape(3) for t in tiles], np.float64).reshape(-1, 3),
         "point_offsets": offsets,
         "points": np.concatenate(points) if points else np.zeros((0, 3), np.float32),
+        "observed_fraction": np.array([float(getattr(t, "observed_fraction", 1.0)) for t in tiles], np.float32),
     }
 
 
@@ -390,8 +391,9 @@ def tile_records(data: dict[str, Any]) -> list[Tile]:
     """The /tiles of `read_shard` output as records."""
     t = data["tiles"]
     po = t["point_offsets"]
+    frac = t.get("observed_fraction")
     return [Tile(str(t["tile_id"][i]), str(t["environment"][i]), str(t["source"][i]), t["origin"][i].astype(np.float64),
-                 t["points"][po[i] : po[i + 1]])
+                 t["points"][po[i] : po[i + 1]], observed_fraction=float(frac[i]) if frac is not None else 1.0)
             for i in range(len(t["tile_id"]))]
 
 

@@ -111,6 +111,8 @@ def _check_layout(desc: dict[str, Any], rep: _Report) -> bool:
     bound = {sym: int(attrs[a]) for sym, a in ATTR_SYMBOLS.items()}
     props = schema["properties"]["datasets"]["properties"]
     for name, spec in props.items():
+        if name not in present:  # optional (not in "required"): checked only when there
+            continue
         shape = present[name]["shape"]
         for d, dim in enumerate(spec["x-shape"]):
             if isinstance(dim, int):
@@ -168,7 +170,7 @@ def _check_invariants(f: h5py.File, rep: _Report) -> dict[str, Any]:
 
     # no NaN/inf in the contract datasets marked x-finite (extras may carry NaN by design)
     for name, spec in schema["properties"]["datasets"]["properties"].items():
-        if not spec.get("x-finite"):
+        if not spec.get("x-finite") or name not in f:
             continue
         ds = f[name]
         for lo in range(0, ds.shape[0], BLOCK_ROWS):
@@ -188,6 +190,10 @@ def _check_invariants(f: h5py.File, rep: _Report) -> dict[str, Any]:
         if e not in allowed:
             rep.add(f"/tiles/environment row {i}: {e!r} not one of {sorted(allowed)}", "/tiles/environment")
     _check_offsets(rep, "/tiles/point_offsets", tiles["point_offsets"][()], tiles["points"].shape[0])
+    if "observed_fraction" in tiles:
+        frac = tiles["observed_fraction"][()]
+        for i in np.flatnonzero(~((frac >= 0) & (frac <= 1)))[:MAX_PER_KIND]:
+            rep.add(f"/tiles/observed_fraction row {i}: {frac[i]} not in [0, 1]", "/tiles/observed_fraction")
     _check_offsets(rep, "/samples/path_offsets", samples["path_offsets"][()], samples["path_points"].shape[0])
     # A rejected tile never reaches /tiles: its reject has tile -1 and the tile's number in its source as query.
     tile_stage = np.array([str(x) == "tiles" for x in rejects["stage"].asstr()[()]], bool)

@@ -34,7 +34,7 @@ from pipeline.config import SourceConfig
 log = logging.getLogger("allocgen.sources")
 
 ENVIRONMENTS: tuple[str, ...] = ("sim", "forest", "urban", "indoor", "other")
-KINDS: tuple[str, ...] = ("random", "pcd", "rosbag", "mesh")
+KINDS: tuple[str, ...] = ("random", "pcd", "m3ed", "rosbag", "mesh")
 DEFAULT_MAP_VOXEL = 0.05
 
 
@@ -51,6 +51,10 @@ class MapCloud:
     source: str
     content_hash: str
     dropped_points: int = 0  # non-finite points removed at load
+    # (T,3) float64 sensor positions in the map frame, in trajectory order (M3ED poses, ROS bag poses);
+    # None for maps without poses. The tiles stage casts rays from them (pipeline.observed).
+    sensor_positions: np.ndarray | None = None
+    scanned: bool = True  # False for meshes: every cell of the map is known
     _index: Any = field(default=None, repr=False, compare=False)  # tiles' crop index, built lazily
 
 
@@ -71,7 +75,7 @@ def resolve_path(cfg: SourceConfig, base_dir: str) -> str:
     path = os.path.normpath(path)
     if not os.path.exists(path):
         raise SourceError(f"{display_path(path)}: file not found (source {cfg.name!r})")
-    if os.path.isdir(path) and cfg.kind != "rosbag":  # ROS2 bags are folders; every other kind is a file
+    if os.path.isdir(path) and cfg.kind not in ("rosbag", "m3ed"):  # ROS2 bags, M3ED sequences are folders
         raise SourceError(f"{display_path(path)}: is a folder, not a {cfg.kind} file (source {cfg.name!r})")
     return path
 
@@ -125,7 +129,17 @@ def source_content_hash(cfg: SourceConfig, base_dir: str) -> str:
         return "random:" + json.dumps(cfg.options, sort_keys=True, separators=(",", ":"), default=str)
     if cfg.kind not in KINDS:
         raise SourceError(f"source {cfg.name!r}: unknown kind {cfg.kind!r} (expected one of {KINDS})")
-    return path_sha256(resolve_path(cfg, base_dir))
+    path = resolve_path(cfg, base_dir)
+    if cfg.kind == "m3ed":  # only the files read: a sequence folder also holds tens of GB of raw data
+        from pipeline.sources.m3ed import sequence_files
+
+        _, map_path, pose_path = sequence_files(path)
+        files = [map_path] + ([pose_path] if pose_path and cfg.options.get("poses", True) else [])
+        h = hashlib.sha256()
+        for f in files:
+            h.update(os.path.basename(f).encode() + b"\0" + _file_sha256(f).encode())
+        return h.hexdigest()
+    return path_sha256(path)
 
 
 def finite_points(points: np.ndarray, path: str) -> tuple[np.ndarray, int]:
@@ -168,14 +182,19 @@ def load_source(cfg: SourceConfig, base_dir: str) -> MapCloud:
     if cfg.kind == "random":
         raise SourceError(f"source {cfg.name!r}: random sources have no map to load (tiles generate them)")
     path = resolve_path(cfg, base_dir) if cfg.kind in KINDS else None
+    positions = None
     if cfg.kind == "pcd":
         from pipeline.sources.pointcloud import read_point_file
 
         raw = read_point_file(path)
-    elif cfg.kind == "rosbag":
-        from pipeline.sources.rosbag import read_bag
+    elif cfg.kind == "m3ed":
+        from pipeline.sources.m3ed import read_m3ed
 
-        raw = read_bag(path, cfg.options)
+        raw, positions, _ = read_m3ed(path, cfg.options)
+    elif cfg.kind == "rosbag":
+        from pipeline.sources.rosbag import read_bag_with_poses
+
+        raw, positions = read_bag_with_poses(path, cfg.options)
     elif cfg.kind == "mesh":
         from pipeline.sources.mesh import read_mesh
 
@@ -194,6 +213,8 @@ def load_source(cfg: SourceConfig, base_dir: str) -> MapCloud:
         points=pts,
         environment=infer_environment(cfg, path),
         source=cfg.name,
-        content_hash=path_sha256(path),
+        content_hash=source_content_hash(cfg, base_dir),
         dropped_points=dropped,
+        sensor_positions=positions,
+        scanned=cfg.kind != "mesh",
     )

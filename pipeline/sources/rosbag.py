@@ -103,6 +103,12 @@ def _bag_paths(path: str) -> list[Path]:
 
 def read_bag(path: str, options: dict[str, Any]) -> np.ndarray:
     """(P,3) float64 map-frame points accumulated from a bag's PointCloud2 topic."""
+    return read_bag_with_poses(path, options)[0]
+
+
+def read_bag_with_poses(path: str, options: dict[str, Any]) -> tuple[np.ndarray, np.ndarray | None]:
+    """(map-frame points (P,3) float64, sensor position of each cloud used (C,3) in time order, or None
+    for registered clouds): the positions are where the observed-space rays start (pipeline.observed)."""
     from rosbags.highlevel import AnyReader, AnyReaderError
     from rosbags.typesys import Stores, get_typestore
 
@@ -177,7 +183,7 @@ def read_bag(path: str, options: dict[str, Any]) -> np.ndarray:
     if not clouds:
         raise SourceError(f"{where}: topic {topic} has no messages")
     if registered:
-        return np.concatenate([c[2] for c in clouds])
+        return np.concatenate([c[2] for c in clouds]), None
     frames = {c[1] for c in clouds}
     if tf_msgs:
         tf_msgs = [m for m in tf_msgs if m[1] in frames]
@@ -185,15 +191,16 @@ def read_bag(path: str, options: dict[str, Any]) -> np.ndarray:
     if not times:
         raise SourceError(f"{where}: no poses for cloud frame(s) {', '.join(sorted(frames))}")
     poses = _Poses(times, pos, quat)
-    out, skipped = [], 0
-    for t, _, xyz in clouds:
+    out, sensor, skipped = [], [], 0
+    for t, _, xyz in sorted(clouds, key=lambda c: c[0]):
         pose = poses.at(t, interpolate, max_gap)
         if pose is None:
             skipped += 1
             continue
         out.append(pose[1].apply(xyz) + pose[0])
+        sensor.append(np.asarray(pose[0], np.float64))
     if skipped:
         log.warning("%s: skipped %d of %d clouds without a pose within %.3f s", where, skipped, len(clouds), max_gap)
     if not out:
         raise SourceError(f"{where}: no cloud on {topic} has a pose within {max_gap} s")
-    return np.concatenate(out)
+    return np.concatenate(out), np.stack(sensor)

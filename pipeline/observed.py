@@ -1,0 +1,262 @@
+"""Observed space of a tile: which cells of its collision grid a sensor actually saw.
+
+Unknown space is not free (DESIGN.md, "Observed space"): the collision model counts unobserved
+cells as occupied (`pipeline.collision.CollisionModel.build(..., unknown=...)`), so queries, paths
+and corridors stay where the map can vouch for them.
+
+With sensor poses (M3ED `<seq>_pose_gt.h5`, ROS bag poses) a cell is observed when a ray from a
+sensor position to a return crosses it (OctoMap-style free-space carving, a 3D DDA voxel traversal
+[Amanatides & Woo 1987] compiled with numba), or when it holds a return.
+- A global map has no per-scan association, so each return is assigned to the `rays_per_return`
+  nearest sensor positions within `max_range` (positions first thinned to one per `pose_spacing`
+  metres along the trajectory, so the nearest ones are not the same place seen at 10 Hz).
+- A ray that meets a cell holding a return more than `END_TOLERANCE` before its own end could not
+  have been a line of sight (that pose was occluded from the return): it marks nothing.
+- Rays are traced only inside the tile grid; returns within `RAY_WINDOW` metres of the tile box
+  (not only those inside it) shoot rays, so space seen through the tile towards outside returns counts.
+  Occluders outside the box are not seen by the occlusion test; that errs towards observed only for
+  rays whose pose is outside the box.
+
+Without poses (a plain PCD/PLY/XYZ), the fallback rule from the returns alone: the xy columns
+(COLUMN_CELL metres) that hold returns, dilated by one column, are observed from the column's lowest
+return up to the scanned envelope, the highest return within ENVELOPE_RADIUS metres. Space outside the
+scanned footprint (beside a room, beyond a sweep's reach) and above everything scanned is unknown.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba as nb
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+END_TOLERANCE = 0.5  # [m] a ray may graze cells holding returns this close to its end (surfaces at shallow incidence)
+RAY_WINDOW = 3.0  # [m] returns this far outside the tile box still shoot rays through it
+COLUMN_CELL = 0.5  # [m] xy column size of the no-pose fallback
+ENVELOPE_RADIUS = 5.0  # [m] neighbourhood whose highest return bounds the fallback's observed height
+
+
+@dataclass(frozen=True)
+class RayOptions:
+    """How returns are associated with sensor positions (source options `max_range`, `rays_per_return`,
+    `pose_spacing`)."""
+
+    max_range: float = 40.0  # [m] a return is seen only from positions this close
+    rays_per_return: int = 3
+    pose_spacing: float = 1.0  # [m]
+
+    @classmethod
+    def from_options(cls, options: dict) -> "RayOptions":
+        return cls(float(options.get("max_range") or cls.max_range), int(options.get("rays_per_return", cls.rays_per_return)),
+                   float(options.get("pose_spacing", cls.pose_spacing)))
+
+
+def thin_positions(positions: np.ndarray, spacing: float) -> np.ndarray:
+    """Positions in trajectory order, keeping one whenever the sensor moved `spacing` from the last kept."""
+    positions = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    if len(positions) == 0 or spacing <= 0:
+        return positions
+    keep = [0]
+    last = positions[0]
+    for i in range(1, len(positions)):  # O(N) Python loop over poses (thousands), once per source
+        if np.sum((positions[i] - last) ** 2) >= spacing * spacing:
+            keep.append(i)
+            last = positions[i]
+    return positions[keep]
+
+
+def grid_shape(size: np.ndarray, resolution: float) -> np.ndarray:
+    """The collision grid's shape for a tile size (as `CollisionModel.build`)."""
+    return np.maximum(np.ceil(np.asarray(size, float) / resolution - 1e-9).astype(int), 1)
+
+
+@nb.njit(cache=True, nogil=True)
+def _cast(origins, ends, occ, lo, res, end_tol, seen, buf):  # pragma: no cover - compiled
+    nx, ny, nz = occ.shape
+    dims = (nx, ny, nz)
+    hi0 = lo[0] + nx * res
+    hi1 = lo[1] + ny * res
+    hi2 = lo[2] + nz * res
+    hi = (hi0, hi1, hi2)
+    n_valid = 0
+    for r in range(origins.shape[0]):
+        o0, o1, o2 = origins[r, 0], origins[r, 1], origins[r, 2]
+        d = (ends[r, 0] - o0, ends[r, 1] - o1, ends[r, 2] - o2)
+        o = (o0, o1, o2)
+        length = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+        if length <= 0.0:
+            continue
+        # clip the segment o + t d, t in [0, 1], to the grid box
+        t0, t1 = 0.0, 1.0
+        for a in range(3):
+            if d[a] == 0.0:
+                if o[a] < lo[a] or o[a] >= hi[a]:
+                    t0, t1 = 1.0, 0.0
+            else:
+                ta = (lo[a] - o[a]) / d[a]
+                tb = (hi[a] - o[a]) / d[a]
+                if ta > tb:
+                    ta, tb = tb, ta
+                t0 = max(t0, ta)
+                t1 = min(t1, tb)
+        if t0 > t1:
+            continue
+        # Amanatides-Woo traversal from the entry point
+        tm = (t0 + t1) * 0.5 if t1 - t0 < 1e-12 else t0
+        cell = np.empty(3, np.int64)
+        step = np.empty(3, np.int64)
+        tmax = np.empty(3)
+        tdelta = np.empty(3)
+        for a in range(3):
+            p = o[a] + tm * d[a]
+            c = int(np.floor((p - lo[a]) / res))
+            c = min(max(c, 0), dims[a] - 1)
+            cell[a] = c
+            if d[a] > 0.0:
+                step[a] = 1
+                tmax[a] = (lo[a] + (c + 1) * res - o[a]) / d[a]
+                tdelta[a] = res / d[a]
+            elif d[a] < 0.0:
+                step[a] = -1
+                tmax[a] = (lo[a] + c * res - o[a]) / d[a]
+                tdelta[a] = -res / d[a]
+            else:
+                step[a] = 0
+                tmax[a] = np.inf
+                tdelta[a] = np.inf
+        t_ok = 1.0 - end_tol / length  # a cell entered before this t must not hold a return
+        n = 0
+        t_enter = t0
+        blocked = False
+        while True:
+            i, j, k = cell[0], cell[1], cell[2]
+            if occ[i, j, k] and t_enter < t_ok:
+                blocked = True
+                break
+            buf[n, 0] = i
+            buf[n, 1] = j
+            buf[n, 2] = k
+            n += 1
+            a = 0
+            if tmax[1] < tmax[a]:
+                a = 1
+            if tmax[2] < tmax[a]:
+                a = 2
+            if tmax[a] > t1 or n >= buf.shape[0]:
+                break
+            t_enter = tmax[a]
+            cell[a] += step[a]
+            if cell[a] < 0 or cell[a] >= dims[a]:
+                break
+            tmax[a] += tdelta[a]
+        if blocked:
+            continue
+        n_valid += 1
+        for m in range(n):
+            seen[buf[m, 0], buf[m, 1], buf[m, 2]] = True
+    return n_valid
+
+
+def cast_rays(origins: np.ndarray, ends: np.ndarray, occupied: np.ndarray, lo: np.ndarray, resolution: float,
+              end_tolerance: float = END_TOLERANCE) -> tuple[np.ndarray, int]:
+    """(cells crossed by the unblocked rays origins[i] -> ends[i], number of unblocked rays) on the grid
+    whose cell (0,0,0) has corner `lo`; `occupied` marks the cells holding returns (occlusion test)."""
+    seen = np.zeros(occupied.shape, dtype=np.bool_)
+    origins = np.ascontiguousarray(origins, dtype=np.float64).reshape(-1, 3)
+    ends = np.ascontiguousarray(ends, dtype=np.float64).reshape(-1, 3)
+    if len(origins) == 0:
+        return seen, 0
+    buf = np.empty((int(sum(occupied.shape)) + 8, 3), np.int64)
+    n = _cast(origins, ends, np.ascontiguousarray(occupied), np.asarray(lo, np.float64), float(resolution),
+              float(end_tolerance), seen, buf)
+    return seen, int(n)
+
+
+def cell_indices(points: np.ndarray, lo: np.ndarray, resolution: float, shape) -> tuple[np.ndarray, np.ndarray]:
+    """(cell index (N,3), inside mask) of points on a grid."""
+    idx = np.floor((np.asarray(points, np.float64) - lo) / resolution).astype(np.int64)
+    ok = np.all((idx >= 0) & (idx < np.asarray(shape)), axis=1)
+    return idx, ok
+
+
+def observed_from_rays(returns: np.ndarray, positions: np.ndarray, size: np.ndarray, resolution: float,
+                       opts: RayOptions, tree: cKDTree | None = None) -> np.ndarray:
+    """(nx,ny,nz) bool observed cells of a tile grid (tile frame, box [-size/2, size/2]).
+
+    returns: (N,3) tile-frame returns within RAY_WINDOW of the box; positions: (T,3) tile-frame sensor
+    positions (already thinned); tree: cKDTree of positions (built when None)."""
+    shape = grid_shape(size, resolution)
+    lo = -shape * resolution / 2.0
+    occ = np.zeros(tuple(shape), dtype=np.bool_)
+    returns = np.asarray(returns, np.float64).reshape(-1, 3)
+    idx, ok = cell_indices(returns, lo, resolution, shape)
+    occ[tuple(idx[ok].T)] = True
+    if len(positions) == 0 or len(returns) == 0:
+        return occ
+    # one ray end per grid cell holding returns (the cell's mean return): rays to points of one cell
+    # cross the same cells within a voxel, at a fraction of the cost
+    ends = _cell_means(returns, lo, resolution)
+    tree = tree if tree is not None else cKDTree(positions)
+    k = max(1, min(opts.rays_per_return, len(positions)))
+    dist, which = tree.query(ends, k=k, distance_upper_bound=opts.max_range)
+    dist, which = dist.reshape(len(ends), k), which.reshape(len(ends), k)
+    hit = np.isfinite(dist)
+    ray_end = np.repeat(ends, k, axis=0)[hit.ravel()]
+    ray_origin = positions[which[hit]]
+    seen, _ = cast_rays(ray_origin, ray_end, occ, lo, resolution)
+    return seen | occ
+
+
+def _cell_means(points: np.ndarray, lo: np.ndarray, res: float) -> np.ndarray:
+    idx = np.floor((points - lo) / res).astype(np.int64)
+    idx -= idx.min(axis=0)
+    dims = idx.max(axis=0) + 1
+    key = (idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2]
+    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    out = np.empty((len(counts), 3))
+    for a in range(3):
+        out[:, a] = np.bincount(inverse, weights=points[:, a], minlength=len(counts)) / counts
+    return out
+
+
+def observed_from_returns(returns: np.ndarray, size: np.ndarray, resolution: float) -> np.ndarray:
+    """(nx,ny,nz) bool observed cells by the no-pose fallback rule (module docstring)."""
+    size = np.asarray(size, float)
+    shape = grid_shape(size, resolution)
+    lo = -shape * resolution / 2.0
+    returns = np.asarray(returns, np.float64).reshape(-1, 3)
+    obs = np.zeros(tuple(shape), dtype=np.bool_)
+    if len(returns) == 0:
+        return obs
+    ccell = max(COLUMN_CELL, resolution)
+    cshape = np.maximum(np.ceil(shape[:2] * resolution / ccell - 1e-9).astype(int), 1)
+    cij = np.floor((returns[:, :2] - lo[:2]) / ccell).astype(np.int64)
+    ok = np.all((cij >= 0) & (cij < cshape), axis=1)
+    cij, z = cij[ok], returns[ok, 2]
+    if len(z) == 0:
+        return obs
+    flat = cij[:, 0] * cshape[1] + cij[:, 1]
+    zmin = np.full(cshape[0] * cshape[1], np.inf)
+    zmax = np.full(cshape[0] * cshape[1], -np.inf)
+    np.minimum.at(zmin, flat, z)
+    np.maximum.at(zmax, flat, z)
+    zmin, zmax = zmin.reshape(cshape), zmax.reshape(cshape)
+    has = np.isfinite(zmin)
+    # dilate the footprint by one column; a filled-in column starts at its neighbours' lowest return
+    foot = ndimage.binary_dilation(has, structure=np.ones((3, 3), bool))
+    zmin_f = np.where(has, zmin, ndimage.minimum_filter(np.where(has, zmin, np.inf), size=3, mode="constant", cval=np.inf))
+    r = int(np.ceil(ENVELOPE_RADIUS / ccell))
+    top = ndimage.maximum_filter(np.where(has, zmax, -np.inf), size=2 * r + 1, mode="constant", cval=-np.inf)
+    # column of each fine cell, and the z of each fine cell centre
+    ci = np.minimum((np.arange(shape[0]) + 0.5) * resolution // ccell, cshape[0] - 1).astype(int)
+    cj = np.minimum((np.arange(shape[1]) + 0.5) * resolution // ccell, cshape[1] - 1).astype(int)
+    zc = lo[2] + (np.arange(shape[2]) + 0.5) * resolution
+    f2 = foot[np.ix_(ci, cj)]
+    lo2 = zmin_f[np.ix_(ci, cj)] - resolution
+    hi2 = top[np.ix_(ci, cj)] + resolution
+    obs = f2[:, :, None] & (zc[None, None, :] >= lo2[:, :, None]) & (zc[None, None, :] <= hi2[:, :, None])
+    idx, ok = cell_indices(returns, lo, resolution, shape)
+    obs[tuple(idx[ok].T)] = True
+    return obs
