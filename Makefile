@@ -9,7 +9,7 @@ OUT    ?= data/demo
 
 .PHONY: demo test bench clean system-deps lock
 
-FIXTURES := data/fixtures/falcon_forest_fixture_global.pcd
+FIXTURES := data/fixtures/falcon_forest_fixture/falcon_forest_fixture.pcd
 
 demo: $(STAMP) $(FIXTURES)
 	$(BIN)/allocgen build workflows/demo.yaml --out $(OUT)
@@ -17,7 +17,7 @@ demo: $(STAMP) $(FIXTURES)
 	$(BIN)/allocgen report $(OUT)
 	@echo "demo dataset: $(OUT) (manifest: $(OUT)/manifest.json, report: $(OUT)/report/index.html)"
 
-# The M3ED-like forest map (and the other fixture formats) the demo workflow reads.
+# The M3ED-like forest sequence (and the other fixture formats) the demo workflow reads.
 $(FIXTURES): tests/fixtures/make_fixtures.py | $(STAMP)
 	$(BIN)/python tests/fixtures/make_fixtures.py data/fixtures
 

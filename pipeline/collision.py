@@ -88,8 +88,9 @@ class CollisionModel:
                 raise ValueError(f"unknown grid has shape {unknown.shape}, the collision grid {tuple(shape)}")
             observed_fraction = float(1.0 - unknown.mean())
             inner = (slice(pad, -pad),) * 3
-            # boundary: unknown cells with an observed cell among their 26 neighbours
-            near_known = ndimage.binary_dilation(~unknown, structure=np.ones((3, 3, 3), bool))
+            # boundary: unknown cells with an observed cell among their 6 face neighbours (a surface of
+            # points one cell apart: no convex polytope kept safety_radius >= resolution away crosses it)
+            near_known = ndimage.binary_dilation(~unknown)
             boundary = origin + (np.argwhere(unknown & near_known) + 0.5) * res
             occ[inner] |= unknown
             points = np.concatenate([points, boundary]) if len(boundary) else points

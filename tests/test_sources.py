@@ -49,16 +49,16 @@ def test_point_formats_load_the_written_points(files, key):
 
 
 def test_m3ed_binary_pcd_with_extra_fields(files):
-    cloud = _load("pcd", files["m3ed"], voxel=0)
+    cloud = _load("pcd", files["dense_pcd"], voxel=0)
     truth = fx.forest_points(N_POINTS, 0).astype(np.float32)
     np.testing.assert_array_equal(cloud.points, truth)  # extra fields must not shift x y z
     assert cloud.environment == "forest"
-    with open(files["m3ed"], "rb") as f:
+    with open(files["dense_pcd"], "rb") as f:
         assert cloud.content_hash == hashlib.sha256(f.read()).hexdigest()
 
 
 def test_map_voxel_downsampling_keeps_one_point_per_voxel(files):
-    cloud = _load("pcd", files["m3ed"], voxel=0.2)
+    cloud = _load("pcd", files["dense_pcd"], voxel=0.2)
     assert 1000 < len(cloud.points) < N_POINTS
     full = fx.forest_points(N_POINTS, 0)
     d, _ = cKDTree(full).query(cloud.points.astype(np.float64))

@@ -64,7 +64,7 @@ def main() -> None:
         files = fx.write_all(tmp, 2_000_000)
         sources = {
             "random": (SourceConfig(kind="random", name="rnd", n_tiles=args.tiles), None),
-            "pcd (2M-point forest)": SourceConfig(kind="pcd", name="forest", path=files["m3ed"], n_tiles=args.tiles),
+            "pcd (2M-point forest)": SourceConfig(kind="pcd", name="forest", path=files["dense_pcd"], n_tiles=args.tiles),
             "rosbag (mcap)": SourceConfig(kind="rosbag", name="bag", path=files["bag_mcap"], n_tiles=args.tiles,
                                           options={"pose_topic": "/odom"}),
             "mesh (obj)": SourceConfig(kind="mesh", name="mesh", path=files["mesh_obj"], n_tiles=args.tiles),
