@@ -1,0 +1,303 @@
+"""Observed space: ray casting, the M3ED source as published, and samples that stay where the sensor looked.
+
+The end-to-end check is independent of the code that enforces it: it asks the fixture's analytic forest
+(exact ray/primitive intersection, no grid) whether some sensor position along the flight has a clear line
+of sight to each point of every stored sample.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from pipeline import observed as obs
+from pipeline.cli import main
+from pipeline.collision import CollisionModel
+from pipeline.config import SourceConfig
+from pipeline.sources import SourceError, load_source, source_content_hash
+
+sys.path.insert(0, str(Path(__file__).resolve().parent / "fixtures"))
+import make_fixtures as fx  # noqa: E402
+
+RES = 0.1  # the default collision grid, one voxel of tolerance
+
+
+# ---- ray casting -----------------------------------------------------------------------------
+def _brute_cells(o: np.ndarray, e: np.ndarray, lo: np.ndarray, res: float, shape) -> set:
+    """Cells met by points sampled every res/200 along o->e (the simple method)."""
+    t = np.linspace(0, 1, int(np.linalg.norm(e - o) / res * 200) + 2)
+    p = o + t[:, None] * (e - o)
+    idx, ok = obs.cell_indices(p, lo, res, shape)
+    return set(map(tuple, idx[ok]))
+
+
+def test_cast_rays_crosses_exactly_the_cells_a_dense_sampling_meets():
+    rng = np.random.default_rng(0)
+    shape, lo = (12, 9, 7), np.array([-0.6, -0.45, -0.35])
+    free = np.zeros(shape, bool)
+    for _ in range(40):
+        o = rng.uniform(-1.0, 1.0, 3)  # often outside the grid: clipping
+        e = rng.uniform(-0.6, 0.6, 3)
+        seen, n = obs.cast_rays(o[None], e[None], free, lo, RES)
+        want = _brute_cells(o, e, lo, RES, shape)
+        got = set(map(tuple, np.argwhere(seen)))
+        # the dense sampling can miss a corner-grazing cell; the traversal must not miss any sampled one
+        assert want <= got and len(got - want) <= 2, (o, e)
+
+
+def test_ray_through_a_cell_holding_a_return_marks_nothing():
+    shape, lo = (20, 3, 3), np.array([-1.0, -0.15, -0.15])
+    occ = np.zeros(shape, bool)
+    occ[10, 1, 1] = True  # a return in the middle of the ray
+    seen, n = obs.cast_rays(np.array([[-0.95, 0, 0]]), np.array([[0.95, 0, 0]]), occ, lo, RES, end_tolerance=0.2)
+    assert n == 0 and not seen.any()
+    occ[:] = False
+    occ[18, 1, 1] = True  # a return near the end (grazing a surface): allowed
+    seen, n = obs.cast_rays(np.array([[-0.95, 0, 0]]), np.array([[0.95, 0, 0]]), occ, lo, RES, end_tolerance=0.2)
+    assert n == 1 and seen[:, 1, 1].all()
+
+
+def test_fallback_without_poses_is_the_scanned_footprint_below_its_envelope():
+    size = np.array([4.0, 4.0, 3.0])
+    # a "room" of 1 x 1 m in one corner: floor at -1.4, a ceiling return at 0.5
+    xy = np.stack(np.meshgrid(np.linspace(-1.9, -1.0, 10), np.linspace(-1.9, -1.0, 10)), -1).reshape(-1, 2)
+    pts = np.concatenate([np.c_[xy, np.full(len(xy), -1.4)], [[-1.5, -1.5, 0.5]]])
+    seen = obs.observed_from_returns(pts, size, RES)
+    lo = -obs.grid_shape(size, RES) * RES / 2
+
+    def at(p):
+        i, _ = obs.cell_indices(np.array([p]), lo, RES, seen.shape)
+        return bool(seen[tuple(i[0])])
+
+    assert at([-1.5, -1.5, 0.0])  # inside the room, below its ceiling
+    assert not at([-1.5, -1.5, 1.2])  # above everything scanned
+    assert not at([1.5, 1.5, -1.0])  # beside the room: nothing scanned there
+    assert 0 < seen.mean() < 0.2
+
+
+def test_unknown_cells_are_obstacles_with_a_boundary_for_corridors():
+    size = np.array([4.0, 4.0, 2.0])
+    shape = obs.grid_shape(size, RES)
+    unknown = np.zeros(tuple(shape), bool)
+    unknown[shape[0] // 2 :] = True  # the x > 0 half was never observed
+    m = CollisionModel.build(np.zeros((0, 3)), size, RES, 0.3, unknown=unknown)
+    assert m.observed_fraction == pytest.approx(0.5)
+    assert m.point_free(-1.0, 0.0, 0.0) and not m.point_free(0.1, 0.0, 0.0) and not m.point_free(-0.2, 0, 0)
+    assert len(m.obstacles) == shape[1] * shape[2] and np.allclose(m.obstacles[:, 0], 0.05)  # the boundary layer
+    assert CollisionModel.build(np.zeros((0, 3)), size, RES, 0.3).point_free(0.1, 0.0, 0.0)
+
+
+# ---- the M3ED source -------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def sequence(tmp_path_factory) -> dict:
+    root = tmp_path_factory.mktemp("m3ed")
+    paths = fx.write_m3ed_sequence(str(root))
+    return {"root": root, "scene": fx.forest_scene(), **paths}
+
+
+@pytest.fixture(scope="module")
+def cloud(sequence):
+    return load_source(_src(sequence["folder"]), "/")
+
+
+def _src(path, **kw) -> SourceConfig:
+    return SourceConfig(kind="m3ed", name="seq", path=str(path), options=kw.pop("options", {"max_range": 25}), **kw)
+
+
+def test_m3ed_sequence_folder_loads_map_and_sensor_positions(sequence, cloud):
+    scene = sequence["scene"]
+    np.testing.assert_allclose(cloud.sensor_positions, fx.scene_to_map(scene, scene.positions), atol=1e-9)
+    assert cloud.environment == "forest" and len(cloud.points) > 100_000
+    from pipeline.sources import infer_environment
+
+    assert infer_environment(_src(sequence["folder"], environment="urban"), sequence["folder"]) == "urban"
+    # raw data beside the map is neither read nor hashed
+    h = source_content_hash(_src(sequence["folder"]), "/")
+    Path(sequence["folder"], "falcon_forest_fixture_data.h5").write_bytes(b"raw packets")
+    assert source_content_hash(_src(sequence["folder"]), "/") == h
+    no_poses = load_source(_src(sequence["folder"], options={"poses": False}), "/")
+    assert no_poses.sensor_positions is None
+
+
+def test_m3ed_build_system_map_name(sequence, tmp_path):
+    folder = tmp_path / "falcon_urban_fixture"
+    folder.mkdir()
+    shutil.copy(sequence["map"], folder / "falcon_urban_fixture_global.pcd")
+    shutil.copy(sequence["poses"], folder / "falcon_urban_fixture_pose_gt.h5")
+    cloud = load_source(_src(folder), "/")
+    assert cloud.environment == "urban" and cloud.sensor_positions.shape == (48, 3)
+    os.remove(folder / "falcon_urban_fixture_global.pcd")
+    with pytest.raises(SourceError, match=r"falcon_urban_fixture.pcd or falcon_urban_fixture_global.pcd"):
+        load_source(_src(folder), "/")
+
+
+@pytest.mark.parametrize("case, message", [
+    ("nan", r"dataset Ln_T_L0: matrix 3 has NaN/inf"),
+    ("singular", r"dataset Ln_T_L0: matrix 5 is singular or not a rigid transform"),
+    ("shape", r"dataset Ln_T_L0 has shape \(48, 3, 4\), expected \(N, 4, 4\)"),
+    ("dtype", r"dataset Ln_T_L0 has dtype int64, expected float64"),
+    ("missing", r"no dataset Ln_T_L0"),
+    ("ts", r"dataset ts has 47 rows, Ln_T_L0 has 48"),
+    ("external", r"dataset Ln_T_L0 is a link to another file"),
+    ("garbage", r"not a readable HDF5 file"),
+])
+def test_hostile_pose_files_are_one_line_errors_naming_file_and_dataset(sequence, tmp_path, case, message):
+    folder = tmp_path / "falcon_forest_fixture"
+    folder.mkdir()
+    shutil.copy(sequence["map"], folder)
+    pose = folder / "falcon_forest_fixture_pose_gt.h5"
+    with h5py.File(sequence["poses"], "r") as f:
+        mats, ts = f["Ln_T_L0"][()], f["ts"][()]
+    if case == "garbage":
+        pose.write_bytes(b"not hdf5 at all")
+    else:
+        with h5py.File(pose, "w") as f:
+            if case == "nan":
+                mats[3, 0, 3] = np.nan
+            elif case == "singular":
+                mats[5, :3, :3] = 0.0
+            elif case == "shape":
+                mats = mats[:, :3, :]
+            elif case == "dtype":
+                mats = mats.astype(np.int64)
+            if case == "external":
+                with h5py.File(tmp_path / "other.h5", "w") as g:
+                    g["m"] = mats
+                f["Ln_T_L0"] = h5py.ExternalLink(str(tmp_path / "other.h5"), "m")
+            elif case != "missing":
+                f["Ln_T_L0"] = mats
+            f["ts"] = ts[:-1] if case == "ts" else ts
+    with pytest.raises(SourceError, match=message) as err:
+        load_source(_src(folder), "/")
+    assert "falcon_forest_fixture_pose_gt.h5" in str(err.value) and "\n" not in str(err.value)
+
+
+def test_crop_centres_follow_the_trajectory_without_repeating_tiles(sequence, cloud):
+    from pipeline.config import TileConfig
+    from pipeline.tiles import crop_index, primary_centres
+
+    tc = TileConfig()
+    src = _src(sequence["folder"], n_tiles=6)
+    index = crop_index(cloud, tc, src.options)
+    c = primary_centres(index, src, tc, 7, 6)
+    again = dataclasses.replace(cloud, _index=None)  # a fresh index: same seeded draws
+    np.testing.assert_array_equal(c, primary_centres(crop_index(again, tc, src.options), src, tc, 7, 6))
+    # every centre near the flown path
+    d_path = np.min(np.linalg.norm(c[:, None, :] - cloud.sensor_positions[None, :, :2], axis=2), axis=1)
+    assert d_path.max() <= 1.5
+    # xy overlap of each tile with its most-overlapping neighbour: at most half
+    side = tc.size[0]
+    dx = np.abs(c[:, None, 0] - c[None, :, 0])
+    dy = np.abs(c[:, None, 1] - c[None, :, 1])
+    overlap = np.clip(side - dx, 0, None) * np.clip(side - dy, 0, None) / side**2
+    np.fill_diagonal(overlap, 0)
+    assert overlap.max(axis=1).max() <= 0.5 + 1e-9
+
+
+@pytest.mark.parametrize("unknown", ["occupied", "free"])
+def test_free_cells_of_scanned_tiles_are_seen_by_the_sensor_only_when_unknown_is_occupied(sequence, cloud, unknown):
+    """Free cells of the collision model vs the analytic scene's line of sight: with unknown space as
+    an obstacle none is unseen; treating it as free (the old behaviour) flies into shadows."""
+    from pipeline.config import TileConfig
+    from pipeline.tiles import make_tiles
+
+    tc = TileConfig(min_free_fraction=0.1, unknown=unknown)
+    tiles, rejects = make_tiles(tc, _src(sequence["folder"], n_tiles=2), dataclasses.replace(cloud, _index=None), 3, 0, 2)
+    assert len(tiles) == 2 and not rejects
+    rng = np.random.default_rng(1)
+    scene = sequence["scene"]
+    unseen = []
+    for t in tiles:
+        cells = np.argwhere(t.model.free)
+        p = t.model.origin + (cells[rng.choice(len(cells), 1500)] + 0.5) * RES
+        unseen.append(1.0 - scene.visible(fx.map_to_scene(scene, p + t.origin)).mean())
+        assert 0.2 < t.observed_fraction < 0.9
+    if unknown == "occupied":
+        assert max(unseen) == 0.0
+    else:
+        assert max(unseen) > 0.05
+
+
+# ---- end to end: every sample in observed space, by the analytic scene ----------------------
+WORKFLOW = """\
+name: obs
+seed: 3
+sources:
+  - kind: m3ed
+    name: forest
+    path: {path}
+    n_tiles: {n_tiles}
+    options: {{max_range: 25}}
+tile: {{min_free_fraction: 0.1}}
+queries: {{per_tile: {per_tile}}}
+shards: {{tiles_per_shard: 2}}
+"""
+
+
+def _polytope_samples(h: np.ndarray, rng: np.random.Generator, n: int, half: np.ndarray) -> np.ndarray:
+    """Up to n uniform points inside {x : A x <= b} within the tile box (rejection sampling)."""
+    pts = rng.uniform(-half, half, size=(20000, 3))
+    inside = np.all(pts @ h[:, :3].T <= h[:, 3], axis=1)
+    return pts[inside][:n]
+
+
+def _sample_points(f: h5py.File, rng: np.random.Generator) -> list[tuple[int, np.ndarray]]:
+    """(tile row, tile-frame points) densely along each sample's start, goal, path, trajectory and corridor."""
+    s = f["samples"]
+    half = np.asarray(f.attrs["tile_size"]) / 2
+    po = s["path_offsets"][()]
+    out = []
+    for n in range(s["tile"].shape[0]):
+        pts = [s["start"][n][:, 0][None], s["goal"][n][:, 0][None]]
+        path = s["path_points"][po[n] : po[n + 1]].astype(np.float64)
+        for a, b in zip(path[:-1], path[1:]):
+            k = int(np.ceil(np.linalg.norm(b - a) / 0.05)) + 1
+            pts.append(a + np.linspace(0, 1, k)[:, None] * (b - a))
+        M = int(s["n_segments"][n])
+        for i in range(M):
+            c = s["coeffs"][n, i]  # (3, 2 kappa) ascending powers
+            t = np.linspace(0, float(s["ref_times"][n, i]), 60)
+            pts.append(np.stack([np.polyval(c[a, ::-1], t) for a in range(3)], axis=1))
+            h = s["hpolys"][n, i, : int(s["n_faces"][n, i])].astype(np.float64)
+            pts.append(_polytope_samples(h, rng, 150, half))
+        out.append((int(s["tile"][n]), np.concatenate(pts)))
+    return out
+
+
+def _assert_observed(scene, pts_world: np.ndarray, what: str) -> None:
+    ok = scene.visible(pts_world)
+    if not ok.all():  # tolerance: within one voxel of a point the sensor saw
+        offs = np.array([[i, j, k] for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) != (0, 0, 0)]) * RES
+        bad = np.flatnonzero(~ok)
+        near = scene.visible((pts_world[bad][:, None, :] + offs[None]).reshape(-1, 3)).reshape(len(bad), -1).any(axis=1)
+        ok[bad[near]] = True
+    assert ok.all(), f"{what}: {int((~ok).sum())} of {len(ok)} points farther than a voxel from observed space, e.g. {pts_world[~ok][:3]}"
+
+
+@pytest.mark.parametrize("map_name, n_tiles, per_tile", [("download", 2, 6), ("build", 1, 6)])
+def test_cli_build_from_published_layout_keeps_every_sample_in_observed_space(tmp_path, map_name, n_tiles, per_tile):
+    paths = fx.write_m3ed_sequence(str(tmp_path), map_name=map_name)
+    scene = fx.forest_scene()
+    (tmp_path / "wf.yaml").write_text(WORKFLOW.format(path=paths["folder"], n_tiles=n_tiles, per_tile=per_tile))
+    assert main(["build", str(tmp_path / "wf.yaml"), "--out", str(tmp_path / "ds"), "--quiet", "--workers", "1"]) == 0
+    assert main(["validate", str(tmp_path / "ds")]) == 0
+    manifest = json.loads((tmp_path / "ds" / "manifest.json").read_text())
+    rng = np.random.default_rng(0)
+    n_samples = 0
+    for entry in manifest["shards"]:
+        with h5py.File(tmp_path / "ds" / entry["path"], "r") as f:
+            frac = f["tiles/observed_fraction"][()]
+            assert np.all((frac > 0.2) & (frac < 1.0))  # a scanned map is partly unknown
+            origins = f["tiles/origin"][()]
+            for tile, pts in _sample_points(f, rng):
+                _assert_observed(scene, fx.map_to_scene(scene, pts + origins[tile]), f"{entry['id']} tile {tile}")
+                n_samples += 1
+    assert n_samples >= 2
