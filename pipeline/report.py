@@ -108,6 +108,9 @@ def _read_shard_numbers(path: Path) -> dict[str, Any]:
         out["attrs"] = {k: f.attrs[k] for k in f.attrs}
         out["tile_id"] = [str(x) for x in f["tiles/tile_id"].asstr()[()]]
         out["environment"] = [str(x) for x in f["tiles/environment"].asstr()[()]]
+        # shards built before observed space was recorded: every tile counts as fully observed
+        out["observed_fraction"] = (f["tiles/observed_fraction"][()].astype(np.float64) if "tiles/observed_fraction" in f
+                                    else np.ones(len(out["tile_id"])))
         r = f["rejects"] if "rejects" in f else {}
         out["rejects"] = list(zip((str(x) for x in r["stage"].asstr()[()]), (str(x) for x in r["reason"].asstr()[()]))) \
             if "stage" in r else []
@@ -233,6 +236,13 @@ def gather(folder: Path, manifest: dict[str, Any]) -> tuple[dict[str, Any], dict
             keys_by_shard[sid] = {}
     parameters = {k: (v[0] if len(v) == 1 else v) for k, v in attr_values.items() if v}
 
+    observed: dict[str, dict[str, float]] = {}
+    tile_env = np.array([x for p in parts for x in p["environment"]], dtype=object)
+    tile_obs = np.concatenate([p["observed_fraction"] for p in parts]) if parts else np.zeros(0)
+    for en in sorted(set(tile_env.tolist())):
+        v = tile_obs[tile_env == en]
+        observed[str(en)] = {"tiles": int(len(v)), "mean": float(v.mean()), "min": float(v.min())}
+
     splits, split_error = _splits(folder)
     by_env = Counter(env.tolist())
     qp_by_env = {str(e): float(qp[env == e].mean()) for e in sorted(by_env)}
@@ -259,6 +269,7 @@ def gather(folder: Path, manifest: dict[str, Any]) -> tuple[dict[str, Any], dict
         "stage_keys": keys_by_shard,
         "samples_by_environment": {str(k): int(v) for k, v in sorted(by_env.items())},
         "samples_by_environment_split": splits,
+        "observed_fraction_by_environment": observed,
         "split": {"fractions": [0.8, 0.1, 0.1], "seed": 0, "names": list(SPLITS), "error": split_error},
         "rejects": rejects,
         "rejects_by_stage": {s: int(sum(r.values())) for s, r in rejects.items()},
@@ -353,6 +364,13 @@ def render_html(rep: dict[str, Any]) -> str:
         return f"<figure><img src='{e(name)}' alt='{e(FIGURES[name])}'><figcaption>{e(FIGURES[name])}</figcaption></figure>"
 
     out.append(fig("samples_by_split.png"))
+    obs = rep.get("observed_fraction_by_environment") or {}
+    if obs:
+        out.append("<h2>Observed space</h2>" + _table(
+            ["environment", "tiles", "observed fraction, mean", "min"],
+            [[k, v["tiles"], f"{v['mean']:.1%}", f"{v['min']:.1%}"] for k, v in obs.items()]))
+        out.append("<p>Fraction of each tile's collision grid a sensor observed (ray casting from the poses, or the "
+                   "returns' footprint without poses); unobserved space is an obstacle for every sample.</p>")
     out.append("<h2>Rejects</h2>")
     stages = [*STAGES, *sorted(set(rep["rejects"]) - set(STAGES))]
     rows = [[st, r, n] for st in stages for r, n in sorted(rep["rejects"].get(st, {}).items())]

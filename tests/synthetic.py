@@ -39,6 +39,7 @@ def make_tile_arrays(rng: np.random.Generator, tile_ids: list[str], environments
         "origin": rng.uniform(-100, 100, (T, 3)),
         "point_offsets": offsets,
         "points": rng.uniform(-half, half, (int(offsets[-1]), 3)).astype(np.float32),
+        "observed_fraction": np.linspace(0.5, 1.0, T).astype(np.float32),  # no rng draw: later draws unchanged
     }
 
 

@@ -301,3 +301,33 @@ def test_cli_build_from_published_layout_keeps_every_sample_in_observed_space(tm
                 _assert_observed(scene, fx.map_to_scene(scene, pts + origins[tile]), f"{entry['id']} tile {tile}")
                 n_samples += 1
     assert n_samples >= 2
+
+
+def test_tiles_below_min_observed_are_rejected_with_both_numbers(sequence, cloud):
+    from pipeline.config import TileConfig
+    from pipeline.tiles import make_tiles
+
+    tc = TileConfig(min_free_fraction=0.1, min_observed=0.95, max_attempts=2)
+    tiles, rejects = make_tiles(tc, _src(sequence["folder"], n_tiles=1), dataclasses.replace(cloud, _index=None), 3, 0, 1)
+    assert not tiles and len(rejects) == 1
+    m = __import__("re").fullmatch(r"too_little_observed_space: observed fraction (0\.\d+) < tile.min_observed 0.95",
+                                   rejects[0].reason)
+    assert m and 0.2 < float(m.group(1)) < 0.95
+
+
+def test_random_and_mesh_maps_are_fully_observed_and_bags_carry_their_poses(tmp_path):
+    from pipeline.config import TileConfig
+    from pipeline.tiles import make_tiles
+
+    tc = TileConfig()
+    tiles, _ = make_tiles(tc, SourceConfig(kind="random", name="r", n_tiles=1), None, 1, 0, 1)
+    assert tiles[0].observed_fraction == 1.0 and tiles[0].model.observed_fraction == 1.0
+    fx.write_mesh(str(tmp_path / "scene.obj"))
+    mesh = SourceConfig(kind="mesh", name="m", path=str(tmp_path / "scene.obj"), n_tiles=1)
+    tiles, _ = make_tiles(tc, mesh, load_source(mesh, "/"), 1, 0, 1)
+    assert tiles and all(t.observed_fraction == 1.0 for t in tiles)
+    fx.write_bag(str(tmp_path / "scans.bag"), "ros1")
+    bag = load_source(SourceConfig(kind="rosbag", name="b", path=str(tmp_path / "scans.bag"),
+                                   options={"pose_topic": "/odom"}), "/")
+    times = np.array([s[0] for s in fx.bag_scans()])
+    np.testing.assert_allclose(bag.sensor_positions, fx.trajectory(times)[0], atol=1e-6)

@@ -275,3 +275,17 @@ def test_cli_module_usage_error_is_exit_2_without_traceback(tmp_path: Path) -> N
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2, r.stderr
     assert r.stderr.strip() == f"allocgen report: {tmp_path / 'nope'}: no such dataset folder"
+
+
+def test_report_shows_each_environments_observed_fraction(dataset: Path, report: tuple[Path, dict]) -> None:
+    out, rep = report
+    want: dict[str, list[float]] = {}
+    for e in Manifest.load(dataset).shards:
+        with h5py.File(dataset / e["path"], "r") as f:
+            for env, frac in zip(f["tiles/environment"].asstr()[()], f["tiles/observed_fraction"][()]):
+                want.setdefault(str(env), []).append(float(frac))
+    got = rep["observed_fraction_by_environment"]
+    assert set(got) == set(want)
+    for env, v in want.items():
+        assert got[env]["tiles"] == len(v) and got[env]["min"] == pytest.approx(min(v))
+    assert "<h2>Observed space</h2>" in (out / "index.html").read_text()
