@@ -1,4 +1,4 @@
-"""Map sources: load a point-cloud map (PCD/PLY/XYZ, ROS bag, mesh) into one `MapCloud`.
+"""Map sources: load a point-cloud map (M3ED sequence, PCD/PLY/XYZ, ROS bag, mesh) into one `MapCloud`.
 
 `random` sources have no map: `pipeline.tiles` generates each tile directly
 (`pipeline.sources.random_maps`). Every other kind is loaded once per source with
@@ -74,6 +74,9 @@ def resolve_path(cfg: SourceConfig, base_dir: str) -> str:
     path = cfg.path if os.path.isabs(cfg.path) else os.path.join(base_dir, cfg.path)
     path = os.path.normpath(path)
     if not os.path.exists(path):
+        if cfg.kind == "m3ed":
+            raise SourceError(f"{display_path(path)}: M3ED sequence folder not found (source {cfg.name!r}; it holds the "
+                              "processed <seq>.pcd and <seq>_pose_gt.h5, README: Paper-scale build)")
         raise SourceError(f"{display_path(path)}: file not found (source {cfg.name!r})")
     if os.path.isdir(path) and cfg.kind not in ("rosbag", "m3ed"):  # ROS2 bags, M3ED sequences are folders
         raise SourceError(f"{display_path(path)}: is a folder, not a {cfg.kind} file (source {cfg.name!r})")
