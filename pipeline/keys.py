@@ -19,7 +19,7 @@ from pipeline.config import SourceConfig, Workflow
 # label is worse than a recomputed one.
 STAGE_MODULES: dict[str, tuple[str, ...]] = {
     "tiles": ("tiles.py", "sources/__init__.py", "sources/random_maps.py", "sources/pointcloud.py", "sources/rosbag.py",
-              "sources/mesh.py", "rng.py", "shardwork.py"),
+              "sources/mesh.py", "sources/m3ed.py", "observed.py", "collision.py", "rng.py", "shardwork.py"),
     "queries": ("queries.py", "collision.py"),
     "paths": ("paths.py",),
     "corridors": ("corridors.py", "polytope.py"),
