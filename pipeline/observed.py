@@ -9,7 +9,9 @@ sensor position to a return crosses it (OctoMap-style free-space carving, a 3D D
 [Amanatides & Woo 1987] compiled with numba), or when it holds a return.
 - A global map has no per-scan association, so each return is assigned to the `rays_per_return`
   nearest sensor positions within `max_range` (positions first thinned to one per `pose_spacing`
-  metres along the trajectory, so the nearest ones are not the same place seen at 10 Hz).
+  metres along the trajectory, so the nearest ones are not the same place seen at 10 Hz). ROS bags
+  are treated the same way: their clouds are merged and voxel-downsampled into one map at load, which
+  drops the scan of each return, and the sensor position of every cloud used is kept as the trajectory.
 - A ray that meets a cell holding a return more than `END_TOLERANCE` before its own end could not
   have been a line of sight (that pose was occluded from the return): it marks nothing.
 - Rays are traced only inside the tile grid; returns within `RAY_WINDOW` metres of the tile box

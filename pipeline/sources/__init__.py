@@ -164,15 +164,31 @@ MAX_MAP_EXTENT = 100_000.0  # [m]: larger maps are a units error, and overflow v
 
 
 def voxel_downsample_map(points: np.ndarray, voxel: float | None) -> np.ndarray:
-    """Open3D voxel-mean downsampling of a whole map (float64 in, float32 out); voxel <= 0 keeps all."""
+    """Voxel-mean downsampling of a whole map (float64 in, float32 out, ordered by voxel); voxel <= 0 keeps all.
+
+    The grid is Open3D's (`voxel_down_sample`: anchored half a voxel below the points' minimum), computed
+    with one int64 key per point and a sort, which peaks at about 3x the input instead of Open3D's ~8x
+    (a 20M-point map: ~1.5 GB instead of 4 GB, tests/bench/bench_observed.py)."""
     if not voxel or voxel <= 0 or len(points) == 0:
         return np.ascontiguousarray(points, dtype=np.float32)
-    import open3d as o3d
-
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
-    down = pcd.voxel_down_sample(float(voxel))
-    del pcd
-    return np.asarray(down.points, dtype=np.float32)
+    points = np.asarray(points, dtype=np.float64)
+    lo = points.min(axis=0) - 0.5 * voxel
+    dims = np.floor((points.max(axis=0) - lo) / voxel).astype(np.int64) + 1
+    if float(np.prod(dims.astype(np.float64))) < 2.0**62:
+        key = np.zeros(len(points), dtype=np.int64)
+        for a in range(3):  # one axis at a time: no (N,3) index array
+            key *= dims[a]
+            key += np.floor((points[:, a] - lo[a]) / voxel).astype(np.int64)
+        _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    else:  # a grid too large for one int64 key: unique rows (slower, same voxels)
+        key = np.floor((points - lo) / voxel).astype(np.int64)
+        _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    del key
+    out = np.empty((len(counts), 3), dtype=np.float32)
+    for a in range(3):
+        out[:, a] = np.bincount(inverse, weights=points[:, a], minlength=len(counts)) / counts
+    return out
 
 
 def map_voxel(cfg: SourceConfig) -> float | None:
