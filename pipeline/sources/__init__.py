@@ -1,4 +1,4 @@
-"""Map sources: load a point-cloud map (PCD/PLY/XYZ, ROS bag, mesh) into one `MapCloud`.
+"""Map sources: load a point-cloud map (M3ED sequence, PCD/PLY/XYZ, ROS bag, mesh) into one `MapCloud`.
 
 `random` sources have no map: `pipeline.tiles` generates each tile directly
 (`pipeline.sources.random_maps`). Every other kind is loaded once per source with
@@ -48,7 +48,7 @@ from pipeline.config import SourceConfig
 log = logging.getLogger("allocgen.sources")
 
 ENVIRONMENTS: tuple[str, ...] = ("sim", "forest", "urban", "indoor", "other")
-KINDS: tuple[str, ...] = ("random", "pcd", "rosbag", "mesh")
+KINDS: tuple[str, ...] = ("random", "pcd", "m3ed", "rosbag", "mesh")
 DEFAULT_MAP_VOXEL = 0.05
 
 
@@ -67,6 +67,10 @@ class MapCloud:
     dropped_points: int = 0  # non-finite points removed at load
     offset: np.ndarray = field(default_factory=lambda: np.zeros(3))  # (3,) float64 map-frame position of points' 0
     warnings: list[str] = field(default_factory=list)  # plausibility warnings (units, orientation), one line each
+    # (T,3) float64 sensor positions in the map frame, in trajectory order (M3ED poses, ROS bag poses);
+    # None for maps without poses. The tiles stage casts rays from them (pipeline.observed).
+    sensor_positions: np.ndarray | None = None
+    scanned: bool = True  # False for meshes: every cell of the map is known
     _index: Any = field(default=None, repr=False, compare=False)  # tiles' crop index, built lazily
 
 
@@ -86,8 +90,11 @@ def resolve_path(cfg: SourceConfig, base_dir: str) -> str:
     path = cfg.path if os.path.isabs(cfg.path) else os.path.join(base_dir, cfg.path)
     path = os.path.normpath(path)
     if not os.path.exists(path):
+        if cfg.kind == "m3ed":
+            raise SourceError(f"{display_path(path)}: M3ED sequence folder not found (source {cfg.name!r}; it holds the "
+                              "processed <seq>.pcd and <seq>_pose_gt.h5, README: Paper-scale build)")
         raise SourceError(f"{display_path(path)}: file not found (source {cfg.name!r})")
-    if os.path.isdir(path) and cfg.kind != "rosbag":  # ROS2 bags are folders; every other kind is a file
+    if os.path.isdir(path) and cfg.kind not in ("rosbag", "m3ed"):  # ROS2 bags, M3ED sequences are folders
         raise SourceError(f"{display_path(path)}: is a folder, not a {cfg.kind} file (source {cfg.name!r})")
     if not os.path.isdir(path):
         check_regular_file(path)
@@ -153,7 +160,17 @@ def source_content_hash(cfg: SourceConfig, base_dir: str) -> str:
         return "random:" + json.dumps(cfg.options, sort_keys=True, separators=(",", ":"), default=str)
     if cfg.kind not in KINDS:
         raise SourceError(f"source {cfg.name!r}: unknown kind {cfg.kind!r} (expected one of {KINDS})")
-    return path_sha256(resolve_path(cfg, base_dir))
+    path = resolve_path(cfg, base_dir)
+    if cfg.kind == "m3ed":  # only the files read: a sequence folder also holds tens of GB of raw data
+        from pipeline.sources.m3ed import sequence_files
+
+        _, map_path, pose_path = sequence_files(path)
+        files = [map_path] + ([pose_path] if pose_path and cfg.options.get("poses", True) else [])
+        h = hashlib.sha256()
+        for f in files:
+            h.update(os.path.basename(f).encode() + b"\0" + _file_sha256(f).encode())
+        return h.hexdigest()
+    return path_sha256(path)
 
 
 def finite_points(points: np.ndarray, path: str) -> tuple[np.ndarray, int]:
@@ -175,15 +192,31 @@ MAX_MAP_EXTENT = 100_000.0  # [m]: larger maps are a units error, and overflow v
 
 
 def voxel_downsample_map(points: np.ndarray, voxel: float | None) -> np.ndarray:
-    """Open3D voxel-mean downsampling of a whole map (float64 in, float32 out); voxel <= 0 keeps all."""
+    """Voxel-mean downsampling of a whole map (float64 in, float32 out, ordered by voxel); voxel <= 0 keeps all.
+
+    The grid is Open3D's (`voxel_down_sample`: anchored half a voxel below the points' minimum), computed
+    with one int64 key per point and a sort, which peaks at about 3x the input instead of Open3D's ~8x
+    (a 20M-point map: ~1.5 GB instead of 4 GB, tests/bench/bench_observed.py)."""
     if not voxel or voxel <= 0 or len(points) == 0:
         return np.ascontiguousarray(points, dtype=np.float32)
-    import open3d as o3d
-
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
-    down = pcd.voxel_down_sample(float(voxel))
-    del pcd
-    return np.asarray(down.points, dtype=np.float32)
+    points = np.asarray(points, dtype=np.float64)
+    lo = points.min(axis=0) - 0.5 * voxel
+    dims = np.floor((points.max(axis=0) - lo) / voxel).astype(np.int64) + 1
+    if float(np.prod(dims.astype(np.float64))) < 2.0**62:
+        key = np.zeros(len(points), dtype=np.int64)
+        for a in range(3):  # one axis at a time: no (N,3) index array
+            key *= dims[a]
+            key += np.floor((points[:, a] - lo[a]) / voxel).astype(np.int64)
+        _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    else:  # a grid too large for one int64 key: unique rows (slower, same voxels)
+        key = np.floor((points - lo) / voxel).astype(np.int64)
+        _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    del key
+    out = np.empty((len(counts), 3), dtype=np.float32)
+    for a in range(3):
+        out[:, a] = np.bincount(inverse, weights=points[:, a], minlength=len(counts)) / counts
+    return out
 
 
 def map_voxel(cfg: SourceConfig) -> float | None:
@@ -291,14 +324,19 @@ def load_source(cfg: SourceConfig, base_dir: str) -> MapCloud:
     if cfg.kind == "random":
         raise SourceError(f"source {cfg.name!r}: random sources have no map to load (tiles generate them)")
     path = resolve_path(cfg, base_dir) if cfg.kind in KINDS else None
+    positions = None
     if cfg.kind == "pcd":
         from pipeline.sources.pointcloud import read_point_file
 
         raw = read_point_file(path)
-    elif cfg.kind == "rosbag":
-        from pipeline.sources.rosbag import read_bag
+    elif cfg.kind == "m3ed":
+        from pipeline.sources.m3ed import read_m3ed
 
-        raw = read_bag(path, cfg.options)
+        raw, positions, _ = read_m3ed(path, cfg.options)
+    elif cfg.kind == "rosbag":
+        from pipeline.sources.rosbag import read_bag_with_poses
+
+        raw, positions = read_bag_with_poses(path, cfg.options)
     elif cfg.kind == "mesh":
         from pipeline.sources.mesh import read_mesh
 
@@ -318,13 +356,17 @@ def load_source(cfg: SourceConfig, base_dir: str) -> MapCloud:
                           "(wrong units or stray points? options.scale)")
     offset = map_offset(pts)
     pts -= offset  # in float64: only coordinates relative to the map centre become float32
+    if positions is not None:  # the sensor positions live in the points' frame: same scale, axes, offset
+        positions = orient(np.array(positions, dtype=np.float64), cfg.options, where) - offset
     pts = voxel_downsample_map(pts, voxel)
     return MapCloud(
         points=pts,
         environment=infer_environment(cfg, path),
         source=cfg.name,
-        content_hash=path_sha256(path),
+        content_hash=source_content_hash(cfg, base_dir),
         dropped_points=dropped,
         offset=offset,
         warnings=plausibility_warnings(pts, where),
+        sensor_positions=positions,
+        scanned=cfg.kind != "mesh",
     )
