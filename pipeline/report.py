@@ -75,11 +75,11 @@ def _dataset_folder(arg: str) -> tuple[Path, dict[str, Any]]:
 
 
 def _shard_path(folder: Path, entry: Any) -> tuple[Path | None, str | None]:
-    from storage.validate import _safe_shard_path
+    from storage.paths import safe_shard_path
 
     if not isinstance(entry, dict) or not isinstance(entry.get("path"), str):
         return None, "entry without a path"
-    p, why = _safe_shard_path(folder, entry["path"])
+    p, why = safe_shard_path(folder, entry["path"])
     if p is not None and not p.is_file():
         return None, "file missing"
     return p, why

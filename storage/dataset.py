@@ -34,7 +34,8 @@ from torch.utils.data import Dataset
 from torch.utils.data._utils.collate import default_collate
 
 from storage.manifest import Manifest
-from storage.validate import _safe_shard_path, load_schema
+from storage.paths import safe_shard_path
+from storage.validate import load_schema
 
 # per-sample fields of at most a few hundred bytes: read once per process into RAM (about 230 bytes a
 # sample, 60 MB for 260,000), so a batch gathers them in one numpy call; hpolys and coeffs (kB a
@@ -153,7 +154,7 @@ class ShardDataset(Dataset):
         counts, tile_ids, tile_envs, sample_tiles, tile_first = [], [], [], [], []
         dims: tuple[int, int, int] | None = None
         for e in manifest.shards:
-            p, why = _safe_shard_path(self.root, e["path"])
+            p, why = safe_shard_path(self.root, e["path"])
             if p is None:
                 raise ValueError(f"{e['path']}: {why}")
             try:

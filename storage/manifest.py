@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from storage.atomic import atomic_write_text
+from storage.paths import ManifestError, check_manifest_paths
 from storage.shard import SCHEMA_VERSION, ShardInfo
 
 MANIFEST_NAME = "manifest.json"
@@ -40,6 +41,22 @@ def shard_entry(
     }
 
 
+def read_manifest_json(folder: Path) -> dict[str, Any]:
+    """folder/manifest.json as a JSON object: FileNotFoundError if absent, ManifestError (one line) if unreadable."""
+    where = Path(folder) / MANIFEST_NAME
+    try:
+        text = where.read_bytes().decode("utf-8")
+        d = json.loads(text)
+    except FileNotFoundError:
+        raise
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
+        first = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise ManifestError(f"{where}: not a readable JSON manifest ({first[:200]})") from None
+    if not isinstance(d, dict):
+        raise ManifestError(f"{where}: not a JSON object")
+    return d
+
+
 @dataclass
 class Manifest:
     """What a dataset folder holds: every shard (relative path, counts, checksum, stage keys) and failed sources."""
@@ -56,8 +73,26 @@ class Manifest:
 
     @classmethod
     def load(cls, folder: Path) -> Manifest:
-        """Read folder/manifest.json (raises FileNotFoundError / json.JSONDecodeError / KeyError on bad files)."""
-        d = json.loads((Path(folder) / MANIFEST_NAME).read_text(encoding="utf-8"))
+        """Read folder/manifest.json: FileNotFoundError if absent, ManifestError (one line naming the file and
+        the key) if it is not a manifest, UnsafePath if a path in it leaves folder/shards."""
+        folder = Path(folder)
+        d = read_manifest_json(folder)
+        where = folder / MANIFEST_NAME
+        if not isinstance(d.get("name"), str):
+            raise ManifestError(f"{where}: name: missing or not a string")
+        for key, item_type in (("shards", dict), ("failed", dict), ("staging", str)):
+            items = d.get(key, [])
+            if not isinstance(items, list):
+                raise ManifestError(f"{where}: {key}: not a list")
+            for i, item in enumerate(items):
+                if not isinstance(item, item_type):
+                    raise ManifestError(f"{where}: {key}/{i}: not a {'string' if item_type is str else 'JSON object'}")
+        for i, e in enumerate(d.get("shards", [])):
+            if not isinstance(e.get("id"), str):
+                raise ManifestError(f"{where}: shards/{i}/id: missing or not a string")
+        check_manifest_paths(folder, d)
+        if not isinstance(d.get("workflow", {}), dict):
+            raise ManifestError(f"{where}: workflow: not a JSON object")
         return cls(
             name=d["name"],
             workflow=d.get("workflow", {}),

@@ -18,6 +18,7 @@ import jsonschema
 import numpy as np
 
 from storage.atomic import is_temp
+from storage.paths import manifest_path_problems, safe_shard_path
 from storage.shard import jsonable
 
 SCHEMA_DIR = Path(__file__).resolve().parent.parent / "schemas"
@@ -316,26 +317,6 @@ def validate_shard(path: Path, expect_sha256: str | None = None, name: str | Non
 # dataset folders
 
 
-def _safe_shard_path(folder: Path, rel: str) -> tuple[Path | None, str | None]:
-    """(absolute path, None) if `rel` stays inside folder/shards, else (None, reason)."""
-    if os.path.isabs(rel) or rel.startswith(("/", "\\")):
-        return None, "absolute path"
-    parts = Path(rel).parts
-    if ".." in parts:
-        return None, "path contains '..'"
-    if not parts or parts[0] != "shards":
-        return None, "path not under shards/"
-    p = folder / rel
-    root = (folder / "shards").resolve()
-    try:
-        resolved = p.resolve()
-    except (OSError, RuntimeError) as e:
-        return None, f"cannot resolve path ({e})"
-    if root not in resolved.parents:
-        return None, f"path escapes the dataset folder (resolves to {resolved})"
-    return p, None
-
-
 class _DatasetState:
     """What the per-entry checks share: listed files, ids, tile owners, (M_max, F_max, kappa)."""
 
@@ -356,7 +337,7 @@ def _check_entry(folder: Path, k: int, e: dict[str, Any], st: _DatasetState) -> 
     if sid in st.seen_ids:
         lines.append(f"manifest.json: shards/{k}: duplicate shard id {sid!r} (also shards/{st.seen_ids[sid]})")
     st.seen_ids.setdefault(sid, k)
-    p, why = _safe_shard_path(folder, rel)
+    p, why = safe_shard_path(folder, rel)
     if p is None:
         return lines + [f"{rel}: {why}; not opened"]
     if p.resolve() in st.listed:
@@ -394,8 +375,8 @@ def _check_entry(folder: Path, k: int, e: dict[str, Any], st: _DatasetState) -> 
     return lines
 
 
-def validate_dataset(folder: Path) -> list[str]:
-    """Problems of a dataset folder (manifest.json + shards/*.h5), one line each; [] if valid."""
+def _validate_snapshot(folder: Path) -> list[str]:
+    """Problems of the dataset folder as its manifest lists it now (see validate_dataset)."""
     folder = Path(folder)
     lines: list[str] = []
     try:
@@ -404,8 +385,10 @@ def validate_dataset(folder: Path) -> list[str]:
         return ["manifest.json: missing"]
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         return [f"manifest.json: not valid JSON: {e}"]
+    flagged = set()
     for err in jsonschema.Draft202012Validator(load_schema("manifest")).iter_errors(manifest):
         loc = "/".join(str(x) for x in err.absolute_path)
+        flagged.add(loc)
         lines.append(f"manifest.json: {loc or '(root)'}: {err.message}")
     entries = manifest.get("shards") if isinstance(manifest, dict) else None
     if not isinstance(entries, list):
@@ -419,11 +402,40 @@ def validate_dataset(folder: Path) -> list[str]:
             lines += _check_entry(folder, k, e, st)
         except Exception as ex:  # noqa: BLE001 - odd manifest values or files must not crash the validator
             lines.append(f"{e['path']}: cannot check: {type(ex).__name__}: {ex}")
+    lines += [ln for ln in manifest_path_problems(folder, manifest, keys=("staging", "failed"), where="manifest.json")
+              if ln.split(": ")[1] not in flagged]  # the schema's pattern already refused it
     shards_dir = folder / "shards"
-    if shards_dir.is_dir():
+    if shards_dir.is_dir() and not shards_dir.is_symlink():
         for p in sorted(shards_dir.rglob("*")):
             rel = p.relative_to(folder).as_posix()
             known = rel in st.listed_rel or p.resolve() in st.listed or rel in staging
-            if p.suffix == ".h5" and not is_temp(p) and not known and (p.is_file() or p.is_symlink()):
-                lines.append(f"{p.relative_to(folder).as_posix()}: not listed in manifest")
+            if not is_temp(p) and not known and (p.is_file() or p.is_symlink()):
+                what = "" if p.suffix == ".h5" else " (not a shard file; left alone)"
+                lines.append(f"{rel}: not listed in manifest{what}")
     return lines
+
+
+SNAPSHOT_TRIES = 20
+
+
+def validate_dataset(folder: Path) -> list[str]:
+    """Problems of a dataset folder (manifest.json + shards/*.h5), one line each; [] if valid.
+
+    A build may change the folder meanwhile: a listed file vanishes only after a manifest replace stopped
+    listing it, so a check that found problems while the manifest changed is of a stale snapshot and is
+    repeated on the new manifest; only problems seen with an unchanged manifest are reported."""
+    folder = Path(folder)
+    lines: list[str] = []
+    for _ in range(SNAPSHOT_TRIES):
+        before = _manifest_bytes(folder)
+        lines = _validate_snapshot(folder)
+        if not lines or _manifest_bytes(folder) == before:
+            return lines
+    return lines
+
+
+def _manifest_bytes(folder: Path) -> bytes | None:
+    try:
+        return (folder / "manifest.json").read_bytes()
+    except OSError:
+        return None
