@@ -56,6 +56,7 @@ def plan_build(wf: Workflow, folder: Path) -> list[ShardPlan]:
     """Compare every shard the workflow asks for with the manifest, without computing anything."""
     from pipeline.sources import source_content_hash
     from storage.manifest import Manifest
+    from storage.paths import shard_path
 
     manifest = Manifest.load(folder) if (folder / "manifest.json").exists() else Manifest(name=wf.name)
     listed = {s["id"]: s for s in manifest.shards}
@@ -79,7 +80,7 @@ def plan_build(wf: Workflow, folder: Path) -> list[ShardPlan]:
             why = "its source failed before" if src.name in failed else "missing"
             plans.append(ShardPlan(spec.shard_id, "build", why, spec, keys, source_hash=h))
             continue
-        if not (folder / old["path"]).exists():
+        if not shard_path(folder, old["path"]).exists():
             plans.append(ShardPlan(spec.shard_id, "build", "listed file missing", spec, keys, source_hash=h))
             continue
         changed = [s for s in STAGES if old.get("keys", {}).get(s) != keys[s]]
@@ -102,14 +103,28 @@ def plan_build(wf: Workflow, folder: Path) -> list[ShardPlan]:
 _CLOUDS: dict[tuple[str, str, str], Any] = {}
 
 
+class SourceLoadError(Exception):
+    """Reading one source failed (whatever the reader raised): only that source's shards fail."""
+
+
 def _cloud(source: SourceConfig, base_dir: str, content_hash: str):
-    """A loaded map, kept per worker process (the latest one) so a source's shards load it once."""
-    from pipeline.sources import load_source
+    """A loaded map, kept per worker process (the latest one) so a source's shards load it once; a source
+    that failed to load is remembered too, so its other shards fail at once instead of re-reading it."""
+    from pipeline.sources import SourceError, load_source
 
     key = (source.name, content_hash, repr(sorted(source.options.items())))
     if key not in _CLOUDS:
         _CLOUDS.clear()  # maps can be GBs: keep one
-        _CLOUDS[key] = load_source(source, base_dir)
+        try:
+            _CLOUDS[key] = load_source(source, base_dir)
+        except SourceError as exc:
+            _CLOUDS[key] = SourceLoadError(str(exc))
+        except Exception as exc:  # noqa: BLE001 - any reader failure (ValueError, MemoryError, ...) is this source's
+            first = str(exc).splitlines()[0][:300] if str(exc) else ""
+            _CLOUDS[key] = SourceLoadError(f"{source.path or source.name}: cannot read source {source.name!r}: "
+                                           f"{type(exc).__name__}: {first}".rstrip(": "))
+    if isinstance(_CLOUDS[key], SourceLoadError):
+        raise _CLOUDS[key]
     return _CLOUDS[key]
 
 
@@ -136,6 +151,7 @@ def stored_candidates(path: Path) -> ShardResult:
 def run_shard(wf_data: dict[str, Any], plan: ShardPlan, folder: str, until: str = "labels") -> dict[str, Any]:
     """Compute one shard and write it atomically to `plan.dest`; return what the manifest needs."""
     from pipeline.sources import SourceError
+    from storage.paths import shard_path
     from storage.shard import write_shard
 
     wf = workflow_from_dict(wf_data)
@@ -143,14 +159,14 @@ def run_shard(wf_data: dict[str, Any], plan: ShardPlan, folder: str, until: str 
     out: dict[str, Any] = {"id": plan.shard_id, "source": spec.source.name}
     try:
         if plan.action == "relabel":
-            res = label_candidates(wf, stored_candidates(Path(folder) / plan.old_path))
+            res = label_candidates(wf, stored_candidates(shard_path(Path(folder), plan.old_path)))
             res.rejects.sort(key=reject_order)
         else:
             cloud = None
             if spec.source.kind != "random":
                 cloud = _cloud(spec.source, wf.base_dir, plan.source_hash)  # unreadable at plan time: raises SourceError here
             res = compute_shard(wf, spec, cloud, until=until)
-    except SourceError as exc:
+    except (SourceError, SourceLoadError) as exc:
         out["error"] = str(exc)
         return out
     out.update(
@@ -164,7 +180,7 @@ def run_shard(wf_data: dict[str, Any], plan: ShardPlan, folder: str, until: str 
         return out
     labelled = {(s.tile, s.query.index) for s in res.samples}
     unlabelled = [c for c in res.candidates if (c.tile, c.query.index) not in labelled]
-    info = write_shard(Path(folder) / plan.dest, _shard_meta(wf, plan.shard_id, plan.keys), res.tiles, res.samples,
+    info = write_shard(shard_path(Path(folder), plan.dest), _shard_meta(wf, plan.shard_id, plan.keys), res.tiles, res.samples,
                        res.rejects, compression=wf.shards.compression, candidates=unlabelled)
     out.update(path=plan.dest, sha256=info.sha256, n_rejects=info.n_rejects, bytes=info.bytes, keys=plan.keys,
                tiles=[t.tile_id for t in res.tiles])
@@ -174,28 +190,39 @@ def run_shard(wf_data: dict[str, Any], plan: ShardPlan, folder: str, until: str 
 # ----------------------------------------------------------------------------- driver side
 
 class FolderLock:
-    """An exclusive flock on DIR/.lock: a second build is refused; a killed build's lock dies with it."""
+    """An exclusive flock on DIR/.lock: a second build is refused; a killed build's lock dies with it (the file
+    stays and is taken over); a build that ends any other way removes the file."""
 
     def __init__(self, folder: Path):
         self.path = folder / ".lock"
         self.fh = None
 
     def __enter__(self) -> "FolderLock":
-        self.fh = open(self.path, "a+")
-        try:
-            fcntl.flock(self.fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            self.fh.seek(0)
-            holder = self.fh.read().strip() or "unknown"
-            self.fh.close()
-            raise ConfigError(f"{self.path.parent}: in use by another build (pid {holder}); wait for it or stop it") from None
-        self.fh.seek(0)
-        self.fh.truncate()
-        self.fh.write(str(os.getpid()))
-        self.fh.flush()
+        while True:
+            fh = open(self.path, "a+")
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                fh.seek(0)
+                holder = fh.read().strip() or "unknown"
+                fh.close()
+                raise ConfigError(f"{self.path.parent}: in use by another build (pid {holder}); wait for it or stop it") from None
+            try:  # the holder we waited on may have removed the file we opened: lock the one at the path
+                same = os.stat(self.path).st_ino == os.fstat(fh.fileno()).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            fh.close()
+        self.fh = fh
+        fh.seek(0)
+        fh.truncate()
+        fh.write(str(os.getpid()))
+        fh.flush()
         return self
 
     def __exit__(self, *exc) -> None:
+        self.path.unlink(missing_ok=True)  # while still holding the lock: nobody else can hold this file
         fcntl.flock(self.fh, fcntl.LOCK_UN)
         self.fh.close()
 
@@ -203,7 +230,8 @@ class FolderLock:
 class Progress:
     """A live line on a TTY, plain periodic lines otherwise."""
 
-    def __init__(self, total: int, stream=sys.stderr, quiet: bool = False):
+    def __init__(self, total: int, stream=None, quiet: bool = False):
+        stream = stream or sys.stderr  # looked up per build: a default bound at import outlives a replaced stderr
         self.total, self.done, self.samples, self.stream, self.quiet = total, 0, 0, stream, quiet
         self.rejects: Counter = Counter()
         self.t0 = time.monotonic()
@@ -234,7 +262,7 @@ class Progress:
 
 
 def _client(args: argparse.Namespace):
-    """A Dask client: an existing scheduler (--scheduler) or a LocalCluster bound to 127.0.0.1."""
+    """A Dask client: an existing scheduler (--scheduler) or a LocalCluster bound to 127.0.0.1 with per-build TLS."""
     import dask
     from distributed import Client, LocalCluster
 
@@ -258,14 +286,21 @@ def _client(args: argparse.Namespace):
                                 require_encryption=True)
         return Client(args.scheduler, security=security, timeout="30s"), None
     n = args.workers or os.cpu_count() or 1
+    # Any local process can reach 127.0.0.1, and a Dask client runs code on the workers: the cluster speaks
+    # mutual TLS with a key and CA made for this build only (in memory), so only this build's client connects.
+    from distributed.security import Security
+
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                           dashboard_address="127.0.0.1:0", silence_logs=logging.CRITICAL)
-    return Client(cluster), cluster
+                           dashboard_address="127.0.0.1:0", silence_logs=logging.CRITICAL,
+                           security=Security.temporary(), protocol="tls://")
+    return Client(cluster, security=cluster.security), cluster
 
 
 class ManifestKeeper:
     """The driver's side of the manifest: every change is saved atomically, and a shard file is created or
-    deleted only while it is listed in `staging`, so a build killed at any moment leaves a valid folder."""
+    deleted only while the saved manifest lists it under `staging` (the same replace that stops listing a
+    shard stages its file), so a build killed at any moment leaves a valid folder. Only files the manifest
+    names, all through `storage.paths`, and the build's own temporary files are ever deleted."""
 
     def __init__(self, folder: Path, wf: Workflow):
         from storage.manifest import Manifest
@@ -280,22 +315,25 @@ class ManifestKeeper:
         self.manifest.save(self.folder)
 
     def _delete(self, rel: str) -> None:
-        (self.folder / rel).unlink(missing_ok=True)
+        from storage.atomic import fault_point
+        from storage.paths import shard_path
+
+        shard_path(self.folder, rel).unlink(missing_ok=True)
+        fault_point("unlink:done")
+
+    def _listed(self, rel: str) -> bool:
+        return any(s["path"] == rel for s in self.manifest.shards)
 
     def recover(self) -> None:
-        """Delete what a killed build was creating or deleting, and any file the manifest does not list."""
+        """Delete what a killed build was creating or deleting (staged, unlisted) and its temporary files.
+        They stay staged in the saved manifest until the next save (which the caller makes)."""
         from storage.atomic import remove_stale_temps
 
         remove_stale_temps(self.folder / "shards")
-        listed = {s["path"] for s in self.manifest.shards}
         for rel in self.manifest.staging:
-            if rel not in listed:
+            if not self._listed(rel):
                 self._delete(rel)
-        for p in (self.folder / "shards").glob("*.h5"):
-            if p.relative_to(self.folder).as_posix() not in listed:
-                p.unlink()
         self.manifest.staging = []
-        self.save()
 
     def stage(self, rels: list[str]) -> None:
         self.manifest.staging = sorted(set(self.manifest.staging) | set(rels))
@@ -304,14 +342,15 @@ class ManifestKeeper:
     def _unstage(self, rel: str | None) -> None:  # the caller saves
         self.manifest.staging = [r for r in self.manifest.staging if r != rel]
 
-    def _retire(self, rel: str | None) -> None:
-        """Delete a file that is no longer listed: staged first, so a kill between the two steps is safe."""
-        if rel and all(s["path"] != rel for s in self.manifest.shards):
-            self.stage([rel])
-            self._delete(rel)
-        self._unstage(rel)
+    def _unlist(self, rel: str | None) -> bool:
+        """Stage a file that no longer has an entry (the caller saves, then deletes it); False if still listed."""
+        if not rel or self._listed(rel):
+            return False
+        self.manifest.staging = sorted(set(self.manifest.staging) | {rel})
+        return True
 
     def land(self, result: dict[str, Any]) -> None:
+        """List a finished shard; the file it replaces is staged in the same save, then deleted."""
         entry = {k: result[k] for k in ("id", "path", "n_samples", "n_rejects", "sha256", "bytes", "keys", "tiles")}
         entry |= {"sources": [result["source"]], "rejects": dict(result["rejects"]), "seconds": result["seconds"]}
         old = self.manifest.shard(entry["id"])
@@ -319,10 +358,10 @@ class ManifestKeeper:
         self.manifest.shards.sort(key=lambda e: self.order.get(e["id"], len(self.order)))  # workflow order, not finish order
         self._unstage(entry["path"])
         self.manifest.clear_failed(result["source"], entry["id"])
+        retire = old is not None and old["path"] != entry["path"] and self._unlist(old["path"])
         self.save()
-        if old and old["path"] != entry["path"]:
-            self._retire(old["path"])
-            self.save()
+        if retire:
+            self._delete(old["path"])
 
     def fail(self, plan: ShardPlan, error: str) -> None:
         self.manifest.add_failed(plan.spec.source.name if plan.spec else plan.shard_id, error, shard=plan.shard_id)
@@ -330,10 +369,24 @@ class ManifestKeeper:
         self.save()
 
     def remove(self, shard_id: str) -> None:
+        """Drop a shard's entry and stage its file in one save, then delete the file."""
         entry = self.manifest.remove_shard(shard_id)
-        self.save()
-        if entry:
-            self._retire(entry["path"])
+        if entry and self._unlist(entry["path"]):
+            self.save()
+            self._delete(entry["path"])
+
+    def finish(self, delete_unfinished: bool) -> None:
+        """Unstage the files this build deleted; files of shards that did not finish are deleted first when
+        nothing can still write them (`delete_unfinished`), else they stay staged for the next build."""
+        from storage.paths import shard_path
+
+        if delete_unfinished:
+            for rel in self.manifest.staging:
+                if not self._listed(rel):
+                    self._delete(rel)
+        keep = [rel for rel in self.manifest.staging if not self._listed(rel) and shard_path(self.folder, rel).exists()]
+        if keep != self.manifest.staging:
+            self.manifest.staging = keep
             self.save()
 
 
@@ -347,8 +400,8 @@ def _execute(wf: Workflow, folder: Path, plans: list[ShardPlan], args: argparse.
     todo = [p for p in plans if p.action in ("build", "relabel")]
     keeper = None
     if writing:
-        (folder / "shards").mkdir(parents=True, exist_ok=True)
-        keeper = ManifestKeeper(folder, wf)
+        keeper = ManifestKeeper(folder, wf)  # refuses a manifest naming paths outside DIR/shards
+        (folder / "shards").mkdir(exist_ok=True)
         keeper.recover()
         for plan in plans:
             if plan.action == "remove":
@@ -357,6 +410,8 @@ def _execute(wf: Workflow, folder: Path, plans: list[ShardPlan], args: argparse.
             plan.dest = f"shards/{plan.shard_id}-{uuid.uuid4().hex[:10]}.h5"
         keeper.stage([p.dest for p in todo])
     if not todo:
+        if keeper:
+            keeper.finish(delete_unfinished=True)
         return summary
     client, cluster = _client(args)
     try:
@@ -393,6 +448,8 @@ def _execute(wf: Workflow, folder: Path, plans: list[ShardPlan], args: argparse.
         client.close()
         if cluster is not None:
             cluster.close()
+        if keeper:  # a remote cluster may still run a cancelled shard: its file stays staged for the next build
+            keeper.finish(delete_unfinished=cluster is not None)
     return summary
 
 
@@ -420,15 +477,28 @@ def _dataset_folder(args: argparse.Namespace, wf: Workflow) -> Path:
 
 def ensure_dataset_folder(folder: Path, wf: Workflow) -> None:
     """Make `folder` a dataset (an empty manifest) before anything else is written into it. A new folder is
-    made complete under a hidden temporary name and renamed, so no moment leaves a folder without manifest."""
-    from storage.manifest import Manifest
+    made complete under a hidden temporary name and renamed, so no moment leaves a folder without manifest.
+    A folder that holds anything but is not an allocgen dataset is refused, never adopted: the build would
+    treat its files as its own."""
+    from storage.atomic import fault_point
+    from storage.manifest import Manifest, read_manifest_json
+    from storage.paths import ManifestError
 
     if folder.exists() and not folder.is_dir():
         raise ConfigError(f"{folder}: exists and is not a folder")
-    if (folder / "manifest.json").exists():
+    if (folder / "manifest.json").exists() or (folder / "manifest.json").is_symlink():
+        try:
+            d = read_manifest_json(folder)
+        except (ManifestError, OSError):
+            d = {}
+        if not ("schema_version" in d and isinstance(d.get("shards"), list)):
+            raise ConfigError(f"{folder / 'manifest.json'}: not an allocgen dataset manifest; choose another --out")
         return
     empty = Manifest(name=wf.name, workflow=workflow_to_dict(wf))
     if folder.exists():
+        if any(folder.iterdir()):
+            raise ConfigError(f"{folder}: not empty and not an allocgen dataset (no manifest.json); "
+                              f"choose a new or empty --out")
         empty.save(folder)
         return
     folder.parent.mkdir(parents=True, exist_ok=True)
@@ -437,6 +507,7 @@ def ensure_dataset_folder(folder: Path, wf: Workflow) -> None:
     empty.save(tmp)
     try:
         os.rename(tmp, folder)
+        fault_point("dataset:renamed")
     except OSError:  # another build created it meanwhile: use theirs
         (tmp / "manifest.json").unlink()
         tmp.rmdir()

@@ -7,10 +7,13 @@ from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import sys
+import threading
 from pathlib import Path
 
 from pipeline.workflow import ConfigError, UsageError
+from storage.paths import ManifestError
 
 EXIT_OK, EXIT_PROBLEMS, EXIT_USAGE = 0, 1, 2
 log = logging.getLogger("allocgen")
@@ -93,7 +96,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _configure_logging(args: argparse.Namespace) -> None:
     level = logging.DEBUG if args.debug else logging.WARNING if args.quiet else logging.INFO
-    logging.basicConfig(level=level, stream=sys.stderr, format="%(levelname).1s %(message)s")
+    # force: each in-process call (tests) logs to the sys.stderr of that call, not a stream closed since
+    logging.basicConfig(level=level, stream=sys.stderr, format="%(levelname).1s %(message)s", force=True)
 
 
 def _cmd_validate(args: argparse.Namespace) -> int:
@@ -138,9 +142,31 @@ COMMANDS = {
 }
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread so it unwinds (cluster closed, lock removed) exactly like Ctrl-C."""
+
+
+def _on_sigterm(signum: int, frame) -> None:
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second SIGTERM must not interrupt the cleanup
+    raise Terminated()
+
+
 def main(argv: list[str] | None = None) -> int:
+    from storage.atomic import fault_group
+
     args = build_parser().parse_args(argv)
     _configure_logging(args)
+    fault_group()
+    if threading.current_thread() is not threading.main_thread():  # signal handlers live in the main thread only
+        return _run(args)
+    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        return _run(args)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _run(args: argparse.Namespace) -> int:
     try:
         return COMMANDS[args.command](args)
     except ConfigError as exc:  # UsageError included
@@ -148,6 +174,14 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"allocgen {args.command}: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    except ManifestError as exc:  # a dataset's manifest that cannot be used (unsafe paths included): data, exit 1
+        if args.debug:
+            raise
+        print(f"allocgen {args.command}: {exc}", file=sys.stderr)
+        return EXIT_PROBLEMS
+    except Terminated:
+        print(f"allocgen {args.command}: terminated", file=sys.stderr)
+        return 128 + signal.SIGTERM
     except KeyboardInterrupt:
         print(f"allocgen {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -11,6 +11,8 @@ import dataclasses
 import json
 import math
 import os
+import re
+import unicodedata
 from functools import cache
 from pathlib import Path
 from typing import Any
@@ -75,10 +77,60 @@ def _dotted(path: tuple) -> str:
     return ".".join(str(p) if str(p).isprintable() else repr(p) for p in path) or "(top level)"
 
 
-def _parse_yaml(text: str, label: str) -> tuple[Any, dict[tuple, int]]:
+MAX_YAML_DEPTH = 64  # a workflow is a few levels deep; deeper is a mistake or an attack
+MAX_YAML_NODES = 100_000  # values after alias expansion: a workflow has hundreds, an alias bomb billions
+
+
+def _check_node_graph(root: yaml.Node, label: str, with_line: bool = True) -> None:
+    """Refuse a composed YAML tree that is recursive (an alias inside its own anchor), nested too deeply or
+    that expands to too many values through aliases: everything after parsing walks the expanded tree."""
+    sizes: dict[int, int] = {}  # node id -> number of values it expands to (aliases share one node)
+    on_path: set[int] = set()
+    stack: list[tuple[yaml.Node, int, bool]] = [(root, 1, False)]
+    while stack:
+        node, depth, done = stack.pop()
+        key = id(node)
+        children = ([n for kv in node.value for n in kv] if isinstance(node, yaml.MappingNode)
+                    else list(node.value) if isinstance(node, yaml.SequenceNode) else [])
+        where = f"{label}:{node.start_mark.line + 1}" if with_line else label
+        if done:
+            on_path.discard(key)
+            sizes[key] = 1 + sum(sizes[id(c)] for c in children)
+            if sizes[key] > MAX_YAML_NODES:
+                raise ConfigError(f"{where}: YAML expands to more than {MAX_YAML_NODES} "
+                                  f"values through aliases (an alias bomb?)")
+            continue
+        if key in sizes:
+            continue
+        if key in on_path:
+            raise ConfigError(f"{where}: recursive YAML alias (an anchor used inside itself)")
+        if depth > MAX_YAML_DEPTH:
+            raise ConfigError(f"{where}: YAML nested deeper than {MAX_YAML_DEPTH} levels")
+        on_path.add(key)
+        stack.append((node, depth, True))
+        stack.extend((c, depth + 1, False) for c in children)
+
+
+def _safe_yaml(text: str, label: str, with_line: bool = True) -> tuple[Any, yaml.Node | None]:
+    """Parse YAML text into (data, composed tree), refusing recursion, excessive depth and alias bombs
+    before anything expands them; yaml errors propagate."""
     try:
         node = yaml.compose(text, Loader=yaml.SafeLoader)
-        data = yaml.load(text, Loader=yaml.SafeLoader)
+    except RecursionError:  # PyYAML's composer recurses per nesting level
+        raise ConfigError(f"{label}: YAML nested too deeply to read") from None
+    if node is None:
+        return None, None
+    _check_node_graph(node, label, with_line)
+    loader = yaml.SafeLoader(text)
+    try:
+        return loader.construct_document(node), node
+    finally:
+        loader.dispose()
+
+
+def _parse_yaml(text: str, label: str) -> tuple[Any, dict[tuple, int]]:
+    try:
+        data, node = _safe_yaml(text, label)
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark or exc.context_mark
         where = f"{label}:{mark.line + 1}" if mark else label
@@ -94,9 +146,9 @@ def apply_override(data: dict[str, Any], assignment: str) -> None:
     if not sep or not key:
         raise ConfigError(f"--set {assignment}: expected dotted.key=value")
     try:
-        value = yaml.safe_load(raw)
+        value, _ = _safe_yaml(raw, f"--set {key}: value {raw[:80]!r}", with_line=False)
     except yaml.YAMLError:
-        raise ConfigError(f"--set {key}: value {raw!r} is not valid YAML") from None
+        raise ConfigError(f"--set {key}: value {raw[:80]!r} is not valid YAML") from None
     parts: list[str | int] = [int(p) if p.isdigit() else p for p in key.split(".")]
     target: Any = data
     for i, part in enumerate(parts[:-1]):
@@ -184,12 +236,27 @@ def _section(cls: type, values: dict[str, Any]):
     return cls(**kwargs)
 
 
+SOURCE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")  # as `sources[].name` in the schema: it names shards and files
+
+
+def _derived_name(entry: dict[str, Any], label: str, lines: dict[tuple, int], i: int) -> str:
+    """The name of a source without `name:`: its file's stem (or its kind), folded to the characters shard ids
+    allow ("wald ü (2).pcd" -> "wald_u_2"); a stem with nothing usable left is refused, naming the source."""
+    stem = Path(entry["path"]).stem if entry.get("path") else entry["kind"]
+    ascii_stem = unicodedata.normalize("NFKD", stem).encode("ascii", "ignore").decode("ascii")
+    name = re.sub(r"_+", "_", re.sub(r"[^A-Za-z0-9_.-]", "_", ascii_stem)).strip("_.-")
+    if not SOURCE_NAME.match(name):
+        path = ("sources", i, "path")
+        raise ConfigError(f"{_where(label, lines, path)}: sources.{i}: cannot derive a source name from {stem!r}; "
+                          f"set sources.{i}.name (letters, digits, _ . -)")
+    return name
+
+
 def _sources(raw: list[dict[str, Any]], label: str, lines: dict[tuple, int], base_dir: str) -> tuple[SourceConfig, ...]:
     out: list[SourceConfig] = []
     seen: set[str] = set()
     for i, entry in enumerate(raw):
-        name = entry.get("name") or (Path(entry["path"]).stem if entry.get("path") else entry["kind"])
-        name = name.replace(" ", "_")
+        name = entry.get("name") or _derived_name(entry, label, lines, i)
         if name in seen:
             path = ("sources", i, "name")
             raise ConfigError(f"{_where(label, lines, path)}: sources.{i}.name: duplicate source name {name!r}")

@@ -3,6 +3,11 @@
 A process killed at any moment leaves either the old file or the new one at the final name, plus at
 most a hidden temporary file (`.<name>.tmp-<pid>-<hex>`) that readers ignore and `remove_stale_temps`
 deletes.
+
+`fault_point(step)` marks each step of a write (for tests only): with ALLOCGEN_FAULT_AT=STEP#N in the
+environment the Nth such step of a process SIGKILLs the build (its process group when the driver leads one),
+so a test can stop a build at every write point, not only at random moments; ALLOCGEN_FAULT_TRACE=FILE
+appends "PID STEP" for every step passed.
 """
 
 from __future__ import annotations
@@ -10,11 +15,41 @@ from __future__ import annotations
 import os
 import re
 import secrets
+import signal
+from collections import Counter
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 TEMP_PATTERN = re.compile(r"^\..+\.tmp-\d+-[0-9a-f]+$")
+FAULT_ENV, FAULT_PGID_ENV, FAULT_TRACE_ENV = "ALLOCGEN_FAULT_AT", "ALLOCGEN_FAULT_PGID", "ALLOCGEN_FAULT_TRACE"
+_fault_counts: Counter = Counter()
+
+
+def fault_point(step: str) -> None:
+    """A point where a kill must leave a valid folder; does nothing unless a test asks (see module doc)."""
+    at, trace = os.environ.get(FAULT_ENV), os.environ.get(FAULT_TRACE_ENV)
+    if not (at or trace):
+        return
+    _fault_counts[step] += 1
+    if trace:
+        with open(trace, "a", encoding="utf-8") as fh:
+            fh.write(f"{os.getpid()} {step}\n")
+    if at == f"{step}#{_fault_counts[step]}":
+        pgid = os.environ.get(FAULT_PGID_ENV, "")
+        if pgid.isdigit() and int(pgid) > 1 and os.getpgid(0) == int(pgid):
+            os.killpg(int(pgid), signal.SIGKILL)  # the driver and its workers at once, like a power cut
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+def fault_group() -> None:
+    """In a driver started as its process group's leader, let fault points kill the whole group (tests only)."""
+    if os.environ.get(FAULT_ENV) and os.getpgid(0) == os.getpid():
+        os.environ[FAULT_PGID_ENV] = str(os.getpid())
+
+
+def fault_kind(path: Path) -> str:
+    return path.suffix.lstrip(".") or "file"
 
 
 def temp_name(final: Path) -> Path:
@@ -56,8 +91,10 @@ def atomic_path(final: Path) -> Iterator[Path]:
     try:
         yield tmp
         fsync_file(tmp)
+        fault_point(f"{fault_kind(final)}:written")
         os.replace(tmp, final)
         fsync_dir(final.parent)
+        fault_point(f"{fault_kind(final)}:replaced")
     except BaseException:
         try:
             tmp.unlink()
