@@ -243,8 +243,9 @@ def _derived_name(entry: dict[str, Any], label: str, lines: dict[tuple, int], i:
     """The name of a source without `name:`: its file's stem (or its kind), folded to the characters shard ids
     allow ("wald ü (2).pcd" -> "wald_u_2"); a stem with nothing usable left is refused, naming the source."""
     stem = Path(entry["path"]).stem if entry.get("path") else entry["kind"]
-    ascii_stem = unicodedata.normalize("NFKD", stem).encode("ascii", "ignore").decode("ascii")
-    name = re.sub(r"_+", "_", re.sub(r"[^A-Za-z0-9_.-]", "_", ascii_stem)).strip("_.-")
+    kept = "".join(c if c.isascii() and (c.isalnum() or c in "_.-") else "" if unicodedata.combining(c) else "_"
+                   for c in unicodedata.normalize("NFKD", stem))  # accents dropped, anything else an underscore
+    name = re.sub(r"_+", "_", kept).strip("_.-")
     if not SOURCE_NAME.match(name):
         path = ("sources", i, "path")
         raise ConfigError(f"{_where(label, lines, path)}: sources.{i}: cannot derive a source name from {stem!r}; "

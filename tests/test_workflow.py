@@ -136,3 +136,80 @@ def test_source_option_defaults_match_the_modules():
 def test_cross_field_constraints(tmp_path, overrides, expected):
     with pytest.raises(ConfigError, match=expected):
         load_workflow(write(tmp_path, MINIMAL), overrides)
+
+
+# ----------------------------------------------------------------------------- hostile YAML, through the real CLI
+
+def _bomb(levels: int) -> str:
+    """A "billion laughs": each level lists the previous one 9 times (9**levels values once expanded)."""
+    lines = ['l0: &l0 ["x", "x", "x", "x", "x", "x", "x", "x", "x"]']
+    for i in range(1, levels):
+        lines.append(f"l{i}: &l{i} [" + ", ".join([f"*l{i - 1}"] * 9) + "]")
+    return "name: t\nseed: 1\nsources: [{kind: random}]\n" + "\n".join(lines) + "\n"
+
+
+HOSTILE = {
+    "alias-bomb": (_bomb(9), "alias bomb"),
+    "recursive-alias": ("name: t\nseed: 1\nsources: &a [*a]\n", "recursive YAML alias"),
+    "deep-nesting": ("name: t\nseed: 1\nsources: " + "[" * 3000 + "]" * 3000 + "\n", "nested too deeply"),
+    "deep-but-parsable": ("name: t\nseed: 1\nsources: " + "[" * 100 + "]" * 100 + "\n", "nested deeper than 64"),
+}
+
+
+def _cli(*argv: str) -> tuple[int, str]:
+    import contextlib
+    import io
+
+    from pipeline.cli import main
+
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        rc = main(list(argv))
+    return rc, err.getvalue()
+
+
+@pytest.mark.parametrize("name", sorted(HOSTILE))
+def test_hostile_yaml_is_one_line_exit_2(tmp_path, name):
+    """A 9-level alias bomb made `plan` hang with RSS growing; recursion and deep nesting gave RecursionError, exit 1."""
+    import time
+
+    text, phrase = HOSTILE[name]
+    path = write(tmp_path, text)
+    t0 = time.monotonic()
+    rc, err = _cli("plan", str(path), "--out", str(tmp_path / "d"))
+    assert time.monotonic() - t0 < 20
+    lines = err.strip().splitlines()
+    assert rc == 2 and len(lines) == 1 and str(path) in lines[0] and phrase in lines[0], err
+    assert not (tmp_path / "d").exists()
+
+
+@pytest.mark.parametrize("value,phrase", [("&a [*a]", "recursive YAML alias"), ("[" * 3000 + "]" * 3000, "nested too deeply")])
+def test_hostile_set_value_is_one_line_exit_2(tmp_path, value, phrase):
+    rc, err = _cli("plan", str(write(tmp_path, MINIMAL)), "--set", f"label.w_t={value}")
+    lines = err.strip().splitlines()
+    assert rc == 2 and len(lines) == 1 and "--set label.w_t" in lines[0] and phrase in lines[0], err
+
+
+def test_aliases_of_normal_size_still_work(tmp_path):
+    wf = load_workflow(write(tmp_path, "name: t\nseed: 1\nsources: [{kind: random, options: &o {noise_std: 0.05}},"
+                                       " {kind: random, name: b, options: *o}]\n"))
+    assert wf.sources[0].options == wf.sources[1].options == {"noise_std": 0.05}
+
+
+@pytest.mark.parametrize("stem,name", [("wald ü (2)", "wald_u_2"), ("Straße-Nord.v2", "Stra_e-Nord.v2"),
+                                       ("forest_global", "forest_global")])
+def test_unnamed_source_gets_a_valid_name_from_its_file(tmp_path, stem, name):
+    """"wald ü (2).pcd" without `name:` failed every shard at worker time (invalid shard id), blaming a random shard."""
+    import re
+
+    (tmp_path / f"{stem}.pcd").write_bytes(b"")
+    wf = load_workflow(write(tmp_path, f"name: t\nseed: 1\nsources:\n  - kind: pcd\n    path: \"{stem}.pcd\"\n"))
+    assert wf.sources[0].name == name
+    assert re.match(r"^[A-Za-z0-9_.-]+$", f"{name}-0000")
+
+
+def test_unnamed_source_without_a_usable_stem_is_refused(tmp_path):
+    path = write(tmp_path, "name: t\nseed: 1\nsources:\n  - kind: random\n  - kind: pcd\n    path: \"(((.pcd\"\n")
+    rc, err = _cli("plan", str(path))
+    lines = err.strip().splitlines()
+    assert rc == 2 and len(lines) == 1 and "sources.1" in lines[0] and "(((" in lines[0] and str(path) in lines[0], err
