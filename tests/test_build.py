@@ -206,3 +206,26 @@ def test_remote_scheduler_gives_the_same_samples(workspace, reference):
         for p in reversed(procs):
             p.terminate()
             p.wait(timeout=30)
+
+
+def test_any_failure_to_read_a_source_fails_only_its_shards(tmp_path, capsys):
+    """A reader exception that is not a SourceError (here trimesh's IndexError on a PLY face naming vertex 99 of 3)
+    stopped the whole build with 0 samples: now that source's shards are recorded as failed, naming the file,
+    and the other sources are built (exit 1)."""
+    (tmp_path / "bad_faces.ply").write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+                                            "property float z\nelement face 1\nproperty list uchar int vertex_indices\n"
+                                            "end_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 99\n")
+    (tmp_path / "wf.yaml").write_text(WORKFLOW.replace("n_tiles: 3", "n_tiles: 1").replace(
+        "  - kind: pcd\n    name: forest\n    path: forest_global.pcd\n    n_tiles: 1\n",
+        "  - kind: mesh\n    path: bad_faces.ply\n    environment: indoor\n    n_tiles: 2\n"
+    ).replace("tiles_per_shard: 2", "tiles_per_shard: 1"))
+    capsys.readouterr()
+    rc = main(["build", str(tmp_path / "wf.yaml"), "--out", str(tmp_path / "d"), "--workers", "1", "--quiet"])
+    out = capsys.readouterr().out
+    assert rc == 1, out
+    manifest = json.loads((tmp_path / "d" / "manifest.json").read_text())
+    assert [s["id"] for s in manifest["shards"]] == ["sim-0000"] and manifest["shards"][0]["n_samples"] > 0
+    assert sorted(f["shard"] for f in manifest["failed"]) == ["bad_faces-0000", "bad_faces-0001"]
+    assert all(f["source"] == "bad_faces" and "bad_faces.ply" in f["error"] for f in manifest["failed"]), manifest["failed"]
+    assert "FAILED shard bad_faces-0000" in out and "FAILED shard bad_faces-0001" in out
+    assert main(["validate", str(tmp_path / "d")]) == 0
