@@ -34,7 +34,7 @@ from torch.utils.data import Dataset
 from torch.utils.data._utils.collate import default_collate
 
 from storage.manifest import Manifest
-from storage.paths import safe_shard_path
+from storage.paths import read_consistently, safe_shard_path
 from storage.validate import load_schema
 
 # per-sample fields of at most a few hundred bytes: read once per process into RAM (about 230 bytes a
@@ -142,8 +142,13 @@ class ShardDataset(Dataset):
     global sample numbers (positions in the concatenation of the manifest's shards), in this order.
     """
 
-    def __init__(self, root: str | Path, layout: str = "native", environments: Sequence[str] | None = None,
-                 indices: Sequence[int] | np.ndarray | None = None) -> None:
+    def __init__(self, root: str | Path, *args: Any, **kwargs: Any) -> None:
+        # One generation of the folder: a build replacing shards meanwhile makes a listed file vanish only
+        # after the manifest changed, and then the manifest is read again (storage.paths.read_consistently).
+        read_consistently(Path(root), lambda: self._open(root, *args, **kwargs))
+
+    def _open(self, root: str | Path, layout: str = "native", environments: Sequence[str] | None = None,
+              indices: Sequence[int] | np.ndarray | None = None) -> None:
         if layout not in ("native", "allocnet"):
             raise ValueError(f"layout {layout!r}: expected 'native' or 'allocnet'")
         self.root = Path(root)

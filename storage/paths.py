@@ -9,8 +9,12 @@ raising): no absolute paths, no `..`, nothing outside `shards/`, no symlink that
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
+
+T = TypeVar("T")
+SNAPSHOT_TRIES = 20
 
 SHARDS_DIR = "shards"
 
@@ -106,3 +110,30 @@ def check_manifest_paths(folder: Path, manifest: dict[str, Any]) -> None:
     if lines:
         more = f" (and {len(lines) - 1} more)" if len(lines) > 1 else ""
         raise UnsafePath(lines[0] + more)
+
+
+def manifest_bytes(folder: Path) -> bytes | None:
+    """The manifest's current bytes (None if unreadable): what `read_consistently` compares."""
+    try:
+        return (Path(folder) / "manifest.json").read_bytes()
+    except OSError:
+        return None
+
+
+def read_consistently(folder: Path, read: Callable[[], T], ok: Callable[[T], bool] = lambda _: True,
+                      tries: int = SNAPSHOT_TRIES) -> T:
+    """Run `read()` (which loads the manifest and reads what it lists) until it reads one generation of the
+    folder: a build deletes a listed file only after a manifest replace stopped listing it, so a read that
+    failed (raised, or `ok` is False) while the manifest changed read a stale snapshot and is repeated.
+    A failure with an unchanged manifest is real and is returned / raised."""
+    for attempt in range(tries):
+        before = manifest_bytes(folder)
+        try:
+            result = read()
+        except Exception:
+            if attempt + 1 == tries or manifest_bytes(folder) == before:
+                raise
+            continue
+        if ok(result) or attempt + 1 == tries or manifest_bytes(folder) == before:
+            return result
+    raise AssertionError("unreachable")

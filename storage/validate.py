@@ -18,7 +18,7 @@ import jsonschema
 import numpy as np
 
 from storage.atomic import is_temp
-from storage.paths import manifest_path_problems, safe_shard_path
+from storage.paths import manifest_path_problems, read_consistently, safe_shard_path
 from storage.shard import jsonable
 
 SCHEMA_DIR = Path(__file__).resolve().parent.parent / "schemas"
@@ -415,27 +415,10 @@ def _validate_snapshot(folder: Path) -> list[str]:
     return lines
 
 
-SNAPSHOT_TRIES = 20
-
-
 def validate_dataset(folder: Path) -> list[str]:
     """Problems of a dataset folder (manifest.json + shards/*.h5), one line each; [] if valid.
 
-    A build may change the folder meanwhile: a listed file vanishes only after a manifest replace stopped
-    listing it, so a check that found problems while the manifest changed is of a stale snapshot and is
-    repeated on the new manifest; only problems seen with an unchanged manifest are reported."""
+    A build may change the folder meanwhile: problems found while the manifest changed are of a stale
+    snapshot, and the check is repeated on the new manifest (`storage.paths.read_consistently`)."""
     folder = Path(folder)
-    lines: list[str] = []
-    for _ in range(SNAPSHOT_TRIES):
-        before = _manifest_bytes(folder)
-        lines = _validate_snapshot(folder)
-        if not lines or _manifest_bytes(folder) == before:
-            return lines
-    return lines
-
-
-def _manifest_bytes(folder: Path) -> bytes | None:
-    try:
-        return (folder / "manifest.json").read_bytes()
-    except OSError:
-        return None
+    return read_consistently(folder, lambda: _validate_snapshot(folder), ok=lambda lines: not lines)

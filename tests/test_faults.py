@@ -21,6 +21,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 
@@ -741,3 +742,174 @@ def test_build_on_a_tls_scheduler(wf: Path, reference: dict, tmp_path: Path) -> 
                     p.wait(timeout=15)
                 except subprocess.TimeoutExpired:
                     p.kill()
+
+
+# ----------------------------------------------------------------------------- a kill at every write point
+
+FAULT_WF = WORKFLOW.replace("n_tiles: 4", "n_tiles: 2").replace("per_tile: 3", "per_tile: 2")
+FAULT_RELABEL = ["--set", "label.w_t=25"]
+
+
+def _listed_samples_match(folder: Path, *sets: dict) -> None:
+    """Every listed shard holds the samples of one of the given builds (old or new labels), byte for byte."""
+    for sid, got in samples_by_shard(folder).items():
+        assert any(sid in s and all(got[k].tobytes() == s[sid][k].tobytes() for k in s[sid]) for s in sets), sid
+
+
+def _own_files_only(folder: Path) -> None:
+    listed = {Path(e["path"]).name for e in Manifest.load(folder).shards}
+    assert {p.name for p in (folder / "shards").iterdir()} == listed, "files other than the listed shards are left"
+    assert not (folder / ".lock").exists()
+
+
+@pytest.fixture(scope="module")
+def fault_base(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """A 2-shard dataset, and its clean relabel with the write points it passed (ALLOCGEN_FAULT_TRACE)."""
+    root = tmp_path_factory.mktemp("faultbase")
+    wf = root / "wf.yaml"
+    wf.write_text(FAULT_WF)
+    base = root / "base"
+    r = _run(_build_cmd(wf, base))
+    assert r.returncode == 0, r.stderr
+    relabelled = root / "relabelled"
+    shutil.copytree(base, relabelled)
+    trace = root / "trace"
+    r = _run(_build_cmd(wf, relabelled) + FAULT_RELABEL, env={**os.environ, "ALLOCGEN_FAULT_TRACE": str(trace)})
+    assert r.returncode == 0, r.stderr
+    steps = [line.split()[1] for line in trace.read_text().splitlines()]
+    return {"wf": wf, "base": base, "old": samples_by_shard(base), "new": samples_by_shard(relabelled), "steps": steps}
+
+
+def test_kill_at_every_write_point_of_a_relabel(fault_base: dict, tmp_path: Path) -> None:
+    """SIGKILL of the whole build (driver and workers) at every manifest replace (before and after the rename),
+    every shard write (temporary complete, renamed) and every delete of a relabel: the folder validates right
+    after each, every listed shard is an old or a new one, and a rerun ends byte-identical to a clean relabel.
+    `land()` used to save the manifest without the old shard and stage it in a second save: a kill between
+    left `shards/...h5: not listed in manifest`."""
+    counts = Counter(fault_base["steps"])
+    assert {"json:written", "json:replaced", "h5:written", "h5:replaced", "unlink:done"} <= set(counts), counts
+    points = [f"{step}#{n}" for step in sorted(counts) for n in range(1, counts[step] + 1)]
+    for at in points:
+        out = tmp_path / at.replace(":", "-").replace("#", "-")
+        shutil.copytree(fault_base["base"], out)
+        r = _run(_build_cmd(fault_base["wf"], out) + FAULT_RELABEL, env={**os.environ, "ALLOCGEN_FAULT_AT": at},
+                 start_new_session=True)
+        assert r.returncode == -signal.SIGKILL, (at, r.returncode, r.stderr[-2000:])
+        rc, text = _validate(out)
+        assert rc == 0, f"killed at {at}: {text}"
+        _listed_samples_match(out, fault_base["old"], fault_base["new"])
+        r = _run(_build_cmd(fault_base["wf"], out) + FAULT_RELABEL)
+        assert r.returncode == 0, (at, r.stderr)
+        assert _validate(out)[0] == 0
+        assert_same_samples(samples_by_shard(out), fault_base["new"])
+        _own_files_only(out)
+    print(f"killed at {len(points)} write points: {points}")
+
+
+def test_kill_at_every_write_point_of_a_fresh_build(fault_base: dict, tmp_path: Path) -> None:
+    """The same for a build into a new folder (the folder appears complete, with its manifest, or not at all)."""
+    trace = tmp_path / "trace"
+    r = _run(_build_cmd(fault_base["wf"], tmp_path / "traced"), env={**os.environ, "ALLOCGEN_FAULT_TRACE": str(trace)})
+    assert r.returncode == 0, r.stderr
+    counts = Counter(line.split()[1] for line in trace.read_text().splitlines())
+    assert "dataset:renamed" in counts
+    for at in [f"{step}#{n}" for step in sorted(counts) for n in range(1, counts[step] + 1)]:
+        out = tmp_path / at.replace(":", "-").replace("#", "-")
+        r = _run(_build_cmd(fault_base["wf"], out), env={**os.environ, "ALLOCGEN_FAULT_AT": at}, start_new_session=True)
+        assert r.returncode == -signal.SIGKILL, (at, r.returncode, r.stderr[-2000:])
+        if out.exists():
+            rc, text = _validate(out)
+            assert rc == 0, f"killed at {at}: {text}"
+            _listed_samples_match(out, fault_base["old"])
+        assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")], "a half-made folder is left"
+        r = _run(_build_cmd(fault_base["wf"], out))
+        assert r.returncode == 0, (at, r.stderr)
+        assert_same_samples(samples_by_shard(out), fault_base["old"])
+        _own_files_only(out)
+
+
+# ----------------------------------------------------------------------------- readers during a relabel
+
+def test_validate_and_reader_during_a_relabel_see_one_generation(fault_base: dict, tmp_path: Path) -> None:
+    """`validate` and the reader, looping while a real relabel replaces and deletes every shard, never report
+    a problem (they used to report "listed in manifest but missing" in 4 of 13 runs)."""
+    from storage.dataset import ShardDataset
+
+    out = tmp_path / "live"
+    wf = tmp_path / "wf.yaml"
+    wf.write_text(WORKFLOW.replace("n_tiles: 4", "n_tiles: 6").replace("per_tile: 3", "per_tile: 1"))
+    assert _run(_build_cmd(wf, out)).returncode == 0
+    n_checks, generations = 0, set()
+    for w_t in ("25", "30"):
+        proc = subprocess.Popen(_build_cmd(wf, out) + ["--set", f"label.w_t={w_t}", "--quiet"], cwd=REPO,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        while proc.poll() is None:
+            assert validate_dataset(out) == [], "validate reported a problem during the relabel"
+            assert len(ShardDataset(out)) > 0
+            generations.add((out / "manifest.json").read_bytes())
+            n_checks += 1
+        assert proc.wait() == 0, proc.stderr.read()
+    assert n_checks >= 5 and len(generations) >= 3, (n_checks, len(generations))
+    print(f"{n_checks} validations and reader opens during two relabels, {len(generations)} manifest generations seen")
+
+
+# ----------------------------------------------------------------------------- SIGTERM
+
+def test_sigterm_stops_a_build_like_ctrl_c(wf: Path, reference: dict, tmp_path: Path) -> None:
+    """SIGTERM to `allocgen build` mid-build: one line, exit 143, no traceback or leaked-semaphore warning, no
+    process left, no DIR/.lock, a valid folder; the next build completes with the reference samples."""
+    out = tmp_path / "term"
+    proc = subprocess.Popen(_build_cmd(wf, out), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        if (out / "manifest.json").exists() and len(Manifest.load(out).shards) >= 1:
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, "the build ended before it could be stopped"
+    children = _tree(proc.pid)
+    proc.send_signal(signal.SIGTERM)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 128 + signal.SIGTERM, (proc.returncode, stderr)
+    lines = [ln for ln in stderr.splitlines() if ln.strip() and not ln.startswith(("I ", "shards "))]
+    assert lines == ["allocgen build: terminated"], stderr
+    assert "Traceback" not in stderr and "leaked" not in stderr
+    assert _reap(children) == [], "processes outlived the stopped build"
+    assert not (out / ".lock").exists()
+    assert _validate(out)[0] == 0
+    r = _run(_build_cmd(wf, out))
+    assert r.returncode == 0, r.stderr
+    assert_same_samples(samples_by_shard(out), reference["samples"])
+    _own_files_only(out)
+
+
+# ----------------------------------------------------------------------------- the local cluster admits only its build
+
+def test_local_cluster_refuses_clients_without_its_credentials() -> None:
+    """The build's LocalCluster spoke plain TCP on 127.0.0.1: any local process could `Client(...).run(...)` code
+    as the builder. Now it speaks mutual TLS with per-build credentials: its own client runs on the workers
+    and the dashboard answers; a client without them (TCP, TLS with no or other credentials) is refused."""
+    import urllib.request
+
+    from distributed import Client
+    from distributed.security import Security
+
+    from pipeline.build import _client
+
+    args = argparse.Namespace(scheduler=None, workers=1, tls_ca_file=None, tls_cert=None, tls_key=None)
+    client, cluster = _client(args)
+    try:
+        address = cluster.scheduler_address
+        assert address.startswith("tls://127.0.0.1:"), address
+        assert list(client.run(os.getpid).values()) != [os.getpid()]  # its own client reaches the worker process
+        with urllib.request.urlopen(client.dashboard_link, timeout=10) as page:
+            assert page.status == 200
+        for attempt in (lambda: Client(address.replace("tls://", "tcp://"), timeout="3s"),
+                        lambda: Client(address, timeout="3s"),
+                        lambda: Client(address, security=Security.temporary(), timeout="3s")):
+            with pytest.raises(Exception):
+                intruder = attempt()
+                intruder.run(os.getpid)  # reached only if the connection was admitted
+                intruder.close()
+    finally:
+        client.close()
+        cluster.close()
