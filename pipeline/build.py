@@ -382,7 +382,7 @@ class ManifestKeeper:
 
         if delete_unfinished:
             for rel in self.manifest.staging:
-                if not self._listed(rel):
+                if not self._listed(rel) and os.path.lexists(shard_path(self.folder, rel)):
                     self._delete(rel)
         keep = [rel for rel in self.manifest.staging if not self._listed(rel) and shard_path(self.folder, rel).exists()]
         if keep != self.manifest.staging:
@@ -475,6 +475,32 @@ def _dataset_folder(args: argparse.Namespace, wf: Workflow) -> Path:
     return Path(args.out) if args.out else Path("data") / wf.name
 
 
+def _remove_stale_new_folders(folder: Path) -> None:
+    """Delete the half-made `.NAME.new-PID-HEX` folders (an empty manifest at most) of builds killed while
+    creating `folder`: the build's own temporary names, and only those whose process is gone."""
+    import re
+
+    from storage.atomic import is_temp
+
+    pattern = re.compile(rf"^\.{re.escape(folder.name)}\.new-(\d+)-[0-9a-f]{{6}}$")
+    for p in folder.parent.iterdir():
+        m = pattern.match(p.name)
+        if not m or p.is_symlink() or not p.is_dir():
+            continue
+        try:
+            os.kill(int(m.group(1)), 0)
+            continue  # its build still runs
+        except ProcessLookupError:
+            pass
+        except PermissionError:
+            continue
+        inside = list(p.iterdir())
+        if all(q.is_file() and not q.is_symlink() and (q.name == "manifest.json" or is_temp(q)) for q in inside):
+            for q in inside:
+                q.unlink()
+            p.rmdir()
+
+
 def ensure_dataset_folder(folder: Path, wf: Workflow) -> None:
     """Make `folder` a dataset (an empty manifest) before anything else is written into it. A new folder is
     made complete under a hidden temporary name and renamed, so no moment leaves a folder without manifest.
@@ -502,6 +528,7 @@ def ensure_dataset_folder(folder: Path, wf: Workflow) -> None:
         empty.save(folder)
         return
     folder.parent.mkdir(parents=True, exist_ok=True)
+    _remove_stale_new_folders(folder)
     tmp = folder.parent / f".{folder.name}.new-{os.getpid()}-{uuid.uuid4().hex[:6]}"
     tmp.mkdir()
     empty.save(tmp)

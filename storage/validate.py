@@ -18,7 +18,7 @@ import jsonschema
 import numpy as np
 
 from storage.atomic import is_temp
-from storage.paths import manifest_path_problems, read_consistently, safe_shard_path
+from storage.paths import manifest_bytes, manifest_path_problems, safe_shard_path
 from storage.shard import jsonable
 
 SCHEMA_DIR = Path(__file__).resolve().parent.parent / "schemas"
@@ -418,7 +418,51 @@ def _validate_snapshot(folder: Path) -> list[str]:
 def validate_dataset(folder: Path) -> list[str]:
     """Problems of a dataset folder (manifest.json + shards/*.h5), one line each; [] if valid.
 
-    A build may change the folder meanwhile: problems found while the manifest changed are of a stale
-    snapshot, and the check is repeated on the new manifest (`storage.paths.read_consistently`)."""
+    A build may change the folder meanwhile, but it deletes a listed file only after a manifest replace
+    stopped listing it and creates one only while it is staged: when the manifest changed during the check,
+    the problems of files the new manifest no longer lists (or now lists or stages) are of an older
+    generation and are dropped, and a check left with problems is repeated on the new manifest."""
     folder = Path(folder)
-    return read_consistently(folder, lambda: _validate_snapshot(folder), ok=lambda lines: not lines)
+    lines: list[str] = []
+    for _ in range(SNAPSHOT_TRIES):
+        before = manifest_bytes(folder)
+        lines = _validate_snapshot(folder)
+        after = manifest_bytes(folder)
+        if not lines or after == before:
+            return lines
+        lines = _drop_stale(lines, before, after)
+        if not lines:
+            return lines
+    return lines
+
+
+SNAPSHOT_TRIES = 3
+
+
+def _paths(raw: bytes | None, key: str) -> set[str]:
+    """The paths under `key` ("shards" or "staging") of a manifest's bytes (empty if unreadable)."""
+    try:
+        d = json.loads(raw or b"")
+    except ValueError:
+        return set()
+    items = d.get(key) if isinstance(d, dict) else None
+    if not isinstance(items, list):
+        return set()
+    if key == "staging":
+        return {e for e in items if isinstance(e, str)}
+    return {e["path"] for e in items if isinstance(e, dict) and isinstance(e.get("path"), str)}
+
+
+def _drop_stale(lines: list[str], before: bytes | None, after: bytes | None) -> list[str]:
+    """The problem lines that still hold for the manifest `after`, given a check of the manifest `before`."""
+    old_listed = _paths(before, "shards")
+    new_listed, new_staged = _paths(after, "shards"), _paths(after, "staging")
+    keep = []
+    for line in lines:
+        rel = line.split(": ", 1)[0]
+        if rel in old_listed and rel not in new_listed:
+            continue  # retired meanwhile: it may be gone, half-deleted, or replaced
+        if line.startswith(f"{rel}: not listed in manifest") and rel in new_listed | new_staged:
+            continue  # created meanwhile
+        keep.append(line)
+    return keep

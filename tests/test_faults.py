@@ -807,7 +807,8 @@ def test_kill_at_every_write_point_of_a_relabel(fault_base: dict, tmp_path: Path
 
 
 def test_kill_at_every_write_point_of_a_fresh_build(fault_base: dict, tmp_path: Path) -> None:
-    """The same for a build into a new folder (the folder appears complete, with its manifest, or not at all)."""
+    """The same for a build into a new folder: it appears complete, with its manifest, or not at all (a hidden
+    half-made `.NAME.new-*` folder of the killed build is removed by the next build)."""
     trace = tmp_path / "trace"
     r = _run(_build_cmd(fault_base["wf"], tmp_path / "traced"), env={**os.environ, "ALLOCGEN_FAULT_TRACE": str(trace)})
     assert r.returncode == 0, r.stderr
@@ -821,9 +822,9 @@ def test_kill_at_every_write_point_of_a_fresh_build(fault_base: dict, tmp_path: 
             rc, text = _validate(out)
             assert rc == 0, f"killed at {at}: {text}"
             _listed_samples_match(out, fault_base["old"])
-        assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")], "a half-made folder is left"
         r = _run(_build_cmd(fault_base["wf"], out))
         assert r.returncode == 0, (at, r.stderr)
+        assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")], "a half-made folder is left"
         assert_same_samples(samples_by_shard(out), fault_base["old"])
         _own_files_only(out)
 
