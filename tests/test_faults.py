@@ -1,8 +1,10 @@
 """Reliability: the real `allocgen build` survives SIGKILL of the driver at random moments, SIGKILL of a
 Dask worker, a failing write (RLIMIT_FSIZE: writes past the limit fail with EFBIG), and a second build on
 the same folder; damaged shards are caught by `validate` (every damage kind, shards of 1 to 4200
-samples) and by the reader; stored data holds nothing pickled; the cluster listens on 127.0.0.1 only;
-a TLS scheduler is reachable through the driver's `_client`.
+samples) and by the reader; stored data holds nothing pickled; the cluster listens on 127.0.0.1 only and
+admits only its own build (per-build TLS); a TLS scheduler is reachable through the driver's `_client`.
+A kill at every write point (ALLOCGEN_FAULT_AT) of a relabel and of a fresh build leaves a valid folder;
+`validate` and the reader during a relabel see one generation; SIGTERM stops a build like Ctrl-C.
 
 Every build runs the real CLI in a subprocess on a real LocalCluster; one reference build is shared.
 """
@@ -807,14 +809,22 @@ def test_kill_at_every_write_point_of_a_relabel(fault_base: dict, tmp_path: Path
 
 
 def test_kill_at_every_write_point_of_a_fresh_build(fault_base: dict, tmp_path: Path) -> None:
-    """The same for a build into a new folder: it appears complete, with its manifest, or not at all (a hidden
-    half-made `.NAME.new-*` folder of the killed build is removed by the next build)."""
+    """The same for the steps of a build into a new folder: it appears complete, with its manifest, or not at
+    all (a hidden half-made `.NAME.new-*` folder of the killed build is removed by the next build)."""
     trace = tmp_path / "trace"
     r = _run(_build_cmd(fault_base["wf"], tmp_path / "traced"), env={**os.environ, "ALLOCGEN_FAULT_TRACE": str(trace)})
     assert r.returncode == 0, r.stderr
-    counts = Counter(line.split()[1] for line in trace.read_text().splitlines())
-    assert "dataset:renamed" in counts
-    for at in [f"{step}#{n}" for step in sorted(counts) for n in range(1, counts[step] + 1)]:
+    steps = [line.split()[1] for line in trace.read_text().splitlines()]
+    assert "dataset:renamed" in steps
+    # The points until the first shard is staged: making the folder (its manifest written in a hidden folder,
+    # which is renamed) and the first save in it; the shard steps after those are the relabel test's.
+    seen: Counter = Counter()
+    points = []
+    for step in steps[: steps.index("dataset:renamed") + 3]:
+        seen[step] += 1
+        points.append(f"{step}#{seen[step]}")
+    assert points[:3] == ["json:written#1", "json:replaced#1", "dataset:renamed#1"], points
+    for at in points:
         out = tmp_path / at.replace(":", "-").replace("#", "-")
         r = _run(_build_cmd(fault_base["wf"], out), env={**os.environ, "ALLOCGEN_FAULT_AT": at}, start_new_session=True)
         assert r.returncode == -signal.SIGKILL, (at, r.returncode, r.stderr[-2000:])
