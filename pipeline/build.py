@@ -199,7 +199,10 @@ class FolderLock:
 
     def __enter__(self) -> "FolderLock":
         while True:
-            fh = open(self.path, "a+")
+            try:  # never through a symlink: the pid would be written to whatever it points at
+                fh = os.fdopen(os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644), "r+")
+            except OSError as exc:
+                raise ConfigError(f"{self.path}: cannot open the lock file ({exc.strerror}; a symlink?)") from None
             try:
                 fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:

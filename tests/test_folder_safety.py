@@ -210,3 +210,14 @@ def test_lock_file_is_removed_when_a_build_ends(built: Path, tmp_path: Path) -> 
     assert not (ds / ".lock").exists()
     rc, _, _ = run("regen", str(ds), "--shard", "nope-0000")  # a refused regen also leaves no lock
     assert rc == 2 and not (ds / ".lock").exists()
+
+
+def test_lock_file_symlink_is_not_followed(built: Path, tmp_path: Path) -> None:
+    """DIR/.lock a symlink to a user's file: the build wrote its pid into (truncated) that file."""
+    ds = tmp_path / "ds"
+    shutil.copytree(built / "ds", ds)
+    (tmp_path / "precious.txt").write_text("keep me\n")
+    (ds / ".lock").symlink_to(tmp_path / "precious.txt")
+    rc, _, err = run("build", str(built / "wf.yaml"), "--out", str(ds), "--quiet")
+    assert rc == 2 and ".lock" in err and len(err.strip().splitlines()) == 1, err
+    assert (tmp_path / "precious.txt").read_text() == "keep me\n"
