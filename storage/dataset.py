@@ -43,12 +43,12 @@ except ImportError:  # pragma: no cover - exercised by tests/test_packaging.py's
     Dataset = object  # type: ignore[assignment,misc]
     default_collate = None  # type: ignore[assignment]
 
+from storage.paths import read_consistently, safe_shard_path, shards_dir_problem
 from storage.shard import sha256_file
 from storage.validate import (
     _check_layout,
     _finite,
     _Report,
-    _safe_shard_path,
     check_structure,
     clip,
     describe_shard,
@@ -262,9 +262,14 @@ class ShardDataset(Dataset):
     under an ordinary open-file limit.
     """
 
-    def __init__(self, root: str | Path, layout: str = "native", environments: Sequence[str] | None = None,
-                 indices: Sequence[int] | np.ndarray | None = None, verify: str | None = None,
-                 max_open_shards: int | str | None = MAX_OPEN_SHARDS) -> None:
+    def __init__(self, root: str | Path, *args: Any, **kwargs: Any) -> None:
+        # One generation of the folder: a build replacing shards meanwhile makes a listed file vanish only
+        # after the manifest changed, and then the manifest is read again (storage.paths.read_consistently).
+        read_consistently(Path(root), lambda: self._open(root, *args, **kwargs))
+
+    def _open(self, root: str | Path, layout: str = "native", environments: Sequence[str] | None = None,
+              indices: Sequence[int] | np.ndarray | None = None, verify: str | None = None,
+              max_open_shards: int | str | None = MAX_OPEN_SHARDS) -> None:
         if layout not in LAYOUTS:
             raise ValueError(f"layout {layout!r}: expected one of {', '.join(LAYOUTS)}")
         if verify not in VERIFY:
@@ -292,7 +297,7 @@ class ShardDataset(Dataset):
                 raise ShardReadError(f"manifest.json: shards/{k}: duplicate shard id {e['id']!r} "
                                      f"(also shards/{seen_ids[e['id']]})")
             seen_ids[e["id"]] = k
-            p, why = _safe_shard_path(self.root, rel)
+            p, why = safe_shard_path(self.root, rel)
             if p is None:
                 raise ShardReadError(f"manifest.json: shards/{k}/path {clip(rel, 200)!r}: {why}")
             if p.resolve() in seen_paths:
@@ -514,6 +519,9 @@ def _resolve_max_open(value: int | str | None) -> int | None:
 def _manifest_entries(root: Path) -> list[dict[str, Any]]:
     """The shard entries of root/manifest.json, checked against its schema (one line naming the key)."""
     manifest, problems = load_manifest_json(root, path_patterns=False)
+    problem = shards_dir_problem(root)
+    if problem is not None:
+        raise ShardReadError(f"{root}: {problem}")
     if problems:
         more = f" (and {len(problems) - 1} more; see `allocgen validate {root}`)" if len(problems) > 1 else ""
         raise ShardReadError(f"{root}/{problems[0]}{more}")

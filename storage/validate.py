@@ -19,6 +19,7 @@ import jsonschema
 import numpy as np
 
 from storage.atomic import is_temp
+from storage.paths import manifest_bytes, manifest_path_problems, safe_shard_path
 from storage.shard import jsonable
 
 # schemas/ of the source tree, or storage/schemas/ of an installed wheel (pyproject's package-dir)
@@ -539,26 +540,6 @@ def validate_shard(path: Path, expect_sha256: str | None = None, name: str | Non
 # dataset folders
 
 
-def _safe_shard_path(folder: Path, rel: str) -> tuple[Path | None, str | None]:
-    """(absolute path, None) if `rel` stays inside folder/shards, else (None, reason)."""
-    if os.path.isabs(rel) or rel.startswith(("/", "\\")):
-        return None, "absolute path"
-    parts = Path(rel).parts
-    if ".." in parts:
-        return None, "path contains '..'"
-    if not parts or parts[0] != "shards":
-        return None, "path not under shards/"
-    p = folder / rel
-    root = (folder / "shards").resolve()
-    try:
-        resolved = p.resolve()
-    except (OSError, RuntimeError) as e:
-        return None, f"cannot resolve path ({e})"
-    if root not in resolved.parents:
-        return None, f"path escapes the dataset folder (resolves to {resolved})"
-    return p, None
-
-
 class _DatasetState:
     """What the per-entry checks share: listed files, ids, tile owners, the shared root attributes."""
 
@@ -622,7 +603,7 @@ def _check_entry(folder: Path, k: int, e: dict[str, Any], st: _DatasetState) -> 
     if sid in st.seen_ids:
         lines.append(f"manifest.json: shards/{k}: duplicate shard id {sid!r} (also shards/{st.seen_ids[sid]})")
     st.seen_ids.setdefault(sid, k)
-    p, why = _safe_shard_path(folder, rel)
+    p, why = safe_shard_path(folder, rel)
     if p is None:
         return lines + [f"{rel}: {why}; not opened"]
     if p.resolve() in st.listed:
@@ -691,12 +672,13 @@ def load_manifest_json(folder: Path, path_patterns: bool = True) -> tuple[Any, l
     return manifest, lines
 
 
-def validate_dataset(folder: Path) -> list[str]:
-    """Problems of a dataset folder (manifest.json + shards/*.h5), one line each; [] if valid."""
+def _validate_snapshot(folder: Path) -> list[str]:
+    """Problems of the dataset folder as its manifest lists it now (see validate_dataset)."""
     folder = Path(folder)
     manifest, lines = load_manifest_json(folder)
     if manifest is None:
         return lines
+    flagged = {ln.split(": ")[1] for ln in lines if ln.count(": ") >= 2}  # schema-refused locations
     entries = manifest.get("shards") if isinstance(manifest, dict) else None
     if not isinstance(entries, list):
         return lines
@@ -710,11 +692,67 @@ def validate_dataset(folder: Path) -> list[str]:
         except Exception as ex:  # noqa: BLE001 - odd manifest values or files must not crash the validator
             lines.append(clip(f"{e['path']}: cannot check: {type(ex).__name__}: {ex}"))
     lines += shared_attr_problems(st.shared)
+    lines += [ln for ln in manifest_path_problems(folder, manifest, keys=("staging", "failed"), where="manifest.json")
+              if ln.split(": ")[1] not in flagged]  # the schema's pattern already refused it
     shards_dir = folder / "shards"
-    if shards_dir.is_dir():
+    if shards_dir.is_dir() and not shards_dir.is_symlink():
         for p in sorted(shards_dir.rglob("*")):
             rel = p.relative_to(folder).as_posix()
             known = rel in st.listed_rel or p.resolve() in st.listed or rel in staging
-            if p.suffix == ".h5" and not is_temp(p) and not known and (p.is_file() or p.is_symlink()):
-                lines.append(f"{p.relative_to(folder).as_posix()}: not listed in manifest")
+            if not is_temp(p) and not known and (p.is_file() or p.is_symlink()):
+                what = "" if p.suffix == ".h5" else " (not a shard file; left alone)"
+                lines.append(f"{rel}: not listed in manifest{what}")
     return lines
+
+
+def validate_dataset(folder: Path) -> list[str]:
+    """Problems of a dataset folder (manifest.json + shards/*.h5), one line each; [] if valid.
+
+    A build may change the folder meanwhile, but it deletes a listed file only after a manifest replace
+    stopped listing it and creates one only while it is staged: when the manifest changed during the check,
+    the problems of files the new manifest no longer lists (or now lists or stages) are of an older
+    generation and are dropped, and a check left with problems is repeated on the new manifest."""
+    folder = Path(folder)
+    lines: list[str] = []
+    for _ in range(SNAPSHOT_TRIES):
+        before = manifest_bytes(folder)
+        lines = _validate_snapshot(folder)
+        after = manifest_bytes(folder)
+        if not lines or after == before:
+            return lines
+        lines = _drop_stale(lines, before, after)
+        if not lines:
+            return lines
+    return lines
+
+
+SNAPSHOT_TRIES = 3
+
+
+def _paths(raw: bytes | None, key: str) -> set[str]:
+    """The paths under `key` ("shards" or "staging") of a manifest's bytes (empty if unreadable)."""
+    try:
+        d = json.loads(raw or b"")
+    except ValueError:
+        return set()
+    items = d.get(key) if isinstance(d, dict) else None
+    if not isinstance(items, list):
+        return set()
+    if key == "staging":
+        return {e for e in items if isinstance(e, str)}
+    return {e["path"] for e in items if isinstance(e, dict) and isinstance(e.get("path"), str)}
+
+
+def _drop_stale(lines: list[str], before: bytes | None, after: bytes | None) -> list[str]:
+    """The problem lines that still hold for the manifest `after`, given a check of the manifest `before`."""
+    old_listed = _paths(before, "shards")
+    new_listed, new_staged = _paths(after, "shards"), _paths(after, "staging")
+    keep = []
+    for line in lines:
+        rel = line.split(": ", 1)[0]
+        if rel in old_listed and rel not in new_listed:
+            continue  # retired meanwhile: it may be gone, half-deleted, or replaced
+        if line.startswith(f"{rel}: not listed in manifest") and rel in new_listed | new_staged:
+            continue  # created meanwhile
+        keep.append(line)
+    return keep
