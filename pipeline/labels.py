@@ -19,7 +19,7 @@ from pipeline.records import Label
 from pipeline.trajopt import make_problem, optimize, soft_center
 from pipeline.verify import verify_trajectory
 
-MARGIN_POS = 0.01  # corridor tightening while optimizing [m]
+MARGIN_POS = 0.002  # corridor tightening while optimizing [m]
 MARGIN_DYN = 0.02  # relative tightening of v, a, j limits while optimizing
 WEIGHTS = np.array([1e4, 1e3, 1e3, 1e3])  # smoothed-L1 penalty weights [pos, v, a, j]
 RETRY_FACTOR = 10.0  # penalty weights multiply by this on each verification retry

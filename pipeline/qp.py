@@ -31,9 +31,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import lru_cache
 
+import numba as nb
 import numpy as np
 import osqp
 import scipy.sparse as sp
+
+from pipeline.minco import _NJIT
 
 CHECK_TOL = 1e-3  # absolute for positions [m], relative for limits and equalities
 MARGIN_INIT = 0.05  # rows with slack below this (m, or fraction of the limit) start in OSQP's row set
@@ -98,24 +101,34 @@ def _hermite(s: int, n_res: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np
     return Hinv, W, U, Qhat
 
 
+@nb.njit(**_NJIT)
 def _upper_inv(R: np.ndarray) -> np.ndarray:
     """Inverse of an upper-triangular matrix by back substitution (small n; avoids threaded LAPACK calls)."""
     n = R.shape[0]
     X = np.zeros((n, n))
     for k in range(n - 1, -1, -1):
         X[k, k] = 1.0 / R[k, k]
-        if k + 1 < n:
-            X[k, k + 1 :] = -(R[k, k + 1 :] @ X[k + 1 :, k + 1 :]) / R[k, k]
+        for c in range(k + 1, n):
+            v = 0.0
+            for m in range(k + 1, c + 1):
+                v += R[k, m] * X[m, c]
+            X[k, c] = -v / R[k, k]
     return X
 
 
 def _joint_states(coeffs: np.ndarray, dt: np.ndarray, s: int) -> np.ndarray:
     """(M-1, 3, s) derivatives 0..s-1 of a piecewise polynomial (record layout) at its interior joints."""
-    D = coeffs.shape[-1]
-    out = np.empty((len(dt) - 1, 3, s))
-    for j in range(s):
-        b = _basis(dt[:-1], D, j)  # (M-1, D) at the end of pieces 0..M-2
-        out[:, :, j] = np.einsum("ik,iak->ia", b, coeffs[:-1])
+    return _joint_states_kernel(np.ascontiguousarray(coeffs, dtype=np.float64), np.ascontiguousarray(dt), s)
+
+
+@nb.njit(**_NJIT)
+def _joint_states_kernel(coeffs: np.ndarray, dt: np.ndarray, s: int) -> np.ndarray:
+    M = dt.shape[0]
+    out = np.empty((M - 1, 3, s))
+    for i in range(M - 1):
+        for a in range(3):
+            for j in range(s):
+                out[i, a, j] = _deriv(coeffs, i, a, j, dt[i])
     return out
 
 
@@ -144,82 +157,27 @@ def fixed_time_qp(
     S = np.concatenate([[1.0], lims])[:s]  # scale of derivative j of the joint variables
     nv = 3 * s * (M - 1)
     pw = dt[:, None] ** np.arange(s)[None, :]  # (M, s): normalized end derivative = dt^j * physical
-    fixed = {0: start, M: goal}
-
-    # Every row of piece i is C (r, 3, 2s) on its normalized end states y = [pw X_i, pw X_i+1] per axis. With
-    # X = S x on the interior joints (x joint-major: ((joint-1)*3 + a)*s + j) that is a dense block on the
-    # contiguous columns of joints i and i+1, plus a constant from the fixed boundary states.
-    def localize(i: int, C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(block (r, ncols) on x[col0[i]:...], constant (r,))."""
-        r = C.shape[0]
-        const = np.zeros(r)
-        parts = []
-        for side, joint in ((0, i), (1, i + 1)):
-            Cs = C[:, :, side * s : (side + 1) * s] * pw[i]  # on physical end states
-            if joint in fixed:
-                const += np.einsum("raj,aj->r", Cs, fixed[joint])
-            else:
-                parts.append((Cs * S).reshape(r, 3 * s))
-        return (np.concatenate(parts, axis=1) if parts else np.zeros((r, 0))), const
-
-    col0 = [max(0, (i - 1) * 3 * s) for i in range(M)]
-    eye3 = np.eye(3)
-    G = np.zeros((3 * s * M, nv))  # energy: sum_i dt_i^(1-2s) ||U y_ia||^2 = ||G x + g0||^2
-    g0 = np.zeros(3 * s * M)
-    # constraints: lo <= A x + c <= hi (derivative rows divided by their limit, corridor rows in metres);
-    # A is kept as per-piece dense blocks (rows of piece i start at r0[i])
-    blocks, r0, lo_all, hi_all, c_all = [], [], [], [], []
-    na = 0
-    for i in range(M):
-        Ce = np.sqrt(dt[i] ** (1 - 2 * s)) * np.einsum("ab,rk->arbk", eye3, U).reshape(3 * s, 3, D)
-        Bg, cg = localize(i, Ce)
-        G[3 * s * i : 3 * s * (i + 1), col0[i] : col0[i] + Bg.shape[1]] = Bg
-        g0[3 * s * i : 3 * s * (i + 1)] = cg
-        H = np.asarray(hpolys[i], dtype=np.float64)
-        parts = []
-        for d in (1, 2, 3):
-            t0 = 1 if (i > 0 and d < s) else 0  # tau = 0 of a later piece repeats tau = 1 of the previous one
-            Wd = W[d, t0:] * (dt[i] ** -d / lims[d - 1])
-            parts.append(np.einsum("ab,tk->atbk", eye3, Wd).reshape(-1, 3, D))
-            lo_all.append(np.full(parts[-1].shape[0], -1.0))
-            hi_all.append(np.full(parts[-1].shape[0], 1.0))
-        parts.append(np.einsum("fa,tk->tfak", H[:, :3], W[0]).reshape(-1, 3, D))
-        lo_all.append(np.full(parts[-1].shape[0], -np.inf))
-        hi_all.append(np.tile(H[:, 3], n_res))
-        B, c = localize(i, np.concatenate(parts))
-        blocks.append(B)
-        c_all.append(c)
-        r0.append(na)
-        na += B.shape[0]
-    r0.append(na)
-    c_all = np.concatenate(c_all)
-    lo_x = np.concatenate(lo_all) - c_all
-    hi_x = np.concatenate(hi_all) - c_all
-    const_rows = np.concatenate([~np.any(B != 0.0, axis=1) for B in blocks])
+    H_all = np.ascontiguousarray(np.concatenate([np.asarray(h, dtype=np.float64).reshape(-1, 4) for h in hpolys]))
+    hoff = np.zeros(M + 1, dtype=np.int64)
+    hoff[1:] = np.cumsum([len(h) for h in hpolys])
+    # Every row of piece i is a dense block on the contiguous columns of joints i and i+1 (x joint-major:
+    # ((joint-1)*3 + a)*s + j), plus a constant from the fixed boundary states (see _assemble).
+    G, g0, blk, piece, lo_x, hi_x, const_rows = _assemble(H_all, hoff, dt, start, goal, s, n_res, lims, S, W, U)
+    na = len(lo_x)
     if np.any(lo_x[const_rows] > 0.0) or np.any(hi_x[const_rows] < 0.0):
         # a constraint on the fixed boundary states alone is violated (e.g. the start outside polytope 0)
         return QPResult(False, float("nan"), "boundary_infeasible", None, rows_total=na)
 
     def slack(x: np.ndarray) -> np.ndarray:
-        """Slack of every row at x (einsum: no threaded BLAS on these small products)."""
-        v = np.concatenate([np.einsum("rk,k->r", B, x[c0 : c0 + B.shape[1]]) for B, c0 in zip(blocks, col0)])
-        return np.minimum(v - lo_x, hi_x - v)
-
-    def rows_times(idx: np.ndarray, T: np.ndarray) -> np.ndarray:
-        """A[idx] @ T for sorted row indices idx, piece by piece."""
-        out = []
-        for i, (B, c0) in enumerate(zip(blocks, col0)):
-            sel = idx[(idx >= r0[i]) & (idx < r0[i + 1])] - r0[i]
-            if len(sel):
-                out.append(B[sel] @ T[c0 : c0 + B.shape[1]])
-        return np.concatenate(out)
+        """Slack of every row at x."""
+        return _slack(blk, piece, np.ascontiguousarray(x, dtype=np.float64), lo_x, hi_x, s)
 
     if nv == 0:  # one piece: fully determined by the boundary states
         x = np.zeros(0)
         status, iters, n_rows = "solved", 0, 0
     else:
         Q, R = np.linalg.qr(G)
-        Rinv = _upper_inv(R)
+        Rinv = _upper_inv(np.ascontiguousarray(R))
         if not np.all(np.isfinite(Rinv)):  # energy not definite in floating point (degenerate durations)
             return QPResult(False, float("nan"), "singular_energy", None, rows_total=na)
         x0 = -Rinv @ (Q.T @ g0)  # unconstrained optimum (z = 0)
@@ -251,11 +209,11 @@ def fixed_time_qp(
             idx = np.nonzero(act)[0]
             if len(idx) == 0:
                 break
-            Az = rows_times(idx, Rinv)
+            Az = _rows_times(blk, piece, idx, Rinv, s)
             nrm = np.linalg.norm(Az, axis=1)
-            off = rows_times(idx, x0[:, None])[:, 0]
+            off = _rows_times(blk, piece, idx, np.ascontiguousarray(x0[:, None]), s)[:, 0]
             l, u = (lo_x[idx] - off) / nrm, (hi_x[idx] - off) / nrm
-            solver = osqp.OSQP()
+            solver = osqp.OSQP(algebra="builtin")  # named: the default probes other backends by import on every call
             solver.setup(eye_n, np.zeros(nv), sp.csc_matrix(Az / nrm[:, None]), l, u, **opts)
             if z is not None:
                 solver.warm_start(x=z, y=None if y is None else y[idx])
@@ -287,7 +245,8 @@ def fixed_time_qp(
     chat = np.concatenate([yl, yr], axis=2) @ Hinv.T  # (M, 3, D) on tau in [0, 1]
     coeffs = chat / dt[:, None, None] ** np.arange(D)
     effort = float(np.sum(dt ** (1 - 2 * s) * np.einsum("iak,kr,iar->i", chat, Qhat, chat)))
-    ok = status != "max_rounds" and _post_check(hpolys, start, goal, dt, coeffs, kappa, list(lims), n_res)
+    ok = status != "max_rounds" and bool(_post_check_kernel(H_all, hoff, dt, np.ascontiguousarray(coeffs), start, goal,
+                                                            s, lims, int(n_res), CHECK_TOL))
     return QPResult(ok, effort if ok else float("nan"), status, coeffs if ok else None, iters, n_rows, na)
 
 
@@ -296,31 +255,194 @@ def _post_check(hpolys, start, goal, dt, coeffs, kappa, lims, n_res) -> bool:
 
     Independent of the Hermite form: evaluates the physical coefficients directly.
     """
-    s = kappa
-    D = 2 * s
     M = len(hpolys)
-    k = np.arange(D)
-    t = np.linspace(0.0, 1.0, n_res)[None, :] * dt[:, None]  # (M, n_res)
+    H = np.ascontiguousarray(np.concatenate([np.asarray(h, dtype=np.float64).reshape(-1, 4) for h in hpolys]))
+    hoff = np.zeros(M + 1, dtype=np.int64)
+    hoff[1:] = np.cumsum([len(h) for h in hpolys])
+    return bool(_post_check_kernel(H, hoff, np.ascontiguousarray(dt, dtype=np.float64),
+                                   np.ascontiguousarray(coeffs, dtype=np.float64),
+                                   np.ascontiguousarray(start, dtype=np.float64), np.ascontiguousarray(goal, dtype=np.float64),
+                                   int(kappa), np.asarray(lims, dtype=np.float64), int(n_res), CHECK_TOL))
 
-    def derivs(j: int, tt: np.ndarray) -> np.ndarray:
-        """(M, len, 3): derivative j of every piece at times tt (M, len)."""
-        B = _fall(k, j) * tt[:, :, None] ** np.maximum(k - j, 0)
-        return np.einsum("itk,iak->ita", B, coeffs)
 
-    def close(x, y) -> bool:
-        return bool(np.all(np.abs(x - y) <= CHECK_TOL * np.maximum(1.0, np.abs(y))))
+@nb.njit(**_NJIT)
+def _deriv(coeffs: np.ndarray, i: int, a: int, j: int, t: float) -> float:
+    """Derivative j at time t of axis a of piece i (ascending physical coefficients), by Horner."""
+    D = coeffs.shape[2]
+    v = 0.0
+    for k in range(D - 1, j - 1, -1):
+        f = 1.0
+        for m in range(j):
+            f *= k - m
+        v = v * t + f * coeffs[i, a, k]
+    return v
 
-    ends = np.stack([np.zeros(M), dt], axis=1)  # (M, 2)
-    for j in range(s):
-        e = derivs(j, ends)  # (M, 2, 3)
-        if not (close(e[0, 0], start[:, j]) and close(e[-1, 1], goal[:, j]) and close(e[:-1, 1], e[1:, 0])):
-            return False
-    pos = derivs(0, t)
+
+@nb.njit(**_NJIT)
+def _post_check_kernel(H, hoff, dt, coeffs, start, goal, kappa, lims, n_res, tol) -> bool:
+    M = dt.shape[0]
+    for a in range(3):
+        for j in range(kappa):
+            ref = start[a, j]
+            if not abs(_deriv(coeffs, 0, a, j, 0.0) - ref) <= tol * max(1.0, abs(ref)):
+                return False
+            ref = goal[a, j]
+            if not abs(_deriv(coeffs, M - 1, a, j, dt[M - 1]) - ref) <= tol * max(1.0, abs(ref)):
+                return False
+            for i in range(M - 1):
+                ref = _deriv(coeffs, i + 1, a, j, 0.0)
+                if not abs(_deriv(coeffs, i, a, j, dt[i]) - ref) <= tol * max(1.0, abs(ref)):
+                    return False
+    p = np.empty(3)
     for i in range(M):
-        H = np.asarray(hpolys[i], dtype=np.float64)
-        if np.max(pos[i] @ H[:, :3].T - H[:, 3]) > CHECK_TOL:
-            return False
-    for j in (1, 2, 3):
-        if np.max(np.abs(derivs(j, t))) > lims[j - 1] * (1 + CHECK_TOL):
-            return False
+        for k in range(n_res):
+            t = (k / (n_res - 1)) * dt[i]
+            for a in range(3):
+                p[a] = _deriv(coeffs, i, a, 0, t)
+            for f in range(hoff[i], hoff[i + 1]):
+                if H[f, 0] * p[0] + H[f, 1] * p[1] + H[f, 2] * p[2] - H[f, 3] > tol:
+                    return False
+            for j in range(1, 4):
+                for a in range(3):
+                    if not abs(_deriv(coeffs, i, a, j, t)) <= lims[j - 1] * (1.0 + tol):
+                        return False
     return True
+
+
+@nb.njit(**_NJIT)
+def _assemble(H, hoff, dt, start, goal, s, n_res, lims, S, W, U):
+    """The rows of Problem 2 on the interior joint states x (see fixed_time_qp).
+
+    Returns G, g0 (energy ||G x + g0||^2), blk (na, 6s): row r's coefficients on the columns of joints
+    piece[r] and piece[r]+1 (zeros where a joint is a fixed boundary state), piece (na,), lo, hi (the
+    boundary constants moved into the bounds) and const_rows (rows with no free variable).
+    Row order per piece: v, a, j samples (axis-major), then corridor faces (sample-major).
+    """
+    M = dt.shape[0]
+    D = 2 * s
+    nv = 3 * s * (M - 1)
+    na = 0
+    for i in range(M):
+        for d in range(1, 4):
+            t0 = 1 if (i > 0 and d < s) else 0
+            na += 3 * (n_res - t0)
+        na += n_res * (hoff[i + 1] - hoff[i])
+    blk = np.zeros((na, 6 * s))
+    piece = np.empty(na, dtype=np.int64)
+    lo = np.empty(na)
+    hi = np.empty(na)
+    const = np.zeros(na)
+    G = np.zeros((3 * s * M, nv))
+    g0 = np.zeros(3 * s * M)
+    C = np.zeros((3, D))  # one row's coefficients on the normalized end states [left 0..s-1, right 0..s-1] per axis
+    row = np.zeros(6 * s)
+    r = 0
+
+    def place(C, i, out, dt, start, goal, s, M, S):
+        """Move C onto the free joints (out, 6s columns) and return the constant of the fixed ones."""
+        cst = 0.0
+        for side in range(2):
+            joint = i + side
+            for a in range(3):
+                for j in range(s):
+                    v = C[a, side * s + j] * dt[i] ** j
+                    if joint == 0:
+                        cst += v * start[a, j]
+                        out[side * 3 * s + a * s + j] = 0.0
+                    elif joint == M:
+                        cst += v * goal[a, j]
+                        out[side * 3 * s + a * s + j] = 0.0
+                    else:
+                        out[side * 3 * s + a * s + j] = v * S[j]
+        return cst
+
+    for i in range(M):
+        # energy rows: sqrt(dt^(1-2s)) U on each axis
+        sc = np.sqrt(dt[i] ** (1 - 2 * s))
+        for a in range(3):
+            for rr in range(s):
+                C[:, :] = 0.0
+                for k in range(D):
+                    C[a, k] = sc * U[rr, k]
+                cst = place(C, i, row, dt, start, goal, s, M, S)
+                g_row = 3 * s * i + a * s + rr
+                g0[g_row] = cst
+                for side in range(2):
+                    joint = i + side
+                    if 0 < joint < M:
+                        c0 = (joint - 1) * 3 * s
+                        for q in range(3 * s):
+                            G[g_row, c0 + q] = row[side * 3 * s + q]
+        # derivative rows, divided by their limit
+        for d in range(1, 4):
+            t0 = 1 if (i > 0 and d < s) else 0
+            f = dt[i] ** (-d) / lims[d - 1]
+            for a in range(3):
+                for t in range(t0, n_res):
+                    C[:, :] = 0.0
+                    for k in range(D):
+                        C[a, k] = W[d, t, k] * f
+                    const[r] = place(C, i, blk[r], dt, start, goal, s, M, S)
+                    piece[r] = i
+                    lo[r] = -1.0
+                    hi[r] = 1.0
+                    r += 1
+        # corridor faces, in metres
+        for t in range(n_res):
+            for fc in range(hoff[i], hoff[i + 1]):
+                for a in range(3):
+                    for k in range(D):
+                        C[a, k] = H[fc, a] * W[0, t, k]
+                const[r] = place(C, i, blk[r], dt, start, goal, s, M, S)
+                piece[r] = i
+                lo[r] = -np.inf
+                hi[r] = H[fc, 3]
+                r += 1
+    const_rows = np.empty(na, dtype=np.bool_)
+    for q in range(na):
+        lo[q] -= const[q]
+        hi[q] -= const[q]
+        nz = False
+        for k in range(6 * s):
+            if blk[q, k] != 0.0:
+                nz = True
+                break
+        const_rows[q] = not nz
+    return G, g0, blk, piece, lo, hi, const_rows
+
+
+@nb.njit(**_NJIT)
+def _row_dot(blk, piece, q, X, col, s, M):
+    """Row q of A times column `col` of X (nv, ncol)."""
+    i = piece[q]
+    v = 0.0
+    for side in range(2):
+        joint = i + side
+        if 0 < joint < M:
+            c0 = (joint - 1) * 3 * s
+            for k in range(3 * s):
+                v += blk[q, side * 3 * s + k] * X[c0 + k, col]
+    return v
+
+
+@nb.njit(**_NJIT)
+def _slack(blk, piece, x, lo, hi, s):
+    """min(A x - lo, hi - A x) per row."""
+    M = (x.shape[0] // (3 * s)) + 1
+    X = x.reshape((x.shape[0], 1))
+    out = np.empty(blk.shape[0])
+    for q in range(blk.shape[0]):
+        v = _row_dot(blk, piece, q, X, 0, s, M)
+        out[q] = min(v - lo[q], hi[q] - v)
+    return out
+
+
+@nb.njit(**_NJIT)
+def _rows_times(blk, piece, idx, X, s):
+    """A[idx] @ X."""
+    M = (X.shape[0] // (3 * s)) + 1
+    out = np.empty((idx.shape[0], X.shape[1]))
+    for n in range(idx.shape[0]):
+        for col in range(X.shape[1]):
+            out[n, col] = _row_dot(blk, piece, idx[n], X, col, s, M)
+    return out

@@ -1,101 +1,108 @@
-"""Benchmark of the labels stage on random corridors of 3-5 pieces (run: python tests/bench/bench_labels.py [N]).
+"""Benchmark of the labels stage on the pipeline's own corridors (run: python tests/bench/bench_labels.py).
 
-Prints per-corridor solve time (one core, after numba warm-up) for the optimizer path alone (initial
-guess + L-BFGS + verification) and for the fixed-time QP, the verified fraction, the objective gap
-against a tight re-solve, mean total time / control effort, and the qp_feasible fraction.
+    python tests/bench/bench_labels.py [--tiles 3] [--queries 30] [--sets default,cluttered,forest]
+
+Corridor sets, each made by the pipeline's tiles -> queries -> paths -> corridors stages:
+- default:   random tiles with the source's default options;
+- cluttered: random tiles with more pillars, boxes, walls and bars (corridors of 4-5 pieces);
+- forest:    the M3ED-like forest fixture written by tests/fixtures/make_fixtures.py
+             (data/fixtures/falcon_forest_fixture_global.pcd, made when missing).
+
+Per set (one core, after numba warm-up): time per corridor of the optimizer alone (initial guess +
+L-BFGS), of the verification, of the fixed-time QP and of the whole labels stage (medians, and the
+stage / optimizer ratio), the verified fraction, the dense independent check (2000 samples per piece
+plus the derivative extrema, numpy only), and the objective gap of every label against a tight
+re-solve (from the label and two other initial allocations, 10x budget, tolerance 1e-12, untightened
+corridor and limits, kept only when it passes verification): median / mean / p95 / max and the
+fraction within 0.5 %.
 """
 
 from __future__ import annotations
 
+import argparse
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "tests" / "fixtures"))
 
-import corridor_cases as cc  # noqa: E402
 from pipeline import labels as L  # noqa: E402
-from pipeline.config import LabelConfig  # noqa: E402
-from pipeline.minco import control_energy, minco_coeffs  # noqa: E402
+from pipeline.collision import CollisionModel  # noqa: E402
+from pipeline.config import LabelConfig, SourceConfig, Workflow  # noqa: E402
+from pipeline.corridors import cover_path  # noqa: E402
+from pipeline.minco import control_energy, minco_coeffs, solve_coeffs, to_record_layout  # noqa: E402
+from pipeline.paths import plan_path  # noqa: E402
 from pipeline.qp import fixed_time_qp  # noqa: E402
+from pipeline.queries import sample_queries  # noqa: E402
 from pipeline.records import Label  # noqa: E402
+from pipeline.rng import stream  # noqa: E402
 from pipeline.trajopt import make_problem, optimize  # noqa: E402
 from pipeline.verify import verify_trajectory  # noqa: E402
 
-
-def _pct(x, ps=(50, 95)) -> str:
-    x = np.asarray(x)
-    return f"median {np.median(x):.3f} mean {x.mean():.3f} p95 {np.percentile(x, 95):.3f} max {x.max():.3f}"
+CLUTTERED = {"pillars": [10, 20], "boxes": [4, 10], "walls": [1, 3], "bars": [2, 6], "spheres": [2, 6]}
+FOREST = REPO / "data" / "fixtures" / "falcon_forest_fixture_global.pcd"
 
 
-def main(n: int = 200, order: str = "jerk", max_iterations: int | None = None, tolerance: float | None = None) -> None:
-    cfg = LabelConfig(order=order)
-    cfg = replace(cfg, max_iterations=max_iterations or cfg.max_iterations, tolerance=tolerance or cfg.tolerance)
-    print(f"label config: {cfg}")
+def corridor_set(name: str, n_tiles: int, per_tile: int, seed: int = 11) -> list[tuple[list[np.ndarray], np.ndarray, np.ndarray]]:
+    """(hpolys, start, goal) of every accepted corridor of `n_tiles` tiles x `per_tile` queries of one set."""
+    from pipeline.sources import load_source
+    from pipeline.tiles import make_tiles
+
+    if name == "forest":
+        if not FOREST.exists():
+            import subprocess
+
+            subprocess.run([sys.executable, str(REPO / "tests" / "fixtures" / "make_fixtures.py"), str(FOREST.parent)],
+                           check=True, stdout=subprocess.DEVNULL)
+        source = SourceConfig(kind="pcd", name="forest", path=str(FOREST), n_tiles=n_tiles)
+        cloud = load_source(source, str(REPO))
+    else:
+        source = SourceConfig(kind="random", name=name, n_tiles=n_tiles, options=CLUTTERED if name == "cluttered" else {})
+        cloud = None
+    wf = Workflow(name="bench", seed=seed, sources=(source,))
+    size = np.asarray(wf.tile.size)
+    tiles, _ = make_tiles(wf.tile, source, cloud, wf.seed, 0, n_tiles)
+    out = []
+    from dataclasses import replace
+
+    qcfg = replace(wf.queries, per_tile=per_tile)
+    for row, tile in enumerate(tiles):
+        model = CollisionModel.build(tile.points, size, wf.tile.grid_resolution, wf.tile.safety_radius)
+        queries, _ = sample_queries(qcfg, model, 3, wf.label.v_max, wf.label.a_max, stream(wf.seed, tile.tile_id, "queries"), row)
+        for q in queries:
+            path = plan_path(wf.path, model, q, stream(wf.seed, tile.tile_id, q.index, "paths"))
+            if isinstance(path, str):
+                continue
+            corr = cover_path(wf.corridor, model.obstacles, size, wf.tile.safety_radius, path)
+            if isinstance(corr, str):
+                continue
+            out.append((corr.hpolys, q.start, q.goal))
+    return out
+
+
+def dense_check(cfg: LabelConfig, hpolys, start, goal, lab: Label, n: int = 2000) -> bool:
+    """Independent dense check (numpy only): 2000 samples per piece of position, v, a, j against the corridor
+    (1e-3 m) and the limits (relative 1e-3), plus the boundary states."""
+    P = np.polynomial.polynomial
     kappa = cfg.kappa
-    rng = np.random.default_rng(12345)
-    cases = [cc.random_chain(rng, kappa=kappa, nonrest=(k % 4 == 0), extra_faces=(8 if k % 2 else 0)) for k in range(n)]
-    warm = cc.l_shape(kappa)
-    t0 = time.perf_counter()
-    L.label_corridor(cfg, warm.hpolys, warm.start, warm.goal)
-    print(f"first call (numba cache load / compile + warm-up): {time.perf_counter() - t0:.2f} s")
-
-    # pass 1: optimizer path only (QP stubbed out) for timing
-    real_qp = L.fixed_time_qp
-    L.fixed_time_qp = lambda *a, **k: type("R", (), {"feasible": False, "effort": float("nan")})()
-    t_opt, labels = [], []
-    for c in cases:
-        t0 = time.perf_counter()
-        lab = L.label_corridor(cfg, c.hpolys, c.start, c.goal)
-        t_opt.append(time.perf_counter() - t0)
-        labels.append(lab)
-    L.fixed_time_qp = real_qp
-
-    reasons: dict[str, int] = {}
-    t_qp, qp_ok, gaps, iters = [], 0, [], []
-    ok = [(c, lab) for c, lab in zip(cases, labels) if isinstance(lab, Label)]
-    for c, lab in zip(cases, labels):
-        if isinstance(lab, str):
-            reasons[lab] = reasons.get(lab, 0) + 1
-    for c, lab in ok:
-        iters.append(lab.iterations)
-        assert verify_trajectory(c.hpolys, c.start, c.goal, lab.ref_times, lab.coeffs, kappa, cfg.v_max, cfg.a_max,
-                                 cfg.j_max) is None
-        t0 = time.perf_counter()
-        r = fixed_time_qp(c.hpolys, c.start, c.goal, lab.ref_times, kappa, cfg.v_max, cfg.a_max, cfg.j_max,
-                          cfg.n_res, warm=lab.coeffs)
-        t_qp.append(time.perf_counter() - t0)
-        qp_ok += r.feasible
-        # tight re-solve: from the label and from two other initial allocations, 10x budget, tol 1e-12
-        pb = make_problem(c.hpolys, c.start, c.goal, kappa, cfg.v_max, cfg.a_max, cfg.j_max, cfg.w_t, cfg.n_res,
-                          L.MARGIN_POS, L.MARGIN_DYN, L.WEIGHTS)
-        q0, T0 = L.initial_guess(cfg, c.hpolys, c.start, c.goal)
-        best = lab.objective
-        for qs, Ts in [_label_qT(lab), (q0, T0 * 0.6), (q0, T0 * 1.7)]:
-            r1 = optimize(pb, qs, Ts, 10 * cfg.max_iterations, 1e-12)
-            coef = minco_coeffs(c.start, c.goal, r1.q, r1.T, kappa)
-            if verify_trajectory(c.hpolys, c.start, c.goal, r1.T, coef, kappa, cfg.v_max, cfg.a_max, cfg.j_max) is None:
-                best = min(best, control_energy(coef, r1.T, kappa) + cfg.w_t * r1.T.sum())
-        gaps.append((lab.objective - best) / best)
-    t_opt_ms = np.array(t_opt) * 1e3
-    t_ok_ms = np.array([t for t, lab in zip(t_opt, labels) if isinstance(lab, Label)]) * 1e3
-    segs = np.array([len(c.hpolys) for c in cases])
-    print(f"order {order}: {n} random corridors, pieces {segs.min()}-{segs.max()} (mean {segs.mean():.2f}), "
-          f"faces per polytope 6 or 14")
-    print(f"optimizer path (guess+L-BFGS+verify) ms, all : {_pct(t_opt_ms)}")
-    print(f"optimizer path ms, labelled only             : {_pct(t_ok_ms)}")
-    print(f"fixed-time QP (OSQP) ms                      : {_pct(np.array(t_qp) * 1e3)}")
-    print(f"L-BFGS iterations                            : {_pct(iters)}")
-    print(f"verified fraction: {len(ok) / n:.3f}   rejects: {reasons}")
-    g = np.array(gaps) * 100
-    print(f"objective gap vs tight re-solve [%]: {_pct(g)}   fraction < 0.5%: {(g < 0.5).mean():.3f}")
-    print(f"mean total time {np.mean([lab.total_time for _, lab in ok]):.3f} s, mean control effort "
-          f"{np.mean([lab.control_effort for _, lab in ok]):.3f}, mean objective {np.mean([lab.objective for _, lab in ok]):.3f}")
-    print(f"qp_feasible fraction: {qp_ok / max(1, len(ok)):.3f}")
+    lims = [cfg.v_max, cfg.a_max, cfg.j_max]
+    for i, (h, dt) in enumerate(zip(hpolys, lab.ref_times)):
+        t = np.linspace(0.0, dt, n)
+        c = lab.coeffs[i]  # (3, D)
+        pos = np.stack([P.polyval(t, c[a]) for a in range(3)], axis=1)
+        if np.max(pos @ h[:, :3].T - h[:, 3]) > 1e-3:
+            return False
+        for j in (1, 2, 3):
+            dj = np.stack([P.polyval(t, P.polyder(c[a], j)) for a in range(3)])
+            if np.max(np.abs(dj)) > lims[j - 1] * (1 + 1e-3):
+                return False
+    p0 = np.array([[P.polyval(0.0, P.polyder(lab.coeffs[0, a], j)) if j else P.polyval(0.0, lab.coeffs[0, a])
+                    for j in range(kappa)] for a in range(3)])
+    return bool(np.allclose(p0, start, atol=1e-3))
 
 
 def _label_qT(lab: Label):
@@ -105,13 +112,106 @@ def _label_qT(lab: Label):
     return q.reshape(-1, 3), lab.ref_times.copy()
 
 
-if __name__ == "__main__":
-    import argparse
+def tight_optimum(cfg: LabelConfig, hpolys, start, goal, lab: Label) -> float:
+    """Best verified objective of re-solves with the untightened corridor and limits, 10x budget, tol 1e-12."""
+    kappa = cfg.kappa
+    best = lab.objective
+    pb = make_problem(hpolys, start, goal, kappa, cfg.v_max, cfg.a_max, cfg.j_max, cfg.w_t, cfg.n_res, 0.0, 0.0, L.WEIGHTS)
+    q0, T0 = L.initial_guess(cfg, hpolys, start, goal)
+    for qs, Ts in [_label_qT(lab), (q0, T0 * 0.6), (q0, T0 * 1.7)]:
+        for weights in (L.WEIGHTS, L.WEIGHTS * 100):
+            pb.weights = np.asarray(weights, dtype=np.float64)
+            r1 = optimize(pb, qs, Ts, 10 * cfg.max_iterations, 1e-12)
+            coef = minco_coeffs(start, goal, r1.q, r1.T, kappa)
+            if verify_trajectory(hpolys, start, goal, r1.T, coef, kappa, cfg.v_max, cfg.a_max, cfg.j_max) is None:
+                best = min(best, control_energy(coef, r1.T, kappa) + cfg.w_t * r1.T.sum())
+    return best
 
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
-    ap.add_argument("n", type=int, nargs="?", default=200, help="random corridors")
-    ap.add_argument("order", nargs="?", default="jerk", choices=["jerk", "snap"])
-    ap.add_argument("--max-iterations", type=int, default=None, help="label.max_iterations (default: the config's)")
-    ap.add_argument("--tolerance", type=float, default=None, help="label.tolerance (default: the config's)")
+
+def _pct(x) -> str:
+    x = np.asarray(x, dtype=float)
+    if x.size == 0:
+        return "n/a"
+    return f"median {np.median(x):.3f} mean {x.mean():.3f} p95 {np.percentile(x, 95):.3f} max {x.max():.3f}"
+
+
+def run_set(cfg: LabelConfig, name: str, cases, gaps_too: bool = True) -> dict:
+    kappa = cfg.kappa
+    t_opt, t_ver, t_qp, t_stage, labels = [], [], [], [], []
+    for hpolys, start, goal in cases:
+        t0 = time.perf_counter()
+        lab = L.label_corridor(cfg, hpolys, start, goal)
+        t_stage.append(time.perf_counter() - t0)
+        labels.append(lab)
+        # the stage's parts, timed on their own (same calls as label_corridor's first attempt)
+        t0 = time.perf_counter()
+        guess = L.initial_guess(cfg, hpolys, start, goal)
+        if isinstance(guess, str):
+            continue
+        pb = make_problem(hpolys, start, goal, kappa, cfg.v_max, cfg.a_max, cfg.j_max, cfg.w_t, cfg.n_res,
+                          L.MARGIN_POS, L.MARGIN_DYN, L.WEIGHTS)
+        res = optimize(pb, guess[0], guess[1], cfg.max_iterations, cfg.tolerance)
+        t_opt.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        _, c = solve_coeffs(pb.start, pb.goal, np.ascontiguousarray(res.q), np.ascontiguousarray(res.T), kappa)
+        coeffs = to_record_layout(c, kappa)
+        verify_trajectory(hpolys, start, goal, res.T, coeffs, kappa, cfg.v_max, cfg.a_max, cfg.j_max, tol=L.VERIFY_TOL)
+        t_ver.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        fixed_time_qp(hpolys, start, goal, res.T, kappa, cfg.v_max, cfg.a_max, cfg.j_max, cfg.n_res, warm=coeffs)
+        t_qp.append(time.perf_counter() - t0)
+    ok = [(c, lab) for c, lab in zip(cases, labels) if isinstance(lab, Label)]
+    reasons: dict[str, int] = {}
+    for lab in labels:
+        if isinstance(lab, str):
+            reasons[lab] = reasons.get(lab, 0) + 1
+    dense = sum(dense_check(cfg, c[0], c[1], c[2], lab) for c, lab in ok)
+    gaps = [100 * (lab.objective / tight_optimum(cfg, *c, lab) - 1.0) for c, lab in ok] if gaps_too else []
+    segs = np.array([len(c[0]) for c in cases]) if cases else np.zeros(1)
+    ms = lambda v: np.median(v) * 1e3 if v else float("nan")  # noqa: E731
+    print(f"== {name}: {len(cases)} corridors, pieces {segs.min()}-{segs.max()} (mean {segs.mean():.2f})")
+    print(f"  ms per corridor (median): optimizer {ms(t_opt):.2f}  verify {ms(t_ver):.2f}  QP {ms(t_qp):.2f}  "
+          f"stage {ms(t_stage):.2f}  -> stage / optimizer {ms(t_stage) / ms(t_opt):.2f}")
+    print(f"  stage ms: {_pct(np.array(t_stage) * 1e3)}")
+    print(f"  verified {len(ok)}/{len(cases)}  rejects {reasons}  dense independent check {dense}/{len(ok)}  "
+          f"qp_feasible {np.mean([lab.qp_feasible for _, lab in ok]) if ok else float('nan'):.3f}")
+    if gaps_too:
+        g = np.array(gaps)
+        print(f"  objective gap vs tight re-solve [%]: {_pct(g)}   within 0.5%: {(g <= 0.5).mean() if g.size else float('nan'):.3f}")
+    return {"gaps": gaps, "stage": t_stage, "opt": t_opt, "verify": t_ver, "qp": t_qp, "ok": len(ok), "dense": dense}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--tiles", type=int, default=3)
+    ap.add_argument("--queries", type=int, default=30)
+    ap.add_argument("--sets", default="default,cluttered,forest")
+    ap.add_argument("--order", default="jerk", choices=["jerk", "snap"])
+    ap.add_argument("--no-gaps", action="store_true", help="timings only")
+    ap.add_argument("--cache", type=Path, default=None, help="pickle of the corridor sets (made when missing)")
     a = ap.parse_args()
-    main(a.n, a.order, a.max_iterations, a.tolerance)
+    cfg = LabelConfig(order=a.order)
+    print(f"label config: {cfg}   MARGIN_POS {L.MARGIN_POS}  MARGIN_DYN {L.MARGIN_DYN}")
+    if a.cache is not None and a.cache.exists():
+        import pickle
+
+        sets = pickle.loads(a.cache.read_bytes())
+    else:
+        sets = {name: corridor_set(name, a.tiles, a.queries) for name in a.sets.split(",")}
+        if a.cache is not None:
+            import pickle
+
+            a.cache.write_bytes(pickle.dumps(sets))
+    first = next(iter(sets.values()))[0]
+    t0 = time.perf_counter()
+    L.label_corridor(cfg, *first)
+    print(f"first call (numba cache load / compile + warm-up): {time.perf_counter() - t0:.2f} s")
+    bad = 0
+    for name, cases in sets.items():
+        r = run_set(cfg, name, cases, not a.no_gaps)
+        bad += r["dense"] != r["ok"]
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
