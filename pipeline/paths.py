@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import math
 import threading
+import weakref
 
+import numba as nb
 import numpy as np
 
 from pipeline.collision import CollisionModel
@@ -45,6 +47,80 @@ class CheckCounter:
         self.first_solution = -1  # iteration of the first exact solution (-1: none / not planned)
 
 
+_GRIDS: dict[int, tuple] = {}  # id(model) -> (weak reference, flat distance, flat free): one copy per model
+
+
+def _grid(model: CollisionModel, step: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The arrays the compiled checks read: the model's distance and free grids as flat contiguous arrays
+    (made once per model) and geo = [origin(3), resolution, strides(2), max_index(3), half(3), step, skip_margin]."""
+    key = id(model)
+    hit = _GRIDS.get(key)
+    if hit is None or hit[0]() is not model:
+        flat = (np.ascontiguousarray(model.distance, dtype=np.float32).ravel(), np.ascontiguousarray(model.free).ravel())
+        _GRIDS[key] = (weakref.ref(model, lambda _r, key=key: _GRIDS.pop(key, None)), *flat)
+        hit = _GRIDS[key]
+    nx, ny, nz = model.free.shape
+    skip_margin = model.safety_radius + 2.0 * math.sqrt(3.0) * model.resolution + 1e-6
+    geo = np.array([*(float(v) for v in model.origin), float(model.resolution), ny * nz, nz, nx - 1, ny - 1, nz - 1,
+                    *(float(v) for v in model.size / 2.0), float(step), skip_margin], dtype=np.float64)
+    return hit[1], hit[2], geo
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _value(x: float, y: float, z: float, dist: np.ndarray, free: np.ndarray, geo: np.ndarray) -> float:
+    """ScalarLookup.value with the same arithmetic: the distance of a free cell, -1 otherwise (and outside the box)."""
+    if not (-geo[9] <= x <= geo[9] and -geo[10] <= y <= geo[10] and -geo[11] <= z <= geo[11]):
+        return -1.0
+    res = geo[3]
+    i = min(int((x - geo[0]) / res), int(geo[6]))
+    j = min(int((y - geo[1]) / res), int(geo[7]))
+    k = min(int((z - geo[2]) / res), int(geo[8]))
+    f = i * int(geo[4]) + j * int(geo[5]) + k
+    return float(dist[f]) if free[f] else -1.0
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _motion(ax: float, ay: float, az: float, bx: float, by: float, bz: float, dist: np.ndarray, free: np.ndarray,
+            geo: np.ndarray) -> int:
+    """The motion check of _motion_checker, compiled: +points tested when free, -points tested when not."""
+    hx, hy, hz = geo[9], geo[10], geo[11]
+    if not (-hx <= bx <= hx and -hy <= by <= hy and -hz <= bz <= hz):
+        return 0
+    ox, oy, oz, res = geo[0], geo[1], geo[2], geo[3]
+    sx, sy = int(geo[4]), int(geo[5])
+    mx, my, mz = int(geo[6]), int(geo[7]), int(geo[8])
+    step, skip_margin = geo[12], geo[13]
+    dx, dy, dz = bx - ax, by - ay, bz - az
+    length = math.sqrt(dx * dx + dy * dy + dz * dz)
+    n = math.ceil(length / step) + 1
+    if n < 2:
+        n = 2
+    last = n - 1
+    h = length / last
+    counted = 1
+    i = int((bx - ox) / res)
+    j = int((by - oy) / res)
+    k = int((bz - oz) / res)
+    f = (i if i < mx else mx) * sx + (j if j < my else my) * sy + (k if k < mz else mz)
+    if not free[f]:  # the new state first: most invalid motions end in collision
+        return -1
+    q = 0
+    while q < last:
+        t = q / last
+        i = int((ax + t * dx - ox) / res)
+        j = int((ay + t * dy - oy) / res)
+        k = int((az + t * dz - oz) / res)
+        f = (i if i < mx else mx) * sx + (j if j < my else my) * sy + (k if k < mz else mz)
+        counted += 1
+        if not free[f]:
+            return -counted
+        v = float(dist[f])
+        q += 1
+        if v - skip_margin > h > 0.0:
+            q += int((v - skip_margin) / h)
+    return counted
+
+
 def _motion_checker(model: CollisionModel, step: float, counter: CheckCounter):
     """checkMotion(a, b) for OMPL, sampling exactly the points `model.segments_free(a, b, step)` tests.
 
@@ -53,54 +129,20 @@ def _motion_checker(model: CollisionModel, step: float, counter: CheckCounter):
     samples are skipped: a sample whose cell has clearance d guarantees every point closer than
     d - safety_radius - 2*sqrt(3)*resolution lies in a free cell (two cell-centre offsets and two
     grid errors of resolution*sqrt(3)/2 each), so skipping changes no result, only the cost.
+    The loop is compiled (numba, `_motion`); this wrapper only counts.
     """
-    lookup = model.scalar_lookup()
-    values = lookup.values
-    ox, oy, oz = lookup.origin
-    res = lookup.resolution
-    sx, sy = lookup.strides
-    mx, my, mz = lookup.max_index
-    hx, hy, hz = lookup.half
-    skip_margin = model.safety_radius + 2.0 * math.sqrt(3.0) * model.resolution + 1e-6
+    dist, free, geo = _grid(model, step)
 
     def check(ax: float, ay: float, az: float, bx: float, by: float, bz: float) -> bool:
-        # inlined ScalarLookup.value (same arithmetic), the hot loop of planning
-        if not (-hx <= bx <= hx and -hy <= by <= hy and -hz <= bz <= hz):
+        r = _motion(ax, ay, az, bx, by, bz, dist, free, geo)
+        if r == 0:  # the new state is outside the box
             return False
-        dx, dy, dz = bx - ax, by - ay, bz - az
-        length = math.sqrt(dx * dx + dy * dy + dz * dz)
-        n = math.ceil(length / step) + 1
-        if n < 2:
-            n = 2
-        last = n - 1
-        h = length / last
-        counted = 1
-        i = int((bx - ox) / res)
-        j = int((by - oy) / res)
-        k = int((bz - oz) / res)
-        # the new state first: most invalid motions end in collision
-        if values[(i if i < mx else mx) * sx + (j if j < my else my) * sy + (k if k < mz else mz)] <= 0.0:
-            counter.motions += 1
-            counter.points += 1
-            return False
-        ok = True
-        q = 0
-        while q < last:
-            t = q / last
-            i = int((ax + t * dx - ox) / res)
-            j = int((ay + t * dy - oy) / res)
-            k = int((az + t * dz - oz) / res)
-            v = values[(i if i < mx else mx) * sx + (j if j < my else my) * sy + (k if k < mz else mz)]
-            counted += 1
-            if v <= 0.0:
-                ok = False
-                break
-            q += 1
-            if v - skip_margin > h > 0.0:
-                q += int((v - skip_margin) / h)
         counter.motions += 1
-        counter.points += counted
-        return ok
+        if r > 0:
+            counter.points += r
+            return True
+        counter.points += -r
+        return False
 
     return check
 
@@ -116,22 +158,56 @@ def densify(path: np.ndarray, spacing: float) -> np.ndarray:
     return np.concatenate(out)
 
 
-def _greedy(model: CollisionModel, path: np.ndarray, step: float, chunk: int = 16) -> np.ndarray:
-    """From each kept vertex jump to the farthest later vertex in free line of sight."""
-    keep = [0]
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _segment_free(a: np.ndarray, b: np.ndarray, dist: np.ndarray, free: np.ndarray, geo: np.ndarray,
+                  shape: np.ndarray) -> bool:
+    """CollisionModel.segments_free for one segment with the same samples and cell arithmetic (floor, clip,
+    box test), stopping at the first occupied sample."""
+    step = geo[12]
+    d0, d1, d2 = b[0] - a[0], b[1] - a[1], b[2] - a[2]
+    length = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    n = max(int(math.ceil(length / step)) + 1, 2)
+    sx, sy = int(geo[4]), int(geo[5])
+    for q in range(n):
+        if q == n - 1:
+            x, y, z = b[0], b[1], b[2]
+        else:
+            t = q / (n - 1)
+            x, y, z = a[0] + t * d0, a[1] + t * d1, a[2] + t * d2
+        if not (abs(x) <= geo[9] and abs(y) <= geo[10] and abs(z) <= geo[11]):
+            return False
+        i = min(max(int(math.floor((x - geo[0]) / geo[3])), 0), shape[0] - 1)
+        j = min(max(int(math.floor((y - geo[1]) / geo[3])), 0), shape[1] - 1)
+        k = min(max(int(math.floor((z - geo[2]) / geo[3])), 0), shape[2] - 1)
+        if not free[i * sx + j * sy + k]:
+            return False
+    return True
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _greedy_kernel(path: np.ndarray, dist: np.ndarray, free: np.ndarray, geo: np.ndarray, shape: np.ndarray) -> np.ndarray:
+    keep = np.empty(path.shape[0], dtype=np.int64)
+    keep[0] = 0
+    n_keep = 1
     i = 0
-    last = len(path) - 1
+    last = path.shape[0] - 1
     while i < last:
         j = i + 1  # the next vertex (an input edge, or a piece of one)
-        for hi in range(last, i + 1, -chunk):  # farthest candidates first, in vectorized chunks
-            cand = np.arange(hi, max(hi - chunk, i + 1), -1)
-            ok = model.segments_free(np.repeat(path[i][None], len(cand), axis=0), path[cand], step)
-            if ok.any():
-                j = int(cand[np.argmax(ok)])
+        for c in range(last, i + 1, -1):  # farthest first
+            if _segment_free(path[i], path[c], dist, free, geo, shape):
+                j = c
                 break
-        keep.append(j)
+        keep[n_keep] = j
+        n_keep += 1
         i = j
-    return path[keep]
+    return keep[:n_keep].copy()
+
+
+def _greedy(model: CollisionModel, path: np.ndarray, step: float) -> np.ndarray:
+    """From each kept vertex jump to the farthest later vertex in free line of sight (model.segments_free's test)."""
+    dist, free, geo = _grid(model, step)
+    shape = np.asarray(model.free.shape, dtype=np.int64)
+    return path[_greedy_kernel(np.ascontiguousarray(path, dtype=np.float64), dist, free, geo, shape)]
 
 
 def shortcut(model: CollisionModel, path: np.ndarray, step: float, spacing: float = 0.5, rounds: int = 2) -> np.ndarray:
@@ -234,12 +310,11 @@ def _solve(
 
 def _solve_locked(cfg, model, start, goal, seed, step, counter, custom_motion, o: dict) -> np.ndarray | str:
     ob, og, ou = _ompl()
-    check = _motion_checker(model, step, counter)
-    value = model.scalar_lookup().value
+    dist, free, geo = _grid(model, step)
 
     def valid(state) -> bool:
         counter.points += 1
-        return value(state[0], state[1], state[2]) > 0.0
+        return _value(state[0], state[1], state[2], dist, free, geo) > 0.0
 
     ou.RNG.setSeed(seed)  # before any planner object exists: its samplers take seeds from here
     o["space"] = space = ob.RealVectorStateSpace(3)
@@ -255,7 +330,16 @@ def _solve_locked(cfg, model, start, goal, seed, step, counter, custom_motion, o
 
         class _Motion(ob.MotionValidator):
             def checkMotion(self, a, b) -> bool:  # noqa: N802 (OMPL's name)
-                return check(a[0], a[1], a[2], b[0], b[1], b[2])
+                # _motion_checker's check, inlined: this is called about a thousand times per plan
+                r = _motion(a[0], a[1], a[2], b[0], b[1], b[2], dist, free, geo)
+                if r > 0:
+                    counter.motions += 1
+                    counter.points += r
+                    return True
+                if r < 0:
+                    counter.motions += 1
+                    counter.points -= r
+                return False
 
         si.setMotionValidator(_Motion(si))
     si.setup()
