@@ -5,13 +5,14 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
+WARM   := $(VENV)/.numba-warm-stamp
 OUT    ?= data/demo
 
 .PHONY: demo test bench clean system-deps lock
 
 FIXTURES := data/fixtures/falcon_forest_fixture_global.pcd
 
-demo: $(STAMP) $(FIXTURES)
+demo: $(STAMP) $(WARM) $(FIXTURES)
 	$(BIN)/allocgen build workflows/demo.yaml --out $(OUT)
 	$(BIN)/allocgen validate $(OUT)
 	$(BIN)/allocgen report $(OUT)
@@ -21,11 +22,17 @@ demo: $(STAMP) $(FIXTURES)
 $(FIXTURES): tests/fixtures/make_fixtures.py | $(STAMP)
 	$(BIN)/python tests/fixtures/make_fixtures.py data/fixtures
 
-test: $(STAMP)
+test: $(STAMP) $(WARM)
 	$(BIN)/python -m pytest
 
 bench: $(STAMP)
 	@for b in tests/bench/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
+
+# numba's on-disk cache of the stages' kernels (pipeline/__pycache__), made after installing and again
+# whenever a pipeline module changes, so no build or Dask worker spends its first ~30 s compiling.
+$(WARM): $(STAMP) $(wildcard pipeline/*.py)
+	$(BIN)/python -m pipeline.warmup
+	@touch $(WARM)
 
 # The venv is complete only once pip is in it; a failed `venv` (no ensurepip) leaves nothing behind.
 $(BIN)/pip:

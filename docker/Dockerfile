@@ -10,5 +10,9 @@ COPY schemas ./schemas
 COPY workflows ./workflows
 COPY tests/fixtures ./tests/fixtures
 RUN pip install --no-cache-dir --no-deps -e .
+# numba's kernel cache baked into the image (pipeline/__pycache__), compiled for a generic x86-64 CPU so
+# the cache is valid on whatever host runs the container (numba keys entries by CPU name and features).
+ENV NUMBA_CPU_NAME=generic
+RUN python -m pipeline.warmup
 ENV PYTHONUNBUFFERED=1
 CMD ["dask", "worker", "tcp://scheduler:8786", "--nthreads", "1"]

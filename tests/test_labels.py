@@ -177,3 +177,49 @@ def test_rest_to_rest_straight_line_matches_closed_form(n_boxes):
     assert lab.total_time == pytest.approx(T_star, rel=2e-3)
     assert lab.control_effort == pytest.approx(720 * d**2 / T_star**5, rel=1e-2)
     assert lab.objective == pytest.approx(720 * d**2 / T_star**5 + CFG.w_t * T_star, rel=1e-3)
+
+
+_FIRST_BUILD = r"""
+import numpy as np
+from dataclasses import replace
+from pipeline.collision import CollisionModel
+from pipeline.config import SourceConfig, Workflow
+from pipeline.corridors import cover_path
+from pipeline.labels import label_corridor
+from pipeline.paths import plan_path
+from pipeline.queries import sample_queries
+from pipeline.rng import stream
+from pipeline.tiles import make_tiles
+from pipeline.warmup import cache_counts
+src = SourceConfig(kind="random", name="cold", n_tiles=1)
+wf = Workflow(name="cold", seed=99, sources=(src,))
+size = np.asarray(wf.tile.size)
+(tile,), _ = make_tiles(wf.tile, src, None, wf.seed, 0, 1)
+model = CollisionModel.build(tile.points, size, wf.tile.grid_resolution, wf.tile.safety_radius)
+labels = 0
+for boundary in ("rest", "nonrest"):
+    qc = replace(wf.queries, per_tile=4, boundary=boundary)
+    queries, _ = sample_queries(qc, model, 3, 4.0, 6.0, stream(wf.seed, tile.tile_id, boundary), 0)
+    for q in queries:
+        path = plan_path(wf.path, model, q, stream(wf.seed, tile.tile_id, q.index, "paths"))
+        corr = path if isinstance(path, str) else cover_path(wf.corridor, model.obstacles, size, wf.tile.safety_radius, path)
+        lab = corr if isinstance(corr, str) else label_corridor(wf.label, corr.hpolys, q.start, q.goal)
+        labels += not isinstance(lab, str)
+print(labels, *cache_counts())
+"""
+
+
+def test_warm_up_leaves_nothing_to_compile_for_a_first_build():
+    """After `python -m pipeline.warmup` (what make runs after installing), a new process running every stage
+    on another tile loads all kernels from numba's cache and compiles none (a cold first build compiled ~30 s)."""
+    import os
+    import subprocess
+
+    repo = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": str(repo)}
+    subprocess.run([sys.executable, "-m", "pipeline.warmup"], cwd=repo, env=env, check=True, capture_output=True)
+    out = subprocess.run([sys.executable, "-c", _FIRST_BUILD], cwd=repo, env=env, check=True, capture_output=True,
+                         text=True).stdout.split()
+    labels, hits, misses = map(int, out[-3:])
+    assert labels > 0
+    assert hits > 0 and misses == 0, f"{misses} kernels compiled in a first build after the warm-up"
