@@ -1,8 +1,10 @@
 """The `queries` stage: start/goal pairs in the free space of one tile.
 
-A pair is valid when both ends are free (clearance > safety radius), at least `margin` inside
-the tile box, at least `min_distance` apart, and in the same connected free component (a cheap
-pre-check that rejects pairs no planner could connect). Each query draws a fixed batch of
+A pair is valid when both ends are free, at least `margin` inside the tile box, at least
+`min_distance` apart, and in the same connected free component (a cheap pre-check that rejects
+pairs no planner could connect). Free means in a free cell of the collision grid *and* farther than
+the safety radius from every obstacle point, measured exactly (k-d tree): the grid alone is exact
+only at cell centres, so a point inside a free cell could lie up to resolution*sqrt(3)/2 closer. Each query draws a fixed batch of
 `max_attempts` candidate pairs and keeps the first valid one, so the draws a query consumes do
 not depend on the map.
 """
@@ -10,6 +12,7 @@ not depend on the map.
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from pipeline.collision import CollisionModel
 from pipeline.config import QueryConfig
@@ -98,6 +101,8 @@ def sample_queries(
         raise ValueError(f"queries.margin: {cfg.margin} m leaves no room in a tile of size {tuple(size)}")
     min_distance = cfg.min_distance if cfg.min_distance is not None else 0.5 * float(np.hypot(size[0], size[1]))
     labels = free_components(model)
+    obstacles = np.asarray(model.obstacles, dtype=np.float64).reshape(-1, 3)
+    tree = cKDTree(obstacles) if len(obstacles) else None
     queries: list[Query] = []
     rejects: list[Reject] = []
     n_try = max(int(cfg.max_attempts), 1)
@@ -109,6 +114,11 @@ def sample_queries(
         cs = _component_of(model, labels, s)
         cg = _component_of(model, labels, g)
         ok &= (cs > 0) & (cs == cg)
+        if tree is not None and ok.any():  # exact clearance of the grid-valid candidates
+            idx = np.nonzero(ok)[0]
+            ds = tree.query(s[idx], k=1, distance_upper_bound=model.safety_radius * (1 + 1e-9) + 1e-9)[0]
+            dg = tree.query(g[idx], k=1, distance_upper_bound=model.safety_radius * (1 + 1e-9) + 1e-9)[0]
+            ok[idx] = (ds > model.safety_radius) & (dg > model.safety_radius)
         if not ok.any():
             rejects.append(Reject(tile, index, "queries", "no_free_pair"))
             continue

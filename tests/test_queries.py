@@ -42,6 +42,10 @@ def _check_constraints(model: CollisionModel, cfg: QueryConfig, queries, rejects
         assert q.start.shape == (3, kappa) and q.goal.shape == (3, kappa)
         s, g = q.start[:, 0], q.goal[:, 0]
         assert model.points_free(np.stack([s, g])).all()
+        # the documented clearance, exactly: farther than the safety radius from every obstacle point
+        if len(model.obstacles):
+            d = np.linalg.norm(model.obstacles[None, :, :] - np.stack([s, g])[:, None, :], axis=2).min(axis=1)
+            assert np.all(d > model.safety_radius), f"start/goal {d.min():.3f} m from an obstacle point"
         assert np.all(np.abs(s) <= half - cfg.margin) and np.all(np.abs(g) <= half - cfg.margin)
         assert np.linalg.norm(g - s) >= min_d
         cs = labels.ravel()[model._cells(s[None])[0][0]]
