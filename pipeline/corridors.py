@@ -13,12 +13,17 @@ GCOPTER's convex cover (Wang et al. 2022) with FIRI-style inflation (Wang et al.
      cut the seed. FIRI uses the maximum-volume inscribed ellipsoid (an SOCP); we use the
      Dikin ellipsoid at the analytic centre (a few Newton steps), which is inscribed and
      follows the polytope's shape. The choice only steers the shape: safety does not depend on it;
-3. keep obstacles at the safety radius: the plane of point q is shifted by
+3. keep obstacles at the safety radius where the path allows it: the plane of point q is shifted by
    s(q) = min(safety_radius, dist(q, seed) - SEED_MARGIN) toward the seed, and a point counts as
-   kept out only by a plane with n.q - b >= s(q). A path whose true clearance is below
-   safety_radius (grid-checked paths can be ~half a cell closer) thus still gets a corridor,
-   which keeps every obstacle at least as far as the path itself is; more than
-   `cfg.clearance_slack` short of the radius is rejected ("path_clearance");
+   kept out only by a plane with n.q - b >= s(q). The seed itself must stay SEED_MARGIN inside
+   (the labels stage needs the start, the goal and the waypoints strictly inside), so a polytope
+   cannot keep an obstacle as far as the path is: what holds is
+       dist(q, polytope) >= min(safety_radius, dist(q, path) - SEED_MARGIN)   for every point q,
+   i.e. corridor clearance >= min(safety_radius, path clearance - SEED_MARGIN). A path whose true
+   clearance is below safety_radius (grid-checked paths can be ~half a cell closer) thus still gets
+   a corridor; one closer than safety_radius - cfg.clearance_slack + SEED_MARGIN to a point is
+   rejected ("path_clearance"), so every corridor keeps every obstacle point at least
+   safety_radius - cfg.clearance_slack away (0.2 m by default);
 4. prune redundant half-spaces (dual convex hull), insert a bridging polytope (seed: the
    junction point) where consecutive polytopes overlap with a Chebyshev radius below
    `cfg.min_overlap`, then drop polytopes that later ones make redundant (GCOPTER's shortCut).

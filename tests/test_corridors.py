@@ -48,33 +48,63 @@ def polyline_clearance(path: np.ndarray, obstacles: np.ndarray) -> float:
     return best
 
 
-def exact_distance(h: np.ndarray, p: np.ndarray, x0: np.ndarray) -> float:
-    """Euclidean distance from p to the polytope (0 inside), by projection."""
-    if np.all(h[:, :3] @ p <= h[:, 3]):
+def _vertices(h: np.ndarray) -> np.ndarray:
+    """Vertices of {x : n.x <= b} by qhull's halfspace intersection around an LP interior point (scipy only)."""
+    from scipy.optimize import linprog
+    from scipy.spatial import HalfspaceIntersection
+
+    A, b = h[:, :3], h[:, 3]
+    lp = linprog([0, 0, 0, -1], A_ub=np.hstack([A, np.linalg.norm(A, axis=1)[:, None]]), b_ub=b,
+                 bounds=[(None, None)] * 3 + [(0, None)])
+    assert lp.status == 0 and lp.x[3] > 0
+    return HalfspaceIntersection(np.hstack([A, -b[:, None]]), lp.x[:3]).intersections
+
+
+def exact_distance(h: np.ndarray, p: np.ndarray, verts: np.ndarray | None = None) -> float:
+    """Euclidean distance from p to the polytope {x : n.x <= b} (0 inside), in closed form.
+
+    The nearest point lies in the relative interior of a face, an edge or at a vertex, where it is the
+    orthogonal projection of p onto that face's plane, that edge's line, or the vertex itself: every such
+    projection that lies in the polytope is a candidate, and the nearest candidate is the answer.
+    """
+    A, b = h[:, :3], h[:, 3]
+    if np.all(A @ p <= b):
         return 0.0
-    cons = {"type": "ineq", "fun": lambda x: h[:, 3] - h[:, :3] @ x, "jac": lambda x: -h[:, :3]}
-    res = minimize(lambda x: np.sum((x - p) ** 2), x0, jac=lambda x: 2 * (x - p), constraints=[cons],
-                   method="SLSQP", options={"ftol": 1e-14, "maxiter": 500})
-    x = res.x
-    assert np.all(h[:, :3] @ x - h[:, 3] <= 1e-7)
-    return float(np.linalg.norm(x - p))
+    verts = _vertices(h) if verts is None else verts
+    cands = [p - (A @ p - b)[:, None] * A, verts]  # face projections (unit normals), vertices
+    i, j = np.triu_indices(len(h), 1)
+    n1, n2, b1, b2 = A[i], A[j], b[i], b[j]
+    d = np.cross(n1, n2)
+    dd = np.einsum("ij,ij->i", d, d)
+    ok = dd > 1e-12  # parallel faces meet in no line
+    n1, n2, b1, b2, d, dd = n1[ok], n2[ok], b1[ok], b2[ok], d[ok], dd[ok]
+    c = np.einsum("ij,ij->i", n1, n2)
+    x0 = ((b1 - b2 * c)[:, None] * n1 + (b2 - b1 * c)[:, None] * n2) / dd[:, None]  # on both planes
+    u = d / np.sqrt(dd)[:, None]
+    cands.append(x0 + np.einsum("ij,ij->i", p - x0, u)[:, None] * u)  # projection onto the edge line
+    x = np.vstack(cands)
+    inside = np.all(x @ A.T - b <= 1e-9, axis=1)
+    assert inside.any()
+    return float(np.linalg.norm(x[inside] - p, axis=1).min())
 
 
 def check_obstacles_out(h: np.ndarray, obstacles: np.ndarray, radius: float) -> None:
     """No obstacle point inflated by `radius` reaches into the polytope."""
     margin = np.max(obstacles @ h[:, :3].T - h[:, 3], axis=1)
     suspects = obstacles[margin < radius - 1e-6]  # the face certificate fails: measure exactly
-    center, r = P.chebyshev_center(h)
-    assert r > 0
+    verts = _vertices(h) if len(suspects) else None
     for p in suspects:
-        assert exact_distance(h, p, center) >= radius - 1e-6, "inflated obstacle inside a polytope"
+        assert exact_distance(h, p, verts) >= radius - 1e-6, "inflated obstacle inside a polytope"
 
 
 def check_corridor(cfg: CorridorConfig, corr: Corridor, obstacles: np.ndarray, path: np.ndarray) -> None:
     """All guarantees of cover_path, checked without its code paths."""
     assert 1 <= corr.n_segments <= cfg.max_segments
     clearance = polyline_clearance(path, obstacles)
-    radius = min(RS, clearance - SEED_MARGIN)  # the corridor keeps obstacles as far as the path is
+    # what the corridor stage states: obstacles at least min(r, path clearance - SEED_MARGIN) away, and never
+    # closer than r - clearance_slack (closer paths are rejected)
+    assert clearance - SEED_MARGIN >= RS - cfg.clearance_slack - 1e-9
+    radius = min(RS, clearance - SEED_MARGIN)
     for h in corr.hpolys:
         assert h.ndim == 2 and h.shape[1] == 4 and 4 <= len(h) <= cfg.max_faces
         np.testing.assert_allclose(np.linalg.norm(h[:, :3], axis=1), 1.0, atol=1e-9)
@@ -266,3 +296,51 @@ def test_grazing_path_keeps_obstacles_at_the_path_clearance() -> None:
     assert not isinstance(corr, str), corr
     check_corridor(CFG, corr, points, path)  # with radius = clearance - SEED_MARGIN
     assert cover_path(replace(CFG, clearance_slack=0.0), points, SIZE, RS, path) == "path_clearance"
+
+
+def test_exact_distance_matches_a_numerical_projection() -> None:
+    """The closed-form point-to-polytope distance the guarantees are checked with agrees with SLSQP's projection."""
+    rng = np.random.default_rng(4)
+    for _ in range(5):
+        h = random_polytope(rng, 14)
+        verts = _vertices(h)
+        x0 = verts.mean(axis=0)
+        for p in x0 + rng.normal(0, 2.0, size=(20, 3)):
+            cons = {"type": "ineq", "fun": lambda x: h[:, 3] - h[:, :3] @ x, "jac": lambda x: -h[:, :3]}
+            res = minimize(lambda x: np.sum((x - p) ** 2), x0, jac=lambda x: 2 * (x - p), constraints=[cons],
+                           method="SLSQP", options={"ftol": 1e-14, "maxiter": 500})
+            assert exact_distance(h, p, verts) == pytest.approx(np.linalg.norm(res.x - p), abs=1e-6)
+
+
+def test_corridor_clearance_as_documented_on_pipeline_paths() -> None:
+    """On RRT* paths through clutter (some closer than the radius): every obstacle point is at least
+    min(r, its distance to the path - SEED_MARGIN) from every polytope, exactly, hence at least
+    r - clearance_slack; a path grazing closer than that is rejected."""
+    rng = np.random.default_rng(21)
+    points = maps.pillars(rng, 40)
+    _, paths = rrt_cases(points, 6, 21)
+    assert paths
+    checked = 0
+    for path in paths:
+        corr = cover_path(CFG, points, SIZE, RS, path)
+        if isinstance(corr, str):
+            assert corr in {"path_clearance", "no_overlap", "too_many_segments", "too_many_faces"}, corr
+            continue
+        checked += 1
+        dpath = np.full(len(points), np.inf)  # exact point-to-polyline distances
+        for a, b in zip(path[:-1], path[1:]):
+            d = b - a
+            t = np.clip((points - a) @ d / max(d @ d, 1e-18), 0.0, 1.0)
+            dpath = np.minimum(dpath, np.linalg.norm(points - (a + t[:, None] * d), axis=1))
+        near = dpath < RS + 1.0
+        for h in corr.hpolys:
+            verts = _vertices(h)
+            lower = np.max(points[near] @ h[:, :3].T - h[:, 3], axis=1)  # a lower bound of the distance
+            need = np.minimum(RS, dpath[near] - SEED_MARGIN)
+            for q, lb, nd in zip(points[near], lower, need):
+                if lb < nd:
+                    assert exact_distance(h, q, verts) >= nd - 1e-6
+                assert nd >= RS - CFG.clearance_slack - 1e-9
+    assert checked >= 3
+    graze = maps.box_surface([-0.5, 0.19, -2.5], [0.5, 1.0, 2.5])  # 0.19 m: below r - slack + SEED_MARGIN
+    assert cover_path(CFG, graze, SIZE, RS, np.array([[-3.0, 0.0, 0.0], [3.0, 0.0, 0.0]])) == "path_clearance"
