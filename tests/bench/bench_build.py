@@ -1,14 +1,24 @@
-"""Build throughput on a LocalCluster: samples/s with 1 and 2 workers, per-stage time per sample,
-and relabel time against full build time, all measured in the same run on the same workflow.
+"""Build throughput on a LocalCluster, measured in the same run on the same workflow.
 
     python tests/bench/bench_build.py [--shards 8] [--queries 25]
+        samples/s with 1 and 2 workers, identical samples, relabel time vs full build, per-stage time per query
+    python tests/bench/bench_build.py --baseline REV [--shards 8] [--queries 25] [--reps 3] [--sets random,forest]
+        verified samples/s per core of this tree against revision REV (checked out with `git worktree` into a
+        temporary folder and removed afterwards): builds with one worker, alternating baseline and candidate
+        `--reps` times per set (each tree imports its own code), medians and their ratio, plus each tree's
+        per-stage worker CPU time per query from the manifests. Sets: `random` (default random tiles) and
+        `forest` (the current forest fixture data/fixtures/falcon_forest_fixture_global.pcd, written by
+        tests/fixtures/make_fixtures.py when missing). Each tree runs one untimed build first, so numba's cache
+        is warm for both.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -18,12 +28,14 @@ from pathlib import Path
 import h5py
 
 REPO = Path(__file__).resolve().parents[2]
+FOREST = REPO / "data" / "fixtures" / "falcon_forest_fixture_global.pcd"
 
 
-def build(wf: Path, out: Path, *extra: str) -> float:
+def build(wf: Path, out: Path, *extra: str, tree: Path = REPO) -> float:
     t0 = time.perf_counter()
+    env = {**os.environ, "PYTHONPATH": str(tree)}
     subprocess.run([sys.executable, "-m", "pipeline.cli", "build", str(wf), "--out", str(out), "--quiet", *extra],
-                   cwd=REPO, check=True, stdout=subprocess.DEVNULL)
+                   cwd=tree, check=True, stdout=subprocess.DEVNULL, env=env)
     return time.perf_counter() - t0
 
 
@@ -36,33 +48,105 @@ def samples(folder: Path) -> dict[str, bytes]:
     return out
 
 
+def workflow_text(kind: str, shards: int, queries: int) -> str:
+    if kind == "forest":
+        source = f"  - kind: pcd\n    name: forest\n    path: {FOREST}\n    n_tiles: {shards}\n"
+    else:
+        source = f"  - kind: random\n    name: sim\n    n_tiles: {shards}\n"
+    return f"name: bench\nseed: 5\nsources:\n{source}queries:\n  per_tile: {queries}\nshards:\n  tiles_per_shard: 1\n"
+
+
+def stage_ms(folder: Path, queries: int) -> dict[str, float]:
+    manifest = json.loads((folder / "manifest.json").read_text())
+    return {k: 1000 * sum(e["seconds"][k] for e in manifest["shards"]) / queries for k in manifest["shards"][0]["seconds"]}
+
+
+def n_samples(folder: Path) -> int:
+    return sum(e["n_samples"] for e in json.loads((folder / "manifest.json").read_text())["shards"])
+
+
+def compare(args: argparse.Namespace, work: Path) -> int:
+    base = work / "baseline"
+    rev = subprocess.run(["git", "rev-parse", "--short", args.baseline], cwd=REPO, check=True, capture_output=True,
+                         text=True).stdout.strip()
+    head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, check=True, capture_output=True,
+                          text=True).stdout.strip()
+    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO, check=True,
+                           capture_output=True, text=True).stdout.strip()
+    subprocess.run(["git", "worktree", "add", "--detach", str(base), args.baseline], cwd=REPO, check=True,
+                   capture_output=True)
+    try:
+        trees = {"baseline": base, "candidate": REPO}
+        if "forest" in args.sets and not FOREST.exists():
+            subprocess.run([sys.executable, str(REPO / "tests" / "fixtures" / "make_fixtures.py"), str(FOREST.parent)],
+                           check=True, stdout=subprocess.DEVNULL)
+        print(f"baseline {args.baseline} ({rev}) vs candidate {head}{' + uncommitted changes' if dirty else ''}; "
+              f"{args.shards} shards x 1 tile x {args.queries} queries per set, 1 worker, {args.reps} alternating reps")
+        worst = None
+        for kind in args.sets:
+            wf = work / f"{kind}.yaml"
+            wf.write_text(workflow_text(kind, args.shards, args.queries))
+            small = work / f"{kind}-warm.yaml"
+            small.write_text(workflow_text(kind, 1, 12))
+            for name, tree in trees.items():  # untimed: numba cache and OS file cache warm for both trees
+                build(small, work / f"warm-{kind}-{name}", "--workers", "1", tree=tree)
+            rates: dict[str, list[float]] = {k: [] for k in trees}
+            last: dict[str, Path] = {}
+            for r in range(args.reps):
+                for name, tree in trees.items():
+                    out = work / f"{kind}-{name}-{r}"
+                    t = build(wf, out, "--workers", "1", tree=tree)
+                    rates[name].append(n_samples(out) / t)
+                    last[name] = out
+            med = {k: statistics.median(v) for k, v in rates.items()}
+            ratio = med["candidate"] / med["baseline"]
+            worst = ratio if worst is None else min(worst, ratio)
+            print(f"== {kind}: verified samples/s per core (1 worker, wall time of the whole build)")
+            for k, v in rates.items():
+                print(f"  {k:<9} runs {' '.join(f'{x:6.2f}' for x in v)}  median {med[k]:6.2f}  "
+                      f"({n_samples(last[k])} samples of {args.shards * args.queries} queries)")
+            print(f"  ratio candidate / baseline: {ratio:.2f}x")
+            sb, sc = stage_ms(last["baseline"], args.shards * args.queries), stage_ms(last["candidate"], args.shards * args.queries)
+            print("  worker CPU per query entering the pipeline [ms] (last run): " + "  ".join(
+                f"{k} {sb[k]:.1f} -> {sc.get(k, float('nan')):.1f}" for k in sb))
+            print(f"  CPU per query, all stages: {sum(sb.values()):.1f} -> {sum(sc.values()):.1f} ms "
+                  f"({sum(sb.values()) / max(sum(sc.values()), 1e-9):.2f}x)")
+        return 0
+    finally:
+        subprocess.run(["git", "worktree", "remove", "--force", str(base)], cwd=REPO, capture_output=True)
+
+
+def scaling(args: argparse.Namespace, work: Path) -> int:
+    wf = work / "wf.yaml"
+    wf.write_text(workflow_text("random", args.shards, args.queries))
+    t1 = build(wf, work / "w1", "--workers", "1")
+    t2 = build(wf, work / "w2", "--workers", "2")
+    same = samples(work / "w1") == samples(work / "w2")
+    shutil.copytree(work / "w2", work / "relabel")
+    tr = build(wf, work / "relabel", "--workers", "2", "--set", "label.w_t=10")
+    n = n_samples(work / "w2")
+    queries = args.shards * args.queries
+    print(f"workflow: {args.shards} shards x 1 random tile x {args.queries} queries -> {n} samples ({queries - n} rejects)")
+    print(f"1 worker : {t1:6.1f} s  {n / t1:6.2f} samples/s")
+    print(f"2 workers: {t2:6.1f} s  {n / t2:6.2f} samples/s   speed-up {t1 / t2:.2f}x   identical samples: {same}")
+    print(f"relabel (label.w_t changed, 2 workers): {tr:6.1f} s = {tr / t2:.2f} of the full build")
+    print("stage time per query entering the pipeline (worker CPU, 2-worker build):")
+    for k, v in stage_ms(work / "w2", queries).items():
+        print(f"  {k:<10} {v:8.2f} ms")
+    return 0 if same else 1
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--shards", type=int, default=8)
     ap.add_argument("--queries", type=int, default=25)
+    ap.add_argument("--baseline", default=None, help="git revision to compare against (e.g. main, HEAD~3)")
+    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--sets", type=lambda s: s.split(","), default=["random", "forest"])
     args = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="bench_build_"))
-    wf = work / "wf.yaml"
-    wf.write_text(f"name: bench\nseed: 5\nsources:\n  - kind: random\n    name: sim\n    n_tiles: {args.shards}\n"
-                  f"queries:\n  per_tile: {args.queries}\nshards:\n  tiles_per_shard: 1\n")
     try:
-        t1 = build(wf, work / "w1", "--workers", "1")
-        t2 = build(wf, work / "w2", "--workers", "2")
-        same = samples(work / "w1") == samples(work / "w2")
-        shutil.copytree(work / "w2", work / "relabel")
-        tr = build(wf, work / "relabel", "--workers", "2", "--set", "label.w_t=10")
-        manifest = json.loads((work / "w2" / "manifest.json").read_text())
-        n = sum(e["n_samples"] for e in manifest["shards"])
-        queries = args.shards * args.queries
-        stage = {k: sum(e["seconds"][k] for e in manifest["shards"]) for k in manifest["shards"][0]["seconds"]}
-        print(f"workflow: {args.shards} shards x 1 random tile x {args.queries} queries -> {n} samples ({queries - n} rejects)")
-        print(f"1 worker : {t1:6.1f} s  {n / t1:6.2f} samples/s")
-        print(f"2 workers: {t2:6.1f} s  {n / t2:6.2f} samples/s   speed-up {t1 / t2:.2f}x   identical samples: {same}")
-        print(f"relabel (label.w_t changed, 2 workers): {tr:6.1f} s = {tr / t2:.2f} of the full build")
-        print("stage time per query entering the pipeline (worker CPU, 2-worker build):")
-        for k, v in stage.items():
-            print(f"  {k:<10} {1000 * v / queries:8.2f} ms")
-        return 0 if same else 1
+        return compare(args, work) if args.baseline else scaling(args, work)
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
