@@ -223,3 +223,80 @@ def test_warm_up_leaves_nothing_to_compile_for_a_first_build():
     labels, hits, misses = map(int, out[-3:])
     assert labels > 0
     assert hits > 0 and misses == 0, f"{misses} kernels compiled in a first build after the warm-up"
+
+
+def _cluttered_corridors(n_queries: int = 10):
+    """Corridors of one cluttered random tile, made by the pipeline's own stages (faces bind in most of them)."""
+    from pipeline.collision import CollisionModel
+    from pipeline.config import SourceConfig, Workflow
+    from pipeline.corridors import cover_path
+    from pipeline.paths import plan_path
+    from pipeline.queries import sample_queries
+    from pipeline.rng import stream
+    from pipeline.tiles import make_tiles
+
+    src = SourceConfig(kind="random", name="clutter", n_tiles=1,
+                       options={"pillars": [10, 20], "boxes": [4, 10], "walls": [1, 3], "bars": [2, 6]})
+    wf = Workflow(name="gap", seed=3, sources=(src,))
+    size = np.asarray(wf.tile.size)
+    (tile,), _ = make_tiles(wf.tile, src, None, wf.seed, 0, 1)
+    model = CollisionModel.build(tile.points, size, wf.tile.grid_resolution, wf.tile.safety_radius)
+    queries, _ = sample_queries(replace(wf.queries, per_tile=n_queries), model, 3, 4.0, 6.0,
+                                stream(wf.seed, tile.tile_id, "queries"), 0)
+    out = []
+    for q in queries:
+        path = plan_path(wf.path, model, q, stream(wf.seed, tile.tile_id, q.index, "paths"))
+        corr = path if isinstance(path, str) else cover_path(wf.corridor, model.obstacles, size, wf.tile.safety_radius, path)
+        if not isinstance(corr, str):
+            out.append(cc.Case(f"clutter{q.index}", corr.hpolys, q.start, q.goal))
+    return out
+
+
+def test_labels_within_half_a_percent_of_the_untightened_optimum_on_cluttered_corridors():
+    """The optimizer works inside a tightened corridor (MARGIN_POS); on pipeline corridors where faces bind that
+    tightening costs objective. Against a tight re-solve of the true problem (no tightening, 10x budget, tol 1e-12,
+    from the label), every label is within 0.5 % (with 1 cm of tightening about a quarter were not)."""
+    cases = _cluttered_corridors()
+    assert len(cases) >= 6
+    for case in cases:
+        lab = L.label_corridor(CFG, case.hpolys, case.start, case.goal)
+        assert isinstance(lab, Label), lab
+        P_ = np.polynomial.polynomial
+        q = np.array([[P_.polyval(T, lab.coeffs[i, a]) for a in range(3)] for i, T in enumerate(lab.ref_times[:-1])])
+        pb = make_problem(case.hpolys, case.start, case.goal, 3, CFG.v_max, CFG.a_max, CFG.j_max, CFG.w_t, CFG.n_res,
+                          0.0, 0.0, L.WEIGHTS)
+        best = lab.objective
+        r = optimize(pb, q.reshape(-1, 3), lab.ref_times, 10 * CFG.max_iterations, 1e-12)
+        f, ok = _true_objective(CFG, case, r.q, r.T)
+        if ok:
+            best = min(best, f)
+        assert lab.objective <= best * 1.005, f"{case.name}: {100 * (lab.objective / best - 1):.2f}% above the optimum"
+
+
+def test_compiled_verifier_agrees_with_the_numpy_reference_near_the_bounds():
+    """The compiled verifier decides on each polynomial's true maximum: on labels whose corridor faces and limits are
+    moved across the trajectory by small random amounts (so maxima fall between grid points and right at the bounds),
+    it returns exactly what the numpy reference (dense grid plus real roots of the derivative) returns, for any grid."""
+    from pipeline.verify import verify_trajectory_numpy
+
+    rng = np.random.default_rng(8)
+    seen = set()
+    for k in range(10):
+        case = cc.random_chain(rng, nonrest=k % 3 == 0, extra_faces=6 if k % 2 else 0)
+        lab = L.label_corridor(CFG, case.hpolys, case.start, case.goal)
+        assert isinstance(lab, Label)
+        peaks = np.array([_max_abs_deriv(lab, j) for j in (1, 2, 3)])
+        for trial in range(30):
+            hp = [h.copy() for h in case.hpolys]
+            if trial % 2:  # faces moved around the trajectory
+                for h in hp:
+                    h[:, 3] += rng.normal(0.0, 10 ** rng.uniform(-4, -1.5), len(h))
+                lim = np.array([CFG.v_max, CFG.a_max, CFG.j_max])
+            else:  # limits right at the trajectory's own peaks
+                lim = peaks * (1 + rng.normal(0.0, 10 ** rng.uniform(-5, -2), 3))
+            ref = verify_trajectory_numpy(hp, case.start, case.goal, lab.ref_times, lab.coeffs, 3, *lim)
+            seen.add(ref)
+            for n_dense in (3, 32, 200):
+                assert verify_trajectory(hp, case.start, case.goal, lab.ref_times, lab.coeffs, 3, *lim,
+                                         n_dense=n_dense) == ref
+    assert {None, "verify_corridor"} <= seen and len(seen) >= 3
