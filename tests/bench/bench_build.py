@@ -32,11 +32,21 @@ FOREST = REPO / "data" / "fixtures" / "falcon_forest_fixture_global.pcd"
 
 
 def build(wf: Path, out: Path, *extra: str, tree: Path = REPO) -> float:
+    return build_cpu(wf, out, *extra, tree=tree)[0]
+
+
+def build_cpu(wf: Path, out: Path, *extra: str, tree: Path = REPO) -> tuple[float, float]:
+    """(wall seconds, CPU seconds of the build's whole process tree: driver, scheduler, workers)."""
+    import resource
+
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     env = {**os.environ, "PYTHONPATH": str(tree)}
     subprocess.run([sys.executable, "-m", "pipeline.cli", "build", str(wf), "--out", str(out), "--quiet", *extra],
                    cwd=tree, check=True, stdout=subprocess.DEVNULL, env=env)
-    return time.perf_counter() - t0
+    wall = time.perf_counter() - t0
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
 
 
 def samples(folder: Path) -> dict[str, bytes]:
@@ -73,8 +83,16 @@ def compare(args: argparse.Namespace, work: Path) -> int:
                           text=True).stdout.strip()
     dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO, check=True,
                            capture_output=True, text=True).stdout.strip()
-    subprocess.run(["git", "worktree", "add", "--detach", str(base), args.baseline], cwd=REPO, check=True,
-                   capture_output=True)
+    keep = args.baseline_dir is not None
+    if keep:
+        base = Path(args.baseline_dir).resolve()
+    if not (keep and base.exists()):
+        subprocess.run(["git", "worktree", "add", "--detach", str(base), args.baseline], cwd=REPO, check=True,
+                       capture_output=True)
+    have = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=base, check=True, capture_output=True,
+                          text=True).stdout.strip()
+    if have != rev:
+        raise SystemExit(f"{base} holds {have}, not {args.baseline} ({rev})")
     try:
         trees = {"baseline": base, "candidate": REPO}
         if "forest" in args.sets and not FOREST.exists():
@@ -82,7 +100,6 @@ def compare(args: argparse.Namespace, work: Path) -> int:
                            check=True, stdout=subprocess.DEVNULL)
         print(f"baseline {args.baseline} ({rev}) vs candidate {head}{' + uncommitted changes' if dirty else ''}; "
               f"{args.shards} shards x 1 tile x {args.queries} queries per set, 1 worker, {args.reps} alternating reps")
-        worst = None
         for kind in args.sets:
             wf = work / f"{kind}.yaml"
             wf.write_text(workflow_text(kind, args.shards, args.queries))
@@ -91,21 +108,25 @@ def compare(args: argparse.Namespace, work: Path) -> int:
             for name, tree in trees.items():  # untimed: numba cache and OS file cache warm for both trees
                 build(small, work / f"warm-{kind}-{name}", "--workers", "1", tree=tree)
             rates: dict[str, list[float]] = {k: [] for k in trees}
+            cpu_rates: dict[str, list[float]] = {k: [] for k in trees}
             last: dict[str, Path] = {}
             for r in range(args.reps):
                 for name, tree in trees.items():
                     out = work / f"{kind}-{name}-{r}"
-                    t = build(wf, out, "--workers", "1", tree=tree)
+                    t, cpu = build_cpu(wf, out, "--workers", "1", tree=tree)
                     rates[name].append(n_samples(out) / t)
+                    cpu_rates[name].append(n_samples(out) / cpu)
                     last[name] = out
-            med = {k: statistics.median(v) for k, v in rates.items()}
-            ratio = med["candidate"] / med["baseline"]
-            worst = ratio if worst is None else min(worst, ratio)
-            print(f"== {kind}: verified samples/s per core (1 worker, wall time of the whole build)")
-            for k, v in rates.items():
-                print(f"  {k:<9} runs {' '.join(f'{x:6.2f}' for x in v)}  median {med[k]:6.2f}  "
-                      f"({n_samples(last[k])} samples of {args.shards * args.queries} queries)")
-            print(f"  ratio candidate / baseline: {ratio:.2f}x")
+            print(f"== {kind}: verified samples/s per core, 1 worker")
+            for label, table in (("wall time of the whole build", rates),
+                                 ("CPU time of the build's process tree (robust to other load)", cpu_rates)):
+                med = {k: statistics.median(v) for k, v in table.items()}
+                ratio = med["candidate"] / med["baseline"]
+                print(f"  by {label}:")
+                for k, v in table.items():
+                    print(f"    {k:<9} runs {' '.join(f'{x:6.2f}' for x in v)}  median {med[k]:6.2f}  "
+                          f"({n_samples(last[k])} samples of {args.shards * args.queries} queries)")
+                print(f"    ratio candidate / baseline: {ratio:.2f}x")
             sb, sc = stage_ms(last["baseline"], args.shards * args.queries), stage_ms(last["candidate"], args.shards * args.queries)
             print("  worker CPU per query entering the pipeline [ms] (last run): " + "  ".join(
                 f"{k} {sb[k]:.1f} -> {sc.get(k, float('nan')):.1f}" for k in sb))
@@ -113,7 +134,8 @@ def compare(args: argparse.Namespace, work: Path) -> int:
                   f"({sum(sb.values()) / max(sum(sc.values()), 1e-9):.2f}x)")
         return 0
     finally:
-        subprocess.run(["git", "worktree", "remove", "--force", str(base)], cwd=REPO, capture_output=True)
+        if not keep:
+            subprocess.run(["git", "worktree", "remove", "--force", str(base)], cwd=REPO, capture_output=True)
 
 
 def scaling(args: argparse.Namespace, work: Path) -> int:
@@ -142,6 +164,8 @@ def main() -> int:
     ap.add_argument("--queries", type=int, default=25)
     ap.add_argument("--baseline", default=None, help="git revision to compare against (e.g. main, HEAD~3)")
     ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--baseline-dir", default=None,
+                    help="keep the baseline worktree here and reuse it next time (its numba cache stays warm)")
     ap.add_argument("--sets", type=lambda s: s.split(","), default=["random", "forest"])
     args = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="bench_build_"))
