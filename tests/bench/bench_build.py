@@ -4,8 +4,10 @@
         samples/s with 1 and 2 workers, identical samples, relabel time vs full build, per-stage time per query
     python tests/bench/bench_build.py --baseline REV [--shards 8] [--queries 25] [--reps 3] [--sets random,forest]
         verified samples/s per core of this tree against revision REV (checked out with `git worktree` into a
-        temporary folder and removed afterwards): builds with one worker, alternating baseline and candidate
-        `--reps` times per set (each tree imports its own code), medians and their ratio, plus each tree's
+        temporary folder and removed afterwards, or kept in --baseline-dir): builds with one worker, alternating
+        baseline and candidate `--reps` times per set (each tree imports its own code), medians and their ratio
+        by wall time and by the CPU time of the build's whole process tree (the figure to trust on a shared
+        machine: other load stretches wall time, not CPU time), plus each tree's
         per-stage worker CPU time per query from the manifests. Sets: `random` (default random tiles) and
         `forest` (the current forest fixture data/fixtures/falcon_forest_fixture_global.pcd, written by
         tests/fixtures/make_fixtures.py when missing). Each tree runs one untimed build first, so numba's cache

@@ -3,6 +3,9 @@
 Run: python tests/bench/bench_paths.py [--queries N] [--densities 5,20,40] [--iterations K] [--refine R]
      python tests/bench/bench_paths.py --quality     (path length vs refine_iterations)
      python tests/bench/bench_paths.py --knearest    (OMPL's k-nearest RRT*, for comparison)
+     python tests/bench/bench_paths.py --against REV [--reps 3] [--against-dir DIR]
+         per-query planning CPU time and path length of this tree vs revision REV (a `git worktree`), on the
+         same queries of default random tiles and the forest fixture, alternating the two trees --reps times
 Prints collision-model build time, point and segment queries per second, and per-query planning
 time (median, mean, p95), the fraction of queries with a path and validity checks per second.
 """
@@ -126,6 +129,87 @@ def quality(seed: int, refines: tuple[int, ...] = (0, 150, 300, 500, 1000, 4000)
               f"no_path={int(np.isnan(x).sum())}")
 
 
+_AGAINST = r"""
+import json, sys, time
+import numpy as np
+from dataclasses import replace
+from pipeline.collision import CollisionModel
+from pipeline.config import SourceConfig, Workflow
+from pipeline.paths import plan_path
+from pipeline.queries import sample_queries
+from pipeline.rng import stream
+from pipeline.tiles import make_tiles
+kind, forest, n_tiles, per_tile = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
+if kind == "forest":
+    from pipeline.sources import load_source
+    src = SourceConfig(kind="pcd", name="forest", path=forest, n_tiles=n_tiles)
+    cloud = load_source(src, ".")
+else:
+    src, cloud = SourceConfig(kind="random", name="sim", n_tiles=n_tiles), None
+wf = Workflow(name="b", seed=5, sources=(src,))
+size = np.asarray(wf.tile.size)
+tiles, _ = make_tiles(wf.tile, src, cloud, wf.seed, 0, n_tiles)
+work = []
+for row, t in enumerate(tiles):
+    m = CollisionModel.build(t.points, size, wf.tile.grid_resolution, wf.tile.safety_radius)
+    # the queries of the baseline's own code: both trees plan the same start/goal pairs
+    qs, _ = sample_queries(replace(wf.queries, per_tile=per_tile), m, 3, 4, 6, stream(wf.seed, t.tile_id, "queries"), row)
+    work += [(m, q, t.tile_id) for q in qs]
+m, q, tid = work[0]
+plan_path(wf.path, m, q, stream(wf.seed, tid, q.index, "paths"))  # imports, numba cache
+cpu, lengths = [], []
+for m, q, tid in work:
+    t0 = time.process_time()
+    p = plan_path(wf.path, m, q, stream(wf.seed, tid, q.index, "paths"))
+    cpu.append(time.process_time() - t0)
+    lengths.append(-1.0 if isinstance(p, str) else float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()))
+print(json.dumps({"cpu": cpu, "L": lengths, "starts": [q.start[:, 0].tolist() for _, q, _ in work]}))
+"""
+
+
+def against(rev: str, reps: int, keep_dir: str | None, n_tiles: int = 3, per_tile: int = 15) -> None:
+    """Same queries planned by this tree and by revision `rev`, alternating; CPU time per query and path length."""
+    import json
+    import os
+    import subprocess
+    import tempfile
+
+    repo = Path(__file__).resolve().parents[2]
+    forest = repo / "data" / "fixtures" / "falcon_forest_fixture_global.pcd"
+    if not forest.exists():
+        subprocess.run([sys.executable, str(repo / "tests" / "fixtures" / "make_fixtures.py"), str(forest.parent)],
+                       check=True, stdout=subprocess.DEVNULL)
+    base = Path(keep_dir).resolve() if keep_dir else Path(tempfile.mkdtemp(prefix="bench_paths_")) / "baseline"
+    if not base.exists():
+        subprocess.run(["git", "worktree", "add", "--detach", str(base), rev], cwd=repo, check=True, capture_output=True)
+    try:
+        trees = {"baseline": base, "candidate": repo}
+        # the queries come from the baseline tree's code; the candidate plans exactly those (queries may differ
+        # between revisions, paths are compared on identical start/goal pairs)
+        for kind in ("random", "forest"):
+            runs: dict[str, list[dict]] = {k: [] for k in trees}
+            for _ in range(reps):
+                for name, tree in trees.items():
+                    env = {**os.environ, "PYTHONPATH": str(tree), "OMP_NUM_THREADS": "1"}
+                    out = subprocess.run([sys.executable, "-c", _AGAINST, kind, str(forest), str(n_tiles), str(per_tile)],
+                                         cwd=tree, env=env, capture_output=True, text=True, check=True)
+                    runs[name].append(json.loads(out.stdout.strip().splitlines()[-1]))
+            sb, sc = runs["baseline"][0]["starts"], runs["candidate"][0]["starts"]
+            same = [i for i, s in enumerate(sb) if i < len(sc) and np.allclose(s, sc[i])]
+            med = {k: np.median([np.mean(np.array(r["cpu"])[same]) * 1e3 for r in v]) for k, v in runs.items()}
+            Lb = np.array(runs["baseline"][0]["L"])[same]
+            Lc = np.array(runs["candidate"][0]["L"])[same]
+            ok = (Lb > 0) & (Lc > 0)
+            print(f"== {kind}: {len(same)} identical start/goal pairs of {len(sb)}, {reps} alternating reps")
+            print(f"  CPU ms per query (mean over queries, median over reps): baseline {med['baseline']:.2f}  "
+                  f"candidate {med['candidate']:.2f}  -> {med['baseline'] / med['candidate']:.2f}x faster")
+            print(f"  paths found {int((Lb > 0).sum())} -> {int((Lc > 0).sum())}; mean length {Lb[ok].mean():.4f} -> "
+                  f"{Lc[ok].mean():.4f} m ({100 * (Lc[ok].mean() / Lb[ok].mean() - 1):+.3f} %), identical {int((Lb == Lc).sum())}")
+    finally:
+        if not keep_dir:
+            subprocess.run(["git", "worktree", "remove", "--force", str(base)], cwd=repo, capture_output=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--queries", type=int, default=30, help="queries per tile")
@@ -138,7 +222,13 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--quality", action="store_true", help="only the path-length vs refine_iterations table")
     ap.add_argument("--knearest", action="store_true", help="OMPL's k-nearest RRT* instead of r-disc (comparison)")
+    ap.add_argument("--against", default=None, metavar="REV", help="compare with git revision REV (see above)")
+    ap.add_argument("--against-dir", default=None, help="keep REV's worktree here and reuse it")
+    ap.add_argument("--reps", type=int, default=3)
     args = ap.parse_args()
+    if args.against:
+        against(args.against, args.reps, args.against_dir)
+        return
     if args.knearest:
         import pipeline.paths
 
