@@ -19,7 +19,10 @@ from pipeline.records import Label
 from pipeline.trajopt import make_problem, optimize, soft_center
 from pipeline.verify import verify_trajectory
 
-MARGIN_POS = 0.002  # corridor tightening while optimizing [m]
+# corridor tightening while optimizing [m]: keeps the penalty samples inside, so the trajectory between them
+# stays within the verification's 1 mm; faces bind in most corridors, and 1 cm cost up to 2.4 % of the objective
+# (2 mm: every label of tests/bench/bench_labels.py within 0.5 % of the untightened optimum, all verified)
+MARGIN_POS = 0.002
 MARGIN_DYN = 0.02  # relative tightening of v, a, j limits while optimizing
 WEIGHTS = np.array([1e4, 1e3, 1e3, 1e3])  # smoothed-L1 penalty weights [pos, v, a, j]
 RETRY_FACTOR = 10.0  # penalty weights multiply by this on each verification retry
