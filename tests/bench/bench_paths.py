@@ -155,8 +155,8 @@ for row, t in enumerate(tiles):
     # the queries of the baseline's own code: both trees plan the same start/goal pairs
     qs, _ = sample_queries(replace(wf.queries, per_tile=per_tile), m, 3, 4, 6, stream(wf.seed, t.tile_id, "queries"), row)
     work += [(m, q, t.tile_id) for q in qs]
-m, q, tid = work[0]
-plan_path(wf.path, m, q, stream(wf.seed, tid, q.index, "paths"))  # imports, numba cache
+for m, q, tid in work:  # untimed pass: imports, numba kernels loaded (a straight first query loads none)
+    plan_path(wf.path, m, q, stream(wf.seed, tid, q.index, "paths"))
 cpu, lengths = [], []
 for m, q, tid in work:
     t0 = time.process_time()
