@@ -2,9 +2,10 @@
 
     python -m pipeline.warmup        # `make` runs it after installing and whenever pipeline/*.py changes
 
-Runs the stages once on a small random tile (queries at rest and in motion, paths, corridors, labels
-of both orders, the fixed-time QP with and without a warm start), so every kernel a build calls is
-compiled with the argument types a build passes, and prints how many were loaded from the cache and
+Runs the stages once (queries at rest and in motion, paths and corridors on a small random tile; labels
+of both orders, the fixed-time QP with and without a warm start and the verifier on box corridors; the
+two parts in two processes, in parallel, since compiling is single-threaded), so every kernel a build
+calls is compiled with the argument types a build passes, and prints how many were loaded from the cache and
 how many had to be compiled (tests/test_labels.py checks that a second process compiles nothing). The kernels are `cache=True`: their machine code lands in pipeline/__pycache__ (*.nbi,
 *.nbc), where every later process (a build, each Dask worker) loads it in milliseconds instead of
 compiling for ~30 s. numba keys each entry by the source file's stamp and by the CPU name and
@@ -46,52 +47,108 @@ def cache_counts() -> tuple[int, int]:
     return hits, misses
 
 
-def warm() -> tuple[int, int]:
-    """Run the stages on a small tile; returns cache_counts() after it."""
+def _box(lo, hi) -> np.ndarray:
+    rows = []
+    for a in range(3):
+        n = np.zeros(3)
+        n[a] = 1.0
+        rows += [[*n, hi[a]], [*(-n), -lo[a]]]
+    return np.array(rows, dtype=np.float64)
+
+
+def warm_geometry() -> None:
+    """Queries (at rest and in motion), paths and corridors on a small random tile."""
     from pipeline.collision import CollisionModel
-    from pipeline.config import CorridorConfig, LabelConfig, PathConfig, QueryConfig, TileConfig
+    from pipeline.config import CorridorConfig, PathConfig, QueryConfig, TileConfig
     from pipeline.corridors import cover_path
-    from pipeline.labels import label_corridor
     from pipeline.paths import plan_path
-    from pipeline.qp import fixed_time_qp
-    from pipeline.sources.random_maps import generate_random_map
     from pipeline.queries import sample_queries
-    from pipeline.verify import verify_trajectory
+    from pipeline.sources.random_maps import generate_random_map
 
     tc = TileConfig()
     size = np.asarray(tc.size)
-    rng = np.random.default_rng(3)
-    points = generate_random_map(size, rng, {"pillars": [8, 8], "boxes": [2, 2], "walls": [1, 1]})
+    points = generate_random_map(size, np.random.default_rng(3), {"pillars": [8, 8], "boxes": [2, 2], "walls": [1, 1]})
     model = CollisionModel.build(points, size, tc.grid_resolution, tc.safety_radius)
+    corridors = 0
+    for kappa, boundary in ((3, "rest"), (3, "nonrest"), (4, "nonrest")):
+        qc = replace(QueryConfig(), per_tile=5, boundary=boundary)
+        queries, _ = sample_queries(qc, model, kappa, 4.0, 6.0, np.random.default_rng(5), 0)
+        for q in queries:
+            path = plan_path(PathConfig(), model, q, np.random.default_rng(q.index))
+            if not isinstance(path, str):
+                corridors += not isinstance(cover_path(CorridorConfig(), model.obstacles, size, tc.safety_radius, path), str)
+    if corridors == 0:
+        raise RuntimeError("pipeline.warmup: no corridor on the warm-up tile")
+
+
+def warm_labels() -> None:
+    """Labels of both orders (rest and non-rest starts, wide and shallow overlaps), the QP with and without a
+    warm start, the verifier, on box corridors."""
+    from pipeline.config import LabelConfig
+    from pipeline.labels import label_corridor
+    from pipeline.qp import fixed_time_qp
+    from pipeline.verify import verify_trajectory
+
+    corridors = [[_box([-5, -1, -1], [1, 1, 1]), _box([-1, -1, -1], [1, 6, 1])],
+                 [_box([0, -1, -1], [3.0, 1, 1]), _box([2.98, -1, -1], [6, 1, 1]), _box([5, -1, -1], [8, 1, 1])]]
+    ends = [([-4.5, 0, 0], [0, 5.5, 0]), ([0.5, 0, 0], [7.5, 0, 0])]
     labelled = 0
     for order in ("jerk", "snap"):
         lc = LabelConfig(order=order)
-        for boundary in ("rest", "nonrest"):
-            qc = replace(QueryConfig(), per_tile=5, boundary=boundary)
-            queries, _ = sample_queries(qc, model, lc.kappa, lc.v_max, lc.a_max, np.random.default_rng(5), 0)
-            for q in queries:
-                path = plan_path(PathConfig(), model, q, np.random.default_rng(q.index))
-                if isinstance(path, str):
-                    continue
-                corr = cover_path(CorridorConfig(), model.obstacles, size, tc.safety_radius, path)
-                if isinstance(corr, str):
-                    continue
-                lab = label_corridor(lc, corr.hpolys, q.start, q.goal)
+        for hp, (p0, p1) in zip(corridors, ends):
+            for moving in (False, True):
+                start, goal = np.zeros((3, lc.kappa)), np.zeros((3, lc.kappa))
+                start[:, 0], goal[:, 0] = p0, p1
+                if moving:
+                    start[:, 1] = [0.5, 0.2, 0.0]
+                lab = label_corridor(lc, hp, start, goal)
                 if isinstance(lab, str):
                     continue
                 labelled += 1
-                fixed_time_qp(corr.hpolys, q.start, q.goal, lab.ref_times, lc.kappa, lc.v_max, lc.a_max, lc.j_max,
-                              lc.n_res)
-                verify_trajectory(corr.hpolys, q.start, q.goal, lab.ref_times, lab.coeffs, lc.kappa, lc.v_max,
-                                  lc.a_max, lc.j_max)
+                fixed_time_qp(hp, start, goal, lab.ref_times, lc.kappa, lc.v_max, lc.a_max, lc.j_max, lc.n_res)
+                verify_trajectory(hp, start, goal, lab.ref_times, lab.coeffs, lc.kappa, lc.v_max, lc.a_max, lc.j_max)
     if labelled == 0:
-        raise RuntimeError("pipeline.warmup: no query of the warm-up tile was labelled")
+        raise RuntimeError("pipeline.warmup: no warm-up corridor was labelled")
+
+
+PARTS = {"geometry": warm_geometry, "labels": warm_labels}
+
+
+def warm() -> tuple[int, int]:
+    """Every part in this process; returns cache_counts() after it."""
+    for part in PARTS.values():
+        part()
     return cache_counts()
 
 
 def main() -> int:
+    import argparse
+    import os
+    import subprocess
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--part", choices=sorted(PARTS), default=None, help="one part in this process (default: all, "
+                    "each in its own process, in parallel: compiling is single-threaded)")
+    args = ap.parse_args()
     t0 = time.perf_counter()
-    hits, misses = warm()
+    if args.part:
+        PARTS[args.part]()
+        print(*cache_counts())
+        return 0
+    procs = [subprocess.Popen([sys.executable, "-m", "pipeline.warmup", "--part", name], stdout=subprocess.PIPE,
+                              text=True, env=os.environ.copy()) for name in PARTS]
+    hits = misses = 0
+    failed = False
+    for proc in procs:
+        out, _ = proc.communicate()
+        if proc.returncode != 0:
+            failed = True
+            continue
+        h, m = map(int, out.split()[-2:])
+        hits, misses = hits + h, misses + m
+    if failed:
+        print("pipeline.warmup: a part failed (see above)", file=sys.stderr)
+        return 1
     print(f"numba kernels ready in {time.perf_counter() - t0:.1f} s: {hits} loaded from the cache, {misses} compiled")
     return 0
 
