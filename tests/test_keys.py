@@ -46,6 +46,6 @@ def test_every_stage_module_is_hashed_into_a_stage_key():
     pipeline = Path(__file__).resolve().parent.parent / "pipeline"
     listed = {name for files in STAGE_MODULES.values() for name in files}
     driver_side = {"__init__.py", "build.py", "cli.py", "config.py", "keys.py", "workflow.py", "records.py",
-                   "report.py", "figures.py"}
+                   "report.py", "figures.py", "warmup.py"}
     modules = {p.relative_to(pipeline).as_posix() for p in pipeline.rglob("*.py")}
     assert modules - driver_side == listed
