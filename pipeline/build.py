@@ -345,6 +345,14 @@ class ManifestKeeper:
                 self._delete(rel)
         self.manifest.staging = []
 
+    def mark_stale(self, shard_ids: list[str]) -> None:
+        """Mark the listed shards this build replaces (saved with the next stage()): until each lands anew its
+        settings may be the earlier build's, which validate then does not compare with the others'."""
+        for sid in shard_ids:
+            entry = self.manifest.shard(sid)
+            if entry is not None:
+                entry["stale"] = True
+
     def stage(self, rels: list[str]) -> None:
         self.manifest.staging = sorted(set(self.manifest.staging) | set(rels))
         self.save()
@@ -418,6 +426,7 @@ def _execute(wf: Workflow, folder: Path, plans: list[ShardPlan], args: argparse.
                 keeper.remove(plan.shard_id)
         for plan in todo:
             plan.dest = f"shards/{plan.shard_id}-{uuid.uuid4().hex[:10]}.h5"
+        keeper.mark_stale([p.shard_id for p in todo])
         keeper.stage([p.dest for p in todo])
     if not todo:
         if keeper:
@@ -494,6 +503,7 @@ def _print_summary(summary: dict[str, Any], folder: Path, seconds: float, until:
     for failure in summary["failed"]:  # one line per source and error, not one per shard
         groups.setdefault((failure.get("source", ""), failure["error"]), []).append(failure["id"])
     for (source, error), ids in groups.items():
+        ids = sorted(ids)  # finish order is the scheduler's
         more = f" (and {len(ids) - 1} more shards of source {source})" if len(ids) > 1 else ""
         print(f"  FAILED shard {ids[0]}: {error}{more}")
 

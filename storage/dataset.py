@@ -290,6 +290,7 @@ class ShardDataset(Dataset):
         seen_paths: dict[Path, int] = {}
         tile_owner: dict[str, str] = {}
         first: tuple[str, dict[str, Any]] | None = None
+        stale = False  # an entry of an earlier build that a running or interrupted build replaces
         signatures: set[tuple] = set()  # layouts that passed the JSON Schema (shared attributes compared below)
         for k, e in enumerate(entries):
             rel = e["path"]
@@ -305,6 +306,7 @@ class ShardDataset(Dataset):
                                      f"(also shards/{seen_paths[p.resolve()]})")
             seen_paths[p.resolve()] = k
             h = _open_header(p, rel, e, verify, signatures)
+            stale = stale or bool(e.get("stale"))
             if first is None:
                 first = (rel, h.shared)
             elif h.shared != first[1]:
@@ -312,8 +314,9 @@ class ShardDataset(Dataset):
                 a = differ[0]
                 have = f"= {h.shared[a]}" if a in h.shared else "missing"
                 other = f"{first[1][a]}" if a in first[1] else "no such attribute"
-                raise ShardReadError(clip(f"{rel}: attribute {a} {have}, {first[0]} has {other}: "
-                                          "not from the same build"))
+                why = ("an unfinished build is replacing the shards (entries marked stale): finish `allocgen build` first"
+                       if stale else "not from the same build")
+                raise ShardReadError(clip(f"{rel}: attribute {a} {have}, {first[0]} has {other}: {why}"))
             for t in h.tile_ids:
                 if t in tile_owner:
                     raise ShardReadError(clip(f"{rel}: tile id {t!r} also in {tile_owner[t]}"))

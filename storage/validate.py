@@ -618,7 +618,7 @@ def _check_entry(folder: Path, k: int, e: dict[str, Any], st: _DatasetState) -> 
     lines += problems
     attrs = info.get("attrs") or {}
     lines += [clip(f"{rel}: {x}") for x in entry_attr_problems(e, attrs)]
-    if attrs:
+    if attrs and not e.get("stale"):  # a shard being replaced may still hold the earlier build's settings
         st.shared.append((rel, shared_attrs(attrs)))
     if "tile_ids" not in info:  # invariants were not checked: the file is already reported
         return lines

@@ -227,5 +227,5 @@ def test_any_failure_to_read_a_source_fails_only_its_shards(tmp_path, capsys):
     assert [s["id"] for s in manifest["shards"]] == ["sim-0000"] and manifest["shards"][0]["n_samples"] > 0
     assert sorted(f["shard"] for f in manifest["failed"]) == ["bad_faces-0000", "bad_faces-0001"]
     assert all(f["source"] == "bad_faces" and "bad_faces.ply" in f["error"] for f in manifest["failed"]), manifest["failed"]
-    assert "FAILED shard bad_faces-0000" in out and "FAILED shard bad_faces-0001" in out
+    assert "FAILED shard bad_faces-0000" in out and "(and 1 more shards of source bad_faces)" in out
     assert main(["validate", str(tmp_path / "d")]) == 0

@@ -844,24 +844,29 @@ def test_kill_at_every_write_point_of_a_fresh_build(fault_base: dict, tmp_path: 
 def test_validate_and_reader_during_a_relabel_see_one_generation(fault_base: dict, tmp_path: Path) -> None:
     """`validate` and the reader, looping while a real relabel replaces and deletes every shard, never report
     a problem (they used to report "listed in manifest but missing" in 4 of 13 runs)."""
-    from storage.dataset import ShardDataset
+    from storage.dataset import ShardDataset, ShardReadError
 
     out = tmp_path / "live"
     wf = tmp_path / "wf.yaml"
     wf.write_text(WORKFLOW.replace("n_tiles: 4", "n_tiles: 6").replace("per_tile: 3", "per_tile: 1"))
     assert _run(_build_cmd(wf, out)).returncode == 0
-    n_checks, generations = 0, set()
+    n_checks, refused, generations = 0, 0, set()
     for w_t in ("25", "30"):
         proc = subprocess.Popen(_build_cmd(wf, out) + ["--set", f"label.w_t={w_t}", "--quiet"], cwd=REPO,
                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         while proc.poll() is None:
             assert validate_dataset(out) == [], "validate reported a problem during the relabel"
-            assert len(ShardDataset(out)) > 0
+            try:  # the reader serves one build's settings: a half-relabelled folder is refused, and says why
+                assert len(ShardDataset(out)) > 0
+            except ShardReadError as e:
+                assert "unfinished build" in str(e), e
+                refused += 1
             generations.add((out / "manifest.json").read_bytes())
             n_checks += 1
         assert proc.wait() == 0, proc.stderr.read()
     assert n_checks >= 5 and len(generations) >= 3, (n_checks, len(generations))
-    print(f"{n_checks} validations and reader opens during two relabels, {len(generations)} manifest generations seen")
+    print(f"{n_checks} validations and reader opens during two relabels ({refused} refused as unfinished), "
+          f"{len(generations)} manifest generations seen")
 
 
 # ----------------------------------------------------------------------------- SIGTERM
