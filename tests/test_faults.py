@@ -54,7 +54,7 @@ shards:
   tiles_per_shard: 1
 """
 N_SHARDS = 4
-N_KILLS = 10
+N_KILLS = 4  # random moments; every write point is also killed deterministically below
 KILL_SEED = 20240613
 # Fields allowed to differ slightly between identical builds (none: OSQP's rho adaptation is on a fixed
 # iteration interval, not on measured setup time, so even qp_effort is byte-identical).
@@ -153,7 +153,7 @@ def _check_after_kill(out: Path, reference: dict, what: str) -> int:
 
 
 def test_driver_sigkill_at_random_moments(wf: Path, reference: dict, tmp_path: Path) -> None:
-    """SIGKILL of `allocgen build` at 10 seeded random moments of its duration: the folder validates right
+    """SIGKILL of `allocgen build` at N_KILLS seeded random moments of its duration: the folder validates right
     after each kill (its shards equal the reference's), no worker outlives the driver, and a rerun completes
     with /samples byte-identical to the uninterrupted build. Two trials run side by side to halve the time."""
     rng = np.random.default_rng(KILL_SEED)
