@@ -206,3 +206,19 @@ class ScalarLookup:
         j = min(int((y - oy) / res), my)
         k = min(int((z - oz) / res), mz)
         return self.values[i * self.strides[0] + j * self.strides[1] + k]
+
+
+def voxel_downsample(points: np.ndarray, voxel: float, lo: np.ndarray) -> np.ndarray:
+    """Mean of the points in each voxel of a grid anchored at lo, ordered by voxel (deterministic)."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(points) == 0 or voxel <= 0:
+        return points
+    idx = np.floor((points - lo) / voxel).astype(np.int64)
+    idx -= idx.min(axis=0)
+    dims = idx.max(axis=0) + 1
+    key = (idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2]
+    uniq, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    out = np.empty((len(uniq), 3))
+    for a in range(3):
+        out[:, a] = np.bincount(inverse, weights=points[:, a], minlength=len(uniq)) / counts
+    return out

@@ -34,6 +34,8 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
+from pipeline.collision import voxel_downsample
+
 END_TOLERANCE = 0.5  # [m] a ray may graze cells holding returns this close to its end (surfaces at shallow incidence)
 RAY_WINDOW = 3.0  # [m] returns this far outside the tile box still shoot rays through it
 COLUMN_CELL = 0.5  # [m] xy column size of the no-pose fallback
@@ -199,7 +201,7 @@ def observed_from_rays(returns: np.ndarray, positions: np.ndarray, size: np.ndar
         return occ
     # one ray end per grid cell holding returns (the cell's mean return): rays to points of one cell
     # cross the same cells within a voxel, at a fraction of the cost
-    ends = _cell_means(returns, lo, resolution)
+    ends = voxel_downsample(returns, resolution, lo)
     tree = tree if tree is not None else cKDTree(positions)
     k = max(1, min(opts.rays_per_return, len(positions)))
     dist, which = tree.query(ends, k=k, distance_upper_bound=opts.max_range)
@@ -210,17 +212,6 @@ def observed_from_rays(returns: np.ndarray, positions: np.ndarray, size: np.ndar
     seen, _ = cast_rays(ray_origin, ray_end, occ, lo, resolution)
     return seen | occ
 
-
-def _cell_means(points: np.ndarray, lo: np.ndarray, res: float) -> np.ndarray:
-    idx = np.floor((points - lo) / res).astype(np.int64)
-    idx -= idx.min(axis=0)
-    dims = idx.max(axis=0) + 1
-    key = (idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2]
-    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
-    out = np.empty((len(counts), 3))
-    for a in range(3):
-        out[:, a] = np.bincount(inverse, weights=points[:, a], minlength=len(counts)) / counts
-    return out
 
 
 def observed_from_returns(returns: np.ndarray, size: np.ndarray, resolution: float) -> np.ndarray:

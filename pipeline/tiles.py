@@ -51,7 +51,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
-from pipeline.collision import CollisionModel
+from pipeline.collision import CollisionModel, voxel_downsample
 from pipeline.config import SourceConfig, TileConfig
 from pipeline import observed as obs
 from pipeline.records import Reject, Tile
@@ -70,21 +70,6 @@ def tile_id(source_name: str, i: int) -> str:
     """Stable, dataset-unique tile id."""
     return f"{source_name}-{i:05d}"
 
-
-def voxel_downsample(points: np.ndarray, voxel: float, lo: np.ndarray) -> np.ndarray:
-    """Mean of the points in each voxel of a grid anchored at lo, ordered by voxel (deterministic)."""
-    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    if len(points) == 0 or voxel <= 0:
-        return points
-    idx = np.floor((points - lo) / voxel).astype(np.int64)
-    idx -= idx.min(axis=0)
-    dims = idx.max(axis=0) + 1
-    key = (idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2]
-    uniq, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
-    out = np.empty((len(uniq), 3))
-    for a in range(3):
-        out[:, a] = np.bincount(inverse, weights=points[:, a], minlength=len(uniq)) / counts
-    return out
 
 
 def tile_collision_model(points: np.ndarray, tile_cfg: TileConfig, observed: np.ndarray | None = None) -> CollisionModel:

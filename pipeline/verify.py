@@ -73,6 +73,17 @@ def _max_over_interval(C: np.ndarray, dt: float, n_dense: int) -> np.ndarray:
     return out
 
 
+def _input_code(M: int, coeffs: np.ndarray, ref_times: np.ndarray, kappa: int) -> str | None:
+    """The reason code of malformed verifier input (shapes, non-finite values, durations), or None."""
+    if coeffs.shape != (M, 3, 2 * kappa) or ref_times.shape != (M,):
+        return "verify_shape"
+    if not (np.all(np.isfinite(coeffs)) and np.all(np.isfinite(ref_times))):
+        return "verify_nan"
+    if np.any(ref_times <= 0.0):
+        return "verify_times"
+    return None
+
+
 def verify_trajectory_numpy(
     hpolys: list[np.ndarray], start: np.ndarray, goal: np.ndarray, ref_times: np.ndarray, coeffs: np.ndarray,
     kappa: int, v_max: float, a_max: float, j_max: float, tol: float = 1e-3, n_dense: int = 200,
@@ -85,12 +96,9 @@ def verify_trajectory_numpy(
     M = len(hpolys)
     coeffs = np.asarray(coeffs, dtype=np.float64)
     ref_times = np.asarray(ref_times, dtype=np.float64)
-    if coeffs.shape != (M, 3, 2 * kappa) or ref_times.shape != (M,):
-        return "verify_shape"
-    if not (np.all(np.isfinite(coeffs)) and np.all(np.isfinite(ref_times))):
-        return "verify_nan"
-    if np.any(ref_times <= 0.0):
-        return "verify_times"
+    bad = _input_code(M, coeffs, ref_times, kappa)
+    if bad is not None:
+        return bad
 
     def state(i: int, t: float) -> np.ndarray:
         """(3, kappa) derivatives 0..kappa-1 of piece i at t."""
@@ -277,12 +285,9 @@ def verify_trajectory(
     M = len(hpolys)
     coeffs = np.asarray(coeffs, dtype=np.float64)
     ref_times = np.asarray(ref_times, dtype=np.float64)
-    if coeffs.shape != (M, 3, 2 * kappa) or ref_times.shape != (M,):
-        return "verify_shape"
-    if not (np.all(np.isfinite(coeffs)) and np.all(np.isfinite(ref_times))):
-        return "verify_nan"
-    if np.any(ref_times <= 0.0):
-        return "verify_times"
+    bad = _input_code(M, coeffs, ref_times, kappa)
+    if bad is not None:
+        return bad
     H = np.ascontiguousarray(np.concatenate([np.asarray(h, dtype=np.float64).reshape(-1, 4) for h in hpolys]))
     hoff = np.zeros(M + 1, dtype=np.int64)
     hoff[1:] = np.cumsum([len(h) for h in hpolys])

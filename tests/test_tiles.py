@@ -15,7 +15,8 @@ import make_fixtures as fx  # noqa: E402
 
 from pipeline.config import SourceConfig, TileConfig  # noqa: E402
 from pipeline.sources import MapCloud, load_source  # noqa: E402
-from pipeline.tiles import free_space_reason, make_tiles, map_tile_warnings, reason_code, voxel_downsample  # noqa: E402
+from pipeline.collision import voxel_downsample  # noqa: E402
+from pipeline.tiles import free_space_reason, make_tiles, map_tile_warnings, reason_code  # noqa: E402
 
 TC = TileConfig()
 HALF = np.asarray(TC.size) / 2
