@@ -197,16 +197,10 @@ def _exceeds(p: np.ndarray, n: int, bound: float, n_dense: int) -> bool:
 @nb.njit(**_NJIT)
 def _state_close(coeffs: np.ndarray, i: int, t: float, kappa: int, ref: np.ndarray, tol: float) -> bool:
     """Derivatives 0..kappa-1 of piece i at time t within tol * max(1, |ref|) of ref (3, kappa)."""
-    D = coeffs.shape[2]
+    s = _piece_state(coeffs, i, t, kappa)
     for a in range(3):
         for j in range(kappa):
-            v = 0.0
-            for k in range(D - 1, j - 1, -1):
-                f = 1.0
-                for m in range(j):
-                    f *= k - m
-                v = v * t + f * coeffs[i, a, k]
-            if not abs(v - ref[a, j]) <= tol * max(1.0, abs(ref[a, j])):
+            if not abs(s[a, j] - ref[a, j]) <= tol * max(1.0, abs(ref[a, j])):
                 return False
     return True
 
