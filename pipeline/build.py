@@ -474,9 +474,9 @@ def _execute(wf: Workflow, folder: Path, plans: list[ShardPlan], args: argparse.
                 per["examples"].update(result.get("reject_examples", {}))
             progress.update(result)
     finally:
-        client.close()
+        client.close(timeout=30)  # bounded: a stuck close must not keep a finished build from exiting
         if cluster is not None:
-            cluster.close()
+            cluster.close(timeout=30)
         if keeper:  # a remote cluster may still run a cancelled shard: its file stays staged for the next build
             keeper.finish(delete_unfinished=cluster is not None)
     return summary

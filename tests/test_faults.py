@@ -71,6 +71,39 @@ def _run(cmd: list[str], timeout: float = 180, **kw) -> subprocess.CompletedProc
     return subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout, **kw)
 
 
+INTRUDER = """\
+import os, sys
+from distributed import Client
+from distributed.security import Security
+address = sys.argv[1]
+attempts = {"tcp": lambda: Client(address.replace("tls://", "tcp://"), timeout="3s"),
+            "tls-without-credentials": lambda: Client(address, timeout="3s"),
+            "tls-other-credentials": lambda: Client(address, security=Security.temporary(), timeout="3s")}
+for kind in sys.argv[2:]:
+    try:
+        attempts[kind]().run(os.getpid)  # reached only if the connection was admitted
+        print(kind, "admitted", flush=True)
+    except Exception:
+        print(kind, "refused", flush=True)
+os._exit(0)  # a refused Client may block in its finalizer; nothing else is left to do
+"""
+
+
+def _intruder_outcomes(address: str, kinds: list[str]) -> dict[str, str]:
+    """Another local process tries to run code on the cluster at `address`: {kind: "admitted" | "refused"}.
+    It runs as its own process (as a real intruder would) with a hard time limit, so a Client that hangs
+    on a refused connection cannot hang the suite; a kind that gave no answer in time is "no answer"."""
+    proc = subprocess.Popen([PY, "-c", INTRUDER, address, *kinds], stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True)
+    try:
+        out, _ = proc.communicate(timeout=30 + 15 * len(kinds))
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+    said = dict(line.split()[:2] for line in out.splitlines() if len(line.split()) >= 2)
+    return {kind: said.get(kind, "no answer") for kind in kinds}
+
+
 def _validate(folder: Path) -> tuple[int, str]:
     """`allocgen validate FOLDER` through the real CLI entry point (in-process: no interpreter start)."""
     out, err = io.StringIO(), io.StringIO()
@@ -708,8 +741,6 @@ def _certs(folder: Path) -> tuple[Path, Path]:
 def test_build_on_a_tls_scheduler(wf: Path, reference: dict, tmp_path: Path) -> None:
     """A real TLS scheduler and worker (self-signed certificate): `allocgen build --scheduler tls://...
     --tls-ca-file/--tls-cert/--tls-key` builds the reference samples; a plain-TCP client is refused."""
-    from distributed import Client
-
     cert, key = _certs(tmp_path)
     tls = ["--tls-ca-file", str(cert), "--tls-cert", str(cert), "--tls-key", str(key)]
     sched_file = tmp_path / "scheduler.json"
@@ -734,8 +765,7 @@ def test_build_on_a_tls_scheduler(wf: Path, reference: dict, tmp_path: Path) -> 
         assert r.returncode == 0, r.stderr + (tmp_path / "worker.log").read_text()[-3000:]
         assert _validate(out)[0] == 0
         assert_same_samples(samples_by_shard(out), reference["samples"])
-        with pytest.raises(Exception):
-            Client(address.replace("tls://", "tcp://"), timeout=3).close()
+        assert _intruder_outcomes(address, ["tcp"]) == {"tcp": "refused"}
     finally:
         for p in (worker, sched):
             if p is not None:
@@ -906,9 +936,6 @@ def test_local_cluster_refuses_clients_without_its_credentials() -> None:
     and the dashboard answers; a client without them (TCP, TLS with no or other credentials) is refused."""
     import urllib.request
 
-    from distributed import Client
-    from distributed.security import Security
-
     from pipeline.build import _client
 
     args = argparse.Namespace(scheduler=None, workers=1, tls_ca_file=None, tls_cert=None, tls_key=None)
@@ -919,13 +946,8 @@ def test_local_cluster_refuses_clients_without_its_credentials() -> None:
         assert list(client.run(os.getpid).values()) != [os.getpid()]  # its own client reaches the worker process
         with urllib.request.urlopen(client.dashboard_link, timeout=10) as page:
             assert page.status == 200
-        for attempt in (lambda: Client(address.replace("tls://", "tcp://"), timeout="3s"),
-                        lambda: Client(address, timeout="3s"),
-                        lambda: Client(address, security=Security.temporary(), timeout="3s")):
-            with pytest.raises(Exception):
-                intruder = attempt()
-                intruder.run(os.getpid)  # reached only if the connection was admitted
-                intruder.close()
+        kinds = ["tcp", "tls-without-credentials", "tls-other-credentials"]
+        assert _intruder_outcomes(address, kinds) == dict.fromkeys(kinds, "refused")
     finally:
-        client.close()
-        cluster.close()
+        client.close(timeout=30)
+        cluster.close(timeout=30)
