@@ -6,14 +6,21 @@ Exit codes: 0 ok, 1 problems found in data or failed work, 2 usage or config err
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import logging
 import signal
 import sys
 import threading
+from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 
+from pipeline.config import Workflow
 from pipeline.workflow import ConfigError, UsageError
+from storage.atomic import fault_group
+from storage.manifest import Manifest
 from storage.paths import ManifestError
+from storage.validate import validate_dataset
 
 EXIT_OK, EXIT_PROBLEMS, EXIT_USAGE = 0, 1, 2
 log = logging.getLogger("allocgen")
@@ -100,23 +107,24 @@ def _configure_logging(args: argparse.Namespace) -> None:
     logging.basicConfig(level=level, stream=sys.stderr, format="%(levelname).1s %(message)s", force=True)
 
 
-def _cmd_validate(args: argparse.Namespace) -> int:
-    from storage.validate import validate_dataset
-
-    folder = Path(args.dataset)
+def _dataset_dir(text: str) -> Path:
+    """A dataset folder named on the command line: a folder holding manifest.json, else a usage error (exit 2)."""
+    folder = Path(text)
     if not folder.is_dir():
         raise UsageError(f"{folder}: no such dataset folder")
+    return folder
+
+
+def _cmd_validate(args: argparse.Namespace) -> int:
+    folder = _dataset_dir(args.dataset)
     problems = validate_dataset(folder)
     for line in problems:
         print(line)
     if problems:
         print(f"{folder}: {len(problems)} problem(s)", file=sys.stderr)
         return EXIT_PROBLEMS
-    from storage.manifest import Manifest
-
     manifest = Manifest.load(folder)
-    n = sum(s["n_samples"] for s in manifest.shards)
-    print(f"{folder}: ok: {len(manifest.shards)} shard(s), {n} sample(s)")
+    print(f"{folder}: ok: {len(manifest.shards)} shard(s), {manifest.n_samples} sample(s)")
     return EXIT_OK
 
 
@@ -125,34 +133,99 @@ BUILD_MODULES = {"yaml", "scipy", "dask", "distributed", "ompl", "open3d", "osqp
                  "matplotlib", "psutil", "bokeh"}
 
 
-def _needs_build_extra(command: str):
-    """The module behind `command`, after checking the build extra is installed (else a usage error saying
-    what to install: a training install has only the reader's dependencies)."""
-    import importlib
-    import importlib.util
-
+def _needs_build_extra(command: str) -> None:
+    """Check the build extra is installed before `command` imports it (else a usage error saying what to
+    install: a training install has only the reader's dependencies)."""
     missing = sorted(m for m in BUILD_MODULES if importlib.util.find_spec(m) is None)
     if missing:
         raise UsageError(f"{command} needs the build dependencies, missing: {', '.join(missing)}; "
                          "install them with: pip install 'allocgen[build]' (or run `make`, which installs requirements.lock)")
-    return importlib.import_module("pipeline.build" if command in ("build", "plan", "regen") else "pipeline.report")
 
 
-def _cmd_build_like(args: argparse.Namespace) -> int:
-    return getattr(_needs_build_extra(args.command), f"cmd_{args.command}")(args)
+# The commands below import the driver, planning and report modules inside the function, deliberately:
+# they need the build extra (yaml, dask, ompl, matplotlib, ...), which a base install (validate and the
+# reader only) does not have; `_needs_build_extra` says so in one line first.
+
+def _dataset_folder(args: argparse.Namespace, wf: Workflow) -> Path:
+    return Path(args.out) if args.out else Path("data") / wf.name
 
 
-def _cmd_report_like(args: argparse.Namespace) -> int:
-    return getattr(_needs_build_extra(args.command), f"cmd_{args.command}")(args)
+def _build_options(args: argparse.Namespace, until: str = "labels", keep_going: bool = False):
+    from pipeline.driver import BuildOptions, ClusterOptions
+
+    cluster = ClusterOptions(workers=args.workers, scheduler=args.scheduler, tls_ca_file=args.tls_ca_file,
+                             tls_cert=args.tls_cert, tls_key=args.tls_key)
+    return BuildOptions(cluster=cluster, until=until, keep_going=keep_going, quiet=args.quiet)
 
 
-COMMANDS = {
-    "build": _cmd_build_like,
-    "plan": _cmd_build_like,
-    "regen": _cmd_build_like,
+def _print_build(result) -> None:
+    from pipeline.progress import no_samples_lines, summary_lines
+
+    for line in summary_lines(result.summary, result.folder, result.seconds, result.until):
+        print(line)
+    if result.empty:
+        print("the dataset has 0 samples:")
+        for line in no_samples_lines(result.summary):
+            print(line)
+
+
+def _cmd_build(args: argparse.Namespace) -> int:
+    _needs_build_extra("build")
+    from pipeline import driver
+    from pipeline.workflow import load_workflow
+
+    wf = load_workflow(args.workflow, args.overrides)
+    result = driver.build(wf, _dataset_folder(args, wf), _build_options(args, args.until or "labels", args.keep_going))
+    _print_build(result)
+    return EXIT_OK if result.ok else EXIT_PROBLEMS
+
+
+def _cmd_regen(args: argparse.Namespace) -> int:
+    _needs_build_extra("regen")
+    from pipeline import driver
+
+    result = driver.regen(Path(args.dataset), args.shard, _build_options(args))
+    _print_build(result)
+    return EXIT_PROBLEMS if result.summary.failed else EXIT_OK
+
+
+def _cmd_plan(args: argparse.Namespace) -> int:
+    _needs_build_extra("plan")
+    from pipeline.planning import plan_build
+    from pipeline.workflow import load_workflow
+
+    wf = load_workflow(args.workflow, args.overrides)
+    plans = plan_build(wf, _dataset_folder(args, wf))
+    words = {"up_to_date": "up to date", "build": "build", "relabel": "relabel", "remove": "remove"}
+    for p in plans:
+        print(f"{p.shard_id:<28} {words[p.action]:<11} {p.reason}".rstrip())
+    counts = Counter(p.action for p in plans)
+    print(", ".join(f"{words[a]}: {counts[a]}" for a in words if counts[a]), file=sys.stderr)
+    changes = sum(n for a, n in counts.items() if a != "up_to_date")
+    return EXIT_PROBLEMS if args.check and changes else EXIT_OK
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    _needs_build_extra("report")
+    from pipeline import report
+
+    return report.cmd_report(args)
+
+
+def _cmd_show(args: argparse.Namespace) -> int:
+    _needs_build_extra("show")
+    from pipeline import report
+
+    return report.cmd_show(args)
+
+
+COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
+    "build": _cmd_build,
+    "plan": _cmd_plan,
+    "regen": _cmd_regen,
     "validate": _cmd_validate,
-    "report": _cmd_report_like,
-    "show": _cmd_report_like,
+    "report": _cmd_report,
+    "show": _cmd_show,
 }
 
 
@@ -166,8 +239,6 @@ def _on_sigterm(signum: int, frame) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from storage.atomic import fault_group
-
     args = build_parser().parse_args(argv)
     _configure_logging(args)
     fault_group()

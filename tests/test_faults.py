@@ -2,7 +2,7 @@
 Dask worker, a failing write (RLIMIT_FSIZE: writes past the limit fail with EFBIG), and a second build on
 the same folder; damaged shards are caught by `validate` (every damage kind, shards of 1 to 4200
 samples) and by the reader; stored data holds nothing pickled; the cluster listens on 127.0.0.1 only and
-admits only its own build (per-build TLS); a TLS scheduler is reachable through the driver's `_client`.
+admits only its own build (per-build TLS); a TLS scheduler is reachable through the driver's `dask_client`.
 A kill at every write point (ALLOCGEN_FAULT_AT) of a relabel and of a fresh build leaves a valid folder;
 `validate` and the reader during a relabel see one generation; SIGTERM stops a build like Ctrl-C.
 
@@ -11,7 +11,6 @@ Every build runs the real CLI in a subprocess on a real LocalCluster; one refere
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import fcntl
 import io
@@ -32,7 +31,7 @@ import numpy as np
 import psutil
 import pytest
 
-from pipeline.build import FolderLock
+from pipeline.landing import FolderLock
 from pipeline.cli import main as cli_main
 from storage.manifest import Manifest
 from storage.shard import sha256_file
@@ -320,7 +319,7 @@ def test_stale_lock_of_a_killed_build_is_taken_over(tmp_path: Path) -> None:
     folder = tmp_path / "stale"
     folder.mkdir()  # builds lock a dataset folder that exists (ensure_dataset_folder makes it first)
     holder = subprocess.Popen(
-        [PY, "-c", "import sys, time; from pathlib import Path; from pipeline.build import FolderLock\n"
+        [PY, "-c", "import sys, time; from pathlib import Path; from pipeline.landing import FolderLock\n"
          "with FolderLock(Path(sys.argv[1])):\n    print('locked', flush=True); time.sleep(120)", str(folder)],
         cwd=REPO, stdout=subprocess.PIPE, text=True)
     assert holder.stdout.readline().strip() == "locked"
@@ -936,10 +935,9 @@ def test_local_cluster_refuses_clients_without_its_credentials() -> None:
     and the dashboard answers; a client without them (TCP, TLS with no or other credentials) is refused."""
     import urllib.request
 
-    from pipeline.build import _client
+    from pipeline.driver import ClusterOptions, dask_client
 
-    args = argparse.Namespace(scheduler=None, workers=1, tls_ca_file=None, tls_cert=None, tls_key=None)
-    client, cluster = _client(args)
+    client, cluster = dask_client(ClusterOptions(workers=1))
     try:
         address = cluster.scheduler_address
         assert address.startswith("tls://127.0.0.1:"), address

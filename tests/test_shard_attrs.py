@@ -11,7 +11,7 @@ import h5py
 import numpy as np
 import pytest
 
-from pipeline.build import _shard_meta
+from pipeline.worker import _shard_meta
 from pipeline.config import LabelConfig
 from pipeline.keys import stage_keys
 from pipeline.workflow import load_workflow

@@ -1,0 +1,212 @@
+"""Landing shards in a dataset folder: the folder's lock, its manifest as the driver keeps it, and making a
+new folder a dataset. Every change is atomic, so a build killed at any moment leaves a valid folder.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import re
+import uuid
+from pathlib import Path
+
+from pipeline.config import Workflow
+from pipeline.planning import ShardPlan
+from pipeline.shardwork import plan_shards
+from pipeline.worker import ShardOutcome
+from pipeline.workflow import ConfigError, workflow_to_dict
+from storage.atomic import fault_point, is_temp, remove_stale_temps
+from storage.manifest import Manifest, read_manifest_json
+from storage.paths import ManifestError, shard_path
+
+
+class FolderLock:
+    """An exclusive flock on DIR/.lock: a second build is refused; a killed build's lock dies with it (the file
+    stays and is taken over); a build that ends any other way removes the file."""
+
+    def __init__(self, folder: Path):
+        self.path = folder / ".lock"
+        self.fh = None
+
+    def __enter__(self) -> "FolderLock":
+        while True:
+            try:  # never through a symlink: the pid would be written to whatever it points at
+                fh = os.fdopen(os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644), "r+")
+            except OSError as exc:
+                raise ConfigError(f"{self.path}: cannot open the lock file ({exc.strerror}; a symlink?)") from None
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                fh.seek(0)
+                holder = fh.read().strip() or "unknown"
+                fh.close()
+                raise ConfigError(f"{self.path.parent}: in use by another build (pid {holder}); wait for it or stop it") from None
+            try:  # the holder we waited on may have removed the file we opened: lock the one at the path
+                same = os.stat(self.path).st_ino == os.fstat(fh.fileno()).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            fh.close()
+        self.fh = fh
+        fh.seek(0)
+        fh.truncate()
+        fh.write(str(os.getpid()))
+        fh.flush()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.path.unlink(missing_ok=True)  # while still holding the lock: nobody else can hold this file
+        fcntl.flock(self.fh, fcntl.LOCK_UN)
+        self.fh.close()
+
+
+class ManifestKeeper:
+    """The driver's side of the manifest: every change is saved atomically, and a shard file is created or
+    deleted only while the saved manifest lists it under `staging` (the same replace that stops listing a
+    shard stages its file), so a build killed at any moment leaves a valid folder. Only files the manifest
+    names, all through `storage.paths`, and the build's own temporary files are ever deleted."""
+
+    def __init__(self, folder: Path, wf: Workflow):
+        self.folder = folder
+        exists = (folder / "manifest.json").exists()
+        self.manifest = Manifest.load(folder) if exists else Manifest(name=wf.name)
+        self.manifest.workflow = workflow_to_dict(wf)
+        self.order = {spec.shard_id: i for i, spec in enumerate(plan_shards(wf))}
+
+    def save(self) -> None:
+        self.manifest.save(self.folder)
+
+    def _delete(self, rel: str) -> None:
+        shard_path(self.folder, rel).unlink(missing_ok=True)
+        fault_point("unlink:done")
+
+    def _listed(self, rel: str) -> bool:
+        return any(s["path"] == rel for s in self.manifest.shards)
+
+    def recover(self) -> None:
+        """Delete what a killed build was creating or deleting (staged, unlisted) and its temporary files.
+        They stay staged in the saved manifest until the next save (which the caller makes)."""
+        remove_stale_temps(self.folder / "shards")
+        for rel in self.manifest.staging:
+            if not self._listed(rel):
+                self._delete(rel)
+        self.manifest.staging = []
+
+    def mark_stale(self, shard_ids: list[str]) -> None:
+        """Mark the listed shards this build replaces (saved with the next stage()): until each lands anew its
+        settings may be the earlier build's, which validate then does not compare with the others'."""
+        for sid in shard_ids:
+            entry = self.manifest.shard(sid)
+            if entry is not None:
+                entry["stale"] = True
+
+    def stage(self, rels: list[str]) -> None:
+        self.manifest.staging = sorted(set(self.manifest.staging) | set(rels))
+        self.save()
+
+    def _unstage(self, rel: str | None) -> None:  # the caller saves
+        self.manifest.staging = [r for r in self.manifest.staging if r != rel]
+
+    def _unlist(self, rel: str | None) -> bool:
+        """Stage a file that no longer has an entry (the caller saves, then deletes it); False if still listed."""
+        if not rel or self._listed(rel):
+            return False
+        self.manifest.staging = sorted(set(self.manifest.staging) | {rel})
+        return True
+
+    def land(self, outcome: ShardOutcome) -> None:
+        """List a finished shard; the file it replaces is staged in the same save, then deleted."""
+        entry = {"id": outcome.shard_id, "path": outcome.path, "n_samples": outcome.n_samples, "n_rejects": outcome.n_rejects,
+                 "sha256": outcome.sha256, "bytes": outcome.bytes, "keys": outcome.keys, "tiles": outcome.tiles,
+                 "sources": [outcome.source], "rejects": dict(outcome.rejects), "seconds": outcome.seconds}
+        old = self.manifest.shard(entry["id"])
+        self.manifest.upsert_shard(entry)
+        self.manifest.shards.sort(key=lambda e: self.order.get(e["id"], len(self.order)))  # workflow order, not finish order
+        self._unstage(entry["path"])
+        self.manifest.clear_failed(outcome.source, entry["id"])
+        retire = old is not None and old["path"] != entry["path"] and self._unlist(old["path"])
+        self.save()
+        if retire:
+            self._delete(old["path"])
+
+    def fail(self, plan: ShardPlan, error: str) -> None:
+        self.manifest.add_failed(plan.spec.source.name if plan.spec else plan.shard_id, error, shard=plan.shard_id)
+        self._unstage(plan.dest)
+        self.save()
+
+    def remove(self, shard_id: str) -> None:
+        """Drop a shard's entry and stage its file in one save, then delete the file."""
+        entry = self.manifest.remove_shard(shard_id)
+        if entry and self._unlist(entry["path"]):
+            self.save()
+            self._delete(entry["path"])
+
+    def finish(self, delete_unfinished: bool) -> None:
+        """Unstage the files this build deleted; files of shards that did not finish are deleted first when
+        nothing can still write them (`delete_unfinished`), else they stay staged for the next build."""
+        if delete_unfinished:
+            for rel in self.manifest.staging:
+                if not self._listed(rel) and os.path.lexists(shard_path(self.folder, rel)):
+                    self._delete(rel)
+        keep = [rel for rel in self.manifest.staging if not self._listed(rel) and shard_path(self.folder, rel).exists()]
+        if keep != self.manifest.staging:
+            self.manifest.staging = keep
+            self.save()
+
+
+def _remove_stale_new_folders(folder: Path) -> None:
+    """Delete the half-made `.NAME.new-PID-HEX` folders (an empty manifest at most) of builds killed while
+    creating `folder`: the build's own temporary names, and only those whose process is gone."""
+    pattern = re.compile(rf"^\.{re.escape(folder.name)}\.new-(\d+)-[0-9a-f]{{6}}$")
+    for p in folder.parent.iterdir():
+        m = pattern.match(p.name)
+        if not m or p.is_symlink() or not p.is_dir():
+            continue
+        try:
+            os.kill(int(m.group(1)), 0)
+            continue  # its build still runs
+        except ProcessLookupError:
+            pass
+        except PermissionError:
+            continue
+        inside = list(p.iterdir())
+        if all(q.is_file() and not q.is_symlink() and (q.name == "manifest.json" or is_temp(q)) for q in inside):
+            for q in inside:
+                q.unlink()
+            p.rmdir()
+
+
+def ensure_dataset_folder(folder: Path, wf: Workflow) -> None:
+    """Make `folder` a dataset (an empty manifest) before anything else is written into it. A new folder is
+    made complete under a hidden temporary name and renamed, so no moment leaves a folder without manifest.
+    A folder that holds anything but is not an allocgen dataset is refused, never adopted: the build would
+    treat its files as its own."""
+    if folder.exists() and not folder.is_dir():
+        raise ConfigError(f"{folder}: exists and is not a folder")
+    if (folder / "manifest.json").exists() or (folder / "manifest.json").is_symlink():
+        try:
+            d = read_manifest_json(folder)
+        except (ManifestError, OSError):
+            d = {}
+        if not ("schema_version" in d and isinstance(d.get("shards"), list)):
+            raise ConfigError(f"{folder / 'manifest.json'}: not an allocgen dataset manifest; choose another --out")
+        return
+    empty = Manifest(name=wf.name, workflow=workflow_to_dict(wf))
+    if folder.exists():
+        if any(folder.iterdir()):
+            raise ConfigError(f"{folder}: not empty and not an allocgen dataset (no manifest.json); "
+                              f"choose a new or empty --out")
+        empty.save(folder)
+        return
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    _remove_stale_new_folders(folder)
+    tmp = folder.parent / f".{folder.name}.new-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+    tmp.mkdir()
+    empty.save(tmp)
+    try:
+        os.rename(tmp, folder)
+        fault_point("dataset:renamed")
+    except OSError:  # another build created it meanwhile: use theirs
+        (tmp / "manifest.json").unlink()
+        tmp.rmdir()

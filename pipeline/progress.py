@@ -1,0 +1,136 @@
+"""What a build tells its user: the live progress line while shards finish, and the summary at the end."""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TextIO
+
+from pipeline.records import STAGES
+from pipeline.worker import ShardOutcome
+
+
+@dataclass
+class SourceTally:
+    """One source's share of a build: its samples, rejects by code, and one example detail per code."""
+
+    samples: int = 0
+    rejects: Counter = field(default_factory=Counter)
+    examples: dict[str, str] = field(default_factory=dict)
+
+
+@dataclass
+class BuildSummary:
+    """Totals over the shards a build ran (finished and failed)."""
+
+    samples: int = 0
+    rejects: Counter = field(default_factory=Counter)  # "stage:code" -> count
+    seconds: Counter = field(default_factory=Counter)  # stage -> seconds
+    entered: Counter = field(default_factory=Counter)  # stage -> items that entered it
+    environments: Counter = field(default_factory=Counter)  # environment -> tiles
+    failed: list[ShardOutcome] = field(default_factory=list)
+    warnings: dict[str, dict[str, None]] = field(default_factory=dict)  # source -> warnings, once each, in order
+    by_source: dict[str, SourceTally] = field(default_factory=dict)
+
+    def add(self, outcome: ShardOutcome) -> bool:
+        """Count one shard's outcome; True if it is the first failure of its source with this error."""
+        for w in outcome.warnings:
+            self.warnings.setdefault(outcome.source, {}).setdefault(w, None)
+        per = self.by_source.setdefault(outcome.source, SourceTally())
+        if outcome.error is not None:
+            first = not any(f.source == outcome.source and f.error == outcome.error for f in self.failed)
+            self.failed.append(outcome)
+            return first
+        self.samples += outcome.n_samples
+        self.rejects.update(outcome.rejects)
+        self.seconds.update(outcome.seconds)
+        self.entered.update(outcome.entered)
+        self.environments.update(outcome.environments)
+        per.samples += outcome.n_samples
+        per.rejects.update(outcome.rejects)
+        per.examples.update(outcome.reject_examples)
+        return False
+
+
+class Progress:
+    """A live line on a TTY, plain periodic lines otherwise."""
+
+    def __init__(self, total: int, stream: TextIO | None = None, quiet: bool = False):
+        stream = stream or sys.stderr  # looked up per build: a default bound at import outlives a replaced stderr
+        self.total, self.done, self.samples, self.stream, self.quiet = total, 0, 0, stream, quiet
+        self.rejects: Counter = Counter()
+        self.t0 = time.monotonic()
+        self.last = 0.0
+        self.tty = stream.isatty()
+
+    def update(self, outcome: ShardOutcome) -> None:
+        self.done += 1
+        self.samples += outcome.n_samples
+        for key, n in outcome.rejects.items():
+            self.rejects[key.split(":")[0]] += n
+        now = time.monotonic()
+        if self.quiet:
+            return
+        if self.tty or now - self.last > 10 or self.done == self.total:
+            self.last = now
+            elapsed = now - self.t0
+            rate = self.samples / elapsed if elapsed > 0 else 0.0
+            eta = elapsed / self.done * (self.total - self.done) if self.done else 0.0
+            rej = " ".join(f"{s}={self.rejects[s]}" for s in STAGES if self.rejects[s])
+            line = (f"shards {self.done}/{self.total}  samples {self.samples}  {rate:.1f} samples/s  "
+                    f"ETA {eta:.0f}s  rejects: {rej or 'none'}")
+            if self.tty:
+                self.stream.write("\r" + line.ljust(100) + ("\n" if self.done == self.total else ""))
+            else:
+                self.stream.write(line + "\n")
+            self.stream.flush()
+
+
+def summary_lines(summary: BuildSummary, folder: Path, seconds: float, until: str) -> list[str]:
+    """The end-of-build summary: samples, time per stage, rejects, environments, warnings, failures."""
+    lines = [f"built {summary.samples} samples in {seconds:.1f}s"
+             + (f" (stopped after {until}; nothing written)" if until != "labels" else f" into {folder}")]
+    for stage in STAGES:
+        n = summary.entered.get(stage, 0)
+        if n:
+            per = summary.seconds[stage] / n * 1000
+            lines.append(f"  {stage:<10} {n:>7} in   {per:8.2f} ms each")
+    if summary.rejects:
+        lines.append("  rejects by stage and reason:")
+        for key, n in sorted(summary.rejects.items()):
+            lines.append(f"    {key:<40} {n}")
+    if summary.environments:
+        lines.append("  tiles by environment: " + ", ".join(f"{k}={v}" for k, v in sorted(summary.environments.items())))
+    for source, warnings in summary.warnings.items():
+        for w in warnings:
+            lines.append(f"  WARNING source {source}: {w}")
+    groups: dict[tuple[str, str], list[str]] = {}
+    for failure in summary.failed:  # one line per source and error, not one per shard
+        groups.setdefault((failure.source, failure.error or ""), []).append(failure.shard_id)
+    for (source, error), ids in groups.items():
+        ids = sorted(ids)  # finish order is the scheduler's
+        more = f" (and {len(ids) - 1} more shards of source {source})" if len(ids) > 1 else ""
+        lines.append(f"  FAILED shard {ids[0]}: {error}{more}")
+    return lines
+
+
+def no_samples_lines(summary: BuildSummary) -> list[str]:
+    """Why a build produced no sample, one line per source: its failure, or its rejects by code with an example."""
+    lines = []
+    failed = {f.source: f.error for f in summary.failed}
+    for source in sorted(set(summary.by_source) | set(failed)):
+        if source in failed:
+            lines.append(f"  source {source}: unreadable: {failed[source]}")
+            continue
+        per = summary.by_source[source]
+        if per.rejects:
+            top = per.rejects.most_common(3)
+            why = "; ".join(f"{n} x {key}" + (f" (e.g. {per.examples[key]})" if key in per.examples else "")
+                            for key, n in top)
+            lines.append(f"  source {source}: 0 samples: {why}")
+        else:
+            lines.append(f"  source {source}: 0 samples")
+    return lines
