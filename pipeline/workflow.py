@@ -1,13 +1,16 @@
 """Workflow files: YAML checked against `schemas/workflow.schema.json`, loaded into `pipeline.config` records.
 
 Errors are one line naming the file, the line and the dotted key, e.g.
-`workflows/demo.yaml:14: label.v_max: -1 is less than or equal to the minimum of 0`.
+`workflows/demo.yaml:14: label.v_max: -1 is less than or equal to the minimum of 0`; a key written by
+`--set` is named by that option instead (`--set label.vmax=2: label.vmax: unknown key; did you mean
+label.v_max?`).
 """
 
 from __future__ import annotations
 
 import copy
 import dataclasses
+import difflib
 import json
 import math
 import os
@@ -18,6 +21,11 @@ from pathlib import Path
 from typing import Any
 
 import jsonschema
+
+try:  # PyYAML is in the build extra: a base install reads and validates shards (workflow_from_dict) without it
+    import yaml
+except ImportError:  # pragma: no cover - exercised by tests/test_packaging.py's base environment
+    yaml = None  # type: ignore[assignment]
 
 from pipeline.config import (
     CorridorConfig,
@@ -57,8 +65,6 @@ def workflow_schema() -> dict[str, Any]:
 def _key_lines(node: yaml.Node, label: str, prefix: tuple = ()) -> dict[tuple, int]:
     """Map each key path in a composed YAML tree to its 1-based line; a repeated key is an error
     (YAML would silently keep the last one)."""
-    import yaml  # PyYAML is a build dependency: reading and validating shards needs none
-
     lines: dict[tuple, int] = {prefix: node.start_mark.line + 1}
     if isinstance(node, yaml.MappingNode):
         for key_node, value_node in node.value:
@@ -85,8 +91,6 @@ MAX_YAML_NODES = 100_000  # values after alias expansion: a workflow has hundred
 def _check_node_graph(root: yaml.Node, label: str, with_line: bool = True) -> None:
     """Refuse a composed YAML tree that is recursive (an alias inside its own anchor), nested too deeply or
     that expands to too many values through aliases: everything after parsing walks the expanded tree."""
-    import yaml
-
     sizes: dict[int, int] = {}  # node id -> number of values it expands to (aliases share one node)
     on_path: set[int] = set()
     stack: list[tuple[yaml.Node, int, bool]] = [(root, 1, False)]
@@ -117,8 +121,7 @@ def _check_node_graph(root: yaml.Node, label: str, with_line: bool = True) -> No
 def _safe_yaml(text: str, label: str, with_line: bool = True) -> tuple[Any, yaml.Node | None]:
     """Parse YAML text into (data, composed tree), refusing recursion, excessive depth and alias bombs
     before anything expands them; yaml errors propagate."""
-    import yaml
-
+    _need_yaml(label)
     try:
         node = yaml.compose(text, Loader=yaml.SafeLoader)
     except RecursionError:  # PyYAML's composer recurses per nesting level
@@ -133,9 +136,13 @@ def _safe_yaml(text: str, label: str, with_line: bool = True) -> tuple[Any, yaml
         loader.dispose()
 
 
-def _parse_yaml(text: str, label: str) -> tuple[Any, dict[tuple, int]]:
-    import yaml
+def _need_yaml(label: str) -> None:
+    if yaml is None:
+        raise ConfigError(f"{label}: reading YAML needs PyYAML: pip install 'allocgen[build]'")
 
+
+def _parse_yaml(text: str, label: str) -> tuple[Any, dict[tuple, int]]:
+    _need_yaml(label)
     try:
         data, node = _safe_yaml(text, label)
     except yaml.MarkedYAMLError as exc:
@@ -147,10 +154,10 @@ def _parse_yaml(text: str, label: str) -> tuple[Any, dict[tuple, int]]:
     return data, (_key_lines(node, label) if node is not None else {})
 
 
-def apply_override(data: dict[str, Any], assignment: str) -> None:
-    """Apply one `--set dotted.key=value` (value parsed as YAML) to the raw workflow dict."""
-    import yaml
-
+def apply_override(data: dict[str, Any], assignment: str) -> tuple:
+    """Apply one `--set dotted.key=value` (value parsed as YAML) to the raw workflow dict; list items by
+    index (`sources.0.n_tiles=5`). Returns the key path it replaced or created (its outermost new mapping)."""
+    _need_yaml(f"--set {assignment}")
     key, sep, raw = assignment.partition("=")
     if not sep or not key:
         raise ConfigError(f"--set {assignment}: expected dotted.key=value")
@@ -160,12 +167,17 @@ def apply_override(data: dict[str, Any], assignment: str) -> None:
         raise ConfigError(f"--set {key}: value {raw[:80]!r} is not valid YAML") from None
     parts: list[str | int] = [int(p) if p.isdigit() else p for p in key.split(".")]
     target: Any = data
+    created: tuple | None = None  # the first mapping this assignment had to create
     for i, part in enumerate(parts[:-1]):
         try:
             target = target[part]
         except (KeyError, IndexError, TypeError):
             if isinstance(target, dict) and isinstance(part, str):
+                created = created or tuple(parts[: i + 1])
                 target = target.setdefault(part, {})
+            elif isinstance(target, list):
+                raise ConfigError(f"--set {key}: no item {part} in {_dotted(tuple(parts[:i]))} "
+                                  f"(items 0..{len(target) - 1})") from None
             else:
                 raise ConfigError(f"--set {key}: {_dotted(tuple(parts[: i + 1]))} does not exist") from None
     last = parts[-1]
@@ -177,9 +189,10 @@ def apply_override(data: dict[str, Any], assignment: str) -> None:
         target[str(last)] = value
     else:
         raise ConfigError(f"--set {key}: {_dotted(tuple(parts[:-1]))} is not a mapping")
+    return created or tuple(parts[:-1]) + ((str(last),) if isinstance(target, dict) else (last,))
 
 
-def _first_error(data: Any, lines: dict[tuple, int], label: str) -> str | None:
+def _first_error(data: Any, lines: dict[tuple, int | str], label: str) -> str | None:
     validator = jsonschema.Draft202012Validator(workflow_schema())
     errors = sorted(validator.iter_errors(data), key=lambda e: (len(e.absolute_path), list(map(str, e.absolute_path))))
     if not errors:
@@ -192,16 +205,20 @@ def _first_error(data: Any, lines: dict[tuple, int], label: str) -> str | None:
     if err.validator == "additionalProperties":
         extra = sorted(set(err.instance) - set(err.schema.get("properties", {})))
         if extra:
+            known = sorted(err.schema.get("properties", {}))
+            close = difflib.get_close_matches(str(extra[0]), known, n=1, cutoff=0.6)
+            hint = f"; did you mean {_dotted(path + (close[0],))}?" if close else f" (known: {', '.join(known)})"
             path = path + (extra[0],)
-            msg = f"unknown key {extra[0]!r}"
-            return f"{_where(label, lines, path)}: {_dotted(path)}: {msg}"
+            return f"{_where(label, lines, path)}: {_dotted(path)}: unknown key{hint}"
     return f"{_where(label, lines, path)}: {_dotted(path)}: {err.message}"
 
 
-def _where(label: str, lines: dict[tuple, int], path: tuple) -> str:
+def _where(label: str, lines: dict[tuple, int | str], path: tuple) -> str:
+    """Where the key at `path` was written: FILE:LINE, or the `--set KEY=VALUE` that wrote it."""
     for cut in range(len(path), -1, -1):
         if path[:cut] in lines:
-            return f"{label}:{lines[path[:cut]]}"
+            where = lines[path[:cut]]
+            return where if isinstance(where, str) else f"{label}:{where}"
     return label
 
 
@@ -222,7 +239,7 @@ def _finite_numbers(value: Any, path: tuple = ()) -> tuple | None:
     return None
 
 
-def _check_cross_fields(sections: dict[str, Any], label: str, lines: dict[tuple, int]) -> None:
+def _check_cross_fields(sections: dict[str, Any], label: str, lines: dict[tuple, int | str]) -> None:
     """Constraints between keys that the schema cannot state; caught here so a build never starts on them."""
     size, q = sections["tile"].size, sections["queries"]
     if 2 * q.margin >= min(size):
@@ -253,7 +270,7 @@ def _section(cls: type, values: dict[str, Any]):
 SOURCE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")  # as `sources[].name` in the schema: it names shards and files
 
 
-def _derived_name(entry: dict[str, Any], label: str, lines: dict[tuple, int], i: int) -> str:
+def _derived_name(entry: dict[str, Any], label: str, lines: dict[tuple, int | str], i: int) -> str:
     """The name of a source without `name:`: its file's stem (or its kind), folded to the characters shard ids
     allow ("wald ü (2).pcd" -> "wald_u_2"); a stem with nothing usable left is refused, naming the source."""
     stem = Path(entry["path"]).stem if entry.get("path") else entry["kind"]
@@ -267,7 +284,7 @@ def _derived_name(entry: dict[str, Any], label: str, lines: dict[tuple, int], i:
     return name
 
 
-def _sources(raw: list[dict[str, Any]], label: str, lines: dict[tuple, int], base_dir: str) -> tuple[SourceConfig, ...]:
+def _sources(raw: list[dict[str, Any]], label: str, lines: dict[tuple, int | str], base_dir: str) -> tuple[SourceConfig, ...]:
     out: list[SourceConfig] = []
     seen: set[str] = set()
     for i, entry in enumerate(raw):
@@ -290,7 +307,7 @@ def _sources(raw: list[dict[str, Any]], label: str, lines: dict[tuple, int], bas
     return tuple(out)
 
 
-def workflow_from_dict(data: Any, label: str = "<workflow>", lines: dict[tuple, int] | None = None, base_dir: str = ".") -> Workflow:
+def workflow_from_dict(data: Any, label: str = "<workflow>", lines: dict[tuple, int | str] | None = None, base_dir: str = ".") -> Workflow:
     """Validate a raw workflow mapping and build the `Workflow` record."""
     lines = lines or {}
     if not isinstance(data, dict):
@@ -323,7 +340,10 @@ def load_workflow(path: str | Path, overrides: list[str] | tuple[str, ...] = ())
     for assignment in overrides:
         if not isinstance(data, dict):
             break
-        apply_override(data, assignment)
+        assigned = apply_override(data, assignment)
+        # errors at or under the assigned key name the command line, not the file's (replaced) lines
+        lines = {k: v for k, v in lines.items() if k[: len(assigned)] != assigned}
+        lines[assigned] = f"--set {assignment[:120]}"
     return workflow_from_dict(data, label, lines, base_dir=str(path.resolve().parent))
 
 

@@ -68,11 +68,11 @@ def test_round_trip_through_dict(tmp_path):
     "text, overrides, expected",
     [
         (MINIMAL.replace("v_max: 3", "v_max: -1"), [], r"wf.yaml:7: label.v_max: -1 is less than or equal to the minimum of 0"),
-        (MINIMAL.replace("v_max: 3", "vmax: 3"), [], r"wf.yaml:7: label.vmax: unknown key 'vmax'"),
+        (MINIMAL.replace("v_max: 3", "vmax: 3"), [], r"wf.yaml:7: label.vmax: unknown key; did you mean label.v_max\?"),
         (MINIMAL.replace("n_tiles: 2", "n_tiles: two"), [], r"wf.yaml:5: sources.0.n_tiles: 'two' is not of type 'integer'"),
         (MINIMAL.replace("seed: 1", "seed: .nan"), [], r"wf.yaml:2: seed: NaN and infinity are not allowed"),
         (MINIMAL, ["label.order=fast"], r"label.order: 'fast' is not one of \['jerk', 'snap'\]"),
-        (MINIMAL, ["sources.3.n_tiles=1"], r"--set sources.3.n_tiles: .*"),
+        (MINIMAL, ["sources.3.n_tiles=1"], r"--set sources.3.n_tiles: no item 3 in sources \(items 0..0\)"),
         (MINIMAL, ["novalue"], r"--set novalue: expected dotted.key=value"),
         (MINIMAL.replace("kind: random", "kind: pcd"), [], r"sources.0: 'path' is a required property"),
         ("name: t\nseed: 1\nsources: []\n", [], r"wf.yaml:3: sources: \[\] should be non-empty"),
@@ -86,6 +86,31 @@ def test_errors_name_file_line_and_key(tmp_path, text, overrides, expected):
     with pytest.raises(ConfigError, match=expected) as info:
         load_workflow(write(tmp_path, text), overrides)
     assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize(
+    "overrides, expected",
+    [
+        # the key is named by the command line that wrote it (the file's line 6 is `label:`), with the nearest key
+        (["label.vmax=2"], r"^--set label.vmax=2: label.vmax: unknown key; did you mean label.v_max\?$"),
+        (["lable.v_max=2"], r"^--set lable.v_max=2: lable: unknown key; did you mean label\?$"),
+        (["label.v_max=-1"], r"^--set label.v_max=-1: label.v_max: -1 is less than or equal to the minimum of 0$"),
+        (["label={v_max: -1}"], r"^--set label=\{v_max: -1\}: label.v_max: -1 is less than or equal"),
+        (["sources.0.n_tiles=0"], r"^--set sources.0.n_tiles=0: sources.0.n_tiles: 0 is less than the minimum of 1$"),
+        (["label.w_t=2", "label.wt=1"], r"^--set label.wt=1: label.wt: unknown key; did you mean label.w_t\?$"),
+        (["queries.margin=7"], r"^--set queries.margin=7: queries.margin: 7 m leaves no room"),
+        (["label.zzz=1"], r"^--set label.zzz=1: label.zzz: unknown key \(known: a_max, j_max, "),
+    ],
+)
+def test_set_errors_name_the_command_line_and_the_nearest_key(tmp_path, overrides, expected):
+    """`--set label.vmax=2` was reported at the workflow file's line of `label:` as "unknown key 'vmax'"."""
+    with pytest.raises(ConfigError, match=expected):
+        load_workflow(write(tmp_path, MINIMAL), overrides)
+
+
+def test_set_list_items_by_index(tmp_path):
+    wf = load_workflow(write(tmp_path, MINIMAL), ["sources.0.n_tiles=5", "sources.0.environment=forest"])
+    assert wf.sources[0].n_tiles == 5 and wf.sources[0].environment == "forest"
 
 
 def test_duplicate_source_names(tmp_path):
@@ -108,7 +133,7 @@ def test_shipped_workflows_are_valid(name):
 @pytest.mark.parametrize(
     "options, expected",
     [
-        ("{pilars: [1, 2]}", r"wf.yaml:\d+: sources.0.options.pilars: unknown key 'pilars'"),
+        ("{pilars: [1, 2]}", r"wf.yaml:\d+: sources.0.options.pilars: unknown key; did you mean sources.0.options.pillars\?"),
         ("{density: -3}", r"sources.0.options.density: -3 is less than or equal to the minimum of 0"),
         ("{pillars: [1]}", r"sources.0.options.pillars: \[1\] is too short"),
     ],
