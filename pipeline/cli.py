@@ -1,28 +1,42 @@
-"""The `allocgen` command line: build, plan, regen, validate, report, show.
+"""The `allocgen` command line: build, plan, regen, validate, info, report, show.
 
-Exit codes: 0 ok, 1 problems found in data or failed work, 2 usage or config errors.
+This module owns argparse, the messages and the exit codes (defined here only): 0 ok; 1 the data has
+problems or the work failed; 2 usage or input errors, a folder that is not a dataset included. The driver
+(`pipeline.driver`) takes typed options and returns results or raises `ConfigError`/`UsageError`.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib.util
+import json
 import logging
 import signal
 import sys
 import threading
+import warnings
 from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
+
+from pipeline import __version__
+
 from pipeline.config import Workflow
-from pipeline.workflow import ConfigError, UsageError
+from pipeline.workflow import ConfigError, UsageError, load_workflow
 from storage.atomic import fault_group
-from storage.manifest import Manifest
-from storage.paths import ManifestError
+from storage.manifest import MANIFEST_NAME, Manifest
+from storage.paths import ManifestError, shard_path
+from storage.shard import SCHEMA_VERSION
 from storage.validate import validate_dataset
 
 EXIT_OK, EXIT_PROBLEMS, EXIT_USAGE = 0, 1, 2
+EPILOG = """\
+exit codes: 0 ok; 1 the data has problems or the work failed (validate found problems, a shard failed,
+  plan --check found changes or unreadable sources); 2 usage or input errors (bad option, workflow or
+  --set key, a folder that is not a dataset); 130 Ctrl-C, 143 SIGTERM.
+--set KEY=VALUE: KEY is dotted (label.v_max), list items by index (sources.0.n_tiles=5); VALUE is YAML."""
 log = logging.getLogger("allocgen")
 
 
@@ -63,7 +77,9 @@ def _cluster_options(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="allocgen", description="Build, check and inspect AllocNet time-allocation datasets.")
+    parser = _Parser(prog="allocgen", description="Build, check and inspect AllocNet time-allocation datasets.",
+                     epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"allocgen {__version__} (dataset schema {SCHEMA_VERSION})")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     p = sub.add_parser("build", help="build or update a dataset from a workflow")
@@ -86,6 +102,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("validate", help="check a dataset folder: manifest, checksums, layout, invariants")
     p.add_argument("dataset", help="dataset folder")
+    _common(p)
+
+    p = sub.add_parser("info", help="what a dataset holds: samples by environment and split, settings, keys, size")
+    p.add_argument("dataset", help="dataset folder")
+    p.add_argument("--shards", action="store_true", help="also list every shard with its samples, size and stage keys")
     _common(p)
 
     p = sub.add_parser("report", help="write an HTML report with figures of a dataset")
@@ -112,6 +133,9 @@ def _dataset_dir(text: str) -> Path:
     folder = Path(text)
     if not folder.is_dir():
         raise UsageError(f"{folder}: no such dataset folder")
+    manifest = folder / MANIFEST_NAME
+    if not (manifest.exists() or manifest.is_symlink()):
+        raise UsageError(f"{folder}: no {MANIFEST_NAME}: not a dataset folder")
     return folder
 
 
@@ -126,6 +150,98 @@ def _cmd_validate(args: argparse.Namespace) -> int:
     manifest = Manifest.load(folder)
     print(f"{folder}: ok: {len(manifest.shards)} shard(s), {manifest.n_samples} sample(s)")
     return EXIT_OK
+
+
+def _size(n: float) -> str:
+    for unit in ("B", "kB", "MB", "GB"):
+        if n < 1000 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000
+    return f"{n:.1f} GB"
+
+
+def _counts(values: list[str]) -> str:
+    c = Counter(values)
+    return ", ".join(f"{k} {c[k]}" for k in sorted(c)) or "none"
+
+
+def info_lines(folder: Path) -> tuple[list[str], list[str]]:
+    """`allocgen info`: what a dataset folder holds, read through storage's public API (the manifest, the
+    reader's headers, the splits); (lines, problems that keep a figure from being shown)."""
+    manifest = Manifest.load(folder)
+    wf = manifest.workflow
+    problems: list[str] = []
+    on_disk, missing = (folder / MANIFEST_NAME).stat().st_size, 0
+    for entry in manifest.shards:
+        p = shard_path(folder, entry["path"])
+        try:
+            on_disk += p.stat().st_size
+        except OSError:
+            missing += 1
+    lines = [f"dataset      {folder}  (name {manifest.name}, schema {manifest.schema_version}, created {manifest.created})",
+             f"shards       {len(manifest.shards)}, {manifest.n_samples} samples, "
+             f"{sum(int(e.get('n_rejects', 0)) for e in manifest.shards)} rejects, {_size(on_disk)} on disk"]
+    if missing:
+        problems.append(f"{missing} listed shard file(s) missing: run `allocgen validate {folder}`")
+    # the reader is imported here, not at the top: storage.dataset imports torch when it is installed (seconds),
+    # which no other command needs (storage/__init__.py defers it the same way)
+    from storage.dataset import ShardDataset
+    from storage.splits import PROTOCOLS, SPLIT_NAMES, split_by_tile
+
+    try:
+        ds = ShardDataset(folder)
+    except (ValueError, OSError) as exc:
+        problems.append(f"cannot read the shards: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}")
+        ds = None
+    if ds is not None:
+        envs = np.array(ds.tile_environments, dtype=object)
+        lines.append(f"environments {_counts(list(envs[ds.sample_tiles()]))} (samples); {_counts(list(envs))} (tiles)")
+        for protocol in PROTOCOLS:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # a small dataset warns of sparse environments: the counts say it
+                try:
+                    parts = split_by_tile(ds, protocol=protocol, allow_empty=True)
+                except ValueError as exc:
+                    lines.append(f"split {protocol:<7}n/a ({exc})")
+                    continue
+            text = "; ".join(f"{name} {len(part)} ({_counts(list(envs[part.sample_tiles()]))})"
+                             for name, part in zip(SPLIT_NAMES, parts))
+            lines.append(f"split {protocol:<7}{text}")
+    if wf:
+        lines.append(f"settings     seed {wf.get('seed')}, {len(wf.get('sources', []))} source(s): "
+                     + ", ".join(f"{s.get('name')} ({s.get('kind')}, {s.get('n_tiles')} tiles)" for s in wf.get("sources", [])))
+        for section in ("tile", "queries", "path", "corridor", "label", "shards"):
+            values = wf.get(section)
+            if isinstance(values, dict):
+                lines.append(f"  {section:<10} " + ", ".join(f"{k}={json.dumps(v)}" for k, v in values.items()))
+    stages = [s for e in manifest.shards for s in e.get("keys", {})]
+    if stages:
+        distinct = {st: len({e.get("keys", {}).get(st) for e in manifest.shards}) for st in dict.fromkeys(stages)}
+        stale = sum(1 for e in manifest.shards if e.get("stale"))
+        lines.append("stage keys   " + ", ".join(f"{st} {n} distinct" for st, n in distinct.items())
+                     + (f"; {stale} shard(s) marked stale (an unfinished build)" if stale else ""))
+    if manifest.failed:
+        lines.append(f"failed       {len(manifest.failed)} shard(s) or source(s):")
+        groups: dict[tuple[str, str], int] = Counter((f.get("source", ""), f.get("error", "")) for f in manifest.failed)
+        lines += [f"  source {src} ({n}): {err}" for (src, err), n in groups.items()]
+    else:
+        lines.append("failed       none")
+    return lines, problems
+
+
+def _cmd_info(args: argparse.Namespace) -> int:
+    folder = _dataset_dir(args.dataset)
+    lines, problems = info_lines(folder)
+    for line in lines:
+        print(line)
+    for line in problems:
+        print(f"allocgen info: {folder}: {line}", file=sys.stderr)
+    if args.shards:
+        manifest = Manifest.load(folder)
+        for e in manifest.shards:
+            keys = " ".join(f"{k}={v[:8]}" for k, v in e.get("keys", {}).items())
+            print(f"  {e['id']:<28} {e.get('n_samples', 0):>6} samples {_size(int(e.get('bytes', 0))):>9}  {keys}")
+    return EXIT_PROBLEMS if problems else EXIT_OK
 
 
 # modules of the `build` extra (pyproject.toml); without them build/plan/regen/report/show cannot run
@@ -161,6 +277,12 @@ def _build_options(args: argparse.Namespace, until: str = "labels", keep_going: 
 def _print_build(result) -> None:
     from pipeline.progress import no_samples_lines, summary_lines
 
+    computed = result.planned.get("build", 0) + result.planned.get("relabel", 0)
+    if result.until == "labels" and computed == 0:  # nothing to compute: say so, not "built 0 samples"
+        removed = result.planned.get("remove", 0)
+        print(f"{result.folder}: up to date ({result.n_shards} shards, {result.n_samples} samples)"
+              + (f"; removed {removed} shard(s) no longer in the workflow" if removed else ""))
+        return
     for line in summary_lines(result.summary, result.folder, result.seconds, result.until):
         print(line)
     if result.empty:
@@ -172,7 +294,6 @@ def _print_build(result) -> None:
 def _cmd_build(args: argparse.Namespace) -> int:
     _needs_build_extra("build")
     from pipeline import driver
-    from pipeline.workflow import load_workflow
 
     wf = load_workflow(args.workflow, args.overrides)
     result = driver.build(wf, _dataset_folder(args, wf), _build_options(args, args.until or "labels", args.keep_going))
@@ -189,20 +310,47 @@ def _cmd_regen(args: argparse.Namespace) -> int:
     return EXIT_PROBLEMS if result.summary.failed else EXIT_OK
 
 
+LIST_LIMIT = 12  # shards of one action and reason listed one per line; more are one line with a count
+
+
 def _cmd_plan(args: argparse.Namespace) -> int:
     _needs_build_extra("plan")
-    from pipeline.planning import plan_build
-    from pipeline.workflow import load_workflow
+    from pipeline.planning import overview, plan_build
 
     wf = load_workflow(args.workflow, args.overrides)
-    plans = plan_build(wf, _dataset_folder(args, wf))
+    folder = _dataset_folder(args, wf)
+    plans = plan_build(wf, folder)
+    view = overview(wf, folder, plans)
+    for line in plan_lines(view):
+        print(line)
+    if args.check and view.unreadable:
+        print(f"allocgen plan: {len(view.unreadable)} source(s) cannot be read", file=sys.stderr)
+    return EXIT_PROBLEMS if args.check and (view.changes or view.unreadable) else EXIT_OK
+
+
+def plan_lines(view) -> list[str]:
+    """`allocgen plan`'s output: what it compared against, the changed settings, the shards by action and
+    reason (long groups as one line), each unreadable source once, and the counts."""
     words = {"up_to_date": "up to date", "build": "build", "relabel": "relabel", "remove": "remove"}
-    for p in plans:
-        print(f"{p.shard_id:<28} {words[p.action]:<11} {p.reason}".rstrip())
-    counts = Counter(p.action for p in plans)
-    print(", ".join(f"{words[a]}: {counts[a]}" for a in words if counts[a]), file=sys.stderr)
-    changes = sum(n for a, n in counts.items() if a != "up_to_date")
-    return EXIT_PROBLEMS if args.check and changes else EXIT_OK
+    manifest = view.folder / "manifest.json"
+    lines = [f"plan against {manifest}" if view.has_manifest else f"plan against {view.folder} (no dataset there yet)"]
+    if view.changed_settings:
+        lines.append(f"settings changed since {view.folder} was built:")
+        lines += [f"  {c}" for c in view.changed_settings]
+    for (action, reason), ids in view.groups.items():
+        if len(ids) <= LIST_LIMIT:
+            lines += [f"{i:<28} {words[action]:<11} {reason}".rstrip() for i in ids]
+        else:
+            lines.append(f"{len(ids)} shards ({ids[0]} .. {ids[-1]})".ljust(28) + f" {words[action]:<11} {reason}".rstrip())
+    if view.unreadable:
+        n = sum(k for _, k in view.unreadable.values())
+        lines.append(f"{len(view.unreadable)} source(s) cannot be read ({n} shards would fail):")
+        lines += [f"  source {name} ({k} shards): {error}" for name, (error, k) in view.unreadable.items()]
+    counts = ", ".join(f"{words[a]} {view.counts[a]}" for a in words if view.counts[a])
+    failing = sum(k for _, k in view.unreadable.values())
+    lines.append(f"summary: {counts or 'no shards'}" + (f" ({failing} of them from unreadable sources)" if failing else "")
+                 + ("" if view.changes else f"; {view.folder} is up to date"))
+    return lines
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
@@ -224,6 +372,7 @@ COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
     "plan": _cmd_plan,
     "regen": _cmd_regen,
     "validate": _cmd_validate,
+    "info": _cmd_info,
     "report": _cmd_report,
     "show": _cmd_show,
 }

@@ -79,7 +79,12 @@ def test_build_validates_and_is_up_to_date(workspace, reference, capsys):
         assert list(f["tiles"]["environment"].asstr()[()]) == ["forest"]
     capsys.readouterr()
     assert main(["plan", str(workspace / "wf.yaml"), "--out", str(reference), "--check"]) == 0
-    assert capsys.readouterr().out.count("up to date") == 3
+    out = capsys.readouterr().out
+    assert out.splitlines()[0] == f"plan against {reference / 'manifest.json'}"
+    assert out.splitlines()[-1] == f"summary: up to date 3; {reference} is up to date"
+    # a second build with nothing to do says so (it said "built 0 samples in 3.3s"), and starts no cluster
+    assert build(workspace, "ref") == 0
+    assert capsys.readouterr().out == f"{reference}: up to date (3 shards, {total} samples)\n"
 
 
 def test_same_samples_with_one_worker(workspace, reference):
@@ -92,7 +97,11 @@ def test_label_change_relabels_without_replanning(workspace, reference, capsys):
     shutil.copytree(reference, work)
     capsys.readouterr()
     assert main(["plan", str(workspace / "wf.yaml"), "--out", str(work), "--set", "label.w_t=5", "--check"]) == 1
-    assert capsys.readouterr().out.count("relabel") == 3
+    out = capsys.readouterr().out
+    assert [line.split()[1] for line in out.splitlines() if line.startswith(("sim-", "forest-"))] == ["relabel"] * 3
+    # names what changed since the folder was built, and the folder it compared against
+    assert f"settings changed since {work} was built:\n  label.w_t: 17.5 -> 5.0\n" in out, out
+    assert out.splitlines()[-1] == "summary: relabel 3"
     before = samples_by_shard(work)
     assert build(workspace, "relabel", "--set", "label.w_t=5", "--workers", "1") == 0
     after = samples_by_shard(work)
@@ -122,9 +131,11 @@ def test_changed_and_removed_sources_touch_only_their_shards(workspace, referenc
         fh.write(b"\n")
     capsys.readouterr()
     main(["plan", str(ws / "wf.yaml"), "--out", str(ws / "data")])
-    lines = dict(line.split(None, 1) for line in capsys.readouterr().out.splitlines())
-    assert lines["sim-0000"].startswith("up to date") and lines["sim-0001"].startswith("up to date")
+    out = capsys.readouterr().out
+    lines = dict(line.split(None, 1) for line in out.splitlines() if line.startswith(("sim-", "forest-")))
+    assert list(lines) == ["forest-0000"]  # up-to-date shards are counted, not listed
     assert lines["forest-0000"].startswith("build") and "tiles stage changed" in lines["forest-0000"]
+    assert out.splitlines()[-1] == "summary: up to date 2, build 1"
 
     (ws / "wf.yaml").write_text(WORKFLOW.split("  - kind: pcd")[0] + "queries:\n  per_tile: 3\nshards:\n  tiles_per_shard: 2\n")
     capsys.readouterr()
