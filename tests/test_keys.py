@@ -45,7 +45,7 @@ def test_every_stage_module_is_hashed_into_a_stage_key():
     """A new stage module must be listed in STAGE_MODULES, or its changes would not mark outputs stale."""
     pipeline = Path(__file__).resolve().parent.parent / "pipeline"
     listed = {name for files in STAGE_MODULES.values() for name in files}
-    driver_side = {"__init__.py", "build.py", "cli.py", "config.py", "keys.py", "workflow.py", "records.py",
-                   "report.py", "figures.py", "warmup.py"}
+    driver_side = {"__init__.py", "cli.py", "planning.py", "worker.py", "landing.py", "driver.py", "progress.py",
+                   "config.py", "keys.py", "workflow.py", "records.py", "report.py", "figures.py", "warmup.py"}
     modules = {p.relative_to(pipeline).as_posix() for p in pipeline.rglob("*.py")}
     assert modules - driver_side == listed
