@@ -55,7 +55,8 @@ def _workflow_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("workflow", help="workflow YAML file (see workflows/ and schemas/workflow.schema.json)")
     p.add_argument("--out", help="dataset folder (default: data/<workflow name>)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a workflow key, e.g. --set label.v_max=2 (value parsed as YAML); repeatable")
+                   help="override a workflow key, e.g. --set label.v_max=2; list items by index, "
+                        "e.g. --set sources.0.n_tiles=5 (value parsed as YAML); repeatable")
 
 
 def _positive(text: str) -> int:
