@@ -18,11 +18,11 @@ import warnings
 from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from pipeline import __version__
-
 from pipeline.config import Workflow
 from pipeline.workflow import ConfigError, UsageError, load_workflow
 from storage.atomic import fault_group
@@ -30,6 +30,10 @@ from storage.manifest import MANIFEST_NAME, Manifest
 from storage.paths import ManifestError, shard_path
 from storage.shard import SCHEMA_VERSION
 from storage.validate import validate_dataset
+
+if TYPE_CHECKING:
+    from pipeline.driver import BuildOptions, BuildResult
+    from pipeline.planning import PlanOverview
 
 EXIT_OK, EXIT_PROBLEMS, EXIT_USAGE = 0, 1, 2
 EPILOG = """\
@@ -179,9 +183,9 @@ def info_lines(folder: Path) -> tuple[list[str], list[str]]:
             on_disk += p.stat().st_size
         except OSError:
             missing += 1
+    n_rejects = sum(int(e.get("n_rejects", 0)) for e in manifest.shards)
     lines = [f"dataset      {folder}  (name {manifest.name}, schema {manifest.schema_version}, created {manifest.created})",
-             f"shards       {len(manifest.shards)}, {manifest.n_samples} samples, "
-             f"{sum(int(e.get('n_rejects', 0)) for e in manifest.shards)} rejects, {_size(on_disk)} on disk"]
+             f"shards       {len(manifest.shards)}, {manifest.n_samples} samples, {n_rejects} rejects, {_size(on_disk)} on disk"]
     if missing:
         problems.append(f"{missing} listed shard file(s) missing: run `allocgen validate {folder}`")
     # the reader is imported here, not at the top: storage.dataset imports torch when it is installed (seconds),
@@ -267,7 +271,7 @@ def _dataset_folder(args: argparse.Namespace, wf: Workflow) -> Path:
     return Path(args.out) if args.out else Path("data") / wf.name
 
 
-def _build_options(args: argparse.Namespace, until: str = "labels", keep_going: bool = False):
+def _build_options(args: argparse.Namespace, until: str = "labels", keep_going: bool = False) -> BuildOptions:
     from pipeline.driver import BuildOptions, ClusterOptions
 
     cluster = ClusterOptions(workers=args.workers, scheduler=args.scheduler, tls_ca_file=args.tls_ca_file,
@@ -275,7 +279,7 @@ def _build_options(args: argparse.Namespace, until: str = "labels", keep_going: 
     return BuildOptions(cluster=cluster, until=until, keep_going=keep_going, quiet=args.quiet)
 
 
-def _print_build(result) -> None:
+def _print_build(result: BuildResult) -> None:
     from pipeline.progress import no_samples_lines, summary_lines
 
     computed = result.planned.get("build", 0) + result.planned.get("relabel", 0)
@@ -329,7 +333,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     return EXIT_PROBLEMS if args.check and (view.changes or view.unreadable) else EXIT_OK
 
 
-def plan_lines(view) -> list[str]:
+def plan_lines(view: PlanOverview) -> list[str]:
     """`allocgen plan`'s output: what it compared against, the changed settings, the shards by action and
     reason (long groups as one line), each unreadable source once, and the counts."""
     words = {"up_to_date": "up to date", "build": "build", "relabel": "relabel", "remove": "remove"}

@@ -60,11 +60,6 @@ class BuildResult:
     n_samples: int = 0  # in the dataset afterwards
 
     @property
-    def ran(self) -> int:
-        """Shards computed or removed: 0 means the folder was already up to date."""
-        return sum(n for a, n in self.planned.items() if a != "up_to_date")
-
-    @property
     def empty(self) -> bool:
         """The build ran shards and the dataset ends with no sample at all."""
         return self.until == "labels" and bool(self.summary.by_source) and self.n_samples == 0

@@ -9,6 +9,7 @@ import os
 import re
 import uuid
 from pathlib import Path
+from typing import Self
 
 from pipeline.config import Workflow
 from pipeline.planning import ShardPlan
@@ -28,7 +29,7 @@ class FolderLock:
         self.path = folder / ".lock"
         self.fh = None
 
-    def __enter__(self) -> "FolderLock":
+    def __enter__(self) -> Self:
         while True:
             try:  # never through a symlink: the pid would be written to whatever it points at
                 fh = os.fdopen(os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644), "r+")

@@ -13,12 +13,25 @@ from typing import Any
 
 from pipeline.config import SourceConfig, Workflow
 from pipeline.planning import ShardPlan
-from pipeline.shardwork import Candidate, ShardResult, compute_shard, label_candidates, reject_order
+from pipeline.shardwork import (
+    Candidate,
+    ShardResult,
+    compute_shard,
+    label_candidates,
+    reject_order,
+)
 from pipeline.sources import MapCloud, SourceError, load_source
 from pipeline.tiles import map_tile_warnings
 from pipeline.workflow import workflow_from_dict
 from storage.paths import shard_path
-from storage.shard import ShardMeta, corridor_records, read_shard, reject_records, tile_records, write_shard
+from storage.shard import (
+    ShardMeta,
+    corridor_records,
+    read_shard,
+    reject_records,
+    tile_records,
+    write_shard,
+)
 
 
 @dataclass
