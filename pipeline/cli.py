@@ -320,10 +320,12 @@ LIST_LIMIT = 12  # shards of one action and reason listed one per line; more are
 
 def _cmd_plan(args: argparse.Namespace) -> int:
     _needs_build_extra("plan")
+    from pipeline.landing import dataset_folder_state
     from pipeline.planning import overview, plan_build
 
     wf = load_workflow(args.workflow, args.overrides)
     folder = _dataset_folder(args, wf)
+    dataset_folder_state(folder)  # a folder that build would refuse: the same one-line error, exit 2
     plans = plan_build(wf, folder)
     view = overview(wf, folder, plans)
     for line in plan_lines(view):

@@ -178,11 +178,10 @@ def _remove_stale_new_folders(folder: Path) -> None:
             p.rmdir()
 
 
-def ensure_dataset_folder(folder: Path, wf: Workflow) -> None:
-    """Make `folder` a dataset (an empty manifest) before anything else is written into it. A new folder is
-    made complete under a hidden temporary name and renamed, so no moment leaves a folder without manifest.
-    A folder that holds anything but is not an allocgen dataset is refused, never adopted: the build would
-    treat its files as its own."""
+def dataset_folder_state(folder: Path) -> str:
+    """"dataset" (it holds an allocgen manifest), "empty" or "absent" (a build makes it one); a ConfigError
+    for anything else (a file, a folder of other files, another manifest): it is never adopted, the build
+    would treat its files as its own. `plan` asks the same question, so it refuses what build refuses."""
     if folder.exists() and not folder.is_dir():
         raise ConfigError(f"{folder}: exists and is not a folder")
     if (folder / "manifest.json").exists() or (folder / "manifest.json").is_symlink():
@@ -192,12 +191,24 @@ def ensure_dataset_folder(folder: Path, wf: Workflow) -> None:
             d = {}
         if not ("schema_version" in d and isinstance(d.get("shards"), list)):
             raise ConfigError(f"{folder / 'manifest.json'}: not an allocgen dataset manifest; choose another --out")
-        return
-    empty = Manifest(name=wf.name, workflow=workflow_to_dict(wf))
+        return "dataset"
     if folder.exists():
         if any(folder.iterdir()):
             raise ConfigError(f"{folder}: not empty and not an allocgen dataset (no manifest.json); "
                               f"choose a new or empty --out")
+        return "empty"
+    return "absent"
+
+
+def ensure_dataset_folder(folder: Path, wf: Workflow) -> None:
+    """Make `folder` a dataset (an empty manifest) before anything else is written into it. A new folder is
+    made complete under a hidden temporary name and renamed, so no moment leaves a folder without manifest.
+    A folder that holds anything but is not an allocgen dataset is refused (`dataset_folder_state`)."""
+    state = dataset_folder_state(folder)
+    if state == "dataset":
+        return
+    empty = Manifest(name=wf.name, workflow=workflow_to_dict(wf))
+    if state == "empty":
         empty.save(folder)
         return
     folder.parent.mkdir(parents=True, exist_ok=True)

@@ -91,8 +91,11 @@ def test_exit_codes_on_data(dataset, tmp_path, capsys, monkeypatch) -> None:
     assert run(capsys, "plan", str(tmp_path / "nope.yaml"))[0] == EXIT_USAGE
     wf = tmp_path / "wf.yaml"
     wf.write_text("name: t\nseed: 1\nsources:\n  - kind: random\n    n_tiles: 1\n")
-    rc, _, err = run(capsys, "build", str(wf), "--out", str(tmp_path / "broken"))  # not a dataset manifest
-    assert rc == EXIT_USAGE and "not an allocgen dataset manifest" in err, err
+    for command in ("build", "plan"):  # plan refuses what build refuses (it said "build: 1" for any folder)
+        rc, _, err = run(capsys, command, str(wf), "--out", str(tmp_path / "broken"))  # not a dataset manifest
+        assert rc == EXIT_USAGE and "not an allocgen dataset manifest" in err, err
+        rc, _, err = run(capsys, command, str(wf), "--out", str(tmp_path))  # other files, no manifest
+        assert rc == EXIT_USAGE and "not empty and not an allocgen dataset" in err, err
     assert run(capsys, "plan", str(wf), "--set", "label.vmax=2")[0] == EXIT_USAGE
 
 
