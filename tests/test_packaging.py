@@ -119,6 +119,8 @@ def test_base_install_validates_and_reads_outside_the_source_tree(base_env: dict
     make_dataset(folder, n_shards=2, n_tiles=3, per_tile=4, M_max=5, F_max=16, environments=("sim",))
     r = _run([str(base_env["allocgen"]), "validate", str(folder)], cwd=tmp_path)
     assert r.returncode == 0 and "ok: 2 shard(s), 24 sample(s)" in r.stdout, r.stdout + r.stderr
+    r = _run([str(base_env["allocgen"]), "info", str(folder)], cwd=tmp_path)  # reads through storage only
+    assert r.returncode == 0 and "environments sim 24 (samples)" in r.stdout, r.stdout + r.stderr
     probe = f"""
 import importlib.util, sys
 import numpy as np
