@@ -2,6 +2,9 @@
 
 The field names are the workflow YAML keys; `schemas/workflow.schema.json` mirrors them
 and `pipeline.workflow` loads and validates the YAML into these records.
+
+Part of the neutral core (see `pipeline.records`): frozen dataclasses only, importing nothing but the
+standard library, so storage and every stage may import them.
 """
 
 from __future__ import annotations

@@ -1,4 +1,12 @@
-"""Records passed between stages. Everything is in the tile frame (DESIGN.md), float64 unless noted."""
+"""Records passed between stages. Everything is in the tile frame (right-handed, z up, origin at the tile
+centre: schemas/shard.schema.json `convention_frame`), float64 unless noted.
+
+Part of the neutral core (with `pipeline.config` and `pipeline.stages`): plain dataclasses, no I/O, importing
+nothing of the project and nothing heavier than numpy, so `storage` may build on them without pulling in
+the stages (tests/test_layers.py holds that). They stay at these paths rather than in a `core/` package:
+every stage, the driver and the tests import them from here, and what makes them core is what they import,
+which the test checks, not the folder they sit in.
+"""
 
 from __future__ import annotations
 

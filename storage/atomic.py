@@ -1,4 +1,5 @@
 """Atomic file replacement: write to a temporary name in the same folder, fsync, rename, fsync the folder.
+Also the content hash (`sha256_file`) that manifests record and readers check.
 
 A process killed at any moment leaves either the old file or the new one at the final name, plus at
 most a hidden temporary file (`.<name>.tmp-<pid>-<hex>`) that readers ignore and `remove_stale_temps`
@@ -12,6 +13,7 @@ appends "PID STEP" for every step passed.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import re
 import secrets
@@ -127,3 +129,12 @@ def remove_stale_temps(folder: Path) -> list[Path]:
             p.unlink()
             removed.append(p)
     return removed
+
+
+def sha256_file(path: Path, block: int = 1 << 20) -> str:
+    """Hex SHA-256 of a file's content, read in `block`-byte pieces."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while chunk := fh.read(block):
+            h.update(chunk)
+    return h.hexdigest()

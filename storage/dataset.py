@@ -43,19 +43,19 @@ except ImportError:  # pragma: no cover - exercised by tests/test_packaging.py's
     Dataset = object  # type: ignore[assignment,misc]
     default_collate = None  # type: ignore[assignment]
 
+from storage.atomic import sha256_file
 from storage.paths import read_consistently, safe_shard_path, shards_dir_problem
-from storage.shard import sha256_file
+from storage.schema import load_schema
 from storage.validate import (
-    _check_layout,
-    _finite,
-    _Report,
+    ProblemReport,
+    all_finite,
+    check_layout,
     check_structure,
     clip,
     describe_shard,
     entry_attr_problems,
     layout_signature,
     load_manifest_json,
-    load_schema,
     shared_attrs,
 )
 
@@ -567,7 +567,7 @@ def _open_header(p: Path, rel: str, e: dict[str, Any], verify: str | None, signa
     except OSError as exc:
         raise ShardReadError(clip(f"{rel}: cannot read shard: {exc}")) from None
     with f, _naming(rel):
-        rep = _Report(rel)
+        rep = ProblemReport(rel)
         datasets: dict[str, Any] = {}
         for kind, line in check_structure(f, st.st_size, datasets):
             rep.add(line, kind)
@@ -575,10 +575,10 @@ def _open_header(p: Path, rel: str, e: dict[str, Any], verify: str | None, signa
             desc = describe_shard(f, datasets)
             attrs = desc["attributes"]
             for a, v in attrs.items():
-                if not _finite(v):
+                if not all_finite(v):
                     rep.add(f"attribute {a}: {v} not finite")
             sig = layout_signature(desc)
-            if _check_layout(desc, rep, schema=sig not in signatures) and not rep.lines:
+            if check_layout(desc, rep, schema=sig not in signatures) and not rep.lines:
                 signatures.add(sig)
             for line in entry_attr_problems(e, attrs):
                 rep.add(line)

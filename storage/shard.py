@@ -1,4 +1,5 @@
-"""Sharded HDF5: one file per unit of work holding /tiles, /samples and /rejects (DESIGN.md, schema 1.x).
+"""Sharded HDF5: one file per unit of work holding /tiles, /samples and /rejects (schemas/shard.schema.json, schema 1.x;
+README "The data").
 
 Layout choice (tests/bench/bench_reader.py, 100,000 samples, M_max 10, F_max 50, 400 samples a shard,
 random batches of 256, warm page cache): default `compression="none"`: contiguous uncompressed
@@ -11,7 +12,6 @@ datasets that are trained on, gzip for archiving/transfer.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -21,7 +21,9 @@ import h5py
 import numpy as np
 
 from pipeline.records import Corridor, Label, Query, Reject, Sample, Tile
-from storage.atomic import atomic_path
+from storage.atomic import atomic_path, sha256_file
+from storage.schema import conventions, dataset_docs, jsonable  # noqa: F401 - jsonable: pipeline.report imports it from here
+from storage.validate import validate_shard
 
 SCHEMA_VERSION = "1.0"
 DEFAULT_COMPRESSION = "none"
@@ -85,31 +87,6 @@ class ShardMeta:
 _CASTS = {"str": str, "int": int, "float": float}  # ShardMeta field annotations (strings: postponed evaluation)
 
 
-def dataset_docs(group: str, name: str) -> tuple[str, str]:
-    """(description, units) of /group/name from schemas/shard.schema.json, the one source of truth."""
-    from storage.validate import load_schema  # validate imports this module
-
-    schema = load_schema("shard")
-    props = schema["properties"]["datasets"]["properties"]
-    extra = schema.get("x-extra-fields", {})
-    path = f"/{group}/{name}"
-    spec = props.get(path) or extra.get(path)
-    if spec is None and group == "candidates":  # the label-stage inputs of rejected queries: /samples' fields
-        base = props.get(f"/samples/{name}") or extra.get(f"/samples/{name}")
-        if base is not None:
-            return f"{extra['/candidates/']['description']}: {base['description']}", base["x-units"]
-    if spec is None:
-        return "additional field, not described in schemas/shard.schema.json", "unknown"
-    return spec["description"], spec["x-units"]
-
-
-def conventions() -> dict[str, str]:
-    """The layout conventions written as root attributes (schemas/shard.schema.json x-conventions)."""
-    from storage.validate import load_schema
-
-    return dict(load_schema("shard").get("x-conventions", {}))
-
-
 @dataclass
 class ShardInfo:
     """What the manifest records about a written shard."""
@@ -118,14 +95,6 @@ class ShardInfo:
     sha256: str
     n_rejects: int
     bytes: int
-
-
-def sha256_file(path: Path, block: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while chunk := fh.read(block):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -283,8 +252,6 @@ def write_shard_arrays(
     folder fsynced. On any error (including a failed validation, ShardWriteError) nothing is left at
     `path` and an existing file there is untouched.
     """
-    from storage.validate import validate_shard  # validate imports this module
-
     path = Path(path)
     n_samples = int(len(arrays["samples"]["tile"]))
     with atomic_path(path) as tmp:
@@ -344,27 +311,6 @@ def write_shard(
 
 # ---------------------------------------------------------------------------------------------
 # reading
-
-
-def jsonable(v: Any) -> Any:
-    """numpy / HDF5 values (arrays, scalars, bytes, nested lists and dicts) as plain JSON-able Python."""
-    if isinstance(v, np.ndarray):
-        return [jsonable(x) for x in v.tolist()]
-    if isinstance(v, (np.bool_, bool)):
-        return bool(v)
-    if isinstance(v, np.integer):
-        return int(v)
-    if isinstance(v, np.floating):
-        return float(v)
-    if isinstance(v, bytes):
-        return v.decode("utf-8", "replace")
-    if isinstance(v, (list, tuple)):
-        return [jsonable(x) for x in v]
-    if isinstance(v, dict):
-        return {str(k): jsonable(x) for k, x in v.items()}
-    if v is None or isinstance(v, (int, float, str)):
-        return v
-    return str(v)
 
 
 def _read_attr(v: Any) -> Any:

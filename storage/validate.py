@@ -10,7 +10,6 @@ import json
 import os
 import re
 import stat
-from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -18,13 +17,10 @@ import h5py
 import jsonschema
 import numpy as np
 
-from storage.atomic import is_temp
+from storage.atomic import is_temp, sha256_file
 from storage.paths import manifest_bytes, manifest_path_problems, safe_shard_path
-from storage.shard import jsonable
+from storage.schema import SCHEMA_DIR, jsonable, load_schema  # noqa: F401 - SCHEMA_DIR: pipeline.workflow reads it from here
 
-# schemas/ of the source tree, or storage/schemas/ of an installed wheel (pyproject's package-dir)
-SCHEMA_DIR = next((d for d in (Path(__file__).resolve().parent / "schemas", Path(__file__).resolve().parent.parent / "schemas")
-                   if (d / "shard.schema.json").is_file()), Path(__file__).resolve().parent.parent / "schemas")
 BLOCK_ROWS = 4096  # samples checked per block (bounds memory on big shards)
 MAX_PER_KIND = 5  # lines reported per kind of problem per shard; the rest is summarised
 MAX_LINE = 400  # characters of one problem line (values from a file are claims of any length)
@@ -42,13 +38,7 @@ STAGE_NAMES = ("tiles", "queries", "paths", "corridors", "labels")  # pipeline.r
 ATTR_SYMBOLS = {"N": "n_samples", "M_max": "M_max", "F_max": "F_max", "kappa": "kappa"}
 
 
-@lru_cache(maxsize=None)
-def load_schema(name: str) -> dict[str, Any]:
-    """schemas/<name>.schema.json as a dict ("shard" or "manifest")."""
-    return json.loads((SCHEMA_DIR / f"{name}.schema.json").read_text())
-
-
-class _Report:
+class ProblemReport:
     """Collects problem lines for one file, at most MAX_PER_KIND per kind."""
 
     def __init__(self, name: str) -> None:
@@ -271,7 +261,7 @@ def _schema_validator(name: str) -> jsonschema.Draft202012Validator:
     return v
 
 
-def _check_layout(desc: dict[str, Any], rep: _Report, schema: bool = True) -> bool:
+def check_layout(desc: dict[str, Any], rep: ProblemReport, schema: bool = True) -> bool:
     """Schema validation plus symbolic shapes; True when the layout is sound enough for invariants.
 
     `schema=False` skips the JSON Schema part, for a description with the layout_signature of one that
@@ -341,7 +331,7 @@ def _rows(mask: np.ndarray) -> np.ndarray:
     return np.argwhere(mask)
 
 
-def _check_offsets(rep: _Report, name: str, off: np.ndarray, total: int) -> None:
+def _check_offsets(rep: ProblemReport, name: str, off: np.ndarray, total: int) -> None:
     if len(off) == 0:
         return
     if off[0] != 0:
@@ -353,7 +343,7 @@ def _check_offsets(rep: _Report, name: str, off: np.ndarray, total: int) -> None
         rep.add(f"{name}[-1] = {off[-1]}, expected {total} (rows of the data)")
 
 
-def _check_invariants(f: h5py.File, rep: _Report) -> dict[str, Any]:
+def _check_invariants(f: h5py.File, rep: ProblemReport) -> dict[str, Any]:
     schema = load_schema("shard")
     M_max, F_max, N = int(f.attrs["M_max"]), int(f.attrs["F_max"]), int(f.attrs["n_samples"])
     tiles, samples, rejects = f["tiles"], f["samples"], f["rejects"]
@@ -473,7 +463,7 @@ def _check_invariants(f: h5py.File, rep: _Report) -> dict[str, Any]:
 
 
 def _validate_shard(path: Path, expect_sha256: str | None, name: str) -> tuple[list[str], dict[str, Any]]:
-    rep = _Report(name)
+    rep = ProblemReport(name)
     info: dict[str, Any] = {}
     try:
         st = os.stat(path)
@@ -484,8 +474,6 @@ def _validate_shard(path: Path, expect_sha256: str | None, name: str) -> tuple[l
         rep.add("not a regular file")  # a FIFO or device would block the reader
         return rep.finish(), info
     if expect_sha256 is not None:
-        from storage.shard import sha256_file
-
         try:
             got = sha256_file(path)
             if got != expect_sha256:
@@ -510,9 +498,9 @@ def _validate_shard(path: Path, expect_sha256: str | None, name: str) -> tuple[l
             desc = describe_shard(f, datasets)
             info["attrs"] = desc["attributes"]
             for k, v in desc["attributes"].items():
-                if not _finite(v):
+                if not all_finite(v):
                     rep.add(f"attribute {k}: {v} not finite", "attribute not finite")
-            if _check_layout(desc, rep):
+            if check_layout(desc, rep):
                 info.update(_check_invariants(f, rep))
             else:
                 rep.add("invariants not checked (layout problems above)")
@@ -521,12 +509,12 @@ def _validate_shard(path: Path, expect_sha256: str | None, name: str) -> tuple[l
     return rep.finish(), info
 
 
-def _finite(v: Any) -> bool:
+def all_finite(v: Any) -> bool:
     """No NaN/inf in a JSON-able attribute value (NaN passes every JSON Schema bound)."""
     if isinstance(v, float):
         return bool(np.isfinite(v))
     if isinstance(v, list):
-        return all(_finite(x) for x in v)
+        return all(all_finite(x) for x in v)
     return True
 
 

@@ -15,9 +15,10 @@ import pytest
 import torch
 from torch.utils.data import BatchSampler, DataLoader, RandomSampler
 
+from storage.atomic import sha256_file
 from storage.dataset import SampleBatch, ShardDataset, collate_batch, split_by_tile
 from storage.manifest import Manifest
-from storage.shard import STR_DTYPE, read_shard, sha256_file
+from storage.shard import STR_DTYPE, read_shard
 from synthetic import make_dataset
 
 REPO = Path(__file__).resolve().parent.parent

@@ -11,17 +11,18 @@ import numpy as np
 import pytest
 
 from pipeline.records import Label
+from storage.atomic import sha256_file
 from storage.manifest import Manifest, shard_entry
+from storage.schema import load_schema
 from storage.shard import (
     SCHEMA_VERSION,
     ShardWriteError,
     arrays_to_records,
     read_shard,
-    sha256_file,
     write_shard,
     write_shard_arrays,
 )
-from storage.validate import load_schema, validate_shard
+from storage.validate import validate_shard
 from synthetic import make_records, make_shard_arrays
 
 

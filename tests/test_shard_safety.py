@@ -27,9 +27,10 @@ import numpy as np
 import pytest
 
 from pipeline.cli import main as cli_main
+from storage.atomic import sha256_file
 from storage.dataset import ShardDataset, ShardReadError
 from storage.manifest import Manifest
-from storage.shard import ShardMeta, read_shard, sha256_file, write_shard_arrays
+from storage.shard import ShardMeta, read_shard, write_shard_arrays
 from storage.validate import MAX_LINE
 from synthetic import make_dataset
 

@@ -12,10 +12,9 @@ import h5py
 import numpy as np
 import pytest
 
-import storage.validate as validate_mod
-from storage.atomic import temp_name
+import storage.schema as schema_mod
+from storage.atomic import sha256_file, temp_name
 from storage.manifest import Manifest
-from storage.shard import sha256_file
 from storage.validate import validate_dataset, validate_shard
 from synthetic import make_dataset
 
@@ -294,16 +293,16 @@ def test_clean_compressed_and_temp_files_ignored(gz: Path) -> None:
 def test_validator_reads_the_schema_file(ds: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Changing the schema file changes what is accepted: the layout table is not duplicated in code."""
     schemas = tmp_path / "schemas"
-    shutil.copytree(validate_mod.SCHEMA_DIR, schemas)
+    shutil.copytree(schema_mod.SCHEMA_DIR, schemas)
     doc = json.loads((schemas / "shard.schema.json").read_text())
     doc["properties"]["datasets"]["properties"]["/samples/n_faces"]["properties"]["dtype"]["const"] = "int64"
     (schemas / "shard.schema.json").write_text(json.dumps(doc))
-    monkeypatch.setattr(validate_mod, "SCHEMA_DIR", schemas)
-    validate_mod.load_schema.cache_clear()
+    monkeypatch.setattr(schema_mod, "SCHEMA_DIR", schemas)
+    schema_mod.load_schema.cache_clear()
     try:
         problems = validate_shard(ds / SHARD)
     finally:
-        validate_mod.load_schema.cache_clear()
+        schema_mod.load_schema.cache_clear()
     assert any("/samples/n_faces: dtype int16, expected int64" in p for p in problems), problems
 
 
