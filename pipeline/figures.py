@@ -13,10 +13,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection  # noqa: E402
 
-from pipeline.records import STAGES  # noqa: E402
+from pipeline.stages import STAGE_COLORS, STAGES  # noqa: E402 - colours: the stage table
 
 DPI = 100
-STAGE_COLORS = dict(zip(STAGES, ("#4c72b0", "#dd8452", "#55a868", "#c44e52", "#8172b3")))
 SPLIT_COLORS = ("#4c72b0", "#55a868", "#c44e52", "#8172b3", "#937860")
 AXIS_COLORS = ("#d62728", "#2ca02c", "#1f77b4")  # x, y, z
 MAX_SCATTER = 20000  # points drawn in the scatter (a deterministic subsample beyond)

@@ -13,27 +13,17 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.config import SourceConfig, Workflow
-
-# The code of each stage: its version is a hash of these files, so any change to a stage's code marks its
-# outputs (and everything downstream, through the chained keys) stale. Conservative by design: a stale
-# label is worse than a recomputed one.
-STAGE_MODULES: dict[str, tuple[str, ...]] = {
-    "tiles": ("tiles.py", "sources/__init__.py", "sources/random_maps.py", "sources/pointcloud.py", "sources/rosbag.py",
-              "sources/mesh.py", "sources/las.py", "sources/m3ed.py", "observed.py", "collision.py", "rng.py",
-              "shardwork.py"),
-    "queries": ("queries.py", "collision.py"),
-    "paths": ("paths.py",),
-    "corridors": ("corridors.py", "polytope.py"),
-    "labels": ("labels.py", "minco.py", "trajopt.py", "qp.py", "verify.py"),
-}
+from pipeline.stages import STAGE, STAGE_TABLE
 
 
 @cache
 def code_version(stage: str) -> str:
-    """Hash of the source files of one stage."""
+    """Hash of the source files of one stage (the stage table's `modules`), so any change to a stage's code marks
+    its outputs (and everything downstream, through the chained keys) stale. Conservative by design: a stale
+    label is worse than a recomputed one."""
     root = Path(__file__).resolve().parent
     h = hashlib.sha256()
-    for name in STAGE_MODULES[stage]:
+    for name in STAGE[stage].modules:
         h.update(name.encode() + b"\0" + (root / name).read_bytes())
     return h.hexdigest()[:16]
 
@@ -58,16 +48,23 @@ def source_identity(source: SourceConfig) -> dict[str, Any]:
 
 
 def stage_keys(wf: Workflow, source: SourceConfig, source_hash: str, tile_indices: tuple[int, ...]) -> dict[str, str]:
-    """The key of every stage for one shard's tiles, chained so a change propagates downstream."""
+    """The key of every stage for one shard's tiles, chained so a change propagates downstream.
+
+    Each key hashes the stage's name, code version, the key before it, its workflow section (the stage
+    table's `section`) and what else it reads, below."""
     label = wf.label
     # Rest-to-rest queries do not depend on the labeler's limits or order (the states are zeros past
     # position), so relabeling with new limits reuses them; non-rest start states are drawn within the limits.
     query_limits = (label.kappa, label.v_max, label.a_max) if wf.queries.boundary == "nonrest" else None
+    also: dict[str, Any] = {
+        "tiles": [wf.seed, source_identity(source), source_hash, list(tile_indices)],
+        "queries": query_limits,
+        # The shard layout (compression) is written by the labels step, so a change rewrites the shards.
+        "labels": wf.shards.compression,
+    }
     keys: dict[str, str] = {}
-    keys["tiles"] = digest(["tiles", code_version("tiles"), wf.seed, source_identity(source), source_hash, wf.tile, list(tile_indices)])
-    keys["queries"] = digest(["queries", code_version("queries"), keys["tiles"], wf.queries, query_limits])
-    keys["paths"] = digest(["paths", code_version("paths"), keys["queries"], wf.path])
-    keys["corridors"] = digest(["corridors", code_version("corridors"), keys["paths"], wf.corridor])
-    # The shard layout (compression) is written by the labels step, so a change rewrites the shards.
-    keys["labels"] = digest(["labels", code_version("labels"), keys["corridors"], wf.label, wf.shards.compression])
+    upstream = None
+    for stage in STAGE_TABLE:
+        upstream = keys[stage.name] = digest([stage.name, code_version(stage.name), upstream, stage.settings(wf),
+                                              also.get(stage.name)])
     return keys

@@ -2,7 +2,7 @@
 centre: schemas/shard.schema.json `convention_frame`), float64 unless noted.
 
 Part of the neutral core (with `pipeline.config` and `pipeline.stages`): plain dataclasses, no I/O, importing
-nothing of the project and nothing heavier than numpy, so `storage` may build on them without pulling in
+nothing of the project but the stage table and nothing heavier than numpy, so `storage` may build on them without pulling in
 the stages (tests/test_layers.py holds that). They stay at these paths rather than in a `core/` package:
 every stage, the driver and the tests import them from here, and what makes them core is what they import,
 which the test checks, not the folder they sit in.
@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-STAGES: tuple[str, ...] = ("tiles", "queries", "paths", "corridors", "labels")
+from pipeline.stages import STAGES  # noqa: F401 - the stage names, for the modules that still import them from here
 
 
 @dataclass

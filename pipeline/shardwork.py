@@ -1,5 +1,8 @@
 """The work of one shard, as pure functions of (workflow, shard spec, inputs): tiles -> ... -> labels.
 
+The stages and their functions are the rows of `pipeline.stages.STAGE_TABLE`; this module is the loop that
+feeds each stage's output to the next (tiles per shard, queries per tile, the rest per query).
+
 Every random draw comes from `pipeline.rng.stream(seed, tile id, query, stage)`, so a shard's result
 does not depend on which worker computes it or on what else that worker did before.
 """
@@ -14,9 +17,9 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from pipeline.config import SourceConfig, Workflow
-from pipeline.records import STAGES, Corridor, Query, Reject, Sample, Tile
+from pipeline.records import Corridor, Query, Reject, Sample, Tile
 from pipeline.rng import stream
-
+from pipeline.stages import ERROR_PREFIX, STAGE, STAGES, stages_through
 
 log = logging.getLogger("allocgen.shardwork")
 
@@ -77,23 +80,23 @@ def resize_state(state: np.ndarray, kappa: int) -> np.ndarray:
 
 
 def guarded(stage_call, *args):
-    """A per-query stage call whose unexpected exception becomes a reject reason ("error_<Type>"), so one
-    pathological query costs one counted reject, never its shard's other queries."""
+    """A per-query stage call whose unexpected exception becomes a reject reason (ERROR_PREFIX + its type), so
+    one pathological query costs one counted reject, never its shard's other queries."""
     try:
         return stage_call(*args)
     except Exception as exc:  # noqa: BLE001 - recorded as a reject with the exception's type
         log.warning("%s raised %s: %s", getattr(stage_call, "__name__", "stage"), type(exc).__name__, exc)
-        return f"error_{type(exc).__name__}"
+        return f"{ERROR_PREFIX}{type(exc).__name__}"
 
 
 def corridor_candidates(wf: Workflow, spec: ShardSpec, cloud, until: str = "corridors") -> ShardResult:
     """Stages tiles .. corridors (or fewer, with `until`) for one shard."""
-    from pipeline.corridors import cover_path
-    from pipeline.paths import plan_path
-    from pipeline.queries import sample_queries
-    from pipeline.tiles import make_tiles, tile_collision_model
+    from pipeline.tiles import (
+        tile_collision_model,  # the stage modules load on first use (pipeline.stages)
+    )
 
-    stop = STAGES.index(until)
+    make_tiles, sample_queries, plan_path, cover_path = (STAGE[s].load() for s in ("tiles", "queries", "paths", "corridors"))
+    runs = stages_through(until)
     res = ShardResult()
     size = np.asarray(wf.tile.size, dtype=float)
     label = wf.label
@@ -105,7 +108,7 @@ def corridor_candidates(wf: Workflow, spec: ShardSpec, cloud, until: str = "corr
         res.tiles.extend(tiles)
         res.rejects.extend(rejects)
     res.seconds["tiles"] += time.perf_counter() - t0
-    if stop == 0:
+    if "queries" not in runs:
         return res
 
     for row, tile in enumerate(res.tiles):
@@ -129,7 +132,7 @@ def corridor_candidates(wf: Workflow, spec: ShardSpec, cloud, until: str = "corr
             if isinstance(item, Reject):
                 res.rejects.append(item)
                 continue
-            if stop == 1:
+            if "paths" not in runs:
                 passed += 1
                 continue
             query = item
@@ -140,7 +143,7 @@ def corridor_candidates(wf: Workflow, spec: ShardSpec, cloud, until: str = "corr
             if isinstance(path, str):
                 res.rejects.append(Reject(row, query.index, "paths", path))
                 continue
-            if stop == 2:
+            if "corridors" not in runs:
                 passed += 1
                 continue
             t0 = time.perf_counter()
@@ -163,8 +166,7 @@ def as_stored(a: np.ndarray) -> np.ndarray:
 
 def label_candidates(wf: Workflow, res: ShardResult) -> ShardResult:
     """The labels stage over a shard's candidates; fills `res.samples` and label rejects in place."""
-    from pipeline.labels import label_corridor
-
+    label_corridor = STAGE["labels"].load()
     kappa = wf.label.kappa
     for cand in res.candidates:
         t0 = time.perf_counter()

@@ -8,7 +8,7 @@ validator to verify what it wrote; the validator never imports the writer).
 from __future__ import annotations
 
 import json
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +19,7 @@ SCHEMA_DIR = next((d for d in (Path(__file__).resolve().parent / "schemas", Path
                    if (d / "shard.schema.json").is_file()), Path(__file__).resolve().parent.parent / "schemas")
 
 
-@lru_cache(maxsize=None)
+@cache
 def load_schema(name: str) -> dict[str, Any]:
     """schemas/<name>.schema.json as a dict ("shard", "manifest" or "workflow")."""
     return json.loads((SCHEMA_DIR / f"{name}.schema.json").read_text())

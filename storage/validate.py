@@ -17,6 +17,7 @@ import h5py
 import jsonschema
 import numpy as np
 
+from pipeline.stages import STAGES
 from storage.atomic import is_temp, sha256_file
 from storage.paths import manifest_bytes, manifest_path_problems, safe_shard_path
 from storage.schema import SCHEMA_DIR, jsonable, load_schema  # noqa: F401 - SCHEMA_DIR: pipeline.workflow reads it from here
@@ -34,7 +35,6 @@ ALLOWED_FILTERS = {1: "deflate", 2: "shuffle", 3: "fletcher32", 32000: "lzf"}  #
 PER_SHARD_ATTRS = ("shard_id", "n_samples", "keys")  # root attributes that differ between shards of one build
 TOL_UNIT = 1e-3  # | |n| - 1 |
 TOL_INSIDE = 1e-3  # n.x - b for start/goal [m]
-STAGE_NAMES = ("tiles", "queries", "paths", "corridors", "labels")  # pipeline.records.STAGES (storage stays import-free of it)
 ATTR_SYMBOLS = {"N": "n_samples", "M_max": "M_max", "F_max": "F_max", "kappa": "kappa"}
 
 
@@ -385,8 +385,8 @@ def _check_invariants(f: h5py.File, rep: ProblemReport) -> dict[str, Any]:
     for r in np.flatnonzero(q < -1):
         rep.add(f"/rejects/query row {r}: {q[r]} < -1", "/rejects/query")
     for r, stage in enumerate(rejects["stage"].asstr()[()]):
-        if stage not in STAGE_NAMES:
-            rep.add(f"/rejects/stage row {r}: {stage!r} not one of {list(STAGE_NAMES)}", "/rejects/stage")
+        if stage not in STAGES:
+            rep.add(f"/rejects/stage row {r}: {stage!r} not one of {list(STAGES)}", "/rejects/stage")
     # Everything is in the tile frame (origin at the tile centre): the cheapest check of a frame bug.
     half = np.asarray(f.attrs["tile_size"], np.float64) / 2 + TOL_INSIDE
     for name in ("/tiles/points", "/samples/path_points"):

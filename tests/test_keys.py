@@ -6,8 +6,8 @@ from dataclasses import replace
 from pathlib import Path
 
 from pipeline.config import SourceConfig
-from pipeline.keys import STAGE_MODULES, stage_keys
-from pipeline.records import STAGES
+from pipeline.keys import stage_keys
+from pipeline.stages import STAGE_TABLE, STAGES
 from pipeline.workflow import workflow_from_dict
 
 WF = workflow_from_dict({"name": "k", "seed": 1, "sources": [{"kind": "random", "name": "sim", "n_tiles": 8}]})
@@ -42,10 +42,10 @@ def test_rest_queries_do_not_depend_on_the_labeler():
 
 
 def test_every_stage_module_is_hashed_into_a_stage_key():
-    """A new stage module must be listed in STAGE_MODULES, or its changes would not mark outputs stale."""
+    """A new stage module must be listed in a stage's `modules`, or its changes would not mark outputs stale."""
     pipeline = Path(__file__).resolve().parent.parent / "pipeline"
-    listed = {name for files in STAGE_MODULES.values() for name in files}
-    driver_side = {"__init__.py", "build.py", "cli.py", "config.py", "keys.py", "workflow.py", "records.py",
+    listed = {name for stage in STAGE_TABLE for name in stage.modules}
+    driver_side = {"__init__.py", "build.py", "cli.py", "config.py", "keys.py", "workflow.py", "records.py", "stages.py",
                    "report.py", "figures.py", "warmup.py"}
     modules = {p.relative_to(pipeline).as_posix() for p in pipeline.rglob("*.py")}
     assert modules - driver_side == listed

@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-CORE = ("pipeline.records", "pipeline.config")
+CORE = ("pipeline.records", "pipeline.config", "pipeline.stages")
 
 
 def _module_name(path: Path) -> str:
@@ -36,10 +36,12 @@ def _imports(path: Path) -> set[str]:
     return names
 
 
+PROJECT = {_module_name(p) for pkg in ("pipeline", "storage") for p in (ROOT / pkg).rglob("*.py")}
+
+
 def _graph(packages: tuple[str, ...]) -> dict[str, set[str]]:
     files = {_module_name(p): p for pkg in packages for p in (ROOT / pkg).rglob("*.py")}
-    project = {_module_name(p) for p in ROOT.glob("pipeline/**/*.py")} | {_module_name(p) for p in ROOT.glob("storage/**/*.py")}
-    return {m: {n for n in _imports(p) if n in project and n != m} for m, p in files.items()}
+    return {m: {n for n in _imports(p) if n in PROJECT and n != m} for m, p in files.items()}
 
 
 def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
@@ -88,7 +90,7 @@ def test_storage_has_no_import_cycle() -> None:
 def test_the_core_imports_nothing_of_the_project_but_itself() -> None:
     for name in CORE:
         path = ROOT / (name.replace(".", "/") + ".py")
-        project = {n for n in _imports(path) if n.split(".")[0] in ("pipeline", "storage")}
+        project = _imports(path) & PROJECT
         assert project <= set(CORE), (name, sorted(project - set(CORE)))
 
 
