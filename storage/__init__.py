@@ -1,7 +1,8 @@
 """Everything that touches disk: sharded HDF5 (shard), the manifest, validation and the PyTorch reader.
 
-`storage.ShardDataset` (storage.dataset) and `storage.split_by_tile` (storage.splits) are imported on first use;
-both work without torch (batches are then numpy arrays).
+`storage.ShardDataset` and `storage.collate_batch` (storage.dataset) are imported on first use: that module imports
+torch when it is installed (about 2 s), which `allocgen validate` and the build never need. Both work without torch
+(batches are then numpy arrays).
 """
 
 from storage.manifest import Manifest, shard_entry
@@ -15,6 +16,7 @@ from storage.shard import (
     write_shard,
     write_shard_arrays,
 )
+from storage.splits import split_by_tile, tile_boxes, tile_groups
 from storage.validate import validate_dataset, validate_shard
 
 __all__ = [
@@ -26,6 +28,9 @@ __all__ = [
     "arrays_to_records",
     "read_shard",
     "shard_entry",
+    "split_by_tile",
+    "tile_boxes",
+    "tile_groups",
     "validate_dataset",
     "validate_shard",
     "write_shard",
@@ -35,11 +40,7 @@ __all__ = [
 
 def __getattr__(name: str):
     if name in ("ShardDataset", "collate_batch"):
-        from storage import dataset
+        from storage import dataset  # deliberately lazy: torch (module docstring)
 
         return getattr(dataset, name)
-    if name in ("split_by_tile", "tile_groups", "tile_boxes"):
-        from storage import splits
-
-        return getattr(splits, name)
     raise AttributeError(f"module 'storage' has no attribute {name!r}")

@@ -24,6 +24,7 @@ import contextlib
 import copy
 import mmap
 import os
+import resource
 import stat
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -512,8 +513,6 @@ def _resolve_max_open(value: int | str | None) -> int | None:
     """max_open_shards for this process: "auto" from its open-file limit (soft RLIMIT_NOFILE)."""
     if value != "auto":
         return value  # type: ignore[return-value]
-    import resource
-
     soft = resource.getrlimit(resource.RLIMIT_NOFILE)[0]
     lo, hi = AUTO_OPEN
     return hi if soft == resource.RLIM_INFINITY else min(hi, max(lo, (soft - AUTO_RESERVE) // 2))
