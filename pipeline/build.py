@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.config import SourceConfig, Workflow
-from pipeline.keys import stage_keys
+from pipeline.keys import plan_change, shard_keys
 from pipeline.records import STAGES
 from pipeline.shardwork import (
     Candidate,
@@ -41,10 +41,11 @@ EXIT_OK, EXIT_PROBLEMS = 0, 1  # as in pipeline.cli (which imports this module l
 
 @dataclass
 class ShardPlan:
-    """What a build would do with one shard: up_to_date, missing, stale (relabel or rebuild) or remove."""
+    """What a build would do with one shard: up_to_date, missing, stale (relabel or rebuild),
+    stored in an outdated layout (rewrite) or remove."""
 
     shard_id: str
-    action: str  # up_to_date | build | relabel | remove
+    action: str  # up_to_date | build | relabel | rewrite | remove
     reason: str
     spec: ShardSpec | None = None
     keys: dict[str, str] = field(default_factory=dict)
@@ -75,7 +76,7 @@ def plan_build(wf: Workflow, folder: Path) -> list[ShardPlan]:
         if isinstance(h, Exception):
             plans.append(ShardPlan(spec.shard_id, "build", f"source unreadable: {h}", spec))
             continue
-        keys = stage_keys(wf, src, h, spec.tile_indices)
+        keys = shard_keys(wf, src, h, spec.tile_indices)
         old = listed.get(spec.shard_id)
         if old is None:
             why = "its source failed before" if src.name in failed else "missing"
@@ -84,13 +85,7 @@ def plan_build(wf: Workflow, folder: Path) -> list[ShardPlan]:
         if not shard_path(folder, old["path"]).exists():
             plans.append(ShardPlan(spec.shard_id, "build", "listed file missing", spec, keys, source_hash=h))
             continue
-        changed = [s for s in STAGES if old.get("keys", {}).get(s) != keys[s]]
-        if not changed:
-            action, why = "up_to_date", ""
-        elif changed == ["labels"]:
-            action, why = "relabel", "labels stage changed"
-        else:
-            action, why = "build", f"{changed[0]} stage changed"
+        action, why = plan_change(old.get("keys", {}), keys)
         plans.append(ShardPlan(spec.shard_id, action, why, spec, keys, old_path=old["path"], source_hash=h))
     wanted = {p.shard_id for p in plans}
     for shard_id, entry in listed.items():
@@ -154,13 +149,18 @@ def run_shard(wf_data: dict[str, Any], plan: ShardPlan, folder: str, until: str 
     """Compute one shard and write it atomically to `plan.dest`; return what the manifest needs."""
     from pipeline.sources import SourceError
     from storage.paths import shard_path
-    from storage.shard import write_shard
+    from storage.shard import arrays_to_records, rewrite_shard, write_shard
 
     wf = workflow_from_dict(wf_data)
     spec = plan.spec
     out: dict[str, Any] = {"id": plan.shard_id, "source": spec.source.name, "warnings": []}
     try:
-        if plan.action == "relabel":
+        if plan.action == "rewrite":  # storage settings only: the stored shard in the new layout, nothing recomputed
+            info, data = rewrite_shard(shard_path(Path(folder), plan.old_path), shard_path(Path(folder), plan.dest), plan.keys,
+                                       compression=wf.shards.compression)
+            _, tiles, samples, rejects = arrays_to_records(data)
+            res = ShardResult(tiles=tiles, samples=samples, rejects=rejects)
+        elif plan.action == "relabel":
             res = label_candidates(wf, stored_candidates(shard_path(Path(folder), plan.old_path)))
             res.rejects.sort(key=reject_order)
         else:
@@ -187,8 +187,9 @@ def run_shard(wf_data: dict[str, Any], plan: ShardPlan, folder: str, until: str 
         return out
     labelled = {(s.tile, s.query.index) for s in res.samples}
     unlabelled = [c for c in res.candidates if (c.tile, c.query.index) not in labelled]
-    info = write_shard(shard_path(Path(folder), plan.dest), _shard_meta(wf, plan.shard_id, plan.keys), res.tiles, res.samples,
-                       res.rejects, compression=wf.shards.compression, candidates=unlabelled)
+    if plan.action != "rewrite":
+        info = write_shard(shard_path(Path(folder), plan.dest), _shard_meta(wf, plan.shard_id, plan.keys), res.tiles, res.samples,
+                           res.rejects, compression=wf.shards.compression, candidates=unlabelled)
     out.update(path=plan.dest, sha256=info.sha256, n_rejects=info.n_rejects, bytes=info.bytes, keys=plan.keys,
                tiles=[t.tile_id for t in res.tiles])
     return out
@@ -415,7 +416,7 @@ def _execute(wf: Workflow, folder: Path, plans: list[ShardPlan], args: argparse.
     writing = until == "labels"
     summary: dict[str, Any] = {"samples": 0, "rejects": Counter(), "seconds": Counter(), "failed": [], "entered": Counter(),
                                "environments": Counter(), "warnings": {}, "by_source": {}}
-    todo = [p for p in plans if p.action in ("build", "relabel")]
+    todo = [p for p in plans if p.action in ("build", "relabel", "rewrite")]
     keeper = None
     if writing:
         keeper = ManifestKeeper(folder, wf)  # refuses a manifest naming paths outside DIR/shards
@@ -630,7 +631,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
     wf = load_workflow(args.workflow, args.overrides)
     folder = _dataset_folder(args, wf)
     plans = plan_build(wf, folder)
-    words = {"up_to_date": "up to date", "build": "build", "relabel": "relabel", "remove": "remove"}
+    words = {"up_to_date": "up to date", "build": "build", "relabel": "relabel", "rewrite": "rewrite", "remove": "remove"}
     for p in plans:
         print(f"{p.shard_id:<28} {words[p.action]:<11} {p.reason}".rstrip())
     counts = Counter(p.action for p in plans)

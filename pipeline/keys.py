@@ -1,6 +1,8 @@
 """Stage keys: a hash of a stage's canonical config, its inputs' keys, the source content and the code version.
 
 A shard records the key of every stage that built it; a build reruns exactly the stages whose key changed.
+Storage-only settings (`shards.compression`) are in no stage key: they have their own entry, LAYOUT, beside the
+stage keys, and a change of it alone rewrites the stored shards without recomputing anything (`plan_change`).
 """
 
 from __future__ import annotations
@@ -13,7 +15,9 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.config import SourceConfig, Workflow
-from pipeline.stages import STAGE, STAGE_TABLE
+from pipeline.stages import STAGE, STAGE_TABLE, STAGES
+
+LAYOUT = "layout"  # the shard_keys entry of the storage-only settings
 
 
 @cache
@@ -59,8 +63,6 @@ def stage_keys(wf: Workflow, source: SourceConfig, source_hash: str, tile_indice
     also: dict[str, Any] = {
         "tiles": [wf.seed, source_identity(source), source_hash, list(tile_indices)],
         "queries": query_limits,
-        # The shard layout (compression) is written by the labels step, so a change rewrites the shards.
-        "labels": wf.shards.compression,
     }
     keys: dict[str, str] = {}
     upstream = None
@@ -68,3 +70,26 @@ def stage_keys(wf: Workflow, source: SourceConfig, source_hash: str, tile_indice
         upstream = keys[stage.name] = digest([stage.name, code_version(stage.name), upstream, stage.settings(wf),
                                               also.get(stage.name)])
     return keys
+
+
+def layout_key(wf: Workflow) -> str:
+    """The key of the settings that change how a shard is stored but nothing it holds (compression)."""
+    return digest([LAYOUT, wf.shards.compression])
+
+
+def shard_keys(wf: Workflow, source: SourceConfig, source_hash: str, tile_indices: tuple[int, ...]) -> dict[str, str]:
+    """What a shard records (root attribute and manifest entry `keys`): every stage key, plus LAYOUT."""
+    return stage_keys(wf, source, source_hash, tile_indices) | {LAYOUT: layout_key(wf)}
+
+
+def plan_change(old: dict[str, str], new: dict[str, str]) -> tuple[str, str]:
+    """What a build does with a stored shard built with keys `old` when the workflow now gives `new`: (action,
+    reason), action one of up_to_date | rewrite (same content, new layout) | relabel (labels only) | build."""
+    changed = [s for s in STAGES if old.get(s) != new[s]]
+    if changed == ["labels"]:
+        return "relabel", "labels stage changed"
+    if changed:
+        return "build", f"{changed[0]} stage changed"
+    if old.get(LAYOUT) != new[LAYOUT]:
+        return "rewrite", "storage settings changed (shards.compression)"
+    return "up_to_date", ""

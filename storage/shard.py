@@ -309,6 +309,17 @@ def write_shard(
     return write_shard_arrays(path, meta, arrays, compression=compression, chunk_rows=chunk_rows)
 
 
+def rewrite_shard(src: Path, dest: Path, keys: dict[str, str], compression: str = DEFAULT_COMPRESSION,
+                  chunk_rows: int = DEFAULT_CHUNK_ROWS) -> tuple[ShardInfo, dict[str, Any]]:
+    """The shard `src` written again at `dest` (atomic, verified) in another layout, with stage keys `keys`: every
+    dataset and root attribute keeps its values, nothing is recomputed. Returns the new file's info and what was
+    read (as `read_shard` gives it)."""
+    data = read_shard(src)
+    meta = ShardMeta.from_attrs(data["attrs"])
+    meta.keys = dict(keys)
+    return write_shard_arrays(dest, meta, data, compression=compression, chunk_rows=chunk_rows), data
+
+
 # ---------------------------------------------------------------------------------------------
 # reading
 

@@ -6,7 +6,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from pipeline.config import SourceConfig
-from pipeline.keys import stage_keys
+from pipeline.keys import LAYOUT, plan_change, shard_keys, stage_keys
 from pipeline.stages import STAGE_TABLE, STAGES
 from pipeline.workflow import workflow_from_dict
 
@@ -22,7 +22,8 @@ def test_a_change_invalidates_its_stage_and_everything_after():
     base = stage_keys(WF, SRC, "h", (0, 1))
     assert changed(base, stage_keys(WF, SRC, "h", (0, 1))) == []
     assert changed(base, stage_keys(replace(WF, label=replace(WF.label, w_t=5.0)), SRC, "h", (0, 1))) == ["labels"]
-    assert changed(base, stage_keys(replace(WF, shards=replace(WF.shards, compression="gzip")), SRC, "h", (0, 1))) == ["labels"]
+    # a storage setting is in no stage key (its own entry, LAYOUT: tests/test_rewrite.py)
+    assert changed(base, stage_keys(replace(WF, shards=replace(WF.shards, compression="gzip")), SRC, "h", (0, 1))) == []
     assert changed(base, stage_keys(replace(WF, corridor=replace(WF.corridor, max_faces=30)), SRC, "h", (0, 1))) == ["corridors", "labels"]
     assert changed(base, stage_keys(replace(WF, path=replace(WF.path, range=1.0)), SRC, "h", (0, 1))) == ["paths", "corridors", "labels"]
     assert changed(base, stage_keys(WF, SRC, "other content", (0, 1))) == list(STAGES)
@@ -49,3 +50,14 @@ def test_every_stage_module_is_hashed_into_a_stage_key():
                    "report.py", "figures.py", "warmup.py"}
     modules = {p.relative_to(pipeline).as_posix() for p in pipeline.rglob("*.py")}
     assert modules - driver_side == listed
+
+
+def test_a_storage_setting_alone_plans_a_rewrite():
+    gz = replace(WF, shards=replace(WF.shards, compression="gzip"))
+    base, other = shard_keys(WF, SRC, "h", (0,)), shard_keys(gz, SRC, "h", (0,))
+    assert [k for k in base if base[k] != other[k]] == [LAYOUT]
+    assert plan_change(base, base) == ("up_to_date", "")
+    assert plan_change(base, other)[0] == "rewrite"
+    relabel = shard_keys(replace(gz, label=replace(WF.label, w_t=5.0)), SRC, "h", (0,))
+    assert plan_change(base, relabel)[0] == "relabel"  # the relabelled shard is written in the new layout anyway
+    assert plan_change(base, shard_keys(replace(gz, seed=2), SRC, "h", (0,))) == ("build", "tiles stage changed")

@@ -1,0 +1,83 @@
+"""A storage-only setting (shards.compression) is in no stage key: changing it rewrites the stored shards in the
+new layout and recomputes nothing (it used to re-run every stage-5 L-BFGS solve)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from pipeline.cli import main
+
+WORKFLOW = """\
+name: rw
+seed: 5
+sources:
+  - kind: random
+    name: sim
+    n_tiles: 2
+queries:
+  per_tile: 2
+shards:
+  tiles_per_shard: 1
+"""
+
+
+def _contents(folder: Path) -> dict[str, dict]:
+    """Every dataset's values and attributes, and the root attributes, of every listed shard (by shard id)."""
+    out = {}
+    for entry in json.loads((folder / "manifest.json").read_text())["shards"]:
+        items: dict = {}
+        with h5py.File(folder / entry["path"], "r") as f:
+            items["/"] = {k: np.asarray(v).tolist() for k, v in f.attrs.items() if k != "keys"}
+
+            def visit(name, obj, items=items):
+                if isinstance(obj, h5py.Dataset):
+                    items[name] = (obj.dtype.str, obj.shape, obj[()].tobytes() if obj.dtype.kind != "O" else list(obj.asstr()[()]),
+                                   {k: str(v) for k, v in obj.attrs.items()}, obj.compression)
+
+            f.visititems(visit)
+        out[entry["id"]] = items
+    return out
+
+
+def test_compression_change_rewrites_shards_without_recomputing(tmp_path, capsys):
+    (tmp_path / "wf.yaml").write_text(WORKFLOW)
+    data = tmp_path / "data"
+    args = [str(tmp_path / "wf.yaml"), "--out", str(data)]
+    assert main(["build", *args, "--quiet", "--workers", "1"]) == 0
+    before_manifest = json.loads((data / "manifest.json").read_text())
+    before = _contents(data)
+    assert sum(e["n_samples"] for e in before_manifest["shards"]) > 0
+
+    capsys.readouterr()
+    assert main(["plan", *args, "--set", "shards.compression=gzip", "--check"]) == 1
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 2 and all(line.split()[1] == "rewrite" for line in lines), lines
+
+    assert main(["build", *args, "--quiet", "--workers", "1", "--set", "shards.compression=gzip"]) == 0
+    manifest = json.loads((data / "manifest.json").read_text())
+    after = _contents(data)
+    for old, new in zip(before_manifest["shards"], manifest["shards"]):
+        assert new["path"] != old["path"] and not (data / old["path"]).exists()
+        assert all(v == 0 for v in new["seconds"].values()), new["seconds"]  # no stage ran
+        assert {k: v for k, v in new["keys"].items() if k != "layout"} == {k: v for k, v in old["keys"].items() if k != "layout"}
+        assert new["keys"]["layout"] != old["keys"]["layout"]
+        assert (new["n_samples"], new["n_rejects"], new["tiles"], new["rejects"]) == \
+               (old["n_samples"], old["n_rejects"], old["tiles"], old["rejects"])
+    for sid, items in after.items():
+        assert items.keys() == before[sid].keys()
+        for name, value in items.items():
+            if name == "/":
+                assert value == before[sid][name]
+                continue
+            dtype, shape, content, docs, compression = value
+            assert (dtype, shape, content, docs) == before[sid][name][:4], (sid, name)
+            assert before[sid][name][4] is None
+            plain = dtype == "|O" or not shape or 0 in shape  # strings and empty datasets are never chunked
+            assert compression == (None if plain else "gzip"), (sid, name)
+    assert main(["validate", str(data)]) == 0
+    capsys.readouterr()
+    assert main(["plan", *args, "--set", "shards.compression=gzip", "--check"]) == 0
