@@ -282,7 +282,7 @@ def _build_options(args: argparse.Namespace, until: str = "labels", keep_going: 
 def _print_build(result: BuildResult) -> None:
     from pipeline.progress import no_samples_lines, summary_lines
 
-    computed = result.planned.get("build", 0) + result.planned.get("relabel", 0)
+    computed = sum(result.planned.get(a, 0) for a in ("build", "relabel", "rewrite"))
     if result.until == "labels" and computed == 0:  # nothing to compute: say so, not "built 0 samples"
         removed = result.planned.get("remove", 0)
         print(f"{result.folder}: up to date ({result.n_shards} shards, {result.n_samples} samples)"
@@ -338,7 +338,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
 def plan_lines(view: PlanOverview) -> list[str]:
     """`allocgen plan`'s output: what it compared against, the changed settings, the shards by action and
     reason (long groups as one line), each unreadable source once, and the counts."""
-    words = {"up_to_date": "up to date", "build": "build", "relabel": "relabel", "remove": "remove"}
+    words = {"up_to_date": "up to date", "build": "build", "relabel": "relabel", "rewrite": "rewrite", "remove": "remove"}
     manifest = view.folder / "manifest.json"
     lines = [f"plan against {manifest}" if view.has_manifest else f"plan against {view.folder} (no dataset there yet)"]
     if view.changed_settings:

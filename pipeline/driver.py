@@ -114,7 +114,7 @@ def execute(wf: Workflow, folder: Path, plans: list[ShardPlan], opts: BuildOptio
     until = opts.until
     writing = until == "labels"
     summary = BuildSummary()
-    todo = [p for p in plans if p.action in ("build", "relabel")]
+    todo = [p for p in plans if p.action in ("build", "relabel", "rewrite")]
     keeper = None
     if writing:
         keeper = ManifestKeeper(folder, wf)  # refuses a manifest naming paths outside DIR/shards

@@ -1,6 +1,6 @@
 """Planning a build: compare every shard the workflow asks for with the dataset's manifest, computing nothing.
 
-Each shard gets an action (up_to_date, build, relabel, remove) and a reason; `PlanOverview` groups them for
+Each shard gets an action (up_to_date, build, relabel, rewrite, remove) and a reason; `PlanOverview` groups them for
 `allocgen plan` (counts by action, unreadable sources once each, the settings that changed since the
 folder was built).
 """
@@ -14,24 +14,24 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.config import Workflow
-from pipeline.keys import stage_keys
-from pipeline.records import STAGES
+from pipeline.keys import plan_change, shard_keys
 from pipeline.shardwork import ShardSpec, plan_shards
 from pipeline.sources import source_content_hash
 from pipeline.workflow import workflow_to_dict
 from storage.manifest import Manifest
 from storage.paths import shard_path
 
-ACTIONS = ("up_to_date", "build", "relabel", "remove")
+ACTIONS = ("up_to_date", "build", "relabel", "rewrite", "remove")
 UNREADABLE = "source unreadable"
 
 
 @dataclass
 class ShardPlan:
-    """What a build would do with one shard: up_to_date, missing, stale (relabel or rebuild) or remove."""
+    """What a build would do with one shard: up_to_date, missing, stale (relabel or rebuild),
+    stored in an outdated layout (rewrite) or remove."""
 
     shard_id: str
-    action: str  # up_to_date | build | relabel | remove
+    action: str  # up_to_date | build | relabel | rewrite | remove
     reason: str
     spec: ShardSpec | None = None
     keys: dict[str, str] = field(default_factory=dict)
@@ -59,7 +59,7 @@ def plan_build(wf: Workflow, folder: Path) -> list[ShardPlan]:
         if isinstance(h, Exception):
             plans.append(ShardPlan(spec.shard_id, "build", f"{UNREADABLE}: {h}", spec, source_error=str(h)))
             continue
-        keys = stage_keys(wf, src, h, spec.tile_indices)
+        keys = shard_keys(wf, src, h, spec.tile_indices)
         old = listed.get(spec.shard_id)
         if old is None:
             why = "its source failed before" if src.name in failed else "missing"
@@ -68,13 +68,7 @@ def plan_build(wf: Workflow, folder: Path) -> list[ShardPlan]:
         if not shard_path(folder, old["path"]).exists():
             plans.append(ShardPlan(spec.shard_id, "build", "listed file missing", spec, keys, source_hash=h))
             continue
-        changed = [s for s in STAGES if old.get("keys", {}).get(s) != keys[s]]
-        if not changed:
-            action, why = "up_to_date", ""
-        elif changed == ["labels"]:
-            action, why = "relabel", "labels stage changed"
-        else:
-            action, why = "build", f"{changed[0]} stage changed"
+        action, why = plan_change(old.get("keys", {}), keys)
         plans.append(ShardPlan(spec.shard_id, action, why, spec, keys, old_path=old["path"], source_hash=h))
     wanted = {p.shard_id for p in plans}
     for shard_id, entry in listed.items():

@@ -26,9 +26,11 @@ from pipeline.workflow import workflow_from_dict
 from storage.paths import shard_path
 from storage.shard import (
     ShardMeta,
+    arrays_to_records,
     corridor_records,
     read_shard,
     reject_records,
+    rewrite_shard,
     tile_records,
     write_shard,
 )
@@ -107,7 +109,12 @@ def run_shard(wf_data: dict[str, Any], plan: ShardPlan, folder: str, until: str 
     spec = plan.spec
     out = ShardOutcome(plan.shard_id, spec.source.name)
     try:
-        if plan.action == "relabel":
+        if plan.action == "rewrite":  # storage settings only: the stored shard in the new layout, nothing recomputed
+            info, data = rewrite_shard(shard_path(Path(folder), plan.old_path), shard_path(Path(folder), plan.dest),
+                                       plan.keys, compression=wf.shards.compression)
+            _, tiles, samples, rejects = arrays_to_records(data)
+            res = ShardResult(tiles=tiles, samples=samples, rejects=rejects)
+        elif plan.action == "relabel":
             res = label_candidates(wf, stored_candidates(shard_path(Path(folder), plan.old_path)))
             res.rejects.sort(key=reject_order)
         else:
@@ -130,8 +137,9 @@ def run_shard(wf_data: dict[str, Any], plan: ShardPlan, folder: str, until: str 
         return out
     labelled = {(s.tile, s.query.index) for s in res.samples}
     unlabelled = [c for c in res.candidates if (c.tile, c.query.index) not in labelled]
-    info = write_shard(shard_path(Path(folder), plan.dest), _shard_meta(wf, plan.shard_id, plan.keys), res.tiles, res.samples,
-                       res.rejects, compression=wf.shards.compression, candidates=unlabelled)
+    if plan.action != "rewrite":
+        info = write_shard(shard_path(Path(folder), plan.dest), _shard_meta(wf, plan.shard_id, plan.keys), res.tiles,
+                           res.samples, res.rejects, compression=wf.shards.compression, candidates=unlabelled)
     out.path, out.sha256, out.n_rejects, out.bytes = plan.dest, info.sha256, info.n_rejects, info.bytes
     out.keys, out.tiles = plan.keys, [t.tile_id for t in res.tiles]
     return out
