@@ -13,10 +13,10 @@ import numpy as np
 
 from pipeline.config import LabelConfig
 from pipeline.minco import control_energy, solve_coeffs, to_record_layout
-from pipeline.polytope import chebyshev_center
+from pipeline.polytope import chebyshev_center, soft_center
 from pipeline.qp import fixed_time_qp
 from pipeline.records import Label
-from pipeline.trajopt import make_problem, optimize, soft_center
+from pipeline.trajopt import make_problem, optimize
 from pipeline.verify import verify_trajectory
 
 # corridor tightening while optimizing [m]: keeps the penalty samples inside, so the trajectory between them

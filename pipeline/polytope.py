@@ -281,3 +281,66 @@ def overlap_radius(h1: np.ndarray, h2: np.ndarray, x0: np.ndarray | None = None)
 def overlap(h1: np.ndarray, h2: np.ndarray, margin: float) -> bool:
     """The intersection contains a ball of radius `margin`."""
     return overlap_radius(h1, h2)[1] >= margin
+
+
+# ---- a deep point for initial waypoints (labels stage) ----
+
+@numba.njit(cache=True, nogil=True, fastmath=False, error_model="numpy")
+def _soft_max(H: np.ndarray, x: np.ndarray, beta: float, w: np.ndarray) -> float:
+    """(1/beta) log sum exp(beta (n.x - b)) over the rows of H; its softmax weights go into w."""
+    F = H.shape[0]
+    zmax = -np.inf
+    for f in range(F):
+        w[f] = beta * (H[f, 0] * x[0] + H[f, 1] * x[1] + H[f, 2] * x[2] - H[f, 3])
+        zmax = max(zmax, w[f])
+    tot = 0.0
+    for f in range(F):
+        w[f] = np.exp(w[f] - zmax)
+        tot += w[f]
+    for f in range(F):
+        w[f] /= tot
+    return (zmax + np.log(tot)) / beta
+
+
+@numba.njit(cache=True, nogil=True, fastmath=False, error_model="numpy")
+def soft_center(H: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, float]:
+    """A deep point of {x : n.x <= b} (rows of H) and its smallest slack (negative if outside).
+
+    Minimizes the log-sum-exp soft max of the violations n.x - b by damped Newton steps with continuation
+    on the sharpness beta: a fast stand-in for the Chebyshev centre (whose LP is the fallback).
+    """
+    F = H.shape[0]
+    x = x0.copy()
+    w = np.empty(F)
+    w_trial = np.empty(F)
+    for beta in (2.0, 20.0, 200.0, 2000.0):
+        for _it in range(40):
+            # value, gradient, Hessian of g(x) = (1/beta) log sum exp(beta (n.x - b))
+            val = _soft_max(H, x, beta, w)  # w: the softmax weights at x
+            g = np.zeros(3)
+            Hs = np.zeros((3, 3))
+            for f in range(F):
+                for a in range(3):
+                    g[a] += w[f] * H[f, a]
+                    for b in range(3):
+                        Hs[a, b] += w[f] * H[f, a] * H[f, b]
+            for a in range(3):
+                for b in range(3):
+                    Hs[a, b] = beta * (Hs[a, b] - g[a] * g[b])
+                Hs[a, a] += 1e-9 + 1e-6 * beta
+            step = -np.linalg.solve(Hs, g)
+            dec = -np.dot(g, step)
+            if dec < 1e-12:
+                break
+            # backtracking on g
+            alpha = 1.0
+            for _ls in range(30):
+                xn = x + alpha * step
+                if _soft_max(H, xn, beta, w_trial) <= val - 0.25 * alpha * dec:
+                    break
+                alpha *= 0.5
+            x = xn
+    slack = np.inf
+    for f in range(F):
+        slack = min(slack, H[f, 3] - (H[f, 0] * x[0] + H[f, 1] * x[1] + H[f, 2] * x[2]))
+    return x, slack
