@@ -3,8 +3,8 @@
 For M pieces of degree 2*kappa-1 with the boundary states fixed, waypoint positions q_i and durations
 T_i given, the optimum of  integral ||sigma^(kappa)||^2 dt  is the unique solution of a square banded
 linear system A(T) c = b(q): boundary rows, waypoint rows and continuity up to derivative 2*kappa-2
-(the optimality conditions of the energy). The system is solved in O(M) by a banded LU without
-pivoting (rows ordered as in GCOPTER so both bandwidths are 2*kappa), and the energy's gradients with
+(the optimality conditions of the energy). The system is stored as a band (rows ordered as in GCOPTER so
+both bandwidths are 2*kappa) and solved in O(M) by a banded LU without pivoting, and the energy's gradients with
 respect to q and T follow from one adjoint solve A^T G = dJ/dc.
 
 Internal layout (numba kernels): coefficients `c` are (M*2kappa, 3), row 2kappa*i + k holds the
@@ -32,16 +32,28 @@ def falling(p: int, j: int) -> float:
 
 
 @nb.njit(**_NJIT)
+def dpow(p: int, j: int, t: float) -> float:
+    """d^j/dt^j t^p at t: the one derivative basis of the optimizer and the QP (0 when j > p)."""
+    if p >= j:
+        return falling(p, j) * t ** (p - j)
+    return 0.0
+
+
+@nb.njit(**_NJIT)
 def build_system(start: np.ndarray, goal: np.ndarray, q: np.ndarray, T: np.ndarray, kappa: int):
-    """Dense storage of the banded matrix A(T) (N x N, N = 2 kappa M) and right side b(q) (N x 3)."""
+    """Band storage of the matrix A(T) and the right side b(q) (N x 3), N = 2 kappa M.
+
+    Lower and upper bandwidth are both bw = 2 kappa; A[r, col] is stored at AB[r, col - r + bw] of AB (N, 2 bw + 1).
+    """
     s = kappa
     D = 2 * s
     M = T.shape[0]
     N = D * M
-    A = np.zeros((N, N))
+    bw = D
+    A = np.zeros((N, 2 * bw + 1))
     b = np.zeros((N, 3))
     for j in range(s):
-        A[j, j] = falling(j, j)
+        A[j, bw] = falling(j, j)
         for a in range(3):
             b[j, a] = start[a, j]
     for i in range(M - 1):
@@ -54,24 +66,24 @@ def build_system(start: np.ndarray, goal: np.ndarray, q: np.ndarray, T: np.ndarr
             j = s + k
             r = r0 + k
             for p in range(j, D):
-                A[r, ci + p] = falling(p, j) * t ** (p - j)
-            A[r, cn + j] = -falling(j, j)
+                A[r, ci + p - r + bw] = dpow(p, j, t)
+            A[r, cn + j - r + bw] = -falling(j, j)
         r = r0 + s - 1
         for p in range(D):
-            A[r, ci + p] = t**p
+            A[r, ci + p - r + bw] = t**p
         for a in range(3):
             b[r, a] = q[i, a]
         for j in range(s):
             r = r0 + s + j
             for p in range(j, D):
-                A[r, ci + p] = falling(p, j) * t ** (p - j)
-            A[r, cn + j] = -falling(j, j)
+                A[r, ci + p - r + bw] = dpow(p, j, t)
+            A[r, cn + j - r + bw] = -falling(j, j)
     ce = D * (M - 1)
     t = T[M - 1]
     for j in range(s):
         r = s + D * (M - 1) + j
         for p in range(j, D):
-            A[r, ce + p] = falling(p, j) * t ** (p - j)
+            A[r, ce + p - r + bw] = dpow(p, j, t)
         for a in range(3):
             b[r, a] = goal[a, j]
     return A, b
@@ -79,21 +91,25 @@ def build_system(start: np.ndarray, goal: np.ndarray, q: np.ndarray, T: np.ndarr
 
 @nb.njit(**_NJIT)
 def band_lu(A: np.ndarray, bw: int) -> None:
-    """In-place LU factorization without pivoting of a matrix with lower and upper bandwidth bw."""
+    """In-place LU factorization without pivoting of a band matrix (storage of `build_system`, bandwidths bw).
+
+    Without pivoting L and U stay inside the band, so the factors overwrite it: O(N bw^2) work, O(N bw) memory.
+    """
     N = A.shape[0]
     for k in range(N):
         iM = min(k + bw, N - 1)
-        piv = A[k, k]
+        piv = A[k, bw]
         for i in range(k + 1, iM + 1):
-            if A[i, k] != 0.0:
-                A[i, k] /= piv
+            if A[i, k - i + bw] != 0.0:
+                A[i, k - i + bw] /= piv
         jM = min(k + bw, N - 1)
         for j in range(k + 1, jM + 1):
-            v = A[k, j]
+            v = A[k, j - k + bw]
             if v != 0.0:
                 for i in range(k + 1, iM + 1):
-                    if A[i, k] != 0.0:
-                        A[i, j] -= A[i, k] * v
+                    lik = A[i, k - i + bw]
+                    if lik != 0.0:
+                        A[i, j - i + bw] -= lik * v
 
 
 @nb.njit(**_NJIT)
@@ -103,17 +119,17 @@ def band_solve(LU: np.ndarray, bw: int, b: np.ndarray) -> None:
     for j in range(N):
         iM = min(j + bw, N - 1)
         for i in range(j + 1, iM + 1):
-            l = LU[i, j]
+            l = LU[i, j - i + bw]
             if l != 0.0:
                 for a in range(3):
                     b[i, a] -= l * b[j, a]
     for j in range(N - 1, -1, -1):
-        d = LU[j, j]
+        d = LU[j, bw]
         for a in range(3):
             b[j, a] /= d
         iM = max(0, j - bw)
         for i in range(iM, j):
-            u = LU[i, j]
+            u = LU[i, j - i + bw]
             if u != 0.0:
                 for a in range(3):
                     b[i, a] -= u * b[j, a]
@@ -124,19 +140,19 @@ def band_solve_adj(LU: np.ndarray, bw: int, b: np.ndarray) -> None:
     """Solve A^T x = b in place from band_lu factors (A^T = U^T L^T)."""
     N = LU.shape[0]
     for j in range(N):
-        d = LU[j, j]
+        d = LU[j, bw]
         for a in range(3):
             b[j, a] /= d
         iM = min(j + bw, N - 1)
         for i in range(j + 1, iM + 1):
-            u = LU[j, i]
+            u = LU[j, i - j + bw]
             if u != 0.0:
                 for a in range(3):
                     b[i, a] -= u * b[j, a]
     for j in range(N - 1, -1, -1):
         iM = max(0, j - bw)
         for i in range(iM, j):
-            l = LU[j, i]
+            l = LU[j, i - j + bw]
             if l != 0.0:
                 for a in range(3):
                     b[i, a] -= l * b[j, a]
@@ -165,7 +181,7 @@ def energy_and_partials(c: np.ndarray, T: np.ndarray, kappa: int, gc: np.ndarray
         for a in range(3):
             v = 0.0
             for p in range(s, D):
-                v += falling(p, s) * t ** (p - s) * c[base + p, a]
+                v += dpow(p, s, t) * c[base + p, a]
             sq += v * v
         gT[i] += sq
     return E
@@ -176,7 +192,7 @@ def deriv_at(c: np.ndarray, base: int, D: int, t: float, j: int, a: int) -> floa
     """j-th derivative at t of one axis of the piece whose coefficients start at row `base`."""
     v = 0.0
     for p in range(j, D):
-        v += falling(p, j) * t ** (p - j) * c[base + p, a]
+        v += dpow(p, j, t) * c[base + p, a]
     return v
 
 

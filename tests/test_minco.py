@@ -76,6 +76,40 @@ def test_minco_is_minimum_energy(kappa, M):
 
 
 @pytest.mark.parametrize("kappa", [3, 4])
+def test_system_is_stored_and_factored_as_a_band(kappa):
+    """The MINCO matrix is kept as its band (N x (4 kappa + 1), O(M) memory), and the band holds all of A: expanded
+    to N x N it is the dense matrix of the optimality conditions, its band LU reproduces it, and the solve matches
+    a dense solve of that matrix."""
+    rng = np.random.default_rng(40 + kappa)
+    M = 60
+    start, goal, q, T = _random_problem(rng, kappa, M)
+    A, b = minco.build_system(start, goal, q, T, kappa)
+    N, bw = 2 * kappa * M, 2 * kappa
+    assert A.shape == (N, 2 * bw + 1)
+    dense = np.zeros((N, N))
+    for r in range(N):
+        for off in range(2 * bw + 1):
+            col = r + off - bw
+            if 0 <= col < N:
+                dense[r, col] = A[r, off]
+            else:
+                assert A[r, off] == 0.0
+    LU = A.copy()
+    minco.band_lu(LU, bw)
+    L, U = np.eye(N), np.zeros((N, N))
+    for r in range(N):
+        for off in range(2 * bw + 1):
+            col = r + off - bw
+            if 0 <= col < N:
+                (L if col < r else U)[r, col] = LU[r, off]
+    assert np.allclose(L @ U, dense, rtol=0, atol=1e-9 * np.abs(dense).max())
+    x = b.copy()
+    minco.band_solve(LU, bw, x)
+    ref = np.linalg.solve(dense, b)
+    assert np.abs(x - ref).max() <= 1e-8 * np.abs(ref).max()
+
+
+@pytest.mark.parametrize("kappa", [3, 4])
 def test_minco_boundary_and_continuity(kappa):
     rng = np.random.default_rng(kappa)
     M = 4
