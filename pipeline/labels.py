@@ -16,7 +16,7 @@ from pipeline.minco import control_energy, solve_coeffs, to_record_layout
 from pipeline.polytope import chebyshev_center, soft_center
 from pipeline.qp import fixed_time_qp
 from pipeline.records import Label
-from pipeline.trajopt import make_problem, optimize
+from pipeline.trajopt import Problem, Status, lbfgs_params, make_problem, optimize
 from pipeline.verify import verify_trajectory
 
 # corridor tightening while optimizing [m]: keeps the penalty samples inside, so the trajectory between them
@@ -29,6 +29,20 @@ RETRY_FACTOR = 10.0  # penalty weights multiply by this on each verification ret
 MAX_RETRIES = 2
 INIT_SPEED = 0.5  # initial durations: segment length / (INIT_SPEED * v_max)
 VERIFY_TOL = 1e-3
+
+
+def penalty_samples(cfg: LabelConfig) -> int:
+    """Samples per piece of the optimizer's penalty: a trapezoid rule of N_res intervals (GCOPTER's integralRes),
+    so N_res + 1 points, where the fixed-time QP constrains N_res points (`n_res` is always the QP's, the paper's)."""
+    return cfg.n_res + 1
+
+
+def problem(cfg: LabelConfig, hpolys: list[np.ndarray], start: np.ndarray, goal: np.ndarray, weights: np.ndarray,
+            margin_pos: float = MARGIN_POS, margin_dyn: float = MARGIN_DYN) -> Problem:
+    """The optimizer's problem for a corridor under `cfg`, its corridor and limits tightened by the margins."""
+    return make_problem(hpolys, start, goal, kappa=cfg.kappa, v_max=cfg.v_max, a_max=cfg.a_max, j_max=cfg.j_max,
+                        w_t=cfg.w_t, n_samples=penalty_samples(cfg), margin_pos=margin_pos, margin_dyn=margin_dyn,
+                        weights=weights)
 
 
 def _check_inputs(cfg: LabelConfig, hpolys: list[np.ndarray], start: np.ndarray, goal: np.ndarray) -> str | None:
@@ -91,13 +105,12 @@ def label_corridor(cfg: LabelConfig, hpolys: list[np.ndarray], start: np.ndarray
     iterations = 0
     reason = "optimizer_no_converge"
     for _attempt in range(MAX_RETRIES + 1):
-        pb = make_problem(hpolys, start, goal, kappa, cfg.v_max, cfg.a_max, cfg.j_max, cfg.w_t, cfg.n_res,
-                          MARGIN_POS, MARGIN_DYN, weights)
-        res = optimize(pb, q, T, cfg.max_iterations, cfg.tolerance)
+        pb = problem(cfg, hpolys, start, goal, weights)
+        res = optimize(pb, q, T, lbfgs_params(cfg.max_iterations, cfg.tolerance))
         iterations += res.iterations
-        if res.status == 3 or not np.all(np.isfinite(res.x)):
+        if res.status is Status.NAN or not np.all(np.isfinite(res.x)):
             return "optimizer_nan"
-        if res.status == 1:
+        if res.status is Status.MAX_ITERATIONS:
             return "optimizer_no_converge"
         q, T = res.q, res.T
         _, c = solve_coeffs(pb.start, pb.goal, np.ascontiguousarray(q), np.ascontiguousarray(T), kappa)

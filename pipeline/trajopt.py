@@ -6,24 +6,78 @@ trajectory; the objective is
 
     J(x) = integral ||sigma^(kappa)||^2 dt + w_t * sum(T) + P(x),
 
-where P is a smoothed exact (L1) penalty on constraint violations at n_res+1 samples per piece, averaged with
-trapezoid weights (1 / n_res, not scaled by T_i so a vanishing piece keeps its penalty): corridor faces of polytope i (waypoints are samples of both
-adjacent pieces, so they are kept in the overlap), and per-axis v^2 <= v_lim^2, a^2 <= a_lim^2,
-j^2 <= j_lim^2 (relative violations x^2/lim^2 - 1). Gradients are analytic (MINCO adjoint). L-BFGS with a weak-Wolfe line search
-(Lewis-Overton) is written in numba so one solve stays in compiled code; its budget counts
-iterations.
+where P is GCOPTER's smoothed exact (L1) penalty on constraint violations (see `penalty`): corridor faces of
+polytope i at the samples of piece i (waypoints are samples of both adjacent pieces, so they are kept in the
+overlap) and per-axis v^2 <= v_lim^2, a^2 <= a_lim^2, j^2 <= j_lim^2. Gradients are analytic (MINCO adjoint).
+L-BFGS with a weak-Wolfe line search (Lewis-Overton) is written in numba so one solve stays in compiled code;
+its settings are an `LbfgsParams` record (GCOPTER's lbfgs_parameter_t), the problem a `Problem` record.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import IntEnum
+from typing import NamedTuple
 
 import numba as nb
 import numpy as np
 
-from pipeline.minco import _NJIT, band_solve, build_system, band_lu, energy_and_partials, falling, propagate
+from pipeline.minco import _NJIT, band_lu, band_solve, build_system, dpow, energy_and_partials, propagate
 
-STATUS = {0: "converged", 1: "max_iterations", 2: "line_search", 3: "nan"}
+
+class Status(IntEnum):
+    """How an L-BFGS run ended."""
+
+    CONVERGED = 0  # gradient or relative-decrease test passed
+    MAX_ITERATIONS = 1  # iteration budget spent
+    LINE_SEARCH = 2  # no step decreased the objective (the last iterate is returned)
+    NAN = 3  # the objective became non-finite
+
+
+# the kernel's return codes (numba freezes module-level ints as constants)
+_CONVERGED, _MAX_ITERATIONS, _LINE_SEARCH, _NAN = (int(s) for s in Status)
+
+
+class Problem(NamedTuple):
+    """A corridor problem in the arrays the kernels take (build it with `make_problem`)."""
+
+    start: np.ndarray  # (3, kappa) boundary state at t = 0
+    goal: np.ndarray  # (3, kappa) boundary state at t = sum T
+    H: np.ndarray  # (sum F_i, 4) all faces [n, b] (n.x <= b), b tightened by the position margin
+    hoff: np.ndarray  # (M+1,) int64 face offsets: polytope i has rows hoff[i]:hoff[i+1]
+    lims: np.ndarray  # (3,) tightened [v, a, j] per-axis limits
+    weights: np.ndarray  # (4,) penalty weights [pos, v, a, j]
+    mu: np.ndarray  # (2,) smoothing widths of the L1 penalty [position m, relative dynamics]
+    w_t: float  # weight of the total duration
+    n_samples: int  # penalty samples per piece, both ends included (>= 2): a trapezoid rule of n_samples-1 intervals
+    kappa: int  # order of the control (3 jerk, 4 snap); pieces have degree 2 kappa - 1
+
+    @property
+    def M(self) -> int:
+        return len(self.hoff) - 1
+
+
+class LbfgsParams(NamedTuple):
+    """L-BFGS settings, named after GCOPTER's lbfgs_parameter_t (lbfgs.hpp) where they mean the same."""
+
+    max_iterations: int  # iteration budget (0 in GCOPTER means none; here it is always a budget)
+    g_epsilon: float  # stop when ||g||_inf <= g_epsilon * max(1, |f|)
+    delta: float  # stop when f(k - past) - f(k) <= delta * max(1, |f(k)|)
+    mem_size: int = 16  # correction pairs (s, y) kept
+    past: int = 3  # distance in iterations of the relative-decrease test
+    max_linesearch: int = 60  # trial steps per line search
+    f_dec_coeff: float = 1e-4  # sufficient decrease (Armijo): f(x + a d) <= f(x) + f_dec_coeff a g.d
+    s_curv_coeff: float = 0.9  # weak curvature (Wolfe): g(x + a d).d >= s_curv_coeff g.d
+    machine_prec: float = 1e-16  # the line search gives up when its bracket is narrower than machine_prec * max(1, hi)
+    cautious_factor: float = 1e-16  # a pair enters the memory only when s.y > cautious_factor * y.y
+
+
+MIN_GRAD_NORM = 1e-12  # floor of ||g|| in the first trial step 1 / ||g|| (a zero gradient must not divide)
+
+
+def lbfgs_params(max_iterations: int, tolerance: float, mem_size: int = 16) -> LbfgsParams:
+    """The settings the labels stage uses: one tolerance for the gradient and the relative-decrease tests."""
+    return LbfgsParams(int(max_iterations), float(tolerance), float(tolerance), int(mem_size))
 
 
 @nb.njit(**_NJIT)
@@ -60,14 +114,25 @@ def smoothed_l1(x: float, mu: float):
 
 
 @nb.njit(**_NJIT)
-def penalty(
-    c: np.ndarray, T: np.ndarray, kappa: int, H: np.ndarray, hoff: np.ndarray, lims: np.ndarray,
-    weights: np.ndarray, mu: np.ndarray, n_res: int, gc: np.ndarray, gT: np.ndarray,
-) -> float:
-    """Cubic penalty on sampled violations; adds its partials w.r.t. c and T (explicit) into gc, gT.
+def penalty(c: np.ndarray, T: np.ndarray, pb: Problem, gc: np.ndarray, gT: np.ndarray) -> float:
+    """Smoothed-L1 penalty of sampled violations; adds its partials w.r.t. c and T (explicit) into gc, gT.
 
-    H rows [n, b'] with b' already tightened; lims = [v_lim, a_lim, j_lim]; weights = [w_pos, w_v, w_a, w_j].
+    With l_mu GCOPTER's smoothed L1 (`smoothed_l1`: 0 for x <= 0, (mu - x/2) (x/mu)^3 below mu, x - mu/2 above,
+    C^2), n = n_samples - 1 intervals, samples t_k = k T_i / n and trapezoid weights w_k = (1/2, 1, ..., 1, 1/2) / n:
+
+        P = sum_i sum_k w_k [ w_pos sum_{f in polytope i} l_mu_pos(n_f . p_i(t_k) - b_f)
+                              + sum_{d=1..3} w_d sum_a l_mu_dyn(p_ia^(d)(t_k)^2 / lim_d^2 - 1) ]
+
+    (positions in metres, dynamics relative). Unlike GCOPTER the weights are not scaled by T_i / n, so a
+    vanishing piece keeps its penalty.
     """
+    kappa = pb.kappa
+    H = pb.H
+    hoff = pb.hoff
+    lims = pb.lims
+    weights = pb.weights
+    mu = pb.mu
+    n_int = pb.n_samples - 1
     D = 2 * kappa
     M = T.shape[0]
     P = 0.0
@@ -77,16 +142,13 @@ def penalty(
     for i in range(M):
         base = D * i
         Ti = T[i]
-        step = Ti / n_res
-        for k in range(n_res + 1):
+        step = Ti / n_int
+        for k in range(n_int + 1):
             t = k * step
             # beta[d, p] = d^d/dt^d t^p
             for d in range(5):
                 for p in range(D):
-                    if p >= d:
-                        beta[d, p] = falling(p, d) * t ** (p - d)
-                    else:
-                        beta[d, p] = 0.0
+                    beta[d, p] = dpow(p, d, t)
             for d in range(5):
                 for a in range(3):
                     v = 0.0
@@ -94,9 +156,9 @@ def penalty(
                         v += beta[d, p] * c[base + p, a]
                     val[d, a] = v
             # sample weights do not scale with T_i: a collapsing piece must not shed its penalty
-            omg = 1.0 / n_res
-            if k == 0 or k == n_res:
-                omg = 0.5 / n_res
+            omg = 1.0 / n_int
+            if k == 0 or k == n_int:
+                omg = 0.5 / n_int
             pen = 0.0
             for d in range(4):
                 for a in range(3):
@@ -124,7 +186,7 @@ def penalty(
                 continue
             P += pen
             gt = 0.0
-            frac = k / n_res
+            frac = k / n_int
             for d in range(4):
                 for a in range(3):
                     g = grad[d, a]
@@ -137,26 +199,25 @@ def penalty(
 
 
 @nb.njit(**_NJIT)
-def objective(
-    x: np.ndarray, start: np.ndarray, goal: np.ndarray, H: np.ndarray, hoff: np.ndarray, lims: np.ndarray,
-    weights: np.ndarray, mu: np.ndarray, w_t: float, n_res: int, kappa: int, g: np.ndarray, parts: np.ndarray,
-) -> float:
+def objective(x: np.ndarray, pb: Problem, g: np.ndarray, parts: np.ndarray) -> float:
     """J(x) with its gradient written into g; parts = [energy, w_t*sum T, penalty]."""
-    M = hoff.shape[0] - 1
+    kappa = pb.kappa
+    w_t = pb.w_t
+    M = pb.hoff.shape[0] - 1
     nq = 3 * (M - 1)
     q = x[:nq].copy().reshape((M - 1, 3))
     tau = x[nq:]
     T = np.empty(M)
     for i in range(M):
         T[i] = tau_to_T(tau[i])
-    A, c = build_system(start, goal, q, T, kappa)
+    A, c = build_system(pb.start, pb.goal, q, T, kappa)
     band_lu(A, 2 * kappa)
     band_solve(A, 2 * kappa, c)
     gc = np.zeros_like(c)
     gT = np.zeros(M)
     gq = np.zeros((M - 1, 3))
     E = energy_and_partials(c, T, kappa, gc, gT)
-    P = penalty(c, T, kappa, H, hoff, lims, weights, mu, n_res, gc, gT)
+    P = penalty(c, T, pb, gc, gT)
     Tsum = 0.0
     for i in range(M):
         Tsum += T[i]
@@ -174,21 +235,20 @@ def objective(
 
 
 @nb.njit(**_NJIT)
-def lbfgs(
-    x: np.ndarray, start: np.ndarray, goal: np.ndarray, H: np.ndarray, hoff: np.ndarray, lims: np.ndarray,
-    weights: np.ndarray, mu: np.ndarray, w_t: float, n_res: int, kappa: int, max_iter: int, tol: float, mem: int,
-):
-    """Minimize `objective` from x (modified in place). Returns (f, status, iterations, evaluations).
+def lbfgs(x: np.ndarray, pb: Problem, par: LbfgsParams):
+    """Minimize `objective` from x (modified in place). Returns (f, status code of `Status`, iterations, evaluations).
 
-    Stops when ||g||_inf <= tol * max(1, |f|) or the relative decrease over the last 3 iterations is
-    below tol. Status: 0 converged, 1 iteration budget spent, 2 line search failed, 3 non-finite.
+    Stops when ||g||_inf <= g_epsilon * max(1, |f|) or the relative decrease over the last `past` iterations is
+    below delta (see LbfgsParams).
     """
     n = x.shape[0]
+    mem = par.mem_size
+    past = par.past
     g = np.zeros(n)
     parts = np.zeros(3)
-    f = objective(x, start, goal, H, hoff, lims, weights, mu, w_t, n_res, kappa, g, parts)
+    f = objective(x, pb, g, parts)
     if not np.isfinite(f):
-        return f, 3, 0, 1
+        return f, _NAN, 0, 1
     S = np.zeros((mem, n))
     Y = np.zeros((mem, n))
     rho = np.zeros(mem)
@@ -196,18 +256,17 @@ def lbfgs(
     d = -g.copy()
     x0 = np.empty(n)
     g0 = np.empty(n)
-    past = 3
     fhist = np.zeros(past)
     n_eval = 1
     k = 0
     stored = 0
     head = 0
-    status = 1
+    status = _MAX_ITERATIONS
     gn = np.max(np.abs(g))
-    stp = 1.0 / max(np.sqrt(np.dot(g, g)), 1e-12)
-    while k < max_iter:
-        if gn <= tol * max(1.0, abs(f)):
-            status = 0
+    stp = 1.0 / max(np.sqrt(np.dot(g, g)), MIN_GRAD_NORM)
+    while k < par.max_iterations:
+        if gn <= par.g_epsilon * max(1.0, abs(f)):
+            status = _CONVERGED
             break
         f0 = f
         x0[:] = x
@@ -217,18 +276,19 @@ def lbfgs(
             d[:] = -g
             dg0 = np.dot(g, d)
             stored = 0
-            stp = 1.0 / max(np.sqrt(np.dot(g, g)), 1e-12)
+            stp = 1.0 / max(np.sqrt(np.dot(g, g)), MIN_GRAD_NORM)
+        # weak-Wolfe line search by bracketing (Lewis-Overton): double until the bracket closes, then bisect
         lo = 0.0
         hi = np.inf
         ok = False
-        for _ls in range(60):
+        for _ls in range(par.max_linesearch):
             for j in range(n):
                 x[j] = x0[j] + stp * d[j]
-            f = objective(x, start, goal, H, hoff, lims, weights, mu, w_t, n_res, kappa, g, parts)
+            f = objective(x, pb, g, parts)
             n_eval += 1
-            if not np.isfinite(f) or f > f0 + 1e-4 * stp * dg0:
+            if not np.isfinite(f) or f > f0 + par.f_dec_coeff * stp * dg0:
                 hi = stp
-            elif np.dot(g, d) < 0.9 * dg0:
+            elif np.dot(g, d) < par.s_curv_coeff * dg0:
                 lo = stp
             else:
                 ok = True
@@ -237,7 +297,7 @@ def lbfgs(
                 stp = 0.5 * (lo + hi)
             else:
                 stp *= 2.0
-            if hi - lo < 1e-16 * max(1.0, hi):
+            if hi - lo < par.machine_prec * max(1.0, hi):
                 break
         if not ok:
             if f < f0 and np.isfinite(f):
@@ -246,15 +306,15 @@ def lbfgs(
                 x[:] = x0
                 g[:] = g0
                 f = f0
-                status = 2
+                status = _LINE_SEARCH
                 break
         k += 1
         gn = np.max(np.abs(g))
         # relative decrease test over the last `past` iterations
         if k > past:
             fp = fhist[k % past]
-            if (fp - f) <= tol * max(1.0, abs(f)):
-                status = 0
+            if (fp - f) <= par.delta * max(1.0, abs(f)):
+                status = _CONVERGED
                 fhist[k % past] = f
                 break
         fhist[k % past] = f
@@ -266,7 +326,7 @@ def lbfgs(
             Y[head, j] = g[j] - g0[j]
             sy += S[head, j] * Y[head, j]
             yy += Y[head, j] * Y[head, j]
-        if sy > 1e-16 * yy:
+        if sy > par.cautious_factor * yy:
             rho[head] = 1.0 / sy
             head = (head + 1) % mem
             stored = min(stored + 1, mem)
@@ -286,36 +346,18 @@ def lbfgs(
             idx = (idx + 1) % mem
         stp = 1.0
     if not np.isfinite(f):
-        status = 3
+        status = _NAN
     return f, status, k, n_eval
 
 
-@dataclass
-class Problem:
-    """A corridor problem in the arrays the kernels take."""
-
-    start: np.ndarray  # (3, kappa)
-    goal: np.ndarray  # (3, kappa)
-    H: np.ndarray  # (sum F_i, 4) all faces, b tightened by the position margin
-    hoff: np.ndarray  # (M+1,) int64 face offsets per polytope
-    lims: np.ndarray  # (3,) tightened [v, a, j] limits
-    weights: np.ndarray  # (4,) penalty weights [pos, v, a, j]
-    mu: np.ndarray  # (2,) smoothing widths of the L1 penalty [position m, relative dynamics]
-    w_t: float
-    n_res: int
-    kappa: int
-
-    @property
-    def M(self) -> int:
-        return len(self.hoff) - 1
-
-
 def make_problem(
-    hpolys: list[np.ndarray], start: np.ndarray, goal: np.ndarray, kappa: int, v_max: float, a_max: float,
-    j_max: float, w_t: float, n_res: int, margin_pos: float, margin_dyn: float, weights: np.ndarray,
+    hpolys: list[np.ndarray], start: np.ndarray, goal: np.ndarray, *, kappa: int, v_max: float, a_max: float,
+    j_max: float, w_t: float, n_samples: int, margin_pos: float, margin_dyn: float, weights: np.ndarray,
     mu: tuple[float, float] = (0.005, 0.01),
 ) -> Problem:
     """Stack faces, tighten corridor by margin_pos [m] and limits by the fraction margin_dyn."""
+    if n_samples < 2:
+        raise ValueError(f"make_problem: n_samples must be >= 2 (both ends of a piece), got {n_samples}")
     H = np.ascontiguousarray(np.concatenate([np.asarray(h, dtype=np.float64) for h in hpolys], axis=0))
     H[:, 3] -= margin_pos
     hoff = np.zeros(len(hpolys) + 1, dtype=np.int64)
@@ -323,8 +365,7 @@ def make_problem(
     lims = np.array([v_max, a_max, j_max], dtype=np.float64) * (1.0 - margin_dyn)
     return Problem(np.ascontiguousarray(start, dtype=np.float64), np.ascontiguousarray(goal, dtype=np.float64),
                    H, hoff, lims, np.ascontiguousarray(weights, dtype=np.float64),
-                   np.array(mu, dtype=np.float64), float(w_t), int(n_res),
-                   int(kappa))
+                   np.array(mu, dtype=np.float64), float(w_t), int(n_samples), int(kappa))
 
 
 def pack(q: np.ndarray, T: np.ndarray) -> np.ndarray:
@@ -341,8 +382,7 @@ def evaluate(pb: Problem, x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]
     """(J, dJ/dx, [energy, w_t*sum T, penalty]) at x."""
     g = np.zeros_like(x)
     parts = np.zeros(3)
-    f = objective(np.ascontiguousarray(x, dtype=np.float64), pb.start, pb.goal, pb.H, pb.hoff, pb.lims,
-                  pb.weights, pb.mu, pb.w_t, pb.n_res, pb.kappa, g, parts)
+    f = objective(np.ascontiguousarray(x, dtype=np.float64), pb, g, parts)
     return float(f), g, parts
 
 
@@ -352,15 +392,14 @@ class OptResult:
     T: np.ndarray  # (M,)
     x: np.ndarray
     f: float
-    status: int
+    status: Status
     iterations: int
     evaluations: int
 
 
-def optimize(pb: Problem, q0: np.ndarray, T0: np.ndarray, max_iter: int, tol: float, mem: int = 16) -> OptResult:
+def optimize(pb: Problem, q0: np.ndarray, T0: np.ndarray, par: LbfgsParams) -> OptResult:
     """L-BFGS from (q0, T0)."""
     x = pack(q0, T0)
-    f, status, it, ne = lbfgs(x, pb.start, pb.goal, pb.H, pb.hoff, pb.lims, pb.weights, pb.mu, pb.w_t, pb.n_res,
-                              pb.kappa, int(max_iter), float(tol), int(mem))
+    f, status, it, ne = lbfgs(x, pb, par)
     q, T = unpack(x, pb.M)
-    return OptResult(q, T, x, float(f), int(status), int(it), int(ne))
+    return OptResult(q, T, x, float(f), Status(int(status)), int(it), int(ne))

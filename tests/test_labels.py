@@ -16,7 +16,7 @@ from pipeline import labels as L  # noqa: E402
 from pipeline.config import LabelConfig  # noqa: E402
 from pipeline.minco import control_energy, minco_coeffs  # noqa: E402
 from pipeline.records import Label  # noqa: E402
-from pipeline.trajopt import make_problem, optimize  # noqa: E402
+from pipeline.trajopt import lbfgs_params, optimize  # noqa: E402
 from pipeline.verify import verify_trajectory  # noqa: E402
 
 CFG = LabelConfig()
@@ -90,13 +90,12 @@ def test_near_optimal_against_tight_solve(seed):
     case = cc.random_chain(np.random.default_rng(seed))
     lab = L.label_corridor(CFG, case.hpolys, case.start, case.goal)
     assert isinstance(lab, Label)
-    pb = make_problem(case.hpolys, case.start, case.goal, 3, CFG.v_max, CFG.a_max, CFG.j_max, CFG.w_t, CFG.n_res,
-                      L.MARGIN_POS, L.MARGIN_DYN, L.WEIGHTS)
+    pb = L.problem(CFG, case.hpolys, case.start, case.goal, L.WEIGHTS)
     q0, T0 = L.initial_guess(CFG, case.hpolys, case.start, case.goal)
     best = np.inf
     for Tinit in (T0 * 0.6, T0 * 1.7):
-        r = optimize(pb, q0, Tinit, 5000, 1e-10)
-        r = optimize(pb, r.q, r.T, 5000, 1e-12)
+        r = optimize(pb, q0, Tinit, lbfgs_params(5000, 1e-10))
+        r = optimize(pb, r.q, r.T, lbfgs_params(5000, 1e-12))
         f, ok = _true_objective(CFG, case, r.q, r.T)
         if ok:
             best = min(best, f)
@@ -263,10 +262,9 @@ def test_labels_within_half_a_percent_of_the_untightened_optimum_on_cluttered_co
         assert isinstance(lab, Label), lab
         P_ = np.polynomial.polynomial
         q = np.array([[P_.polyval(T, lab.coeffs[i, a]) for a in range(3)] for i, T in enumerate(lab.ref_times[:-1])])
-        pb = make_problem(case.hpolys, case.start, case.goal, 3, CFG.v_max, CFG.a_max, CFG.j_max, CFG.w_t, CFG.n_res,
-                          0.0, 0.0, L.WEIGHTS)
+        pb = L.problem(CFG, case.hpolys, case.start, case.goal, L.WEIGHTS, margin_pos=0.0, margin_dyn=0.0)
         best = lab.objective
-        r = optimize(pb, q.reshape(-1, 3), lab.ref_times, 10 * CFG.max_iterations, 1e-12)
+        r = optimize(pb, q.reshape(-1, 3), lab.ref_times, lbfgs_params(10 * CFG.max_iterations, 1e-12))
         f, ok = _true_objective(CFG, case, r.q, r.T)
         if ok:
             best = min(best, f)

@@ -156,8 +156,8 @@ def test_penalized_objective_gradient_finite_differences(kappa):
     case = cc.zigzag(kappa, 4)
     start = case.start.copy()
     start[:, 1] = [3.5, 0.5, 0.0]  # fast start so velocity/acceleration penalties are active
-    pb = make_problem(case.hpolys, start, case.goal, kappa, 2.0, 3.0, 4.0, 17.5, 20, 0.05, 0.02,
-                      np.array([1e3, 1e2, 1e2, 1e2]))
+    pb = make_problem(case.hpolys, start, case.goal, kappa=kappa, v_max=2.0, a_max=3.0, j_max=4.0, w_t=17.5,
+                      n_samples=21, margin_pos=0.05, margin_dyn=0.02, weights=np.array([1e3, 1e2, 1e2, 1e2]))
     rng = np.random.default_rng(7)
     q = np.array([[2.8, 0.6, 0.3], [5.3, 1.0, -0.4], [7.8, 0.4, 0.2]]) + rng.normal(scale=0.3, size=(3, 3))
     T = np.array([0.9, 0.5, 0.7, 1.1])
@@ -178,3 +178,61 @@ def test_tau_map_roundtrip_and_positive():
         assert tau_to_T(tau) > 0
         h = 1e-6
         assert dT_dtau(tau) == pytest.approx((tau_to_T(tau + h) - tau_to_T(tau - h)) / (2 * h), rel=1e-5, abs=1e-12)
+
+
+def _smoothed_l1_reference(x: np.ndarray, mu: float) -> np.ndarray:
+    """The docstring's smoothed L1: 0 for x <= 0, (mu - x/2)(x/mu)^3 below mu, x - mu/2 above."""
+    return np.where(x <= 0.0, 0.0, np.where(x < mu, (mu - 0.5 * x) * (x / mu) ** 3, x - 0.5 * mu))
+
+
+@pytest.mark.parametrize("n_samples", [2, 5, 21])
+def test_penalty_is_the_documented_smoothed_l1_at_n_samples_per_piece(n_samples):
+    """P(x) is the sum, over n_samples points per piece (both ends included, trapezoid weights), of the smoothed
+    L1 of face and per-axis limit violations, recomputed here from the record-layout polynomial with numpy."""
+    kappa = 3
+    case = cc.zigzag(kappa, 4)
+    start = case.start.copy()
+    start[:, 1] = [3.5, 0.5, 0.0]
+    pb = make_problem(case.hpolys, start, case.goal, kappa=kappa, v_max=2.0, a_max=3.0, j_max=4.0, w_t=17.5,
+                      n_samples=n_samples, margin_pos=0.05, margin_dyn=0.02, weights=np.array([1e3, 1e2, 2e2, 3e2]))
+    q = np.array([[2.8, 0.6, 0.3], [5.3, 1.0, -0.4], [7.8, 0.4, 0.2]])
+    T = np.array([0.9, 0.5, 0.7, 1.1])
+    _, _, parts = evaluate(pb, pack(q, T))
+    c = minco.minco_coeffs(start, case.goal, q, T, kappa)
+    P_ = np.polynomial.polynomial
+    n = n_samples - 1
+    w = np.full(n_samples, 1.0 / n)
+    w[[0, -1]] = 0.5 / n
+    ref = 0.0
+    for i, h in enumerate(pb.H[pb.hoff[k]:pb.hoff[k + 1]] for k in range(pb.M)):
+        t = np.linspace(0.0, T[i], n_samples)
+        pos = np.stack([P_.polyval(t, c[i, a]) for a in range(3)], axis=1)
+        ref += pb.weights[0] * np.sum(w[:, None] * _smoothed_l1_reference(pos @ h[:, :3].T - h[:, 3], pb.mu[0]))
+        for d in (1, 2, 3):
+            der = np.stack([P_.polyval(t, P_.polyder(c[i, a], d)) for a in range(3)], axis=1)
+            viol = der**2 / pb.lims[d - 1] ** 2 - 1.0
+            ref += pb.weights[d] * np.sum(w[:, None] * _smoothed_l1_reference(viol, pb.mu[1]))
+    assert ref > 1.0
+    assert parts[2] == pytest.approx(ref, rel=1e-9)
+
+
+def test_lbfgs_settings_are_the_record_s():
+    """Every L-BFGS setting of LbfgsParams reaches the solver: changing any one changes the run."""
+    from pipeline import labels as L
+    from pipeline.config import LabelConfig
+    from pipeline.trajopt import Status, lbfgs_params, optimize
+
+    cfg = LabelConfig()
+    case = cc.random_chain(np.random.default_rng(3))
+    pb = L.problem(cfg, case.hpolys, case.start, case.goal, L.WEIGHTS)
+    q0, T0 = L.initial_guess(cfg, case.hpolys, case.start, case.goal)
+    base_par = lbfgs_params(cfg.max_iterations, cfg.tolerance)
+    base = optimize(pb, q0, T0, base_par)
+    assert base.status is Status.CONVERGED
+    changes = dict(mem_size=3, past=1, delta=1e-3, g_epsilon=1e-2, max_linesearch=1, f_dec_coeff=0.4,
+                   s_curv_coeff=0.2, machine_prec=1e-1, cautious_factor=1e3)
+    for name, value in changes.items():
+        r = optimize(pb, q0, T0, base_par._replace(**{name: value}))
+        assert (r.f, r.iterations, r.evaluations) != (base.f, base.iterations, base.evaluations), name
+    r = optimize(pb, q0, T0, base_par._replace(max_iterations=3))
+    assert r.status is Status.MAX_ITERATIONS and r.iterations == 3

@@ -40,7 +40,7 @@ from pipeline.qp import fixed_time_qp  # noqa: E402
 from pipeline.queries import sample_queries  # noqa: E402
 from pipeline.records import Label  # noqa: E402
 from pipeline.rng import stream  # noqa: E402
-from pipeline.trajopt import make_problem, optimize  # noqa: E402
+from pipeline.trajopt import lbfgs_params, optimize  # noqa: E402
 from pipeline.verify import verify_trajectory  # noqa: E402
 
 CLUTTERED = {"pillars": [10, 20], "boxes": [4, 10], "walls": [1, 3], "bars": [2, 6], "spheres": [2, 6]}
@@ -116,12 +116,11 @@ def tight_optimum(cfg: LabelConfig, hpolys, start, goal, lab: Label) -> float:
     """Best verified objective of re-solves with the untightened corridor and limits, 10x budget, tol 1e-12."""
     kappa = cfg.kappa
     best = lab.objective
-    pb = make_problem(hpolys, start, goal, kappa, cfg.v_max, cfg.a_max, cfg.j_max, cfg.w_t, cfg.n_res, 0.0, 0.0, L.WEIGHTS)
     q0, T0 = L.initial_guess(cfg, hpolys, start, goal)
     for qs, Ts in [_label_qT(lab), (q0, T0 * 0.6), (q0, T0 * 1.7)]:
         for weights in (L.WEIGHTS, L.WEIGHTS * 100):
-            pb.weights = np.asarray(weights, dtype=np.float64)
-            r1 = optimize(pb, qs, Ts, 10 * cfg.max_iterations, 1e-12)
+            pb = L.problem(cfg, hpolys, start, goal, np.asarray(weights, dtype=np.float64), margin_pos=0.0, margin_dyn=0.0)
+            r1 = optimize(pb, qs, Ts, lbfgs_params(10 * cfg.max_iterations, 1e-12))
             coef = minco_coeffs(start, goal, r1.q, r1.T, kappa)
             if verify_trajectory(hpolys, start, goal, r1.T, coef, kappa, cfg.v_max, cfg.a_max, cfg.j_max) is None:
                 best = min(best, control_energy(coef, r1.T, kappa) + cfg.w_t * r1.T.sum())
@@ -148,9 +147,8 @@ def run_set(cfg: LabelConfig, name: str, cases, gaps_too: bool = True) -> dict:
         guess = L.initial_guess(cfg, hpolys, start, goal)
         if isinstance(guess, str):
             continue
-        pb = make_problem(hpolys, start, goal, kappa, cfg.v_max, cfg.a_max, cfg.j_max, cfg.w_t, cfg.n_res,
-                          L.MARGIN_POS, L.MARGIN_DYN, L.WEIGHTS)
-        res = optimize(pb, guess[0], guess[1], cfg.max_iterations, cfg.tolerance)
+        pb = L.problem(cfg, hpolys, start, goal, L.WEIGHTS)
+        res = optimize(pb, guess[0], guess[1], lbfgs_params(cfg.max_iterations, cfg.tolerance))
         t_opt.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         _, c = solve_coeffs(pb.start, pb.goal, np.ascontiguousarray(res.q), np.ascontiguousarray(res.T), kappa)
