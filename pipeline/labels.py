@@ -14,7 +14,7 @@ import numpy as np
 from pipeline.config import LabelConfig
 from pipeline.minco import control_energy, solve_coeffs, to_record_layout
 from pipeline.polytope import chebyshev_center, soft_center
-from pipeline.qp import fixed_time_qp
+from pipeline.qp import QPProblem, fixed_time_qp
 from pipeline.records import Label
 from pipeline.trajopt import Problem, Status, lbfgs_params, make_problem, optimize
 from pipeline.verify import verify_trajectory
@@ -124,7 +124,7 @@ def label_corridor(cfg: LabelConfig, hpolys: list[np.ndarray], start: np.ndarray
         return reason
     effort = control_energy(coeffs, T, kappa)
     total = float(np.sum(T))
-    qp = fixed_time_qp(hpolys, start, goal, T, kappa, cfg.v_max, cfg.a_max, cfg.j_max, cfg.n_res, warm=coeffs)
+    qp = fixed_time_qp(QPProblem.of(hpolys, start, goal, T, kappa, cfg.v_max, cfg.a_max, cfg.j_max, cfg.n_res), warm=coeffs)
     return Label(
         ref_times=T.copy(),
         coeffs=coeffs,

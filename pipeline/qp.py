@@ -28,7 +28,7 @@ when that check passes: the check, not the solver's residual, is the criterion).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numba as nb
@@ -36,7 +36,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from pipeline.minco import _NJIT
+from pipeline.minco import _NJIT, falling
 
 CHECK_TOL = 1e-3  # absolute for positions [m], relative for limits and equalities
 MARGIN_INIT = 0.05  # rows with slack below this (m, or fraction of the limit) start in OSQP's row set
@@ -56,11 +56,8 @@ class QPResult:
 
 
 def _fall(k: np.ndarray, j: int) -> np.ndarray:
-    """k! / (k-j)! elementwise, 0 for k < j."""
-    out = np.ones_like(k, dtype=np.float64)
-    for m in range(j):
-        out = out * (k - m)
-    return np.where(k >= j, out, 0.0)
+    """k! / (k-j)! elementwise (minco.falling), 0 for k < j."""
+    return np.array([falling(int(kk), j) for kk in np.ravel(k)]).reshape(np.shape(k))
 
 
 def _basis(tau: np.ndarray, D: int, j: int) -> np.ndarray:
@@ -132,122 +129,209 @@ def _joint_states_kernel(coeffs: np.ndarray, dt: np.ndarray, s: int) -> np.ndarr
     return out
 
 
-def fixed_time_qp(
-    hpolys: list[np.ndarray], start: np.ndarray, goal: np.ndarray, dt: np.ndarray, kappa: int, v_max: float,
-    a_max: float, j_max: float, n_res: int, eps: float = 1e-5, max_iter: int = 4000,
-    warm: np.ndarray | None = None, rho: float = 1.0, **settings,
-) -> QPResult:
-    """Solve Problem 2 at durations dt (M,); `warm` (M,3,2kappa) coefficients start the solver (e.g. the label).
+@dataclass(frozen=True)
+class QPProblem:
+    """Problem 2 at fixed durations: the corridor, boundary states, durations, limits and sampling."""
 
-    eps: OSQP's eps_abs = eps_rel; max_iter: OSQP iterations per round; `settings` go to OSQP's setup.
-    A warm start of the wrong shape or with non-finite values is ignored.
+    hpolys: list[np.ndarray]  # M polytopes (F_i, 4) [n, b], n.x <= b
+    start: np.ndarray  # (3, kappa) boundary state at t = 0
+    goal: np.ndarray  # (3, kappa) boundary state at t = sum dt
+    dt: np.ndarray  # (M,) piece durations
+    kappa: int  # order of the control; pieces have degree 2 kappa - 1
+    lims: np.ndarray  # (3,) per-axis [v, a, j] limits
+    n_res: int  # samples per piece, both ends included (the paper's N_res)
+
+    @classmethod
+    def of(cls, hpolys: list[np.ndarray], start: np.ndarray, goal: np.ndarray, dt: np.ndarray, kappa: int,
+           v_max: float, a_max: float, j_max: float, n_res: int) -> QPProblem:
+        return cls([np.asarray(h, dtype=np.float64).reshape(-1, 4) for h in hpolys], np.asarray(start, dtype=np.float64),
+                   np.asarray(goal, dtype=np.float64), np.asarray(dt, dtype=np.float64), int(kappa),
+                   np.array([v_max, a_max, j_max], dtype=np.float64), int(n_res))
+
+
+@dataclass(frozen=True)
+class OSQPSettings:
+    """How OSQP is run on each round (the optimum does not depend on these beyond its tolerance)."""
+
+    eps: float = 1e-5  # OSQP's eps_abs = eps_rel
+    max_iter: int = 4000  # OSQP iterations per round (a round that hits it gets one more budget)
+    rho: float = 1.0  # rows are normalized in z, so one rho fits all
+    # OSQP's default 0 times the setup to decide when to adapt rho, which makes results depend on machine load;
+    # a fixed interval keeps labels deterministic
+    adaptive_rho_interval: int = 25
+    polishing: bool = True
+    extra: dict = field(default_factory=dict)  # any other keyword of OSQP's setup
+
+    def options(self) -> dict:
+        opts = dict(verbose=False, eps_abs=self.eps, eps_rel=self.eps, polishing=self.polishing,
+                    max_iter=self.max_iter, rho=self.rho, adaptive_rho_interval=self.adaptive_rho_interval)
+        opts.update(self.extra)
+        return opts
+
+
+@dataclass
+class Formulation:
+    """Problem 2 on the interior joint states x (see the module docstring), ready for the solver.
+
+    Rows: lo <= A x <= hi with A given per row as blk (6s coefficients on the columns of joints piece[r] and
+    piece[r]+1); energy ||G x + g0||^2; const_rows have no free variable. With G = QR: z = R x + Q^T g0.
     """
-    s = kappa
-    D = 2 * s
-    M = len(hpolys)
-    dt = np.asarray(dt, dtype=np.float64)
-    start = np.asarray(start, dtype=np.float64)
-    goal = np.asarray(goal, dtype=np.float64)
-    lims = np.array([v_max, a_max, j_max], dtype=np.float64)
+
+    pb: QPProblem
+    S: np.ndarray  # (s,) scale of derivative j of the joint variables
+    H_all: np.ndarray  # stacked faces
+    hoff: np.ndarray  # face offsets per polytope
+    G: np.ndarray
+    g0: np.ndarray
+    blk: np.ndarray
+    piece: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    const_rows: np.ndarray
+
+    @property
+    def nv(self) -> int:
+        return self.G.shape[1]
+
+    def slack(self, x: np.ndarray) -> np.ndarray:
+        """Slack of every row at x."""
+        return _slack(self.blk, self.piece, np.ascontiguousarray(x, dtype=np.float64), self.lo, self.hi, self.pb.kappa)
+
+
+def formulate(pb: QPProblem) -> Formulation | QPResult:
+    """The rows and energy of Problem 2 on the interior joint states, or the QPResult of an input it cannot take."""
+    s = pb.kappa
+    M = len(pb.hpolys)
+    dt = pb.dt
     if dt.shape != (M,) or not np.all(np.isfinite(dt)) or np.any(dt <= 0.0):
         return QPResult(False, float("nan"), "bad_durations", None)
-    if n_res < 2:
-        raise ValueError(f"fixed_time_qp: n_res must be >= 2 (samples include both ends of a piece), got {n_res}")
-    Hinv, W, U, Qhat = _hermite(s, n_res)
-    S = np.concatenate([[1.0], lims])[:s]  # scale of derivative j of the joint variables
-    nv = 3 * s * (M - 1)
-    pw = dt[:, None] ** np.arange(s)[None, :]  # (M, s): normalized end derivative = dt^j * physical
-    H_all = np.ascontiguousarray(np.concatenate([np.asarray(h, dtype=np.float64).reshape(-1, 4) for h in hpolys]))
+    if pb.n_res < 2:
+        raise ValueError(f"fixed_time_qp: n_res must be >= 2 (samples include both ends of a piece), got {pb.n_res}")
+    _, W, U, _ = _hermite(s, pb.n_res)
+    S = np.concatenate([[1.0], pb.lims])[:s]
+    H_all = np.ascontiguousarray(np.concatenate(pb.hpolys))
     hoff = np.zeros(M + 1, dtype=np.int64)
-    hoff[1:] = np.cumsum([len(h) for h in hpolys])
+    hoff[1:] = np.cumsum([len(h) for h in pb.hpolys])
     # Every row of piece i is a dense block on the contiguous columns of joints i and i+1 (x joint-major:
     # ((joint-1)*3 + a)*s + j), plus a constant from the fixed boundary states (see _assemble).
-    G, g0, blk, piece, lo_x, hi_x, const_rows = _assemble(H_all, hoff, dt, start, goal, s, n_res, lims, S, W, U)
-    na = len(lo_x)
-    if np.any(lo_x[const_rows] > 0.0) or np.any(hi_x[const_rows] < 0.0):
+    G, g0, blk, piece, lo, hi, const_rows = _assemble(H_all, hoff, dt, pb.start, pb.goal, s, pb.n_res, pb.lims, S, W, U)
+    if np.any(lo[const_rows] > 0.0) or np.any(hi[const_rows] < 0.0):
         # a constraint on the fixed boundary states alone is violated (e.g. the start outside polytope 0)
-        return QPResult(False, float("nan"), "boundary_infeasible", None, rows_total=na)
+        return QPResult(False, float("nan"), "boundary_infeasible", None, rows_total=len(lo))
+    return Formulation(pb, S, H_all, hoff, G, g0, blk, piece, lo, hi, const_rows)
 
-    def slack(x: np.ndarray) -> np.ndarray:
-        """Slack of every row at x."""
-        return _slack(blk, piece, np.ascontiguousarray(x, dtype=np.float64), lo_x, hi_x, s)
 
+@dataclass
+class Solution:
+    """The solver's answer on the joint states: x, OSQP's status, iterations over all rounds, rows of the last round."""
+
+    x: np.ndarray
+    status: str
+    iterations: int
+    rows: int
+
+
+def solve(fm: Formulation, warm: np.ndarray | None, settings: OSQPSettings) -> Solution | QPResult:
+    """Constraint generation around OSQP (module docstring); a QPResult when the solver fails."""
+    s = fm.pb.kappa
+    M = len(fm.pb.hpolys)
+    nv, na = fm.nv, len(fm.lo)
     if nv == 0:  # one piece: fully determined by the boundary states
-        x = np.zeros(0)
-        status, iters, n_rows = "solved", 0, 0
-    else:
-        Q, R = np.linalg.qr(G)
-        Rinv = _upper_inv(np.ascontiguousarray(R))
-        if not np.all(np.isfinite(Rinv)):  # energy not definite in floating point (degenerate durations)
-            return QPResult(False, float("nan"), "singular_energy", None, rows_total=na)
-        x0 = -Rinv @ (Q.T @ g0)  # unconstrained optimum (z = 0)
-        s0 = slack(x0)
-        zw = None
-        if warm is not None:
-            warm = np.asarray(warm, dtype=np.float64)
-            if warm.shape != (M, 3, D) or not np.all(np.isfinite(warm)):
-                warm = None
-        if warm is not None:  # rows near-active at the warm start guess the active set
-            xw = (_joint_states(warm, dt, s) / S).reshape(-1)
-            zw = R @ (xw - x0)
-            act = slack(xw) < MARGIN_INIT
-        else:  # rows the unconstrained optimum violates or nearly touches
-            act = s0 < MARGIN_INIT
-        act &= ~const_rows
-        if np.all(s0[~const_rows] >= -1e-9):  # the unconstrained optimum satisfies every row (to roundoff)
-            act[:] = False
-        # adaptive_rho_interval 0 (OSQP's default) times the setup to decide when to adapt rho, which
-        # makes results depend on machine load; a fixed interval keeps labels deterministic.
-        opts = dict(verbose=False, eps_abs=eps, eps_rel=eps, polishing=True, max_iter=max_iter, rho=rho,
-                    adaptive_rho_interval=25)
-        opts.update(settings)
-        z, y, iters, n_rows = zw, None, 0, 0
-        status = "solved"
-        x = x0
-        eye_n = sp.identity(nv, format="csc")
-        for _round in range(MAX_ROUNDS):
-            idx = np.nonzero(act)[0]
-            if len(idx) == 0:
-                break
-            Az = _rows_times(blk, piece, idx, Rinv, s)
-            nrm = np.linalg.norm(Az, axis=1)
-            off = _rows_times(blk, piece, idx, np.ascontiguousarray(x0[:, None]), s)[:, 0]
-            l, u = (lo_x[idx] - off) / nrm, (hi_x[idx] - off) / nrm
-            solver = osqp.OSQP(algebra="builtin")  # named: the default probes other backends by import on every call
-            solver.setup(eye_n, np.zeros(nv), sp.csc_matrix(Az / nrm[:, None]), l, u, **opts)
-            if z is not None:
-                solver.warm_start(x=z, y=None if y is None else y[idx])
+        return Solution(np.zeros(0), "solved", 0, 0)
+    Q, R = np.linalg.qr(fm.G)
+    Rinv = _upper_inv(np.ascontiguousarray(R))
+    if not np.all(np.isfinite(Rinv)):  # energy not definite in floating point (degenerate durations)
+        return QPResult(False, float("nan"), "singular_energy", None, rows_total=na)
+    x0 = -Rinv @ (Q.T @ fm.g0)  # unconstrained optimum (z = 0)
+    s0 = fm.slack(x0)
+    zw = None
+    if warm is not None:
+        warm = np.asarray(warm, dtype=np.float64)
+        if warm.shape != (M, 3, 2 * s) or not np.all(np.isfinite(warm)):
+            warm = None
+    if warm is not None:  # rows near-active at the warm start guess the active set
+        xw = (_joint_states(warm, fm.pb.dt, s) / fm.S).reshape(-1)
+        zw = R @ (xw - x0)
+        act = fm.slack(xw) < MARGIN_INIT
+    else:  # rows the unconstrained optimum violates or nearly touches
+        act = s0 < MARGIN_INIT
+    act &= ~fm.const_rows
+    if np.all(s0[~fm.const_rows] >= -1e-9):  # the unconstrained optimum satisfies every row (to roundoff)
+        act[:] = False
+    opts = settings.options()
+    z, y, iters, n_rows = zw, None, 0, 0
+    status = "solved"
+    x = x0
+    eye_n = sp.identity(nv, format="csc")
+    for _round in range(MAX_ROUNDS):
+        idx = np.nonzero(act)[0]
+        if len(idx) == 0:
+            break
+        Az = _rows_times(fm.blk, fm.piece, idx, Rinv, s)
+        nrm = np.linalg.norm(Az, axis=1)
+        off = _rows_times(fm.blk, fm.piece, idx, np.ascontiguousarray(x0[:, None]), s)[:, 0]
+        l, u = (fm.lo[idx] - off) / nrm, (fm.hi[idx] - off) / nrm
+        solver = osqp.OSQP(algebra="builtin")  # named: the default probes other backends by import on every call
+        solver.setup(eye_n, np.zeros(nv), sp.csc_matrix(Az / nrm[:, None]), l, u, **opts)
+        if z is not None:
+            solver.warm_start(x=z, y=None if y is None else y[idx])
+        res = solver.solve(raise_error=False)
+        iters += int(res.info.iter)
+        if str(res.info.status) == "maximum iterations reached":  # slow tail: one more budget from here
             res = solver.solve(raise_error=False)
             iters += int(res.info.iter)
-            if str(res.info.status) == "maximum iterations reached":  # slow tail: one more budget from here
-                res = solver.solve(raise_error=False)
-                iters += int(res.info.iter)
-            n_rows = len(idx)
-            status = str(res.info.status)
-            if status not in ("solved", "solved inaccurate") or res.x is None or not np.all(np.isfinite(res.x)):
-                return QPResult(False, float("nan"), status, None, iters, n_rows, na)
-            z = res.x
-            y = np.zeros(na)
-            y[idx] = res.y
-            x = Rinv @ z + x0
-            new = (~act) & (slack(x) < MARGIN_ADD)
-            if not new.any():
-                break
-            act |= new
-        else:
-            status = "max_rounds"
+        n_rows = len(idx)
+        status = str(res.info.status)
+        if status not in ("solved", "solved inaccurate") or res.x is None or not np.all(np.isfinite(res.x)):
+            return QPResult(False, float("nan"), status, None, iters, n_rows, na)
+        z = res.x
+        y = np.zeros(na)
+        y[idx] = res.y
+        x = Rinv @ z + x0
+        new = (~act) & (fm.slack(x) < MARGIN_ADD)
+        if not new.any():
+            break
+        act |= new
+    else:
+        status = "max_rounds"
+    return Solution(x, status, iters, n_rows)
 
+
+def recover(fm: Formulation, sol: Solution) -> QPResult:
+    """Physical coefficients and effort of a solution on the joint states, accepted by the direct check."""
+    pb = fm.pb
+    s = pb.kappa
+    D = 2 * s
+    M = len(pb.hpolys)
+    dt = pb.dt
+    Hinv, _, _, Qhat = _hermite(s, pb.n_res)
+    pw = dt[:, None] ** np.arange(s)[None, :]  # (M, s): normalized end derivative = dt^j * physical
     X = np.empty((M + 1, 3, s))
-    X[0], X[M] = start, goal
-    X[1:M] = x.reshape(M - 1, 3, s) * S
+    X[0], X[M] = pb.start, pb.goal
+    X[1:M] = sol.x.reshape(M - 1, 3, s) * fm.S
     yl = X[:-1] * pw[:, None, :]
     yr = X[1:] * pw[:, None, :]
     chat = np.concatenate([yl, yr], axis=2) @ Hinv.T  # (M, 3, D) on tau in [0, 1]
     coeffs = chat / dt[:, None, None] ** np.arange(D)
     effort = float(np.sum(dt ** (1 - 2 * s) * np.einsum("iak,kr,iar->i", chat, Qhat, chat)))
-    ok = status != "max_rounds" and bool(_post_check_kernel(H_all, hoff, dt, np.ascontiguousarray(coeffs), start, goal,
-                                                            s, lims, int(n_res), CHECK_TOL))
-    return QPResult(ok, effort if ok else float("nan"), status, coeffs if ok else None, iters, n_rows, na)
+    ok = sol.status != "max_rounds" and bool(_post_check_kernel(fm.H_all, fm.hoff, dt, np.ascontiguousarray(coeffs),
+                                                                pb.start, pb.goal, s, pb.lims, int(pb.n_res), CHECK_TOL))
+    return QPResult(ok, effort if ok else float("nan"), sol.status, coeffs if ok else None, sol.iterations, sol.rows,
+                    len(fm.lo))
+
+
+def fixed_time_qp(pb: QPProblem, warm: np.ndarray | None = None, settings: OSQPSettings = OSQPSettings()) -> QPResult:
+    """Solve Problem 2 at durations pb.dt; `warm` (M,3,2kappa) coefficients start the solver (e.g. the label).
+
+    A warm start of the wrong shape or with non-finite values is ignored.
+    """
+    fm = formulate(pb)
+    if isinstance(fm, QPResult):
+        return fm
+    sol = solve(fm, warm, settings)
+    if isinstance(sol, QPResult):
+        return sol
+    return recover(fm, sol)
 
 
 def _post_check(hpolys, start, goal, dt, coeffs, kappa, lims, n_res) -> bool:
@@ -267,14 +351,15 @@ def _post_check(hpolys, start, goal, dt, coeffs, kappa, lims, n_res) -> bool:
 
 @nb.njit(**_NJIT)
 def _deriv(coeffs: np.ndarray, i: int, a: int, j: int, t: float) -> float:
-    """Derivative j at time t of axis a of piece i (ascending physical coefficients), by Horner."""
+    """Derivative j at time t of axis a of piece i (ascending physical coefficients), by Horner.
+
+    Not minco.dpow's power sum: the warm start's joint states feed OSQP, and the other rounding moves qp_effort
+    in its 7th digit (within the solver's tolerance, but labels are kept bit-identical).
+    """
     D = coeffs.shape[2]
     v = 0.0
     for k in range(D - 1, j - 1, -1):
-        f = 1.0
-        for m in range(j):
-            f *= k - m
-        v = v * t + f * coeffs[i, a, k]
+        v = v * t + falling(k, j) * coeffs[i, a, k]
     return v
 
 

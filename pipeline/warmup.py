@@ -86,7 +86,7 @@ def warm_labels() -> None:
     warm start, the verifier, on box corridors."""
     from pipeline.config import LabelConfig
     from pipeline.labels import label_corridor
-    from pipeline.qp import fixed_time_qp
+    from pipeline.qp import QPProblem, fixed_time_qp
     from pipeline.verify import verify_trajectory
 
     corridors = [[_box([-5, -1, -1], [1, 1, 1]), _box([-1, -1, -1], [1, 6, 1])],
@@ -105,7 +105,7 @@ def warm_labels() -> None:
                 if isinstance(lab, str):
                     continue
                 labelled += 1
-                fixed_time_qp(hp, start, goal, lab.ref_times, lc.kappa, lc.v_max, lc.a_max, lc.j_max, lc.n_res)
+                fixed_time_qp(QPProblem.of(hp, start, goal, lab.ref_times, lc.kappa, lc.v_max, lc.a_max, lc.j_max, lc.n_res))
                 verify_trajectory(hp, start, goal, lab.ref_times, lab.coeffs, lc.kappa, lc.v_max, lc.a_max, lc.j_max)
     if labelled == 0:
         raise RuntimeError("pipeline.warmup: no warm-up corridor was labelled")

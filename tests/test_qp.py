@@ -14,7 +14,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 import corridor_cases as cc  # noqa: E402
 from pipeline import labels as L  # noqa: E402
 from pipeline.config import LabelConfig  # noqa: E402
-from pipeline.qp import fixed_time_qp  # noqa: E402
+from pipeline.qp import OSQPSettings, QPProblem, fixed_time_qp  # noqa: E402
 from pipeline.records import Label  # noqa: E402
 
 P = np.polynomial.polynomial
@@ -23,8 +23,9 @@ SNAP = LabelConfig(order="snap")
 
 
 def _qp(cfg: LabelConfig, case: cc.Case, dt: np.ndarray, warm=None, n_res: int | None = None, **kw):
-    return fixed_time_qp(case.hpolys, case.start, case.goal, dt, cfg.kappa, cfg.v_max, cfg.a_max, cfg.j_max,
-                         n_res or cfg.n_res, warm=warm, **kw)
+    pb = QPProblem.of(case.hpolys, case.start, case.goal, dt, cfg.kappa, cfg.v_max, cfg.a_max, cfg.j_max,
+                      n_res or cfg.n_res)
+    return fixed_time_qp(pb, warm=warm, settings=OSQPSettings(**kw))
 
 
 def _violations(cfg: LabelConfig, case: cc.Case, dt: np.ndarray, coeffs: np.ndarray, n_res: int) -> dict[str, float]:
@@ -169,7 +170,7 @@ def test_optimum_matches_independent_solver_when_limits_bind():
     assert max(v["v"], v["a"], v["j"]) > -1e-3  # some limit is active at the optimum: a constrained case
     assert r.effort == pytest.approx(ref, rel=2e-3)
     # the unconstrained minimum (limits lifted) is strictly lower: the constraints matter here
-    free = fixed_time_qp(case.hpolys, case.start, case.goal, dt, 3, 1e3, 1e3, 1e3, n_res)
+    free = fixed_time_qp(QPProblem.of(case.hpolys, case.start, case.goal, dt, 3, 1e3, 1e3, 1e3, n_res))
     assert free.feasible and free.effort < 0.98 * r.effort
 
 

@@ -36,7 +36,7 @@ from pipeline.config import LabelConfig, SourceConfig, Workflow  # noqa: E402
 from pipeline.corridors import cover_path  # noqa: E402
 from pipeline.minco import control_energy, minco_coeffs, solve_coeffs, to_record_layout  # noqa: E402
 from pipeline.paths import plan_path  # noqa: E402
-from pipeline.qp import fixed_time_qp  # noqa: E402
+from pipeline.qp import QPProblem, fixed_time_qp  # noqa: E402
 from pipeline.queries import sample_queries  # noqa: E402
 from pipeline.records import Label  # noqa: E402
 from pipeline.rng import stream  # noqa: E402
@@ -156,7 +156,7 @@ def run_set(cfg: LabelConfig, name: str, cases, gaps_too: bool = True) -> dict:
         verify_trajectory(hpolys, start, goal, res.T, coeffs, kappa, cfg.v_max, cfg.a_max, cfg.j_max, tol=L.VERIFY_TOL)
         t_ver.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
-        fixed_time_qp(hpolys, start, goal, res.T, kappa, cfg.v_max, cfg.a_max, cfg.j_max, cfg.n_res, warm=coeffs)
+        fixed_time_qp(QPProblem.of(hpolys, start, goal, res.T, kappa, cfg.v_max, cfg.a_max, cfg.j_max, cfg.n_res), warm=coeffs)
         t_qp.append(time.perf_counter() - t0)
     ok = [(c, lab) for c, lab in zip(cases, labels) if isinstance(lab, Label)]
     reasons: dict[str, int] = {}

@@ -29,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 import corridor_cases as cc  # noqa: E402
 from pipeline import labels as L  # noqa: E402
 from pipeline.config import LabelConfig  # noqa: E402
-from pipeline.qp import CHECK_TOL, QPResult, fixed_time_qp  # noqa: E402
+from pipeline.qp import CHECK_TOL, QPProblem, QPResult, fixed_time_qp  # noqa: E402
 from pipeline.records import Label  # noqa: E402
 
 
@@ -215,7 +215,7 @@ def main(n: int = 200, orders: str = "jerk,snap") -> None:
         args = lambda c, lab: (c.hpolys, c.start, c.goal, lab.ref_times, cfg.kappa, cfg.v_max, cfg.a_max,  # noqa: E731
                                cfg.j_max, cfg.n_res)
         c0, l0 = data[0]
-        fixed_time_qp(*args(c0, l0), warm=l0.coeffs)  # warm-up (imports, caches)
+        fixed_time_qp(QPProblem.of(*args(c0, l0)), warm=l0.coeffs)  # warm-up (imports, caches)
         fixed_time_qp_baseline(*args(c0, l0), warm=l0.coeffs)
         t_old, t_new, st_old, st_new, rel, below = [], [], Counter(), Counter(), [], 0
         f_old = f_new = new_lower = closed = 0
@@ -224,7 +224,7 @@ def main(n: int = 200, orders: str = "jerk,snap") -> None:
             t0 = time.perf_counter()
             ro = fixed_time_qp_baseline(*args(c, lab), warm=lab.coeffs)
             t1 = time.perf_counter()
-            rn = fixed_time_qp(*args(c, lab), warm=lab.coeffs)
+            rn = fixed_time_qp(QPProblem.of(*args(c, lab)), warm=lab.coeffs)
             t2 = time.perf_counter()
             t_old.append((t1 - t0) * 1e3)
             t_new.append((t2 - t1) * 1e3)
