@@ -30,11 +30,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import lru_cache
+from typing import NamedTuple
 
 import numba as nb
 import numpy as np
 import osqp
-import scipy.sparse as sp
 
 from pipeline.minco import _NJIT, falling
 
@@ -221,6 +221,74 @@ def formulate(pb: QPProblem) -> Formulation | QPResult:
     return Formulation(pb, S, H_all, hoff, G, g0, blk, piece, lo, hi, const_rows)
 
 
+# OSQP's C extension, driven directly: osqp.OSQP.setup spends more time in scipy.sparse (triangle test,
+# format checks, conversions) than the solver spends on these small problems. `_osqp_setup` passes it the
+# same data and settings the Python interface would, so the solver computes exactly the same.
+_EXT = osqp.OSQP(algebra="builtin").ext
+_ITYPE = np.int64 if _EXT.OSQP_USE_LONG == 1 else np.int32
+_SETTING_NAMES = frozenset(k for k in _EXT.OSQPSettings.__dict__ if not k.startswith("__"))
+
+
+class _CSC(NamedTuple):
+    """The fields OSQP's CSC reads (what scipy's csc_matrix has)."""
+
+    shape: tuple[int, int]
+    nnz: int
+    data: np.ndarray
+    indices: np.ndarray
+    indptr: np.ndarray
+
+
+@lru_cache(maxsize=64)
+def _identity_csc(n: int) -> _CSC:
+    return _CSC((n, n), n, np.ones(n), np.arange(n, dtype=_ITYPE), np.arange(n + 1, dtype=_ITYPE))
+
+
+def _dense_to_csc(A: np.ndarray) -> _CSC:
+    """CSC of a dense matrix without its exact zeros (rows sorted within each column), as scipy makes it."""
+    data, indices, indptr = _dense_to_csc_kernel(np.ascontiguousarray(A, dtype=np.float64))
+    return _CSC(A.shape, len(data), data, indices.astype(_ITYPE), indptr.astype(_ITYPE))
+
+
+@nb.njit(**_NJIT)
+def _dense_to_csc_kernel(A: np.ndarray):
+    m, n = A.shape
+    nnz = 0
+    for r in range(m):
+        for c in range(n):
+            if A[r, c] != 0.0:
+                nnz += 1
+    data = np.empty(nnz)
+    indices = np.empty(nnz, dtype=np.int64)
+    indptr = np.zeros(n + 1, dtype=np.int64)
+    k = 0
+    for c in range(n):
+        for r in range(m):
+            if A[r, c] != 0.0:
+                data[k] = A[r, c]
+                indices[k] = r
+                k += 1
+        indptr[c + 1] = k
+    return data, indices, indptr
+
+
+def _osqp_setup(P: _CSC, q: np.ndarray, A: _CSC, l: np.ndarray, u: np.ndarray, opts: dict):
+    """An OSQP solver set up as osqp.OSQP.setup(P, q, A, l, u, **opts) sets it up (P upper triangular, CSC)."""
+    unknown = set(opts) - _SETTING_NAMES
+    if unknown:
+        raise ValueError(f"fixed_time_qp: unknown OSQP settings {sorted(unknown)}")
+    st = _EXT.OSQPSettings()
+    _EXT.osqp_set_default_settings(st)
+    for k, v in opts.items():
+        setattr(st, k, v)
+    inf = _EXT.OSQP_INFTY
+    solver = _EXT.OSQPSolver(_EXT.CSC(P), q, _EXT.CSC(A), np.maximum(l, -inf), np.minimum(u, inf), A.shape[0], A.shape[1],
+                             st)
+    if "rho" in opts:
+        solver.update_rho(opts["rho"])
+    return solver
+
+
 @dataclass
 class Solution:
     """The solver's answer on the joint states: x, OSQP's status, iterations over all rounds, rows of the last round."""
@@ -262,7 +330,7 @@ def solve(fm: Formulation, warm: np.ndarray | None, settings: OSQPSettings) -> S
     z, y, iters, n_rows = zw, None, 0, 0
     status = "solved"
     x = x0
-    eye_n = sp.identity(nv, format="csc")
+    eye_n = _identity_csc(nv)
     for _round in range(MAX_ROUNDS):
         idx = np.nonzero(act)[0]
         if len(idx) == 0:
@@ -271,22 +339,22 @@ def solve(fm: Formulation, warm: np.ndarray | None, settings: OSQPSettings) -> S
         nrm = np.linalg.norm(Az, axis=1)
         off = _rows_times(fm.blk, fm.piece, idx, np.ascontiguousarray(x0[:, None]), s)[:, 0]
         l, u = (fm.lo[idx] - off) / nrm, (fm.hi[idx] - off) / nrm
-        solver = osqp.OSQP(algebra="builtin")  # named: the default probes other backends by import on every call
-        solver.setup(eye_n, np.zeros(nv), sp.csc_matrix(Az / nrm[:, None]), l, u, **opts)
+        solver = _osqp_setup(eye_n, np.zeros(nv), _dense_to_csc(Az / nrm[:, None]), l, u, opts)
         if z is not None:
-            solver.warm_start(x=z, y=None if y is None else y[idx])
-        res = solver.solve(raise_error=False)
-        iters += int(res.info.iter)
-        if str(res.info.status) == "maximum iterations reached":  # slow tail: one more budget from here
-            res = solver.solve(raise_error=False)
-            iters += int(res.info.iter)
+            solver.warm_start(z, None if y is None else y[idx])
+        solver.solve()
+        iters += int(solver.info.iter)
+        if str(solver.info.status) == "maximum iterations reached":  # slow tail: one more budget from here
+            solver.solve()
+            iters += int(solver.info.iter)
         n_rows = len(idx)
-        status = str(res.info.status)
-        if status not in ("solved", "solved inaccurate") or res.x is None or not np.all(np.isfinite(res.x)):
+        status = str(solver.info.status)
+        zx = solver.solution.x
+        if status not in ("solved", "solved inaccurate") or zx is None or not np.all(np.isfinite(zx)):
             return QPResult(False, float("nan"), status, None, iters, n_rows, na)
-        z = res.x
+        z = np.array(zx)
         y = np.zeros(na)
-        y[idx] = res.y
+        y[idx] = solver.solution.y
         x = Rinv @ z + x0
         new = (~act) & (fm.slack(x) < MARGIN_ADD)
         if not new.any():
