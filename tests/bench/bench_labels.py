@@ -1,6 +1,12 @@
 """Benchmark of the labels stage on the pipeline's own corridors (run: python tests/bench/bench_labels.py).
 
     python tests/bench/bench_labels.py [--tiles 3] [--queries 30] [--sets default,cluttered,forest]
+    python tests/bench/bench_labels.py --no-gaps --clock cpu --cache /tmp/sets.pkl --baseline main
+
+--clock cpu times with the process's CPU clock (robust on a loaded machine; the kernels are single-threaded).
+--baseline REV also times the whole stage of revision REV (a `git worktree` of it, run in a subprocess on the same
+corridors, alternating with this tree), prints per-set stage medians and their ratio, and whether both trees
+give byte-identical labels.
 
 Corridor sets, each made by the pipeline's tiles -> queries -> paths -> corridors stages:
 - default:   random tiles with the source's default options;
@@ -134,30 +140,34 @@ def _pct(x) -> str:
     return f"median {np.median(x):.3f} mean {x.mean():.3f} p95 {np.percentile(x, 95):.3f} max {x.max():.3f}"
 
 
+CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
+clock = time.perf_counter
+
+
 def run_set(cfg: LabelConfig, name: str, cases, gaps_too: bool = True) -> dict:
     kappa = cfg.kappa
     t_opt, t_ver, t_qp, t_stage, labels = [], [], [], [], []
     for hpolys, start, goal in cases:
-        t0 = time.perf_counter()
+        t0 = clock()
         lab = L.label_corridor(cfg, hpolys, start, goal)
-        t_stage.append(time.perf_counter() - t0)
+        t_stage.append(clock() - t0)
         labels.append(lab)
         # the stage's parts, timed on their own (same calls as label_corridor's first attempt)
-        t0 = time.perf_counter()
+        t0 = clock()
         guess = L.initial_guess(cfg, hpolys, start, goal)
         if isinstance(guess, str):
             continue
         pb = L.problem(cfg, hpolys, start, goal, L.WEIGHTS)
         res = optimize(pb, guess[0], guess[1], lbfgs_params(cfg.max_iterations, cfg.tolerance))
-        t_opt.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
+        t_opt.append(clock() - t0)
+        t0 = clock()
         _, c = solve_coeffs(pb.start, pb.goal, np.ascontiguousarray(res.q), np.ascontiguousarray(res.T), kappa)
         coeffs = to_record_layout(c, kappa)
         verify_trajectory(hpolys, start, goal, res.T, coeffs, kappa, cfg.v_max, cfg.a_max, cfg.j_max, tol=L.VERIFY_TOL)
-        t_ver.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
+        t_ver.append(clock() - t0)
+        t0 = clock()
         fixed_time_qp(QPProblem.of(hpolys, start, goal, res.T, kappa, cfg.v_max, cfg.a_max, cfg.j_max, cfg.n_res), warm=coeffs)
-        t_qp.append(time.perf_counter() - t0)
+        t_qp.append(clock() - t0)
     ok = [(c, lab) for c, lab in zip(cases, labels) if isinstance(lab, Label)]
     reasons: dict[str, int] = {}
     for lab in labels:
@@ -179,6 +189,67 @@ def run_set(cfg: LabelConfig, name: str, cases, gaps_too: bool = True) -> dict:
     return {"gaps": gaps, "stage": t_stage, "opt": t_opt, "verify": t_ver, "qp": t_qp, "ok": len(ok), "dense": dense}
 
 
+# Times label_corridor on every corridor of a cache of sets, with whatever `pipeline` is on PYTHONPATH (only the
+# stage's public call, so any revision can run it); writes {set: (times, label bytes)} to argv[2].
+_STAGE_TIMER = """
+import pickle, sys, time
+import numpy as np
+from pipeline.config import LabelConfig
+from pipeline.labels import label_corridor
+cache, out, order, clock, reps = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4], int(sys.argv[5])
+clock = {"wall": time.perf_counter, "cpu": time.process_time}[clock]
+cfg = LabelConfig(order=order)
+sets = pickle.loads(open(cache, "rb").read())
+label_corridor(cfg, *next(iter(sets.values()))[0])
+res = {}
+for name, cases in sets.items():
+    times, labs = [], []
+    for c in cases:
+        best = float("inf")
+        for _ in range(reps):
+            t0 = clock()
+            lab = label_corridor(cfg, *c)
+            best = min(best, clock() - t0)
+        times.append(best)
+        labs.append(lab if isinstance(lab, str) else
+                    b"".join(np.asarray(getattr(lab, k)).tobytes() for k in sorted(lab.__dataclass_fields__)))
+    res[name] = (times, labs)
+open(out, "wb").write(pickle.dumps(res))
+"""
+
+
+def compare_with_baseline(rev: str, cache: Path, order: str, clock_name: str, rounds: int = 2, reps: int = 2) -> None:
+    """Stage medians of this tree and of revision `rev` on the same corridors, alternating, in this run."""
+    import os
+    import pickle
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        base = Path(tmp) / "baseline"
+        subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(base), rev], check=True,
+                       capture_output=True, timeout=120)
+        try:
+            trees = {"baseline": base, "this tree": REPO}
+            runs: dict[str, list] = {k: [] for k in trees}
+            for r in range(rounds):
+                for label, tree in trees.items():
+                    out = Path(tmp) / f"{label.replace(' ', '_')}{r}.pkl"
+                    env = {**os.environ, "PYTHONPATH": str(tree)}
+                    subprocess.run([sys.executable, "-c", _STAGE_TIMER, str(cache), str(out), order, clock_name,
+                                    str(reps)], cwd=tree, env=env, check=True, timeout=3600)
+                    runs[label].append(pickle.loads(out.read_bytes()))
+        finally:
+            subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(base)], capture_output=True,
+                           timeout=120)
+    print(f"== stage vs baseline {rev} ({clock_name} clock, best of {reps} calls x {rounds} alternating rounds):")
+    for name in runs["baseline"][0]:
+        med = {k: float(np.median(np.min([r[name][0] for r in v], axis=0))) * 1e3 for k, v in runs.items()}
+        same = runs["baseline"][0][name][1] == runs["this tree"][0][name][1]
+        print(f"  {name}: stage median ms baseline {med['baseline']:.3f}  this tree {med['this tree']:.3f}  "
+              f"-> speed-up {med['baseline'] / med['this tree']:.2f}x   labels byte-identical: {same}")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tiles", type=int, default=3)
@@ -187,7 +258,11 @@ def main() -> int:
     ap.add_argument("--order", default="jerk", choices=["jerk", "snap"])
     ap.add_argument("--no-gaps", action="store_true", help="timings only")
     ap.add_argument("--cache", type=Path, default=None, help="pickle of the corridor sets (made when missing)")
+    ap.add_argument("--clock", choices=sorted(CLOCKS), default="wall")
+    ap.add_argument("--baseline", default=None, help="git revision to time the stage against in the same run")
     a = ap.parse_args()
+    global clock
+    clock = CLOCKS[a.clock]
     cfg = LabelConfig(order=a.order)
     print(f"label config: {cfg}   MARGIN_POS {L.MARGIN_POS}  MARGIN_DYN {L.MARGIN_DYN}")
     if a.cache is not None and a.cache.exists():
@@ -208,6 +283,15 @@ def main() -> int:
     for name, cases in sets.items():
         r = run_set(cfg, name, cases, not a.no_gaps)
         bad += r["dense"] != r["ok"]
+    if a.baseline is not None:
+        cache = a.cache
+        if cache is None:
+            import pickle
+            import tempfile
+
+            cache = Path(tempfile.mkdtemp()) / "sets.pkl"
+            cache.write_bytes(pickle.dumps(sets))
+        compare_with_baseline(a.baseline, cache, a.order, a.clock)
     return 1 if bad else 0
 
 
