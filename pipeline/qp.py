@@ -491,14 +491,17 @@ def _assemble(H, hoff, dt, start, goal, s, n_res, lims, S, W, U):
     row = np.zeros(6 * s)
     r = 0
 
-    def place(C, i, out, dt, start, goal, s, M, S):
-        """Move C onto the free joints (out, 6s columns) and return the constant of the fixed ones."""
+    def place(C, i, out, pwr, start, goal, s, M, S, axis):
+        """Move C onto the free joints (out, 6s columns, zero on entry unless axis < 0) and return the constant of
+        the fixed ones. axis >= 0: only that axis of C is non-zero (the others would add exact zeros)."""
         cst = 0.0
         for side in range(2):
             joint = i + side
             for a in range(3):
+                if axis >= 0 and a != axis:
+                    continue
                 for j in range(s):
-                    v = C[a, side * s + j] * dt[i] ** j
+                    v = C[a, side * s + j] * pwr[j]
                     if joint == 0:
                         cst += v * start[a, j]
                         out[side * 3 * s + a * s + j] = 0.0
@@ -509,7 +512,10 @@ def _assemble(H, hoff, dt, start, goal, s, n_res, lims, S, W, U):
                         out[side * 3 * s + a * s + j] = v * S[j]
         return cst
 
+    pwr = np.empty(s)
     for i in range(M):
+        for j in range(s):
+            pwr[j] = dt[i] ** j
         # energy rows: sqrt(dt^(1-2s)) U on each axis
         sc = np.sqrt(dt[i] ** (1 - 2 * s))
         for a in range(3):
@@ -517,7 +523,7 @@ def _assemble(H, hoff, dt, start, goal, s, n_res, lims, S, W, U):
                 C[:, :] = 0.0
                 for k in range(D):
                     C[a, k] = sc * U[rr, k]
-                cst = place(C, i, row, dt, start, goal, s, M, S)
+                cst = place(C, i, row, pwr, start, goal, s, M, S, -1)
                 g_row = 3 * s * i + a * s + rr
                 g0[g_row] = cst
                 for side in range(2):
@@ -532,10 +538,9 @@ def _assemble(H, hoff, dt, start, goal, s, n_res, lims, S, W, U):
             f = dt[i] ** (-d) / lims[d - 1]
             for a in range(3):
                 for t in range(t0, n_res):
-                    C[:, :] = 0.0
                     for k in range(D):
                         C[a, k] = W[d, t, k] * f
-                    const[r] = place(C, i, blk[r], dt, start, goal, s, M, S)
+                    const[r] = place(C, i, blk[r], pwr, start, goal, s, M, S, a)
                     piece[r] = i
                     lo[r] = -1.0
                     hi[r] = 1.0
@@ -546,7 +551,7 @@ def _assemble(H, hoff, dt, start, goal, s, n_res, lims, S, W, U):
                 for a in range(3):
                     for k in range(D):
                         C[a, k] = H[fc, a] * W[0, t, k]
-                const[r] = place(C, i, blk[r], dt, start, goal, s, M, S)
+                const[r] = place(C, i, blk[r], pwr, start, goal, s, M, S, -1)
                 piece[r] = i
                 lo[r] = -np.inf
                 hi[r] = H[fc, 3]
