@@ -215,3 +215,59 @@ def test_post_check_rejects_each_violation():
     low = [h.copy() for h in case.hpolys]
     low[1][low[1][:, 2] > 0.5, 3] = -0.5  # ceiling of polytope 1 lowered from z = 1 to z = -0.5 (path at z = 0)
     assert not _post_check(low, case.start, case.goal, lab.ref_times, r.coeffs, 3, lims, JERK.n_res)
+
+
+def test_osqp_driven_directly_computes_what_the_python_interface_computes():
+    """qp drives OSQP's C solver without the Python interface's scipy.sparse conversions: on random problems of
+    the QP's shape (P = I, dense-ish rows, infinite bounds), with and without a warm start, it returns the
+    bit-identical iterate, duals and iteration count of osqp.OSQP.setup / solve, and its CSC is scipy's."""
+    import osqp
+    import scipy.sparse as sp
+
+    from pipeline.qp import OSQPSettings, _dense_to_csc, _identity_csc, _osqp_setup
+
+    rng = np.random.default_rng(4)
+    opts = OSQPSettings().options()
+    for trial in range(12):
+        nv, m = int(rng.integers(6, 40)), int(rng.integers(1, 30))
+        A = rng.normal(size=(m, nv))
+        A[rng.random(A.shape) < 0.4] = 0.0
+        A[:, int(rng.integers(nv))] = 0.0  # an empty column
+        center = rng.normal(size=m) * 2.0
+        l, u = center - rng.uniform(0.1, 1.0, m), center + rng.uniform(0.1, 1.0, m)
+        l[rng.random(m) < 0.3] = -np.inf
+        csc, ref_csc = _dense_to_csc(A), sp.csc_matrix(A)
+        assert np.array_equal(csc.data, ref_csc.data) and np.array_equal(csc.indices, ref_csc.indices)
+        assert np.array_equal(csc.indptr, ref_csc.indptr) and csc.shape == ref_csc.shape
+        ref = osqp.OSQP(algebra="builtin")
+        ref.setup(sp.identity(nv, format="csc"), np.zeros(nv), ref_csc, l, u, **opts)
+        ours = _osqp_setup(_identity_csc(nv), np.zeros(nv), csc, l, u, opts)
+        if trial % 2:
+            x0, y0 = rng.normal(size=nv), rng.normal(size=m)
+            ref.warm_start(x=x0, y=y0)
+            ours.warm_start(x0, y0)
+        r = ref.solve(raise_error=False)
+        ours.solve()
+        assert str(ours.info.status) == str(r.info.status) and ours.info.iter == r.info.iter
+        assert np.array_equal(ours.solution.x, r.x) and np.array_equal(ours.solution.y, r.y)
+    with pytest.raises(ValueError, match="unknown OSQP settings"):
+        _osqp_setup(_identity_csc(2), np.zeros(2), _dense_to_csc(np.eye(2)), -np.ones(2), np.ones(2), {"rhoo": 1.0})
+
+
+def test_formulate_solve_recover():
+    """The three steps of fixed_time_qp: the formulation's rows hold at the solver's joint states (to OSQP's
+    tolerance), and recovering them gives the polynomial fixed_time_qp returns, which meets every sample."""
+    from pipeline.qp import OSQPSettings, QPProblem, formulate, recover, solve
+
+    case = cc.zigzag(3, 4)
+    lab = L.label_corridor(JERK, case.hpolys, case.start, case.goal)
+    pb = QPProblem.of(case.hpolys, case.start, case.goal, lab.ref_times, 3, JERK.v_max, JERK.a_max, JERK.j_max,
+                      JERK.n_res)
+    fm = formulate(pb)
+    sol = solve(fm, lab.coeffs, OSQPSettings())
+    assert sol.status == "solved" and sol.x.shape == (fm.nv,)
+    assert fm.slack(sol.x).min() >= -1e-4
+    r = recover(fm, sol)
+    full = fixed_time_qp(pb, warm=lab.coeffs)
+    assert r.feasible and np.array_equal(r.coeffs, full.coeffs) and r.effort == full.effort
+    _assert_feasible_solution(JERK, case, lab.ref_times, r, JERK.n_res)
