@@ -124,7 +124,8 @@ def label_corridor(cfg: LabelConfig, hpolys: list[np.ndarray], start: np.ndarray
         return reason
     effort = control_energy(coeffs, T, kappa)
     total = float(np.sum(T))
-    qp = fixed_time_qp(QPProblem.of(hpolys, start, goal, T, kappa, cfg.v_max, cfg.a_max, cfg.j_max, cfg.n_res), warm=coeffs)
+    qp = fixed_time_qp(QPProblem.of(hpolys, start, goal, T, kappa, cfg.v_max, cfg.a_max, cfg.j_max, cfg.n_res),
+                       warm=coeffs)
     return Label(
         ref_times=T.copy(),
         coeffs=coeffs,

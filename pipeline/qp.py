@@ -144,8 +144,8 @@ class QPProblem:
     @classmethod
     def of(cls, hpolys: list[np.ndarray], start: np.ndarray, goal: np.ndarray, dt: np.ndarray, kappa: int,
            v_max: float, a_max: float, j_max: float, n_res: int) -> QPProblem:
-        return cls([np.asarray(h, dtype=np.float64).reshape(-1, 4) for h in hpolys], np.asarray(start, dtype=np.float64),
-                   np.asarray(goal, dtype=np.float64), np.asarray(dt, dtype=np.float64), int(kappa),
+        return cls([np.asarray(h, dtype=np.float64).reshape(-1, 4) for h in hpolys],
+                   np.asarray(start, dtype=np.float64), np.asarray(goal, dtype=np.float64), np.asarray(dt, dtype=np.float64), int(kappa),
                    np.array([v_max, a_max, j_max], dtype=np.float64), int(n_res))
 
 
@@ -163,8 +163,8 @@ class OSQPSettings:
     extra: dict = field(default_factory=dict)  # any other keyword of OSQP's setup
 
     def options(self) -> dict:
-        opts = dict(verbose=False, eps_abs=self.eps, eps_rel=self.eps, polishing=self.polishing,
-                    max_iter=self.max_iter, rho=self.rho, adaptive_rho_interval=self.adaptive_rho_interval)
+        opts = {"verbose": False, "eps_abs": self.eps, "eps_rel": self.eps, "polishing": self.polishing,
+                "max_iter": self.max_iter, "rho": self.rho, "adaptive_rho_interval": self.adaptive_rho_interval}
         opts.update(self.extra)
         return opts
 
@@ -282,8 +282,8 @@ def _osqp_setup(P: _CSC, q: np.ndarray, A: _CSC, l: np.ndarray, u: np.ndarray, o
     for k, v in opts.items():
         setattr(st, k, v)
     inf = _EXT.OSQP_INFTY
-    solver = _EXT.OSQPSolver(_EXT.CSC(P), q, _EXT.CSC(A), np.maximum(l, -inf), np.minimum(u, inf), A.shape[0], A.shape[1],
-                             st)
+    m, n = A.shape
+    solver = _EXT.OSQPSolver(_EXT.CSC(P), q, _EXT.CSC(A), np.maximum(l, -inf), np.minimum(u, inf), m, n, st)
     if "rho" in opts:
         solver.update_rho(opts["rho"])
     return solver
@@ -382,8 +382,8 @@ def recover(fm: Formulation, sol: Solution) -> QPResult:
     chat = np.concatenate([yl, yr], axis=2) @ Hinv.T  # (M, 3, D) on tau in [0, 1]
     coeffs = chat / dt[:, None, None] ** np.arange(D)
     effort = float(np.sum(dt ** (1 - 2 * s) * np.einsum("iak,kr,iar->i", chat, Qhat, chat)))
-    ok = sol.status != "max_rounds" and bool(_post_check_kernel(fm.H_all, fm.hoff, dt, np.ascontiguousarray(coeffs),
-                                                                pb.start, pb.goal, s, pb.lims, int(pb.n_res), CHECK_TOL))
+    ok = sol.status != "max_rounds" and bool(_post_check_kernel(
+        fm.H_all, fm.hoff, dt, np.ascontiguousarray(coeffs), pb.start, pb.goal, s, pb.lims, int(pb.n_res), CHECK_TOL))
     return QPResult(ok, effort if ok else float("nan"), sol.status, coeffs if ok else None, sol.iterations, sol.rows,
                     len(fm.lo))
 

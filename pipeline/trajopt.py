@@ -22,7 +22,15 @@ from typing import NamedTuple
 import numba as nb
 import numpy as np
 
-from pipeline.minco import _NJIT, band_lu, band_solve, build_system, dpow, energy_and_partials, propagate
+from pipeline.minco import (
+    _NJIT,
+    band_lu,
+    band_solve,
+    build_system,
+    dpow,
+    energy_and_partials,
+    propagate,
+)
 
 
 class Status(IntEnum):

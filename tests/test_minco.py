@@ -229,8 +229,8 @@ def test_lbfgs_settings_are_the_record_s():
     base_par = lbfgs_params(cfg.max_iterations, cfg.tolerance)
     base = optimize(pb, q0, T0, base_par)
     assert base.status is Status.CONVERGED
-    changes = dict(mem_size=3, past=1, delta=1e-3, g_epsilon=1e-2, max_linesearch=1, f_dec_coeff=0.4,
-                   s_curv_coeff=0.2, machine_prec=1e-1, cautious_factor=1e3)
+    changes = {"mem_size": 3, "past": 1, "delta": 1e-3, "g_epsilon": 1e-2, "max_linesearch": 1, "f_dec_coeff": 0.4,
+               "s_curv_coeff": 0.2, "machine_prec": 1e-1, "cautious_factor": 1e3}
     for name, value in changes.items():
         r = optimize(pb, q0, T0, base_par._replace(**{name: value}))
         assert (r.f, r.iterations, r.evaluations) != (base.f, base.iterations, base.evaluations), name

@@ -189,13 +189,20 @@ def run_set(cfg: LabelConfig, name: str, cases, gaps_too: bool = True) -> dict:
     return {"gaps": gaps, "stage": t_stage, "opt": t_opt, "verify": t_ver, "qp": t_qp, "ok": len(ok), "dense": dense}
 
 
-# Times label_corridor on every corridor of a cache of sets, with whatever `pipeline` is on PYTHONPATH (only the
-# stage's public call, so any revision can run it); writes {set: (times, label bytes)} to argv[2].
+# Times label_corridor on every corridor of a cache of sets, with whatever `pipeline` is on PYTHONPATH (the stage's
+# public call, so any revision can run it), and the fixed-time QP alone as the stage calls it (either signature);
+# writes {set: (stage times, label bytes, QP times)} to argv[2].
 _STAGE_TIMER = """
 import pickle, sys, time
 import numpy as np
+from pipeline import qp
 from pipeline.config import LabelConfig
 from pipeline.labels import label_corridor
+def run_qp(cfg, h, s, g, lab):
+    args = (h, s, g, lab.ref_times, cfg.kappa, cfg.v_max, cfg.a_max, cfg.j_max, cfg.n_res)
+    if hasattr(qp, "QPProblem"):
+        return qp.fixed_time_qp(qp.QPProblem.of(*args), warm=lab.coeffs)
+    return qp.fixed_time_qp(*args, warm=lab.coeffs)
 cache, out, order, clock, reps = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4], int(sys.argv[5])
 clock = {"wall": time.perf_counter, "cpu": time.process_time}[clock]
 cfg = LabelConfig(order=order)
@@ -203,17 +210,23 @@ sets = pickle.loads(open(cache, "rb").read())
 label_corridor(cfg, *next(iter(sets.values()))[0])
 res = {}
 for name, cases in sets.items():
-    times, labs = [], []
+    times, labs, qps = [], [], []
     for c in cases:
-        best = float("inf")
+        best = best_qp = float("inf")
         for _ in range(reps):
             t0 = clock()
             lab = label_corridor(cfg, *c)
             best = min(best, clock() - t0)
+            if not isinstance(lab, str):
+                t0 = clock()
+                run_qp(cfg, *c, lab)
+                best_qp = min(best_qp, clock() - t0)
         times.append(best)
+        if not isinstance(lab, str):
+            qps.append(best_qp)
         labs.append(lab if isinstance(lab, str) else
                     b"".join(np.asarray(getattr(lab, k)).tobytes() for k in sorted(lab.__dataclass_fields__)))
-    res[name] = (times, labs)
+    res[name] = (times, labs, qps)
 open(out, "wb").write(pickle.dumps(res))
 """
 
@@ -241,13 +254,15 @@ def compare_with_baseline(rev: str, cache: Path, order: str, clock_name: str, ro
                     runs[label].append(pickle.loads(out.read_bytes()))
         finally:
             subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(base)], capture_output=True,
-                           timeout=120)
+                           check=False, timeout=120)
     print(f"== stage vs baseline {rev} ({clock_name} clock, best of {reps} calls x {rounds} alternating rounds):")
     for name in runs["baseline"][0]:
         med = {k: float(np.median(np.min([r[name][0] for r in v], axis=0))) * 1e3 for k, v in runs.items()}
+        mqp = {k: float(np.median(np.min([r[name][2] for r in v], axis=0))) * 1e3 for k, v in runs.items()}
         same = runs["baseline"][0][name][1] == runs["this tree"][0][name][1]
         print(f"  {name}: stage median ms baseline {med['baseline']:.3f}  this tree {med['this tree']:.3f}  "
-              f"-> speed-up {med['baseline'] / med['this tree']:.2f}x   labels byte-identical: {same}")
+              f"-> {med['baseline'] / med['this tree']:.2f}x;  QP alone baseline {mqp['baseline']:.3f}  this tree "
+              f"{mqp['this tree']:.3f} -> {mqp['baseline'] / mqp['this tree']:.2f}x;  labels byte-identical: {same}")
 
 
 def main() -> int:
