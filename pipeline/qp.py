@@ -19,7 +19,10 @@ Formulation (exact reformulations of the same problem, chosen for conditioning):
   unconstrained optimum (z = 0) already satisfies every row it is the solution and OSQP is not called. The warm
   start only selects rows and starts the solver; the optimum does not depend on it.
 - OSQP: P = I, rho = 1 (rows are normalized in z), polishing on; a round that hits max_iter gets one more
-  budget from where it stopped.
+  budget from where it stopped. Its C solver is set up directly from the arrays (`_osqp_setup`), with the data
+  and settings osqp.OSQP.setup would pass, without that interface's scipy.sparse round trips.
+- Code: `formulate` (rows and energy on the joint states), `solve` (constraint generation around OSQP),
+  `recover` (physical coefficients, effort, the direct check); `fixed_time_qp` runs the three.
 
 Feasible means the solver succeeded and the solution passes a direct check of every constraint at the samples
 (continuity and boundary included) on its unscaled coefficients within tolerance ("solved inaccurate" counts
