@@ -207,7 +207,9 @@ cache, out, order, clock, reps = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv
 clock = {"wall": time.perf_counter, "cpu": time.process_time}[clock]
 cfg = LabelConfig(order=order)
 sets = pickle.loads(open(cache, "rb").read())
-label_corridor(cfg, *next(iter(sets.values()))[0])
+for cases in sets.values():
+    for c in cases[:5]:
+        label_corridor(cfg, *c)
 res = {}
 for name, cases in sets.items():
     times, labs, qps = [], [], []
@@ -290,10 +292,11 @@ def main() -> int:
             import pickle
 
             a.cache.write_bytes(pickle.dumps(sets))
-    first = next(iter(sets.values()))[0]
     t0 = time.perf_counter()
-    L.label_corridor(cfg, *first)
-    print(f"first call (numba cache load / compile + warm-up): {time.perf_counter() - t0:.2f} s")
+    for cases in sets.values():  # a few corridors of each set: every kernel signature is loaded before timing
+        for c in cases[:5]:
+            L.label_corridor(cfg, *c)
+    print(f"warm-up (numba cache load / compile): {time.perf_counter() - t0:.2f} s")
     bad = 0
     for name, cases in sets.items():
         r = run_set(cfg, name, cases, not a.no_gaps)
