@@ -1,6 +1,12 @@
 """Benchmark of the labels stage on the pipeline's own corridors (run: python tests/bench/bench_labels.py).
 
     python tests/bench/bench_labels.py [--tiles 3] [--queries 30] [--sets default,cluttered,forest]
+    python tests/bench/bench_labels.py --no-gaps --clock cpu --cache /tmp/sets.pkl --baseline main
+
+--clock cpu times with the process's CPU clock (robust on a loaded machine; the kernels are single-threaded).
+--baseline REV also times the whole stage of revision REV (a `git worktree` of it, run in a subprocess on the same
+corridors, alternating with this tree), prints per-set stage medians and their ratio, and whether both trees
+give byte-identical labels.
 
 Corridor sets, each made by the pipeline's tiles -> queries -> paths -> corridors stages:
 - default:   random tiles with the source's default options;
@@ -36,11 +42,11 @@ from pipeline.config import LabelConfig, SourceConfig, Workflow  # noqa: E402
 from pipeline.corridors import cover_path  # noqa: E402
 from pipeline.minco import control_energy, minco_coeffs, solve_coeffs, to_record_layout  # noqa: E402
 from pipeline.paths import plan_path  # noqa: E402
-from pipeline.qp import fixed_time_qp  # noqa: E402
+from pipeline.qp import QPProblem, fixed_time_qp  # noqa: E402
 from pipeline.queries import sample_queries  # noqa: E402
 from pipeline.records import Label  # noqa: E402
 from pipeline.rng import stream  # noqa: E402
-from pipeline.trajopt import make_problem, optimize  # noqa: E402
+from pipeline.trajopt import lbfgs_params, optimize  # noqa: E402
 from pipeline.verify import verify_trajectory  # noqa: E402
 
 CLUTTERED = {"pillars": [10, 20], "boxes": [4, 10], "walls": [1, 3], "bars": [2, 6], "spheres": [2, 6]}
@@ -116,12 +122,11 @@ def tight_optimum(cfg: LabelConfig, hpolys, start, goal, lab: Label) -> float:
     """Best verified objective of re-solves with the untightened corridor and limits, 10x budget, tol 1e-12."""
     kappa = cfg.kappa
     best = lab.objective
-    pb = make_problem(hpolys, start, goal, kappa, cfg.v_max, cfg.a_max, cfg.j_max, cfg.w_t, cfg.n_res, 0.0, 0.0, L.WEIGHTS)
     q0, T0 = L.initial_guess(cfg, hpolys, start, goal)
     for qs, Ts in [_label_qT(lab), (q0, T0 * 0.6), (q0, T0 * 1.7)]:
         for weights in (L.WEIGHTS, L.WEIGHTS * 100):
-            pb.weights = np.asarray(weights, dtype=np.float64)
-            r1 = optimize(pb, qs, Ts, 10 * cfg.max_iterations, 1e-12)
+            pb = L.problem(cfg, hpolys, start, goal, np.asarray(weights, dtype=np.float64), margin_pos=0.0, margin_dyn=0.0)
+            r1 = optimize(pb, qs, Ts, lbfgs_params(10 * cfg.max_iterations, 1e-12))
             coef = minco_coeffs(start, goal, r1.q, r1.T, kappa)
             if verify_trajectory(hpolys, start, goal, r1.T, coef, kappa, cfg.v_max, cfg.a_max, cfg.j_max) is None:
                 best = min(best, control_energy(coef, r1.T, kappa) + cfg.w_t * r1.T.sum())
@@ -135,31 +140,34 @@ def _pct(x) -> str:
     return f"median {np.median(x):.3f} mean {x.mean():.3f} p95 {np.percentile(x, 95):.3f} max {x.max():.3f}"
 
 
+CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
+clock = time.perf_counter
+
+
 def run_set(cfg: LabelConfig, name: str, cases, gaps_too: bool = True) -> dict:
     kappa = cfg.kappa
     t_opt, t_ver, t_qp, t_stage, labels = [], [], [], [], []
     for hpolys, start, goal in cases:
-        t0 = time.perf_counter()
+        t0 = clock()
         lab = L.label_corridor(cfg, hpolys, start, goal)
-        t_stage.append(time.perf_counter() - t0)
+        t_stage.append(clock() - t0)
         labels.append(lab)
         # the stage's parts, timed on their own (same calls as label_corridor's first attempt)
-        t0 = time.perf_counter()
+        t0 = clock()
         guess = L.initial_guess(cfg, hpolys, start, goal)
         if isinstance(guess, str):
             continue
-        pb = make_problem(hpolys, start, goal, kappa, cfg.v_max, cfg.a_max, cfg.j_max, cfg.w_t, cfg.n_res,
-                          L.MARGIN_POS, L.MARGIN_DYN, L.WEIGHTS)
-        res = optimize(pb, guess[0], guess[1], cfg.max_iterations, cfg.tolerance)
-        t_opt.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
+        pb = L.problem(cfg, hpolys, start, goal, L.WEIGHTS)
+        res = optimize(pb, guess[0], guess[1], lbfgs_params(cfg.max_iterations, cfg.tolerance))
+        t_opt.append(clock() - t0)
+        t0 = clock()
         _, c = solve_coeffs(pb.start, pb.goal, np.ascontiguousarray(res.q), np.ascontiguousarray(res.T), kappa)
         coeffs = to_record_layout(c, kappa)
         verify_trajectory(hpolys, start, goal, res.T, coeffs, kappa, cfg.v_max, cfg.a_max, cfg.j_max, tol=L.VERIFY_TOL)
-        t_ver.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        fixed_time_qp(hpolys, start, goal, res.T, kappa, cfg.v_max, cfg.a_max, cfg.j_max, cfg.n_res, warm=coeffs)
-        t_qp.append(time.perf_counter() - t0)
+        t_ver.append(clock() - t0)
+        t0 = clock()
+        fixed_time_qp(QPProblem.of(hpolys, start, goal, res.T, kappa, cfg.v_max, cfg.a_max, cfg.j_max, cfg.n_res), warm=coeffs)
+        t_qp.append(clock() - t0)
     ok = [(c, lab) for c, lab in zip(cases, labels) if isinstance(lab, Label)]
     reasons: dict[str, int] = {}
     for lab in labels:
@@ -181,6 +189,84 @@ def run_set(cfg: LabelConfig, name: str, cases, gaps_too: bool = True) -> dict:
     return {"gaps": gaps, "stage": t_stage, "opt": t_opt, "verify": t_ver, "qp": t_qp, "ok": len(ok), "dense": dense}
 
 
+# Times label_corridor on every corridor of a cache of sets, with whatever `pipeline` is on PYTHONPATH (the stage's
+# public call, so any revision can run it), and the fixed-time QP alone as the stage calls it (either signature);
+# writes {set: (stage times, label bytes, QP times)} to argv[2].
+_STAGE_TIMER = """
+import pickle, sys, time
+import numpy as np
+from pipeline import qp
+from pipeline.config import LabelConfig
+from pipeline.labels import label_corridor
+def run_qp(cfg, h, s, g, lab):
+    args = (h, s, g, lab.ref_times, cfg.kappa, cfg.v_max, cfg.a_max, cfg.j_max, cfg.n_res)
+    if hasattr(qp, "QPProblem"):
+        return qp.fixed_time_qp(qp.QPProblem.of(*args), warm=lab.coeffs)
+    return qp.fixed_time_qp(*args, warm=lab.coeffs)
+cache, out, order, clock, reps = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4], int(sys.argv[5])
+clock = {"wall": time.perf_counter, "cpu": time.process_time}[clock]
+cfg = LabelConfig(order=order)
+sets = pickle.loads(open(cache, "rb").read())
+for cases in sets.values():
+    for c in cases[:5]:
+        label_corridor(cfg, *c)
+res = {}
+for name, cases in sets.items():
+    times, labs, qps = [], [], []
+    for c in cases:
+        best = best_qp = float("inf")
+        for _ in range(reps):
+            t0 = clock()
+            lab = label_corridor(cfg, *c)
+            best = min(best, clock() - t0)
+            if not isinstance(lab, str):
+                t0 = clock()
+                run_qp(cfg, *c, lab)
+                best_qp = min(best_qp, clock() - t0)
+        times.append(best)
+        if not isinstance(lab, str):
+            qps.append(best_qp)
+        labs.append(lab if isinstance(lab, str) else
+                    b"".join(np.asarray(getattr(lab, k)).tobytes() for k in sorted(lab.__dataclass_fields__)))
+    res[name] = (times, labs, qps)
+open(out, "wb").write(pickle.dumps(res))
+"""
+
+
+def compare_with_baseline(rev: str, cache: Path, order: str, clock_name: str, rounds: int = 2, reps: int = 2) -> None:
+    """Stage medians of this tree and of revision `rev` on the same corridors, alternating, in this run."""
+    import os
+    import pickle
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        base = Path(tmp) / "baseline"
+        subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(base), rev], check=True,
+                       capture_output=True, timeout=120)
+        try:
+            trees = {"baseline": base, "this tree": REPO}
+            runs: dict[str, list] = {k: [] for k in trees}
+            for r in range(rounds):
+                for label, tree in trees.items():
+                    out = Path(tmp) / f"{label.replace(' ', '_')}{r}.pkl"
+                    env = {**os.environ, "PYTHONPATH": str(tree)}
+                    subprocess.run([sys.executable, "-c", _STAGE_TIMER, str(cache), str(out), order, clock_name,
+                                    str(reps)], cwd=tree, env=env, check=True, timeout=3600)
+                    runs[label].append(pickle.loads(out.read_bytes()))
+        finally:
+            subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(base)], capture_output=True,
+                           check=False, timeout=120)
+    print(f"== stage vs baseline {rev} ({clock_name} clock, best of {reps} calls x {rounds} alternating rounds):")
+    for name in runs["baseline"][0]:
+        med = {k: float(np.median(np.min([r[name][0] for r in v], axis=0))) * 1e3 for k, v in runs.items()}
+        mqp = {k: float(np.median(np.min([r[name][2] for r in v], axis=0))) * 1e3 for k, v in runs.items()}
+        same = runs["baseline"][0][name][1] == runs["this tree"][0][name][1]
+        print(f"  {name}: stage median ms baseline {med['baseline']:.3f}  this tree {med['this tree']:.3f}  "
+              f"-> {med['baseline'] / med['this tree']:.2f}x;  QP alone baseline {mqp['baseline']:.3f}  this tree "
+              f"{mqp['this tree']:.3f} -> {mqp['baseline'] / mqp['this tree']:.2f}x;  labels byte-identical: {same}")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tiles", type=int, default=3)
@@ -189,7 +275,11 @@ def main() -> int:
     ap.add_argument("--order", default="jerk", choices=["jerk", "snap"])
     ap.add_argument("--no-gaps", action="store_true", help="timings only")
     ap.add_argument("--cache", type=Path, default=None, help="pickle of the corridor sets (made when missing)")
+    ap.add_argument("--clock", choices=sorted(CLOCKS), default="wall")
+    ap.add_argument("--baseline", default=None, help="git revision to time the stage against in the same run")
     a = ap.parse_args()
+    global clock
+    clock = CLOCKS[a.clock]
     cfg = LabelConfig(order=a.order)
     print(f"label config: {cfg}   MARGIN_POS {L.MARGIN_POS}  MARGIN_DYN {L.MARGIN_DYN}")
     if a.cache is not None and a.cache.exists():
@@ -202,14 +292,24 @@ def main() -> int:
             import pickle
 
             a.cache.write_bytes(pickle.dumps(sets))
-    first = next(iter(sets.values()))[0]
     t0 = time.perf_counter()
-    L.label_corridor(cfg, *first)
-    print(f"first call (numba cache load / compile + warm-up): {time.perf_counter() - t0:.2f} s")
+    for cases in sets.values():  # a few corridors of each set: every kernel signature is loaded before timing
+        for c in cases[:5]:
+            L.label_corridor(cfg, *c)
+    print(f"warm-up (numba cache load / compile): {time.perf_counter() - t0:.2f} s")
     bad = 0
     for name, cases in sets.items():
         r = run_set(cfg, name, cases, not a.no_gaps)
         bad += r["dense"] != r["ok"]
+    if a.baseline is not None:
+        cache = a.cache
+        if cache is None:
+            import pickle
+            import tempfile
+
+            cache = Path(tempfile.mkdtemp()) / "sets.pkl"
+            cache.write_bytes(pickle.dumps(sets))
+        compare_with_baseline(a.baseline, cache, a.order, a.clock)
     return 1 if bad else 0
 
 
