@@ -88,7 +88,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("show", help="render one sample: tile, path, corridor, trajectory and limits")
     p.add_argument("dataset", help="dataset folder")
-    p.add_argument("--sample", required=True, metavar="SHARD_ID:ROW")
+    p.add_argument("--sample", default="random", metavar="SHARD_ID:ROW|N|random",
+                   help="the sample: SHARD_ID:ROW (e.g. sim-0000:3), a global index N (0-based, shards in manifest "
+                        "order, as the PyTorch reader numbers them) or 'random' (default; see --seed)")
+    p.add_argument("--seed", type=int, default=0, help="seed of --sample random (default 0)")
     p.add_argument("--out", help="PNG file (default: SHARD_ID-ROW.png)")
     _common(p)
     return parser

@@ -11,6 +11,8 @@ import matplotlib
 matplotlib.use("Agg")  # headless: no display, no GUI toolkit
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.patches import Patch  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection  # noqa: E402
 
 from pipeline.records import STAGES  # noqa: E402
@@ -18,7 +20,10 @@ from pipeline.records import STAGES  # noqa: E402
 DPI = 100
 STAGE_COLORS = dict(zip(STAGES, ("#4c72b0", "#dd8452", "#55a868", "#c44e52", "#8172b3")))
 SPLIT_COLORS = ("#4c72b0", "#55a868", "#c44e52", "#8172b3", "#937860")
+ENV_COLORS = ("#dd8452", "#55a868", "#8172b3", "#937860", "#da8bc3", "#64b5cd")  # environments, sorted by name
 AXIS_COLORS = ("#d62728", "#2ca02c", "#1f77b4")  # x, y, z
+SEGMENT_COLORS = [plt.cm.tab10(k) for k in (0, 1, 2, 4, 6, 8, 9, 5, 7, 3)]  # polytope of segment i; red is the goal
+THUMB_INCHES, THUMB_DPI = (3.0, 2.6), 100  # gallery thumbnails: 300 x 260 px
 MAX_SCATTER = 20000  # points drawn in the scatter (a deterministic subsample beyond)
 
 
@@ -48,58 +53,75 @@ def samples_by_split(path: Path, counts: dict[str, dict[str, int]], splits: list
             ax.bar_label(bars, fontsize=8)
         ax.set_xticks(x, envs)
         ax.set_ylabel("samples")
-        ax.legend(title="split")
+        ax.legend(title="split", loc="upper right")
         ax.margins(y=0.15)
     ax.set_title("Samples per environment and split")
     _save(fig, path)
 
 
-def rejects_by_stage(path: Path, rejects: dict[str, dict[str, int]]) -> None:
-    """Horizontal bars, one per (stage, reason), coloured by stage; every stage is listed even with none."""
+def _bar_axis(ax: plt.Axes, top: float, floor: float, integer: bool) -> None:
+    """x axis from 0 to at least `floor` (so a handful never fills the width), integer ticks for counts."""
+    ax.set_xlim(0, max(floor, 1.25 * top))
+    if integer:
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+
+
+def rejects_by_stage(path: Path, rejects: dict[str, dict[str, int]], rates: dict[str, dict[str, float]]) -> None:
+    """Left: rejects per stage (counts; a "tiles" reject is a tile, the others queries). Right: one bar per
+    (stage, reason), its rate in % of the tried tiles or queries, labelled with count and rate."""
     rows = [(st, r, n) for st in STAGES for r, n in sorted(rejects.get(st, {}).items())]
     rows += [(st, r, n) for st in sorted(set(rejects) - set(STAGES)) for r, n in sorted(rejects[st].items())]
-    fig, (a0, a1) = plt.subplots(1, 2, figsize=(10, max(3.0, 0.35 * len(rows) + 1.5)), layout="constrained",
+    fig, (a0, a1) = plt.subplots(1, 2, figsize=(11, max(3.0, 0.35 * len(rows) + 1.6)), layout="constrained",
                                  gridspec_kw={"width_ratios": [1, 2]})
     totals = [sum(rejects.get(st, {}).values()) for st in STAGES]
-    bars = a0.barh(list(STAGES)[::-1], totals[::-1], color=[STAGE_COLORS[s] for s in STAGES][::-1])
-    a0.bar_label(bars, fontsize=8)
-    a0.set_xlabel("rejected queries")
+    labels = [f"{st} (tiles)" if st == "tiles" else st for st in STAGES]
+    bars = a0.barh(labels[::-1], totals[::-1], color=[STAGE_COLORS[s] for s in STAGES][::-1])
+    a0.bar_label(bars, fontsize=8, padding=2)
+    a0.set_xlabel("rejects (count)")
+    _bar_axis(a0, max(totals, default=0), 10, integer=True)
     a0.set_title("Rejects by stage")
-    a0.margins(x=0.2)
     if rows:
-        labels = [f"{st}: {r}" for st, r, _ in rows][::-1]
-        bars = a1.barh(labels, [n for *_, n in rows][::-1],
-                       color=[STAGE_COLORS.get(st, "#888888") for st, *_ in rows][::-1])
-        a1.bar_label(bars, fontsize=8)
-        a1.set_xlabel("rejected queries")
-        a1.margins(x=0.15)
+        pct = [100.0 * rates.get(st, {}).get(r, 0.0) for st, r, _ in rows]
+        names = [f"{st}: {r}" for st, r, _ in rows][::-1]
+        bars = a1.barh(names, pct[::-1], color=[STAGE_COLORS.get(st, "#888888") for st, *_ in rows][::-1])
+        a1.bar_label(bars, labels=[f"{n} ({p:.1f}%)" for (_, _, n), p in zip(rows, pct)][::-1], fontsize=8, padding=2)
+        a1.set_xlabel("rate [% of tried queries; tiles: % of tried tiles]")
+        _bar_axis(a1, max(pct), 10, integer=False)
     else:
-        _empty(a1, "no rejected queries")
+        _empty(a1, "no rejected tiles or queries")
     a1.set_title("Rejects by stage and reason")
     _save(fig, path)
 
 
-def histograms(path: Path, hists: dict[str, dict[str, Any]], titles: dict[str, str]) -> None:
-    """A grid of the histograms gathered by pipeline.report (edges, counts, log flag)."""
-    names = list(titles)
+def histograms(path: Path, hists: dict[str, dict[str, Any]]) -> None:
+    """A grid of the histograms gathered by pipeline.report: all values filled, each environment's counts over
+    the same bins as a line, the mean dashed; x labels with units, y labels saying what is counted."""
+    names = list(hists)
     cols = 3
     rows = (len(names) + cols - 1) // cols
-    fig, axes = plt.subplots(rows, cols, figsize=(12, 3.4 * rows), layout="constrained", squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(13, 3.3 * rows), layout="constrained", squeeze=False)
+    envs = sorted({e for h in hists.values() for e in h.get("by_environment", {})})
+    colors = {e: ENV_COLORS[k % len(ENV_COLORS)] for k, e in enumerate(envs)}
     for ax, name in zip(axes.flat, names):
         h = hists[name]
         edges, counts = np.asarray(h["edges"], float), np.asarray(h["counts"], float)
         if counts.sum() == 0:
             _empty(ax, "no data")
         else:
-            ax.stairs(counts, edges, fill=True, color="#4c72b0", alpha=0.85)
-            ax.stairs(counts, edges, color="#1f3a60")
+            ax.stairs(counts, edges, fill=True, color="#c8d3e6", label="all")
+            by_env = h.get("by_environment", {})
+            if len(by_env) > 1:
+                for e, c in by_env.items():
+                    ax.stairs(np.asarray(c, float), edges, color=colors[e], lw=1.4, label=e)
             if h.get("log_bins"):
                 ax.set_xscale("log")
             if h.get("mean") is not None:
-                ax.axvline(h["mean"], color="#c44e52", ls="--", lw=1, label=f"mean {h['mean']:.3g}")
-                ax.legend(fontsize=8)
+                ax.axvline(h["mean"], color="black", ls="--", lw=1, label=f"mean {h['mean']:.3g}")
+            ax.legend(fontsize=7, loc="upper right")  # "best" costs seconds on filled stairs
             ax.set_ylabel(f"{h['unit']}s")
-        ax.set_title(f"{titles[name]}  (n={h['n']})", fontsize=10)
+            ax.yaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.set_xlabel(h.get("xlabel") or name, fontsize=9)
+        ax.set_title(f"{h.get('title', name)}  (n={h['n']})", fontsize=10)
     for ax in list(axes.flat)[len(names):]:
         ax.set_visible(False)
     _save(fig, path)
@@ -117,10 +139,10 @@ def length_vs_time(path: Path, length: np.ndarray, total_time: np.ndarray, env: 
             idx = np.sort(np.random.default_rng(0).choice(n, MAX_SCATTER, replace=False))
         for k, e in enumerate(sorted(set(env.tolist()))):
             sel = idx[env[idx] == e]
-            ax.scatter(length[sel], total_time[sel], s=12, alpha=0.6, label=e, color=SPLIT_COLORS[k % len(SPLIT_COLORS)])
+            ax.scatter(length[sel], total_time[sel], s=12, alpha=0.6, label=e, color=ENV_COLORS[k % len(ENV_COLORS)])
         ax.set_xlabel("RRT* path length [m]")
         ax.set_ylabel("total reference time [s]")
-        ax.legend(title="environment")
+        ax.legend(title="environment", loc="upper left")
         ax.grid(alpha=0.3)
     ax.set_title("Path length against total time" + (f" ({MAX_SCATTER} of {n} samples)" if n > MAX_SCATTER else ""))
     _save(fig, path)
@@ -159,62 +181,101 @@ def _set_equal_3d(ax: Any, lo: np.ndarray, hi: np.ndarray, zoom: float = 1.0) ->
     ax.set_box_aspect(tuple(np.maximum(hi - lo, 1e-6)), zoom=zoom)
 
 
-def sample_view(path: Path, view: dict[str, Any]) -> None:
-    """3D scene of one sample (points, start/goal, path, polytopes, trajectory by speed) above the
-    per-axis |v|, |a|, |j| against their limits with piece boundaries marked."""
-    fig = plt.figure(figsize=(11, 13), layout="constrained")
-    gs = fig.add_gridspec(4, 2, height_ratios=[3.2, 1, 1, 1], width_ratios=[40, 1])
-    ax = fig.add_subplot(gs[0, 0], projection="3d")
+def _scene(fig: plt.Figure, ax: Any, view: dict[str, Any], small: bool = False) -> Any:
+    """The 3D scene of one sample: tile points (faint, drawn first), polytopes coloured by segment index,
+    RRT* path, trajectory coloured by speed, start and goal (never clipped). Returns the trajectory's
+    collection (for a colour bar)."""
+    ax.computed_zorder = False  # draw in the order below: the points never cover the polytopes
     pts = view["points"]
     if len(pts):
         z = pts[:, 2]
-        ax.scatter(pts[:, 0], pts[:, 1], z, s=1.5, c=z, cmap="Greys", vmin=z.min() - 0.6 * np.ptp(z) - 1e-9,
-                   vmax=z.max(), alpha=0.45, depthshade=False)
-    for k, (verts, tris) in enumerate(view["polytopes"]):
-        color = plt.cm.tab10(k % 10)
-        ax.add_collection3d(Poly3DCollection(verts[tris], facecolor=color, alpha=0.10, edgecolor=(*color[:3], 0.35),
-                                             linewidths=0.3))
+        ax.scatter(pts[:, 0], pts[:, 1], z, s=0.6 if small else 1.0, c=z, cmap="Greys",
+                   vmin=z.min() - 0.6 * np.ptp(z) - 1e-9, vmax=z.max(), alpha=0.25, depthshade=False, zorder=1)
+    handles = []
+    for i, (verts, tris) in view["polytopes"]:
+        color = SEGMENT_COLORS[i % len(SEGMENT_COLORS)]
+        ax.add_collection3d(Poly3DCollection(verts[tris], facecolor=color, alpha=0.16, edgecolor=(*color[:3], 0.5),
+                                             linewidths=0.4, zorder=2))
+        handles.append(Patch(facecolor=(*color[:3], 0.35), edgecolor=color, label=f"polytope of segment {i}"))
     p = view["path"]
     if len(p):
-        ax.plot(p[:, 0], p[:, 1], p[:, 2], color="#444444", lw=0.9, ls="--", marker="o", ms=2.5, label="RRT* path")
+        ax.plot(p[:, 0], p[:, 1], p[:, 2], color="#444444", lw=0.9, ls="--", marker="o", ms=2.0 if small else 2.5,
+                label="RRT* path", zorder=3)
     traj = view["traj"]
     pos, speed = traj["pos"], np.linalg.norm(traj["vel"], axis=1)
     segs = np.stack([pos[:-1], pos[1:]], axis=1)
     norm = plt.Normalize(0.0, max(float(view["v_max"]), float(speed.max()) if len(speed) else 1.0))
-    lc = Line3DCollection(segs, cmap="plasma", norm=norm, linewidths=3.0, label="trajectory")
+    lc = Line3DCollection(segs, cmap="plasma", norm=norm, linewidths=2.0 if small else 3.0, label="trajectory", zorder=4)
     lc.set_array(0.5 * (speed[:-1] + speed[1:]))
     ax.add_collection3d(lc)
-    fig.colorbar(lc, cax=fig.add_subplot(gs[0, 1]), label="speed |v| [m/s]")
     s, g = view["start"], view["goal"]
-    ax.scatter(*s, color="#2ca02c", s=80, marker="o", depthshade=False, label="start", zorder=5)
-    ax.scatter(*g, color="#d62728", s=110, marker="*", depthshade=False, label="goal", zorder=5)
+    ax.scatter(*s, color="#2ca02c", s=40 if small else 80, marker="o", depthshade=False, label="start", zorder=5,
+               clip_on=False)
+    ax.scatter(*g, color="#d62728", s=70 if small else 140, marker="*", edgecolors="white", linewidths=0.5,
+               depthshade=False, label="goal", zorder=5, clip_on=False)
     half = np.asarray(view["tile_size"], float) / 2
-    _set_equal_3d(ax, -half, half, zoom=1.3)
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.set_zlabel("z [m]")
-    ax.legend(loc="upper left", fontsize=8)
-    ax.set_title(view["title"], fontsize=11)
+    _set_equal_3d(ax, -half, half, zoom=1.15 if small else 1.2)
+    if small:
+        ax.set_xticklabels([])
+        ax.set_yticklabels([])
+        ax.set_zticklabels([])
+        ax.text2D(0.5, 0.93, view["title"].split("  ", 1)[0] + f"  M={len(view['ref_times'])}", fontsize=8,
+                  ha="center", transform=ax.transAxes)
+    else:
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.set_zlabel("z [m]")
+        lines, names = ax.get_legend_handles_labels()
+        ax.legend(lines + handles, names + [h.get_label() for h in handles], loc="upper left", fontsize=8)
+        ax.set_title(view["title"], fontsize=11)
     ax.view_init(elev=35, azim=-60)
+    return lc
 
+
+def sample_view(path: Path, view: dict[str, Any]) -> None:
+    """Write `sample_figure` as a PNG."""
+    _save(sample_figure(view), path)
+
+
+def sample_figure(view: dict[str, Any]) -> plt.Figure:
+    """3D scene of one sample (points, start/goal, path, polytopes by segment, trajectory by speed) above
+    the per-axis |v_x|, |a_x|, |j_x| ... against their limits with piece boundaries marked."""
+    fig = plt.figure(figsize=(11, 13), layout="constrained")
+    gs = fig.add_gridspec(4, 2, height_ratios=[3.2, 1, 1, 1], width_ratios=[40, 1])
+    ax = fig.add_subplot(gs[0, 0], projection="3d")
+    lc = _scene(fig, ax, view)
+    fig.colorbar(lc, cax=fig.add_subplot(gs[0, 1]), label="speed |v| [m/s]")
+    traj = view["traj"]
     t, bounds = traj["t"], traj["boundaries"]
-    for row, (key, lim, name, unit) in enumerate((("vel", view["v_max"], "|v|", "m/s"), ("acc", view["a_max"], "|a|", "m/s²"),
-                                                  ("jerk", view["j_max"], "|j|", "m/s³"))):
+    for row, (key, lim, sym, unit) in enumerate((("vel", view["v_max"], "v", "m/s"), ("acc", view["a_max"], "a", "m/s²"),
+                                                 ("jerk", view["j_max"], "j", "m/s³"))):
         a = fig.add_subplot(gs[row + 1, :])
         y = np.abs(traj[key])
         for k, axis in enumerate("xyz"):
-            a.plot(t, y[:, k], color=AXIS_COLORS[k], lw=1.3, label=f"{name}{axis}")
+            a.plot(t, y[:, k], color=AXIS_COLORS[k], lw=1.3, label=f"$|{sym}_{axis}|$")
         a.axhline(lim, color="black", ls="--", lw=1, label=f"limit {lim:g}")
         for b in bounds:
             a.axvline(b, color="#999999", ls=":", lw=0.9)
         a.set_xlim(0.0, float(t[-1]) if len(t) else 1.0)
         a.set_ylim(0.0, max(lim, float(y.max()) if y.size else 0.0) * 1.12)
-        a.set_ylabel(f"{name} [{unit}]")
+        a.set_ylabel(f"$|{sym}_i|$ [{unit}]")
         a.legend(loc="upper right", fontsize=8, ncol=4)
         a.grid(alpha=0.3)
         if row == 2:
             a.set_xlabel("time [s]  (dotted: piece boundaries)")
-    _save(fig, path)
+    return fig
 
 
-__all__ = ["samples_by_split", "rejects_by_stage", "histograms", "length_vs_time", "stage_time", "sample_view"]
+def sample_thumbnail(path: Path, view: dict[str, Any]) -> tuple[int, int]:
+    """The 3D scene of `sample_view`, small (the report's gallery); returns the PNG's (width, height) in px."""
+    size = (THUMB_INCHES[0] * THUMB_DPI, THUMB_INCHES[1] * THUMB_DPI)
+    fig = plt.figure(figsize=THUMB_INCHES)
+    ax = fig.add_axes((-0.08, -0.1, 1.16, 1.1), projection="3d")  # 3D axes keep wide margins: use them
+    _scene(fig, ax, view, small=True)
+    fig.savefig(path, dpi=THUMB_DPI, facecolor="white")
+    plt.close(fig)
+    return int(round(size[0])), int(round(size[1]))
+
+
+__all__ = ["samples_by_split", "rejects_by_stage", "histograms", "length_vs_time", "stage_time", "sample_view",
+           "sample_figure", "sample_thumbnail"]

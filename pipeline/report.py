@@ -1,8 +1,9 @@
 """`allocgen report` (an offline HTML page + report.json of a dataset's numbers) and `allocgen show`
 (a 3D view and the derivative profiles of one sample).
 
-Numbers are gathered here from the manifest and the shards (read-only h5py, only the small per-sample
-fields, so a paper-scale dataset never needs its polytopes in memory); pipeline.figures draws them.
+Every byte comes through storage.summary (manifest, shards, one sample) and storage.validate; this module
+computes the numbers from what it returns and pipeline.figures draws them. `cmd_report` / `cmd_show` only
+parse, call, print and return the exit code (0 ok, 1 data problems, 2 usage: the CLI's rule).
 """
 
 from __future__ import annotations
@@ -17,113 +18,75 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
-import h5py
 import numpy as np
 
-from pipeline.cli import EXIT_OK, EXIT_PROBLEMS
 from pipeline.records import STAGES
 from pipeline.workflow import UsageError
 from storage.shard import jsonable
+from storage.summary import (
+    DatasetListing,
+    NotADataset,
+    RowOutOfRange,
+    ShardNumbers,
+    ShardRef,
+    ShardUnreadable,
+    open_dataset,
+    read_sample,
+    read_shard_numbers,
+    split_environments,
+)
 
+EXIT_OK, EXIT_PROBLEMS = 0, 1  # the CLI's exit codes (2, usage, is UsageError raised to it)
 SPLITS = ("train", "val", "test")  # storage.splits.split_by_tile default fractions (0.8, 0.1, 0.1)
 PARAM_ATTRS = ("schema_version", "M_max", "F_max", "kappa", "v_max", "a_max", "j_max", "w_t", "tile_size")
-SAMPLE_FIELDS = ("tile", "n_segments", "n_faces", "ref_times", "total_time", "control_effort", "objective",
-                 "qp_feasible", "path_offsets")
-HIST_TITLES = {
-    "n_segments": "segments per sample",
-    "n_faces": "faces per polytope",
-    "total_time": "total time [s]",
-    "control_effort": "control effort",
-    "objective": "objective",
-    "ref_times": "reference time per segment [s]",
+QUERY_STAGES = tuple(s for s in STAGES if s != "tiles")  # a "tiles" reject is a tile, the others are queries
+# histogram name -> (title, x label, what one count is); control effort's unit depends on kappa (gather)
+HISTS = {
+    "n_segments": ("segments per sample", "segments M", "sample"),
+    "n_faces": ("faces per polytope", "faces of a polytope", "polytope"),
+    "ref_times": ("reference time per segment", "segment duration [s]", "segment"),
+    "total_time": ("total reference time", "total time T [s]", "sample"),
+    "path_length": ("RRT* path length", "path length [m]", "sample"),
+    "control_effort": ("control effort", "control effort", "sample"),
+    "objective": ("objective", "objective J = effort + w_t T", "sample"),
+    "corridor_volume": ("corridor volume", "sum of the polytopes' volumes [m³]", "sample"),
+    "observed_fraction": ("observed fraction", "observed fraction of the tile's grid", "tile"),
 }
+DERIVATIVE = {2: "acceleration", 3: "jerk", 4: "snap"}
 FIGURES = {  # file -> caption
     "samples_by_split.png": "Samples per environment and split",
-    "rejects.png": "Rejected queries by stage and reason",
-    "histograms.png": "Distributions",
+    "rejects.png": "Rejects by stage and reason: counts, and rates (% of tried queries; tiles: % of tried tiles)",
+    "histograms.png": "Distributions (all environments filled, each environment as a line)",
     "length_vs_time.png": "Path length against total time",
     "stage_time.png": "Time per stage",
 }
 N_BINS = 30
 MAX_PROBLEM_LINES = 50  # validation lines copied into the report
+MAX_VOLUME_SAMPLES = 400  # corridors whose volume is computed (evenly spaced over each shard)
+GALLERY_PER_ENV = 3  # thumbnails per environment
+GALLERY_POINTS = 2500  # tile points drawn in a thumbnail
 SHOW_POINTS = 6000  # tile points drawn by `show`
 SHOW_STEPS = 60  # trajectory evaluations per piece
 
+
 class DataProblem(RuntimeError):
-    """The dataset cannot serve the request (a listed shard is missing or unsafe): exit 1, one line."""
+    """The dataset cannot serve the request (a listed shard is missing or unsafe, no samples): exit 1, one line."""
 
 
 # ---------------------------------------------------------------------------------------------
-# gathering
-
-
-def _dataset_folder(arg: str) -> tuple[Path, dict[str, Any]]:
-    """The dataset folder and its parsed manifest, or UsageError (one line) if it is not a dataset."""
-    folder = Path(arg)
-    if not folder.is_dir():
-        raise UsageError(f"{folder}: no such dataset folder")
-    mpath = folder / "manifest.json"
-    try:
-        manifest = json.loads(mpath.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise UsageError(f"{mpath}: missing; not a dataset folder (build one with `allocgen build`)") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise UsageError(f"{mpath}: not valid JSON ({str(e).splitlines()[0]})") from None
-    if not isinstance(manifest, dict) or not isinstance(manifest.get("shards"), list):
-        raise UsageError(f"{mpath}: no 'shards' list; not a dataset manifest")
-    return folder, manifest
-
-
-def _shard_path(folder: Path, entry: Any) -> tuple[Path | None, str | None]:
-    from storage.paths import safe_shard_path
-
-    if not isinstance(entry, dict) or not isinstance(entry.get("path"), str):
-        return None, "entry without a path"
-    p, why = safe_shard_path(folder, entry["path"])
-    if p is not None and not p.is_file():
-        return None, "file missing"
-    return p, why
-
-
-def _path_lengths(offsets: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Polyline length of every sample's front-end path (offsets (N+1), points (K,3))."""
-    n = len(offsets) - 1
-    if n <= 0:
-        return np.zeros(0)
-    step = np.linalg.norm(np.diff(points.astype(np.float64), axis=0), axis=1) if len(points) > 1 else np.zeros(0)
-    cs = np.concatenate([[0.0], np.cumsum(step)])
-    lo, hi = offsets[:-1], offsets[1:]
-    out = np.zeros(n)
-    ok = hi - lo >= 2
-    out[ok] = cs[hi[ok] - 1] - cs[lo[ok]]
-    return out
-
-
-def _read_shard_numbers(path: Path) -> dict[str, Any]:
-    """The small per-sample fields, the tiles' ids/environments and the rejects of one shard."""
-    with h5py.File(path, "r") as f:
-        s = f["samples"]
-        out: dict[str, Any] = {k: s[k][()] for k in SAMPLE_FIELDS}
-        out["path_length"] = _path_lengths(out.pop("path_offsets"), s["path_points"][()])
-        out["attrs"] = {k: f.attrs[k] for k in f.attrs}
-        out["tile_id"] = [str(x) for x in f["tiles/tile_id"].asstr()[()]]
-        out["environment"] = [str(x) for x in f["tiles/environment"].asstr()[()]]
-        # shards built before observed space was recorded: every tile counts as fully observed
-        out["observed_fraction"] = (f["tiles/observed_fraction"][()].astype(np.float64) if "tiles/observed_fraction" in f
-                                    else np.ones(len(out["tile_id"])))
-        r = f["rejects"] if "rejects" in f else {}
-        out["rejects"] = list(zip((str(x) for x in r["stage"].asstr()[()]), (str(x) for x in r["reason"].asstr()[()]))) \
-            if "stage" in r else []
-    return out
+# numbers
 
 
 def histogram(values: np.ndarray, unit: str, integer: bool = False, lo: float | None = None,
-              hi: float | None = None) -> dict[str, Any]:
+              hi: float | None = None, xlabel: str = "", groups: np.ndarray | None = None) -> dict[str, Any]:
     """Histogram of the finite values (integer bins when `integer`; log-spaced bins for positive data
-    spanning more than two decades) with summary statistics; `non_finite` counts the rest."""
+    spanning more than two decades) with summary statistics; `non_finite` counts the rest. With `groups`
+    (one label per value) also the counts of each group over the same bins (`by_environment`)."""
     v = np.asarray(values, np.float64).reshape(-1)
-    fin = v[np.isfinite(v)]
-    out: dict[str, Any] = {"unit": unit, "n": int(len(v)), "non_finite": int(len(v) - len(fin)), "log_bins": False}
+    finite = np.isfinite(v)
+    fin = v[finite]
+    out: dict[str, Any] = {"unit": unit, "xlabel": xlabel, "n": int(len(v)), "non_finite": int(len(v) - len(fin)),
+                           "log_bins": False, "by_environment": {}}
     if len(fin) == 0:
         out.update(edges=[0.0, 1.0], counts=[0], min=None, max=None, mean=None, median=None, p5=None, p95=None)
         return out
@@ -142,83 +105,215 @@ def histogram(values: np.ndarray, unit: str, integer: bool = False, lo: float | 
     counts, edges = np.histogram(fin, bins=edges)
     out.update(edges=edges.tolist(), counts=counts.tolist(), min=vmin, max=vmax, mean=float(fin.mean()),
                median=float(np.median(fin)), p5=float(np.percentile(fin, 5)), p95=float(np.percentile(fin, 95)))
+    if groups is not None:
+        g = np.asarray(groups, dtype=object).reshape(-1)[finite]
+        out["by_environment"] = {str(e): np.histogram(fin[g == e], bins=edges)[0].tolist() for e in sorted(set(g.tolist()))}
     return out
 
 
-def _splits(folder: Path) -> tuple[dict[str, dict[str, int]], str | None]:
-    """Samples per environment and split (storage.splits.split_by_tile defaults), or (empty, why not).
-    A split that would be empty on a small dataset is shown empty (training would refuse it)."""
+def polytope_mesh(h: np.ndarray, box: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+    """Vertices (V,3) and triangles (F,3) of {x : n.x <= b} (rows [n, b]), clipped to the box
+    [-box/2, box/2] so unbounded input still draws; None if it is empty or flat."""
+    from scipy.spatial import ConvexHull, HalfspaceIntersection, QhullError
+
+    from pipeline.polytope import chebyshev_center
+
+    h = np.asarray(h, np.float64)
+    if box is not None:
+        half = np.asarray(box, np.float64) / 2
+        h = np.vstack([h, np.hstack([np.vstack([np.eye(3), -np.eye(3)]), np.r_[half, half][:, None]])])
+    centre, radius = chebyshev_center(h)
+    if not np.isfinite(radius) or radius <= 1e-6:
+        return None
     try:
-        import warnings
+        hs = HalfspaceIntersection(np.hstack([h[:, :3], -h[:, 3:4]]), centre)
+        verts = hs.intersections
+        hull = ConvexHull(verts)
+    except (QhullError, ValueError):
+        return None
+    return verts, hull.simplices
 
-        from storage.dataset import ShardDataset
-        from storage.splits import split_by_tile
 
-        ds = ShardDataset(folder)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # the table shows which environment misses a split
-            parts = split_by_tile(ds, allow_empty=True)
+def corridor_volume(hpolys: list[np.ndarray], box: np.ndarray) -> float:
+    """Sum of the volumes of a corridor's polytopes inside the tile box [m³] (overlaps count twice)."""
+    from pipeline.polytope import box_hpoly, chebyshev_center_fast, volume
+
+    half = np.asarray(box, np.float64) / 2
+    clip = box_hpoly(-half, half)
+    total = 0.0
+    for h in hpolys:
+        hb = np.vstack([np.asarray(h, np.float64), clip])
+        x, r = chebyshev_center_fast(hb)
+        total += volume(hb, x) if r > 1e-6 else 0.0
+    return float(total)
+
+
+def _code(reason: str) -> str:
+    return reason.split(":", 1)[0]  # "too_few_points: 28 points < min_points 500" groups as too_few_points
+
+
+def _effort_label(kappa: Any) -> str:
+    """x label of the control effort, int ||d^kappa p / dt^kappa||^2 dt, with its unit m^2/s^(2 kappa - 1)."""
+    try:
+        k = int(kappa)
+    except (TypeError, ValueError):
+        return "control effort"
+    sup = str.maketrans("0123456789-", "⁰¹²³⁴⁵⁶⁷⁸⁹⁻")
+    name = DERIVATIVE.get(k, f"d^{k}p/dt^{k}")
+    return f"control effort ∫‖{name}‖² dt [m²/s{str(2 * k - 1).translate(sup)}]"
+
+
+def _volume_rows(n: int, per_shard: int) -> list[int]:
+    return sorted(set(np.linspace(0, n - 1, min(n, per_shard)).round().astype(int).tolist())) if n else []
+
+
+def _split_counts(folder: Path) -> tuple[dict[str, dict[str, int]], str | None]:
+    """Samples per environment and split, or (empty, why not)."""
+    try:
+        parts, tile_env = split_environments(folder)
     except Exception as e:  # noqa: BLE001 - a damaged dataset still gets a report, saying why
         return {}, f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
-    env = np.array(ds.tile_environments, dtype=object)
     out: dict[str, dict[str, int]] = {}
-    for name, part in zip(SPLITS, parts):
-        for e, n in Counter(env[part.sample_tiles()].tolist()).items():
+    for name, tiles in zip(SPLITS, parts):
+        for e, n in Counter(tile_env[tiles].tolist()).items():
             out.setdefault(str(e), {s: 0 for s in SPLITS})[name] = int(n)
     return out, None
 
 
-def gather(folder: Path, manifest: dict[str, Any]) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    """report.json's numbers for a dataset, and the per-sample arrays the figures need."""
+def _gallery_picks(env: np.ndarray, n_seg: np.ndarray, ttime: np.ndarray, length: np.ndarray) -> dict[str, list[int]]:
+    """Up to GALLERY_PER_ENV samples (global positions) per environment: the one with the most segments,
+    the median total time and the longest path (then evenly spaced ones), so the gallery shows the range."""
+    out: dict[str, list[int]] = {}
+    for e in sorted(set(env.tolist())):
+        idx = np.flatnonzero(env == e)
+        t = np.nan_to_num(ttime[idx], nan=0.0)
+        cands = [idx[int(np.argmax(n_seg[idx]))], idx[int(np.argsort(t)[len(t) // 2])],
+                 idx[int(np.argmax(np.nan_to_num(length[idx], nan=0.0)))],
+                 *idx[np.linspace(0, len(idx) - 1, GALLERY_PER_ENV).round().astype(int)]]
+        picks: list[int] = []
+        for c in cands:
+            if int(c) not in picks and len(picks) < GALLERY_PER_ENV:
+                picks.append(int(c))
+        out[str(e)] = picks
+    return out
+
+
+def _why_empty(listing: DatasetListing, parts: list[tuple[ShardRef, ShardNumbers]]) -> dict[str, list[str]]:
+    """Per source, why it gave no samples: the build's failure records and the rejects of its shards."""
+    why: dict[str, list[str]] = {}
+    failed = Counter((str(f.get("source")), str(f.get("error"))) for f in listing.manifest.failed)
+    for (src, err), n in sorted(failed.items()):
+        why.setdefault(src, []).append(f"unreadable: {err}" + (f" ({n} shards)" if n > 1 else ""))
+    by_source: dict[str, Counter] = {}
+    example: dict[tuple[str, str], str] = {}
+    for ref, p in parts:
+        srcs = ref.entry.get("sources") or sorted(set(p.source)) or ["?"]
+        src = str(srcs[0])
+        c = by_source.setdefault(src, Counter())
+        c["samples"] += p.n_samples
+        for st, reason in zip(p.reject_stage, p.reject_reason):
+            c[f"{st}:{_code(reason)}"] += 1
+            example.setdefault((src, f"{st}:{_code(reason)}"), reason)
+    for src, c in sorted(by_source.items()):
+        n = c.pop("samples")
+        if n:
+            continue
+        top = ", ".join(f"{k} x {v} (e.g. {example[(src, k)]})" for k, v in c.most_common(3))
+        why.setdefault(src, []).append(f"0 samples: {top or 'no tiles and no rejects recorded'}")
+    return why
+
+
+def gather(listing: DatasetListing) -> tuple[dict[str, Any], dict[str, Any]]:
+    """report.json's numbers for a dataset, and what the figures need (per-sample arrays, gallery picks)."""
     from storage.validate import validate_dataset
 
+    folder = listing.folder
     problems = validate_dataset(folder)
-    entries = manifest["shards"]
-    parts: list[dict[str, Any]] = []
+    readable = [r for r in listing.shards if r.path is not None]
+    per_shard = max(1, -(-MAX_VOLUME_SAMPLES // max(1, len(readable))))
+    parts: list[tuple[ShardRef, ShardNumbers]] = []
     unread: list[str] = []
-    shard_ids: list[str] = []
-    for e in entries:
-        p, why = _shard_path(folder, e)
-        label = e.get("path", "?") if isinstance(e, dict) else "?"
-        if p is None:
-            unread.append(f"{label}: {why}")
+    for ref in listing.shards:
+        if ref.path is None:
+            unread.append(f"{ref.rel}: {ref.problem}")
             continue
         try:
-            parts.append(_read_shard_numbers(p))
-            shard_ids.append(str(e.get("id", label)))
+            parts.append((ref, read_shard_numbers(ref, _volume_rows(ref.n_samples, per_shard))))
         except Exception as ex:  # noqa: BLE001 - damaged shards are listed, the rest is reported
-            unread.append(f"{label}: {type(ex).__name__}: {str(ex).splitlines()[0] if str(ex) else ''}")
+            unread.append(f"{ref.rel}: {type(ex).__name__}: {str(ex).splitlines()[0] if str(ex) else ''}")
+    P = [p for _, p in parts]
 
     def cat(k: str) -> np.ndarray:
-        return np.concatenate([p[k] for p in parts]) if parts else np.zeros(0)
+        return np.concatenate([p.samples[k] for p in P]) if P else np.zeros(0)
 
     n_seg = cat("n_segments").astype(np.int64)
-    M_max = max((int(p["attrs"]["M_max"]) for p in parts), default=0)
-    F_max = max((int(p["attrs"]["F_max"]) for p in parts), default=0)
-    masks = [np.arange(p["n_faces"].shape[1])[None, :] < p["n_segments"][:, None] for p in parts]  # used polytopes
-    n_faces = np.concatenate([p["n_faces"][m] for p, m in zip(parts, masks)]) if parts else np.zeros(0)
-    ref_times = np.concatenate([p["ref_times"][m] for p, m in zip(parts, masks)]) if parts else np.zeros(0)
-    env = np.array([p["environment"][t] for p in parts for t in p["tile"]], dtype=object)
+    M_max = max((int(p.attrs["M_max"]) for p in P), default=0)
+    F_max = max((int(p.attrs["F_max"]) for p in P), default=0)
+    env = np.array([p.environment[t] for p in P for t in p.samples["tile"]], dtype=object)
+    masks = [np.arange(p.samples["n_faces"].shape[1])[None, :] < p.samples["n_segments"][:, None] for p in P]  # used polytopes
+    n_faces = np.concatenate([p.samples["n_faces"][m] for p, m in zip(P, masks)]) if P else np.zeros(0)
+    ref_times = np.concatenate([p.samples["ref_times"][m] for p, m in zip(P, masks)]) if P else np.zeros(0)
+    poly_env = np.concatenate([np.repeat(np.array(p.environment, dtype=object)[p.samples["tile"]], m.sum(axis=1))
+                               for p, m in zip(P, masks)]) if P else np.zeros(0, dtype=object)
     qp = cat("qp_feasible").astype(bool)
-    arrays = {"path_length": cat("path_length"), "total_time": cat("total_time").astype(np.float64), "environment": env}
+    length, ttime = cat("path_length"), cat("total_time").astype(np.float64)
+    locate = [(i, r) for i, p in enumerate(P) for r in range(p.n_samples)]  # global position -> (part, row)
 
+    vol, vol_env = [], []
+    for p in P:
+        box = np.asarray(p.attrs["tile_size"], np.float64)
+        for row, hp in p.corridors.items():
+            vol.append(corridor_volume(hp, box))
+            vol_env.append(p.environment[int(p.samples["tile"][row])])
+
+    tile_env = np.array([x for p in P for x in p.environment], dtype=object)
+    tile_obs = np.concatenate([p.observed_fraction for p in P]) if P else np.zeros(0)
+    observed = {str(e): {"tiles": int((tile_env == e).sum()), "mean": float(tile_obs[tile_env == e].mean()),
+                         "min": float(tile_obs[tile_env == e].min())} for e in sorted(set(tile_env.tolist()))}
+
+    # rejects: a "tiles" reject is a tile that never got a row; every other one is a query. Tried = kept + rejected.
     rejects: dict[str, dict[str, int]] = {}
-    for p in parts:
-        for st, reason in p["rejects"]:
-            code = reason.split(":", 1)[0]  # "too_few_points: 28 points < min_points 500" groups as too_few_points
-            rejects.setdefault(st, {}).setdefault(code, 0)
-            rejects[st][code] += 1
+    rej_env: dict[str, Counter] = {}
+    for ref, p in parts:
+        shard_env = sorted(set(p.environment))
+        fallback = shard_env[0] if len(shard_env) == 1 else str((ref.entry.get("sources") or ["?"])[0])
+        for t, st, reason in zip(p.reject_tile, p.reject_stage, p.reject_reason):
+            rejects.setdefault(st, {}).setdefault(_code(reason), 0)
+            rejects[st][_code(reason)] += 1
+            rej_env.setdefault(p.environment[t] if 0 <= t < len(p.environment) else fallback, Counter())[st] += 1
+    n_read = int(len(n_seg))
+    n_tile_rejects = int(sum(rejects.get("tiles", {}).values()))
+    n_query_rejects = int(sum(n for st, r in rejects.items() if st != "tiles" for n in r.values()))
+    tried_tiles, tried_queries = len(tile_env) + n_tile_rejects, n_read + n_query_rejects
+    rates = {st: {code: n / (tried_tiles if st == "tiles" else tried_queries) for code, n in r.items()}
+             for st, r in rejects.items()}
+
+    envs = sorted(set(env.tolist()) | set(tile_env.tolist()) | set(rej_env))
+    by_env = {}
+    for e in envs:
+        sel = env == e
+        rq = {st: int(rej_env.get(e, Counter())[st]) for st in STAGES}
+        tq = int(sel.sum()) + sum(rq[st] for st in QUERY_STAGES)
+        by_env[str(e)] = {
+            "samples": int(sel.sum()), "tiles": int((tile_env == e).sum()), "rejected_tiles": rq["tiles"],
+            "tried_queries": tq, "rejected_queries": {st: rq[st] for st in QUERY_STAGES},
+            "reject_rate": (tq - int(sel.sum())) / tq if tq else None,
+            "qp_feasible_rate": float(qp[sel].mean()) if sel.any() else None,
+            "mean_segments": float(n_seg[sel].mean()) if sel.any() else None,
+            "median_total_time": float(np.median(ttime[sel])) if sel.any() else None,
+            "mean_observed_fraction": observed.get(str(e), {}).get("mean"),
+        }
 
     # stage time: what the build recorded per shard (manifest), per stored sample and per shard
+    entries = listing.manifest.shards
     seconds: dict[str, list[float]] = {s: [] for s in STAGES}
     for e in entries:
-        sec = e.get("seconds") if isinstance(e, dict) else None
+        sec = e.get("seconds")
         if isinstance(sec, dict):
             for s in STAGES:
                 if isinstance(sec.get(s), (int, float)):
                     seconds[s].append(float(sec[s]))
-    n_manifest = sum(int(e.get("n_samples", 0)) for e in entries if isinstance(e, dict))
-    n_read = int(len(n_seg))
+    n_manifest = sum(r.n_samples for r in listing.shards)
     total_s = {s: float(sum(v)) for s, v in seconds.items()}
     stage_time = {
         "shards_with_times": max((len(v) for v in seconds.values()), default=0),
@@ -231,72 +326,81 @@ def gather(folder: Path, manifest: dict[str, Any]) -> tuple[dict[str, Any], dict
     }
 
     attr_values: dict[str, list[Any]] = {k: [] for k in PARAM_ATTRS}
-    keys_by_shard: dict[str, dict[str, str]] = {}
-    for sid, p in zip(shard_ids, parts):
+    for p in P:
         for k in PARAM_ATTRS:
-            v = jsonable(p["attrs"].get(k))
+            v = jsonable(p.attrs.get(k))
             if v not in attr_values[k]:
                 attr_values[k].append(v)
-        try:
-            keys_by_shard[sid] = json.loads(p["attrs"].get("keys", "{}"))
-        except (TypeError, json.JSONDecodeError):
-            keys_by_shard[sid] = {}
     parameters = {k: (v[0] if len(v) == 1 else v) for k, v in attr_values.items() if v}
+    kappa = parameters.get("kappa")
 
-    observed: dict[str, dict[str, float]] = {}
-    tile_env = np.array([x for p in parts for x in p["environment"]], dtype=object)
-    tile_obs = np.concatenate([p["observed_fraction"] for p in parts]) if parts else np.zeros(0)
-    for en in sorted(set(tile_env.tolist())):
-        v = tile_obs[tile_env == en]
-        observed[str(en)] = {"tiles": int(len(v)), "mean": float(v.mean()), "min": float(v.min())}
-
-    splits, split_error = _splits(folder)
-    by_env = Counter(env.tolist())
-    qp_by_env = {str(e): float(qp[env == e].mean()) for e in sorted(by_env)}
-    length, ttime = arrays["path_length"], arrays["total_time"]
+    splits, split_error = _split_counts(folder)
     ok = np.isfinite(length) & np.isfinite(ttime)
     varied = ok.sum() > 2 and np.std(length[ok]) > 0 and np.std(ttime[ok]) > 0
     corr = float(np.corrcoef(length[ok], ttime[ok])[0, 1]) if varied else None
 
+    def hist(name: str, values: np.ndarray, groups: np.ndarray, **kw: Any) -> dict[str, Any]:
+        title, xlabel, per = HISTS[name]
+        if name == "control_effort":
+            xlabel = _effort_label(kappa if not isinstance(kappa, list) else None)
+        return histogram(values, per, xlabel=xlabel, groups=groups, **kw) | {"title": title}
+
+    histograms = {
+        "n_segments": hist("n_segments", n_seg, env, integer=True, lo=1, hi=M_max or None),
+        "n_faces": hist("n_faces", n_faces, poly_env, integer=True, hi=F_max or None),
+        "ref_times": hist("ref_times", ref_times, poly_env),
+        "total_time": hist("total_time", ttime, env),
+        "path_length": hist("path_length", length, env),
+        "control_effort": hist("control_effort", cat("control_effort"), env),
+        "objective": hist("objective", cat("objective"), env),
+        "corridor_volume": hist("corridor_volume", np.array(vol), np.array(vol_env, dtype=object)),
+        "observed_fraction": hist("observed_fraction", tile_obs, tile_env),
+    }
+    histograms["corridor_volume"]["of_samples"] = n_read  # computed on an evenly spaced subset
+
+    failed = [f for f in listing.manifest.failed if isinstance(f, dict)]
     report = {
         "dataset": {
             "folder": str(folder.resolve()),
-            "name": manifest.get("name"),
-            "created": manifest.get("created"),
-            "manifest_schema_version": manifest.get("schema_version"),
+            "name": listing.manifest.name,
+            "created": listing.manifest.created,
+            "manifest_schema_version": listing.manifest.schema_version,
             "n_shards": len(entries),
             "n_samples": n_manifest,
             "n_samples_read": n_read,
-            "n_rejects": int(sum(sum(r.values()) for r in rejects.values())),
-            "failed_sources": jsonable(manifest.get("failed", [])),
+            "n_tiles": int(len(tile_env)),
+            "n_rejected_tiles": n_tile_rejects,
+            "n_tried_tiles": tried_tiles,
+            "n_rejected_queries": n_query_rejects,
+            "n_tried_queries": tried_queries,
+            "failed_sources": jsonable(failed),
+            "why_empty": _why_empty(listing, parts) if n_manifest == 0 else {},
         },
         "validation": {"valid": not problems, "n_problems": len(problems), "problems": problems[:MAX_PROBLEM_LINES],
                        "unreadable_shards": unread},
         "parameters": parameters,
-        "stage_keys": keys_by_shard,
-        "samples_by_environment": {str(k): int(v) for k, v in sorted(by_env.items())},
+        "stage_keys": {ref.id: p.keys for ref, p in parts},
+        "samples_by_environment": {str(k): int(v) for k, v in sorted(Counter(env.tolist()).items())},
         "samples_by_environment_split": splits,
+        "by_environment": by_env,
         "observed_fraction_by_environment": observed,
         "split": {"fractions": [0.8, 0.1, 0.1], "seed": 0, "names": list(SPLITS), "error": split_error},
         "rejects": rejects,
+        "reject_rates": rates,
         "rejects_by_stage": {s: int(sum(r.values())) for s, r in rejects.items()},
         "qp_feasible": {"n": n_read, "n_feasible": int(qp.sum()), "rate": float(qp.mean()) if n_read else None,
-                        "rate_by_environment": qp_by_env},
-        "histograms": {
-            "n_segments": histogram(n_seg, "sample", integer=True, lo=1, hi=M_max or None),
-            "n_faces": histogram(n_faces, "polytope", integer=True, hi=F_max or None),
-            "total_time": histogram(cat("total_time"), "sample"),
-            "control_effort": histogram(cat("control_effort"), "sample"),
-            "objective": histogram(cat("objective"), "sample"),
-            "ref_times": histogram(ref_times, "segment"),
-        },
+                        "rate_by_environment": {e: v["qp_feasible_rate"] for e, v in by_env.items()}},
+        "histograms": histograms,
         "path_length_vs_total_time": {"n": int(ok.sum()), "pearson_r": corr,
-                                      "path_length": histogram(length, "sample"),
-                                      "mean_speed": histogram(length[ok] / np.maximum(ttime[ok], 1e-12), "sample")},
+                                      "mean_speed": histogram(length[ok] / np.maximum(ttime[ok], 1e-12), "sample",
+                                                              xlabel="path length / total time [m/s]")},
         "stage_time": stage_time,
         "figures": dict(FIGURES),
+        "gallery": {},
     }
-    return report, arrays
+    picks = _gallery_picks(env, n_seg, ttime, length) if n_read else {}
+    gallery = {e: [(parts[locate[g][0]][0], locate[g][1]) for g in gs] for e, gs in picks.items()}
+    return report, {"path_length": length, "total_time": ttime, "environment": env, "gallery": gallery}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -311,6 +415,7 @@ th{background:#f3f3f3}code{font-size:.9em}img{max-width:100%;border:1px solid #e
 .bad{background:#fde2e2;border:1px solid #e99;padding:.6em 1em;border-radius:4px}
 .ok{background:#e4f6e4;border:1px solid #9c9;padding:.6em 1em;border-radius:4px}
 .num{text-align:right;font-variant-numeric:tabular-nums}
+.gallery{display:flex;flex-wrap:wrap;gap:.6em}.gallery figure{margin:0;width:300px}.gallery figcaption{font-size:.8em}
 """
 
 
@@ -324,6 +429,14 @@ def _table(head: list[str], rows: list[list[Any]]) -> str:
 
     h = "".join(f"<th>{html.escape(x)}</th>" for x in head)
     return f"<table><tr>{h}</tr>" + "".join("<tr>" + "".join(cell(v) for v in r) + "</tr>" for r in rows) + "</table>"
+
+
+def _pct(n: int, of: int) -> str:
+    return f"{n} of {of} ({n / of:.1%})" if of else f"{n} of 0"
+
+
+def _opt(v: float | None, fmt: str) -> str:
+    return "n/a" if v is None else format(v, fmt)
 
 
 def render_html(rep: dict[str, Any]) -> str:
@@ -343,54 +456,89 @@ def render_html(rep: dict[str, Any]) -> str:
     if v["unreadable_shards"]:
         out.append("<div class='bad'><b>Shards not read:</b><ul>"
                    + "".join(f"<li><code>{e(x)}</code></li>" for x in v["unreadable_shards"]) + "</ul></div>")
-    if d["failed_sources"]:
+    if d["n_samples"] == 0:
+        why = d["why_empty"]
+        items = "".join(f"<li>source <code>{e(src)}</code>: " + "; ".join(e(x) for x in lines) + "</li>"
+                        for src, lines in why.items())
+        out.append("<div class='bad'><b>This dataset has 0 samples.</b> "
+                   + (f"Per source:<ul>{items}</ul>" if items else "The manifest lists no shard and no failed source.")
+                   + "</div>")
+    elif d["failed_sources"]:
+        failed = Counter((str(f.get("source")), str(f.get("error"))) for f in d["failed_sources"])
         out.append("<div class='bad'><b>Failed sources (recorded by the build):</b><ul>"
-                   + "".join(f"<li><code>{e(str(f.get('source')))}</code>: {e(str(f.get('error')))}</li>"
-                             for f in d["failed_sources"] if isinstance(f, dict)) + "</ul></div>")
+                   + "".join(f"<li><code>{e(src)}</code>: {e(err)}" + (f" ({n} shards)" if n > 1 else "") + "</li>"
+                             for (src, err), n in sorted(failed.items())) + "</ul></div>")
     qp = rep["qp_feasible"]
     rate = f"{qp['rate']:.1%}" if qp["rate"] is not None else "n/a"
+    r = rep["path_length_vs_total_time"]["pearson_r"]
     out.append("<h2>Summary</h2>" + _table(["", "value"], [
         ["shards", d["n_shards"]], ["samples (manifest)", d["n_samples"]], ["samples read", d["n_samples_read"]],
-        ["rejected queries", d["n_rejects"]], ["qp_feasible", f"{rate} ({qp['n_feasible']} of {qp['n']})"],
-        ["path length vs total time, Pearson r",
-         "n/a" if rep["path_length_vs_total_time"]["pearson_r"] is None else rep["path_length_vs_total_time"]["pearson_r"]],
+        ["tiles kept", d["n_tiles"]], ["rejected tiles (of tried tiles)", _pct(d["n_rejected_tiles"], d["n_tried_tiles"])],
+        ["rejected queries (of tried queries)", _pct(d["n_rejected_queries"], d["n_tried_queries"])],
+        ["qp_feasible", f"{rate} ({qp['n_feasible']} of {qp['n']})"],
+        ["path length vs total time, Pearson r", "n/a" if r is None else r],
     ]))
-
-    out.append("<h2>Samples per environment and split</h2>")
-    sp = rep["samples_by_environment_split"]
-    if sp:
-        out.append(_table(["environment", *SPLITS, "total", "qp_feasible"],
-                          [[env, *[c.get(s, 0) for s in SPLITS], sum(c.values()),
-                            f"{qp['rate_by_environment'].get(env, float('nan')):.1%}"] for env, c in sorted(sp.items())]))
-        out.append("<p>Split with <code>storage.splits.split_by_tile</code> (fractions 0.8/0.1/0.1 of the samples per "
-                   "environment, overlapping tiles kept together, seed 0).</p>")
-    else:
-        out.append(f"<p class='bad'>Split not available: {e(str(rep['split']['error']))}</p>"
-                   + _table(["environment", "samples"], [[k, n] for k, n in rep["samples_by_environment"].items()]))
 
     def fig(name: str) -> str:
         return f"<figure><img src='{e(name)}' alt='{e(FIGURES[name])}'><figcaption>{e(FIGURES[name])}</figcaption></figure>"
 
+    out.append("<h2>Environments</h2>")
+    be = rep["by_environment"]
+    if be:
+        out.append(_table(["environment", "samples", "tiles", "rejected tiles", "tried queries", "rejected queries",
+                           "qp_feasible", "mean segments", "median T [s]", "observed fraction"],
+                          [[k, x["samples"], x["tiles"], x["rejected_tiles"], x["tried_queries"],
+                            _pct(x["tried_queries"] - x["samples"], x["tried_queries"]),
+                            _opt(x["qp_feasible_rate"], ".1%"), _opt(x["mean_segments"], ".2f"),
+                            _opt(x["median_total_time"], ".2f"), _opt(x["mean_observed_fraction"], ".1%")]
+                           for k, x in be.items()]))
+    sp = rep["samples_by_environment_split"]
+    out.append("<h3>Samples per environment and split</h3>")
+    if sp:
+        out.append(_table(["environment", *SPLITS, "total"],
+                          [[env, *[c.get(s, 0) for s in SPLITS], sum(c.values())] for env, c in sorted(sp.items())]))
+        out.append("<p>Split with <code>storage.splits.split_by_tile</code> (fractions 0.8/0.1/0.1 of the samples per "
+                   "environment, overlapping tiles kept together, seed 0).</p>")
+    elif d["n_samples"] == 0:
+        out.append("<p>No samples to split.</p>")
+    else:
+        out.append(f"<p class='bad'>No split: the reader refuses this dataset ({e(str(rep['split']['error']))}).</p>")
     out.append(fig("samples_by_split.png"))
+
+    gal = rep["gallery"]
+    if gal:
+        out.append("<h2>Gallery</h2><p>A few samples per environment (most segments, median total time, longest "
+                   "path), drawn as <code>allocgen show</code> draws them; the command under each picture shows it "
+                   "in full with its velocity, acceleration and jerk profiles.</p>")
+        for env, items in gal.items():
+            out.append(f"<h3>{e(env)}</h3><div class='gallery'>" + "".join(
+                f"<figure><img src='{e(x['file'])}' alt='sample {e(x['sample'])}' width='{x['width']}' "
+                f"height='{x['height']}'><figcaption>{e(x['caption'])}<br><code>allocgen show DATASET --sample "
+                f"{e(x['sample'])}</code></figcaption></figure>" for x in items) + "</div>")
+
     obs = rep.get("observed_fraction_by_environment") or {}
     if obs:
         out.append("<h2>Observed space</h2>" + _table(
             ["environment", "tiles", "observed fraction, mean", "min"],
-            [[k, v["tiles"], f"{v['mean']:.1%}", f"{v['min']:.1%}"] for k, v in obs.items()]))
+            [[k, x["tiles"], f"{x['mean']:.1%}", f"{x['min']:.1%}"] for k, x in obs.items()]))
         out.append("<p>Fraction of each tile's collision grid a sensor observed (ray casting from the poses, or the "
                    "returns' footprint without poses); unobserved space is an obstacle for every sample.</p>")
     out.append("<h2>Rejects</h2>")
     stages = [*STAGES, *sorted(set(rep["rejects"]) - set(STAGES))]
-    rows = [[st, r, n] for st in stages for r, n in sorted(rep["rejects"].get(st, {}).items())]
-    out.append(_table(["stage", "reason", "queries"], rows) if rows else "<p>No rejected queries.</p>")
+    rows = [[st, code, "tiles" if st == "tiles" else "queries", n, f"{rep['reject_rates'][st][code]:.2%}"]
+            for st in stages for code, n in sorted(rep["rejects"].get(st, {}).items())]
+    out.append(_table(["stage", "reason", "counted in", "count", "rate (of tried)"], rows) if rows
+               else "<p>No rejected tiles or queries.</p>")
+    out.append(f"<p>Tried: {d['n_tried_tiles']} tiles, {d['n_tried_queries']} queries (kept + rejected).</p>")
     out.append(fig("rejects.png"))
     out.append("<h2>Distributions</h2>")
     hrows = []
-    for k, title in HIST_TITLES.items():
-        h = rep["histograms"][k]
+    for k, h in rep["histograms"].items():
         stats = ("n/a" if h[s] is None else float(h[s]) for s in ("min", "p5", "median", "mean", "p95", "max"))
-        hrows.append([title, h["n"], h["unit"], *stats])
-    out.append(_table(["quantity", "n", "per", "min", "p5", "median", "mean", "p95", "max"], hrows))
+        hrows.append([h["title"], h["xlabel"], h["n"], h["unit"], *stats])
+    out.append(_table(["quantity", "x axis", "n", "per", "min", "p5", "median", "mean", "p95", "max"], hrows))
+    cv = rep["histograms"]["corridor_volume"]
+    out.append(f"<p>Corridor volume is computed for {cv['n']} of {cv['of_samples']} samples (evenly spaced in each shard).</p>")
     out.append(fig("histograms.png"))
     out.append("<h2>Path length against total time</h2>" + fig("length_vs_time.png"))
     st = rep["stage_time"]
@@ -408,11 +556,31 @@ def render_html(rep: dict[str, Any]) -> str:
     return "\n".join(out)
 
 
-def write_report(folder: Path, manifest: dict[str, Any], out: Path) -> dict[str, Any]:
+def _gallery(folder: Path, picks: dict[str, list[tuple[ShardRef, int]]]) -> dict[str, list[dict[str, Any]]]:
+    """Draw the gallery's thumbnails into folder/gallery (the scene of `show`, small); the page's entries."""
+    from pipeline import figures
+
+    out: dict[str, list[dict[str, Any]]] = {}
+    if not picks:
+        return out
+    (folder / "gallery").mkdir()
+    for env, items in picks.items():
+        for ref, row in items:
+            view = prepare_view(read_sample(ref, row, max_points=GALLERY_POINTS), f"{ref.id}:{row}")
+            name = f"gallery/{ref.id}-{row}.png"
+            w, h = figures.sample_thumbnail(folder / name, view)
+            caption = (f"{ref.id}:{row}, M={len(view['ref_times'])}, T={view['total_time']:.2f} s, "
+                       f"qp_feasible={view['qp_feasible']}")
+            out.setdefault(env, []).append({"file": name, "sample": f"{ref.id}:{row}", "caption": caption,
+                                            "width": w, "height": h})
+    return out
+
+
+def write_report(listing: DatasetListing, out: Path) -> dict[str, Any]:
     """Gather, draw and write index.html + report.json + figures into `out` (replaced as a whole)."""
     from pipeline import figures
 
-    rep, arrays = gather(folder, manifest)
+    rep, arrays = gather(listing)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
@@ -424,10 +592,11 @@ def write_report(folder: Path, manifest: dict[str, Any], out: Path) -> dict[str,
             splits = {k: {"all": n} for k, n in rep["samples_by_environment"].items()}
         names = list(SPLITS) if rep["samples_by_environment_split"] else ["all"]
         figures.samples_by_split(tmp / "samples_by_split.png", splits, names)
-        figures.rejects_by_stage(tmp / "rejects.png", rep["rejects"])
-        figures.histograms(tmp / "histograms.png", rep["histograms"], HIST_TITLES)
+        figures.rejects_by_stage(tmp / "rejects.png", rep["rejects"], rep["reject_rates"])
+        figures.histograms(tmp / "histograms.png", rep["histograms"])
         figures.length_vs_time(tmp / "length_vs_time.png", arrays["path_length"], arrays["total_time"], arrays["environment"])
         figures.stage_time(tmp / "stage_time.png", rep["stage_time"]["ms_per_sample"], rep["stage_time"]["seconds_per_shard"])
+        rep["gallery"] = _gallery(tmp, arrays["gallery"])
         (tmp / "report.json").write_text(json.dumps(jsonable(rep), indent=1) + "\n", encoding="utf-8")
         (tmp / "index.html").write_text(render_html(rep), encoding="utf-8")
         old = out.parent / f".{out.name}.old-{os.getpid()}"
@@ -440,15 +609,22 @@ def write_report(folder: Path, manifest: dict[str, Any], out: Path) -> dict[str,
     return rep
 
 
+def _listing(arg: str) -> DatasetListing:
+    try:
+        return open_dataset(arg)
+    except NotADataset as e:
+        raise UsageError(str(e)) from None
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     """`allocgen report DIR [--out FOLDER]`: write FOLDER/index.html (default DIR/report), print its path.
 
     Exit 0 even for a dataset that fails validation (the page says so at the top); 2 for no dataset."""
-    folder, manifest = _dataset_folder(args.dataset)
-    out = Path(args.out) if args.out else folder / "report"
+    listing = _listing(args.dataset)
+    out = Path(args.out) if args.out else listing.folder / "report"
     if out.exists() and not out.is_dir():
         raise UsageError(f"{out}: exists and is not a folder")
-    rep = write_report(folder, manifest, out)
+    rep = write_report(listing, out)
     v = rep["validation"]
     status = "valid" if v["valid"] else f"FAILS validation ({v['n_problems']} problem(s))"
     print(f"report: {out / 'index.html'}  ({rep['dataset']['n_samples']} samples, {status})")
@@ -486,109 +662,81 @@ def evaluate_trajectory(coeffs: np.ndarray, ref_times: np.ndarray, steps: int = 
     return res
 
 
-def polytope_mesh(h: np.ndarray, box: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
-    """Vertices (V,3) and triangles (F,3) of {x : n.x <= b} (rows [n, b]), clipped to the box
-    [-box/2, box/2] so unbounded input still draws; None if it is empty or flat."""
-    from scipy.spatial import ConvexHull, HalfspaceIntersection
-    from scipy.spatial import QhullError
-
-    from pipeline.polytope import chebyshev_center
-
-    h = np.asarray(h, np.float64)
-    if box is not None:
-        half = np.asarray(box, np.float64) / 2
-        h = np.vstack([h, np.hstack([np.vstack([np.eye(3), -np.eye(3)]), np.r_[half, half][:, None]])])
-    centre, radius = chebyshev_center(h)
-    if not np.isfinite(radius) or radius <= 1e-6:
-        return None
-    try:
-        hs = HalfspaceIntersection(np.hstack([h[:, :3], -h[:, 3:4]]), centre)
-        verts = hs.intersections
-        hull = ConvexHull(verts)
-    except (QhullError, ValueError):
-        return None
-    return verts, hull.simplices
-
-
-def _parse_sample(spec: str) -> tuple[str, int]:
+def resolve_sample(spec: str, listing: DatasetListing, seed: int = 0) -> tuple[ShardRef, int]:
+    """The shard and row that `--sample` names: SHARD_ID:ROW, a global index N (shards in manifest order,
+    as the reader numbers them) or `random` (uniform over all samples, `seed`). UsageError for an unknown
+    shard or an index out of range; DataProblem for a dataset without samples."""
+    counts = [r.n_samples for r in listing.shards]
+    total = sum(counts)
+    if spec == "random" or spec.lstrip("-").isdigit():
+        if total == 0:
+            raise DataProblem(f"{listing.folder}: the dataset has no samples")
+        index = int(np.random.default_rng(seed).integers(total)) if spec == "random" else int(spec)
+        if not 0 <= index < total:
+            raise UsageError(f"--sample {spec}: index out of range (the dataset has {total} samples: 0..{total - 1})")
+        k = int(np.searchsorted(np.cumsum(counts), index, side="right"))
+        return listing.shards[k], index - int(sum(counts[:k]))
     sid, sep, row = spec.rpartition(":")
     if not sep or not sid:
-        raise UsageError(f"--sample {spec!r}: expected SHARD_ID:ROW, e.g. sim-0000:3")
+        raise UsageError(f"--sample {spec!r}: expected SHARD_ID:ROW (e.g. sim-0000:3), a sample index or 'random'")
     try:
-        return sid, int(row)
+        r = int(row)
     except ValueError:
         raise UsageError(f"--sample {spec!r}: ROW {row!r} is not an integer") from None
-
-
-def load_sample(folder: Path, manifest: dict[str, Any], shard_id: str, row: int) -> dict[str, Any]:
-    """What `show` draws for one sample (tile frame), or UsageError for an unknown shard / row."""
-    entries = [e for e in manifest["shards"] if isinstance(e, dict)]
-    entry = next((e for e in entries if e.get("id") == shard_id), None)
-    if entry is None:
-        ids = [str(e.get("id")) for e in entries]
+    ref = listing.shard(sid)
+    if ref is None:
+        ids = [s.id for s in listing.shards]
         hint = ", ".join(ids[:5]) + (", ..." if len(ids) > 5 else "")
-        raise UsageError(f"--sample: no shard {shard_id!r} in {folder / 'manifest.json'} (shards: {hint or 'none'})")
-    p, why = _shard_path(folder, entry)
-    if p is None:
-        raise DataProblem(f"{entry.get('path')}: cannot read shard {shard_id!r}: {why} (run `allocgen validate`)")
-    with h5py.File(p, "r") as f:
-        s = f["samples"]
-        n = int(s["tile"].shape[0])
-        if not 0 <= row < n:
-            raise UsageError(f"--sample {shard_id}:{row}: row out of range (shard has {n} sample(s): 0..{n - 1})")
-        a = f.attrs
-        M = int(s["n_segments"][row])
-        nf = s["n_faces"][row]
-        hp = s["hpolys"][row]
-        off = s["path_offsets"][row : row + 2]
-        tile = int(s["tile"][row])
-        po = f["tiles/point_offsets"][tile : tile + 2]
-        pts = f["tiles/points"][po[0] : po[1]].astype(np.float64)
-        view = {
-            "start": s["start"][row][:, 0].astype(np.float64), "goal": s["goal"][row][:, 0].astype(np.float64),
-            "start_state": s["start"][row].astype(np.float64), "goal_state": s["goal"][row].astype(np.float64),
-            "path": s["path_points"][off[0] : off[1]].astype(np.float64),
-            "hpolys": [hp[i, : nf[i]].astype(np.float64) for i in range(M)],
-            "coeffs": s["coeffs"][row, :M], "ref_times": s["ref_times"][row, :M].astype(np.float64),
-            "tile_size": np.asarray(a["tile_size"], np.float64),
-            "v_max": float(a["v_max"]), "a_max": float(a["a_max"]), "j_max": float(a["j_max"]),
-            "qp_feasible": bool(s["qp_feasible"][row]), "total_time": float(s["total_time"][row]),
-            "tile_id": str(f["tiles/tile_id"].asstr()[tile]), "environment": str(f["tiles/environment"].asstr()[tile]),
-        }
-    if len(pts) > SHOW_POINTS:
-        pts = pts[np.sort(np.random.default_rng(0).choice(len(pts), SHOW_POINTS, replace=False))]
-    view["points"] = pts
-    view["title"] = (f"{shard_id}:{row}  tile {view['tile_id']} ({view['environment']})  M={M}  "
+        raise UsageError(f"--sample: no shard {sid!r} in {listing.folder / 'manifest.json'} (shards: {hint or 'none'})")
+    return ref, r
+
+
+def prepare_view(view: dict[str, Any], label: str) -> dict[str, Any]:
+    """Add what the picture draws beyond the stored numbers: the evaluated trajectory, the polytopes'
+    meshes (index kept, so colours match segment numbers) and the title."""
+    view["traj"] = evaluate_trajectory(view["coeffs"], view["ref_times"])
+    view["polytopes"] = [(i, m) for i, h in enumerate(view["hpolys"]) if (m := polytope_mesh(h, view["tile_size"])) is not None]
+    view["title"] = (f"{label}  tile {view['tile_id']} ({view['environment']})  M={len(view['ref_times'])}  "
                      f"T={view['total_time']:.2f}s  qp_feasible={view['qp_feasible']}")
     return view
 
 
-def cmd_show(args: argparse.Namespace) -> int:
-    """`allocgen show DIR --sample SHARD_ID:ROW [--out FILE.png]`: draw one sample, print the PNG path.
+def load_sample(listing: DatasetListing, ref: ShardRef, row: int, max_points: int | None = SHOW_POINTS) -> dict[str, Any]:
+    """What `show` draws for one sample (tile frame): UsageError for a row out of range, DataProblem for
+    a shard that cannot be read."""
+    try:
+        view = read_sample(ref, row, max_points=max_points)
+    except ShardUnreadable as e:
+        raise DataProblem(f"cannot read shard {ref.id!r}: {e} (run `allocgen validate {listing.folder}`)") from None
+    except RowOutOfRange as e:
+        raise UsageError(f"--sample {ref.id}:{row}: row out of range (shard has {e.n} sample(s): 0..{e.n - 1})") from None
+    return prepare_view(view, f"{ref.id}:{row}")
 
-    Exit 2 for no dataset / unknown shard / row out of range, 1 when the listed shard file is missing."""
+
+def cmd_show(args: argparse.Namespace) -> int:
+    """`allocgen show DIR [--sample SHARD_ID:ROW | N | random] [--seed S] [--out FILE.png]`: draw one sample,
+    print the PNG path. Exit 2 for no dataset / unknown shard / row out of range, 1 when the shard's file is
+    missing or unsafe or the dataset has no samples."""
     from pipeline import figures
 
-    folder, manifest = _dataset_folder(args.dataset)
-    shard_id, row = _parse_sample(args.sample)
-    out = Path(args.out) if args.out else Path(f"{shard_id}-{row}.png")
-    if out.suffix.lower() != ".png":
-        raise UsageError(f"--out {out}: expected a .png file name")
-    if not out.parent.is_dir():
-        raise UsageError(f"--out {out}: folder {out.parent} does not exist")
+    listing = _listing(args.dataset)
+    out_arg = Path(args.out) if args.out else None
+    if out_arg is not None and out_arg.suffix.lower() != ".png":
+        raise UsageError(f"--out {out_arg}: expected a .png file name")
+    if out_arg is not None and not out_arg.parent.is_dir():
+        raise UsageError(f"--out {out_arg}: folder {out_arg.parent} does not exist")
     try:
-        view = load_sample(folder, manifest, shard_id, row)
+        ref, row = resolve_sample(str(args.sample), listing, args.seed)
+        view = load_sample(listing, ref, row)
     except DataProblem as e:
         print(f"allocgen show: {e}", file=sys.stderr)
         return EXIT_PROBLEMS
-    view["traj"] = evaluate_trajectory(view["coeffs"], view["ref_times"])
-    meshes = [polytope_mesh(h, view["tile_size"]) for h in view["hpolys"]]
-    view["polytopes"] = [m for m in meshes if m is not None]
+    out = out_arg or Path(f"{ref.id}-{row}.png")
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}.png")
     try:
         figures.sample_view(tmp, view)
         os.replace(tmp, out)
     finally:
         tmp.unlink(missing_ok=True)
-    print(f"sample view: {out}")
+    print(f"sample view: {out}  ({ref.id}:{row})")
     return EXIT_OK

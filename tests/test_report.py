@@ -15,6 +15,7 @@ import pytest
 
 from pipeline.cli import main
 from pipeline.report import FIGURES, evaluate_trajectory, load_sample, polytope_mesh
+from storage.summary import open_dataset
 from storage.dataset import ShardDataset, split_by_tile
 from storage.manifest import Manifest
 from storage.shard import read_shard
@@ -106,7 +107,9 @@ def test_json_numbers_agree_with_the_data(dataset: Path, report: tuple[Path, dic
     assert sum(by_stage.values()) > 0, "the workflow is meant to produce rejects"
     assert rep["rejects_by_stage"] == dict(by_stage)
     assert {(st, r): n for st, rs in rep["rejects"].items() for r, n in rs.items()} == dict(by_reason)
-    assert rep["dataset"]["n_rejects"] == sum(by_stage.values())
+    tile_rejects = by_stage.get("tiles", 0)
+    assert rep["dataset"]["n_rejected_tiles"] == tile_rejects
+    assert rep["dataset"]["n_rejected_queries"] == sum(by_stage.values()) - tile_rejects
 
     assert rep["qp_feasible"]["rate"] == pytest.approx(float(s["qp_feasible"].mean()))
     assert rep["qp_feasible"]["n_feasible"] == int(s["qp_feasible"].sum())
@@ -184,11 +187,11 @@ def test_show_bad_sample_is_exit_2(dataset: Path, tmp_path: Path, spec: str, cap
 
 
 def test_trajectory_starts_at_start_and_ends_at_goal(dataset: Path) -> None:
-    manifest = json.loads((dataset / "manifest.json").read_text())
+    listing = open_dataset(dataset)
     checked = 0
-    for e in manifest["shards"]:
-        for row in range(e["n_samples"]):
-            v = load_sample(dataset, manifest, e["id"], row)
+    for ref in listing.shards:
+        for row in range(ref.n_samples):
+            v = load_sample(listing, ref, row)
             tr = evaluate_trajectory(v["coeffs"], v["ref_times"], steps=20)
             M = len(v["ref_times"])
             assert len(tr["t"]) == 20 * M + 1 and np.all(np.diff(tr["t"]) > 0)
@@ -289,3 +292,192 @@ def test_report_shows_each_environments_observed_fraction(dataset: Path, report:
     for env, v in want.items():
         assert got[env]["tiles"] == len(v) and got[env]["min"] == pytest.approx(min(v))
     assert "<h2>Observed space</h2>" in (out / "index.html").read_text()
+
+
+# ---------------------------------------------------------------------------------------------
+# structure: the report reads through storage.summary and does not import the CLI
+
+
+def test_report_reads_through_the_storage_api_and_not_the_cli() -> None:
+    """report.py used to open HDF5 and parse manifest.json itself, import a private storage helper and
+    import pipeline.cli (which imports report: a cycle)."""
+    import ast
+
+    src = (Path(__file__).resolve().parent.parent / "pipeline" / "report.py").read_text()
+    imported: set[str] = set()
+    names: set[str] = set()
+    for node in ast.walk(ast.parse(src)):
+        if isinstance(node, ast.Import):
+            imported |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            imported.add(node.module or "")
+            names |= {f"{node.module}.{a.name}" for a in node.names}
+    assert "h5py" not in imported and "pipeline.cli" not in imported, imported
+    assert not [n for n in names if n.startswith("storage") and n.rsplit(".", 1)[1].startswith("_")], names
+    assert "storage.summary" in imported
+    assert "json.loads" not in src and "read_text" not in src and "manifest.json\"" not in src
+
+
+# ---------------------------------------------------------------------------------------------
+# what the report says
+
+
+def test_rejects_are_rates_of_tried_queries_and_tiles_are_counted_as_tiles(dataset: Path,
+                                                                           report: tuple[Path, dict]) -> None:
+    _, rep = report
+    d = rep["dataset"]
+    n_tiles = sum(len(x["tiles"]["tile_id"]) for x in _shards(dataset))
+    assert d["n_tried_queries"] == 4 * n_tiles, "every query of a kept tile is a sample or a rejected query"
+    assert d["n_tried_queries"] == d["n_samples"] + d["n_rejected_queries"]
+    for st, reasons in rep["rejects"].items():
+        tried = d["n_tried_tiles"] if st == "tiles" else d["n_tried_queries"]
+        for code, n in reasons.items():
+            assert rep["reject_rates"][st][code] == pytest.approx(n / tried)
+    env = rep["by_environment"]["sim"]
+    assert env["tried_queries"] == d["n_tried_queries"] and env["samples"] == d["n_samples"]
+
+
+def test_every_histogram_has_an_x_label_with_units_and_per_environment_counts(report: tuple[Path, dict]) -> None:
+    _, rep = report
+    h = rep["histograms"]
+    assert {"observed_fraction", "corridor_volume", "path_length"} <= set(h)
+    for name, x in h.items():
+        assert x["xlabel"] and x["xlabel"] != name, name
+        if x["counts"] and sum(x["counts"]):
+            assert [sum(c) for c in zip(*x["by_environment"].values())] == x["counts"], name
+    for name in ("total_time", "ref_times", "path_length", "control_effort", "corridor_volume"):
+        assert "[" in h[name]["xlabel"] and h[name]["xlabel"].endswith("]"), (name, h[name]["xlabel"])
+    assert "jerk" in h["control_effort"]["xlabel"] and "m²/s⁵" in h["control_effort"]["xlabel"]  # kappa 3
+    v = h["corridor_volume"]
+    assert v["n"] > 0 and 0 < v["min"] and v["max"] <= 5 * 12.5 * 12.5 * 5  # M_max polytopes inside the tile
+
+
+def test_corridor_volume_of_known_boxes() -> None:
+    from pipeline.report import corridor_volume
+
+    box = np.array([12.5, 12.5, 5.0])
+    n = np.vstack([np.eye(3), -np.eye(3)])
+    a = np.hstack([n, np.array([[1.0], [2.0], [0.5], [1.0], [0.0], [0.5]])])  # 2 x 2 x 1
+    far = np.hstack([n, np.array([[9.0], [1.0], [1.0], [1.0], [1.0], [1.0]])])  # x in [-1, 9]: clipped at 6.25
+    assert corridor_volume([a], box) == pytest.approx(4.0)
+    assert corridor_volume([a, far], box) == pytest.approx(4.0 + 7.25 * 2 * 2)
+
+
+def test_gallery_shows_samples_of_every_environment(dataset: Path, report: tuple[Path, dict]) -> None:
+    from PIL import Image
+
+    out, rep = report
+    gal = rep["gallery"]
+    assert set(gal) == set(rep["samples_by_environment"])
+    listing = open_dataset(dataset)
+    text = (out / "index.html").read_text()
+    for items in gal.values():
+        assert 1 <= len(items) <= 3 and len({x["sample"] for x in items}) == len(items)
+        for x in items:
+            png = out / x["file"]
+            with Image.open(png) as im:
+                assert im.size == (x["width"], x["height"]) and im.size[0] <= 400
+            _assert_not_blank(png)
+            sid, row = x["sample"].rsplit(":", 1)
+            v = load_sample(listing, listing.shard(sid), int(row))
+            assert f"M={len(v['ref_times'])}" in x["caption"]
+            assert x["file"] in text and f"--sample {x['sample']}" in text
+
+
+def test_empty_dataset_says_why_per_source(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Every tile rejected and one source unreadable: the report said "Split not available: None" and counted
+    the rejected tiles as rejected queries."""
+    wf = tmp_path / "empty.yaml"
+    wf.write_text("name: empty\nseed: 3\nsources:\n  - kind: random\n    name: sim\n    n_tiles: 2\n"
+                  f"  - kind: pcd\n    name: gone\n    path: {tmp_path / 'nowhere.pcd'}\n"
+                  "tile:\n  min_points: 100000000\nqueries:\n  per_tile: 4\nshards:\n  tiles_per_shard: 1\n")
+    ds = tmp_path / "ds"
+    assert main(["build", str(wf), "--out", str(ds), "--workers", "1", "--quiet"]) == 1
+    out = tmp_path / "rep"
+    assert main(["report", str(ds), "--out", str(out), "--quiet"]) == 0
+    rep = json.loads((out / "report.json").read_text())
+    d = rep["dataset"]
+    assert d["n_samples"] == 0 and d["n_rejected_tiles"] == 2 and d["n_tried_tiles"] == 2
+    assert d["n_rejected_queries"] == 0 and d["n_tried_queries"] == 0
+    assert set(d["why_empty"]) == {"sim", "gone"}
+    assert "tiles:too_few_points x 2" in d["why_empty"]["sim"][0] and "min_points" in d["why_empty"]["sim"][0]
+    assert "file not found" in d["why_empty"]["gone"][0]
+    text = (out / "index.html").read_text()
+    assert "0 samples" in text and "too_few_points" in text and "None" not in text
+    for name in FIGURES:
+        assert (out / name).is_file()
+    capsys.readouterr()
+    assert main(["show", str(ds)]) == 1  # no sample to show: a data problem
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no samples" in err[0]
+
+
+# ---------------------------------------------------------------------------------------------
+# show
+
+
+def test_show_takes_a_global_index_in_reader_order_and_a_seeded_random_sample(dataset: Path, tmp_path: Path,
+                                                                               capsys: pytest.CaptureFixture[str]) -> None:
+    from pipeline.report import resolve_sample
+
+    listing = open_dataset(dataset)
+    ds = ShardDataset(dataset)
+    n = len(ds)
+    for i in (0, n // 2, n - 1):
+        ref, row = resolve_sample(str(i), listing)
+        assert load_sample(listing, ref, row)["total_time"] == pytest.approx(float(ds[i]["total_time"]))
+    def pick(seed: int) -> tuple[str, int]:
+        ref, row = resolve_sample("random", listing, seed)
+        return ref.id, row
+
+    assert len({pick(seed) for seed in range(8)}) > 1 and pick(5) == pick(5)
+    capsys.readouterr()
+    png = tmp_path / "r.png"
+    assert main(["show", str(dataset), "--sample", "random", "--seed", "5", "--out", str(png)]) == 0
+    ref, row = resolve_sample("random", listing, 5)
+    assert f"({ref.id}:{row})" in capsys.readouterr().out and png.is_file()
+    assert main(["show", str(dataset), "--sample", str(n), "--out", str(png)]) == 2
+    assert "out of range" in capsys.readouterr().err
+
+
+def test_show_help_explains_the_sample_forms(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["show", "--help"])
+    assert exc.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "SHARD_ID:ROW" in text and "random" in text and "--seed" in text and "index" in text
+
+
+def test_show_picture_legend_goal_and_draw_order(dataset: Path) -> None:
+    """The legend said |v|x, had no polytope colours, the goal was clipped at the axes, and the tile's points
+    were drawn over the polytopes."""
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import PathCollection
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    from pipeline import figures
+
+    listing = open_dataset(dataset)
+    ref = next(r for r in listing.shards if r.n_samples)
+    rows = range(ref.n_samples)
+    view = max((load_sample(listing, ref, r) for r in rows), key=lambda v: len(v["ref_times"]))
+    M = len(view["ref_times"])
+    fig = figures.sample_figure(view)
+    try:
+        scene, *profiles = fig.axes[:1] + fig.axes[2:]
+        labels = [t.get_text() for t in scene.get_legend().get_texts()]
+        assert [x for x in labels if x.startswith("polytope")] == [f"polytope of segment {i}" for i in range(M)]
+        polys = [c for c in scene.collections if isinstance(c, Poly3DCollection)]
+        handles = [h for h in scene.get_legend().legend_handles if h.get_label().startswith("polytope")]
+        for poly, h in zip(polys, handles):
+            np.testing.assert_allclose(poly.get_facecolor()[0][:3], h.get_facecolor()[:3])
+        assert not scene.computed_zorder
+        points = next(c for c in scene.collections if isinstance(c, PathCollection))
+        assert all(points.get_zorder() < p.get_zorder() for p in polys)
+        goal = [c for c in scene.collections if isinstance(c, PathCollection)][-1]
+        assert goal.get_clip_on() is False
+        want = [[f"$|{s}_{a}|$" for a in "xyz"] for s in "vaj"]
+        got = [[t.get_text() for t in ax.get_legend().get_texts()][:3] for ax in profiles]
+        assert got == want
+    finally:
+        plt.close(fig)
