@@ -8,7 +8,7 @@ STAMP  := $(VENV)/.installed-stamp
 WARM   := $(VENV)/.numba-warm-stamp
 OUT    ?= data/demo
 
-.PHONY: demo test bench clean system-deps lock
+.PHONY: demo test bench clean system-deps browser-deps lock
 
 FIXTURES := data/fixtures/falcon_forest_fixture/falcon_forest_fixture.pcd
 
@@ -22,7 +22,7 @@ demo: $(STAMP) $(WARM) $(FIXTURES)
 $(FIXTURES): tests/fixtures/make_fixtures.py | $(STAMP)
 	$(BIN)/python tests/fixtures/make_fixtures.py data/fixtures
 
-test: $(STAMP) $(WARM)
+test: $(STAMP) $(WARM) browser-deps
 	$(BIN)/python -m pytest
 
 bench: $(STAMP)
@@ -58,6 +58,17 @@ system-deps:
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$need >/dev/null; \
 	else \
 		echo "allocgen needs system packages; run: sudo apt-get install -y $$need"; exit 2; \
+	fi
+
+# Debian's Chromium for the test that opens the report page headless (tests/browser.py); only `make test`
+# needs it (apt-get update + install took 64 s here). Installed when root, else the test skips saying why.
+browser-deps:
+	@if command -v chromium >/dev/null; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+		echo "installing chromium (for the report's browser test)"; \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; \
+	else \
+		echo "the report's browser test needs chromium; run: sudo apt-get install -y chromium (skipped without it)"; \
 	fi
 
 # Regenerate requirements.lock from a fresh resolve of pyproject.toml's pins.

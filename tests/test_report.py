@@ -481,3 +481,34 @@ def test_show_picture_legend_goal_and_draw_order(dataset: Path) -> None:
         assert got == want
     finally:
         plt.close(fig)
+
+
+# ---------------------------------------------------------------------------------------------
+# the page in a real browser
+
+
+def test_report_page_in_headless_chromium_loads_every_image_without_errors(report: tuple[Path, dict],
+                                                                            tmp_path: Path) -> None:
+    """Opened as a user opens it (file://, fresh profile, scrolled to the end): every image decodes
+    (naturalWidth > 0) and the console shows no error. The same check on a copy with one figure deleted
+    must see it, so the check itself can fail."""
+    from tests import browser
+
+    chromium, why = browser.install_chromium()
+    if chromium is None:
+        pytest.skip(why)
+    out, rep = report
+    page = browser.open_page(chromium, out / "index.html")
+    assert page.title.startswith("allocgen report"), page.title
+    n_gallery = sum(len(v) for v in rep["gallery"].values())
+    assert len(page.images) == len(FIGURES) + n_gallery > len(FIGURES)
+    broken = [i for i in page.images if not (i["complete"] and i["naturalWidth"] > 0 and i["naturalHeight"] > 0)]
+    assert not broken, broken
+    assert page.errors == []
+
+    bad = tmp_path / "bad"
+    shutil.copytree(out, bad)
+    (bad / "rejects.png").unlink()
+    page = browser.open_page(chromium, bad / "index.html")
+    assert [i["src"] for i in page.images if i["naturalWidth"] == 0] == ["rejects.png"]
+    assert any("rejects.png" in e for e in page.errors), page.errors
