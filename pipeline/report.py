@@ -513,7 +513,7 @@ def render_html(rep: dict[str, Any]) -> str:
         for env, items in gal.items():
             out.append(f"<h3>{e(env)}</h3><div class='gallery'>" + "".join(
                 f"<figure><img src='{e(x['file'])}' alt='sample {e(x['sample'])}' width='{x['width']}' "
-                f"height='{x['height']}'><figcaption>{e(x['caption'])}<br><code>allocgen show DATASET --sample "
+                f"height='{x['height']}'><figcaption>{e(x['caption'])}<br><code>allocgen show {e(d['folder'])} --sample "
                 f"{e(x['sample'])}</code></figcaption></figure>" for x in items) + "</div>")
 
     obs = rep.get("observed_fraction_by_environment") or {}

@@ -10,7 +10,6 @@ The dataset is a tiny real build whose shards are copied with fresh tile and sha
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import time
@@ -26,6 +25,7 @@ WORKFLOW = "name: bench\nseed: 5\nsources:\n  - kind: random\n    name: sim\n   
 def main() -> int:
     from pipeline.cli import main as cli
     from pipeline.report import gather, write_report
+    from storage.summary import open_dataset
     from storage.manifest import Manifest, shard_entry
     from storage.shard import ShardMeta, read_shard, write_shard_arrays
     from storage.validate import validate_dataset
@@ -57,10 +57,10 @@ def main() -> int:
         problems = validate_dataset(big)
         t_val = time.perf_counter() - t0
         t0 = time.perf_counter()
-        gather(big, json.loads((big / "manifest.json").read_text()))
+        gather(open_dataset(big))
         t_gather = time.perf_counter() - t0
         t0 = time.perf_counter()
-        write_report(big, json.loads((big / "manifest.json").read_text()), root / "rep")
+        write_report(open_dataset(big), root / "rep")
         t_rep = time.perf_counter() - t0
     print(f"dataset: {len(m.shards)} shards, {n} samples, validation problems: {len(problems)}")
     print(f"validate_dataset (baseline): {t_val:.2f} s  ({n / t_val:.0f} samples/s)")
