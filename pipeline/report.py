@@ -62,7 +62,7 @@ FIGURES = {  # file -> caption
 }
 N_BINS = 30
 MAX_PROBLEM_LINES = 50  # validation lines copied into the report
-MAX_VOLUME_SAMPLES = 400  # corridors whose volume is computed (evenly spaced over each shard)
+MAX_VOLUME_SAMPLES = 200  # corridors whose volume is computed (evenly spaced over each shard)
 GALLERY_PER_ENV = 3  # thumbnails per environment
 GALLERY_POINTS = 2500  # tile points drawn in a thumbnail
 SHOW_POINTS = 6000  # tile points drawn by `show`
@@ -111,20 +111,33 @@ def histogram(values: np.ndarray, unit: str, integer: bool = False, lo: float | 
     return out
 
 
-def polytope_mesh(h: np.ndarray, box: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
-    """Vertices (V,3) and triangles (F,3) of {x : n.x <= b} (rows [n, b]), clipped to the box
-    [-box/2, box/2] so unbounded input still draws; None if it is empty or flat."""
-    from scipy.spatial import ConvexHull, HalfspaceIntersection, QhullError
+def piece_midpoints(coeffs: np.ndarray, ref_times: np.ndarray) -> np.ndarray:
+    """(M,3) position of every trajectory piece at half its duration: inside its polytope (the labels are
+    verified to stay in the corridor), so a free interior point for the polytope's vertices."""
+    c = np.asarray(coeffs, np.float64)
+    tau = 0.5 * np.asarray(ref_times, np.float64)
+    return np.einsum("mak,mk->ma", c, tau[:, None] ** np.arange(c.shape[2])[None, :]) if len(c) else np.zeros((0, 3))
 
-    from pipeline.polytope import chebyshev_center
+
+def polytope_mesh(h: np.ndarray, box: np.ndarray | None = None,
+                  interior: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+    """Vertices (V,3) and triangles (F,3) of {x : n.x <= b} (rows [n, b]), clipped to the box
+    [-box/2, box/2] so unbounded input still draws; None if it is empty or flat. `interior`, a point
+    inside, spares the Chebyshev-centre LP when it is strictly inside (1 µm)."""
+    from scipy.spatial import ConvexHull, HalfspaceIntersection, QhullError
 
     h = np.asarray(h, np.float64)
     if box is not None:
         half = np.asarray(box, np.float64) / 2
         h = np.vstack([h, np.hstack([np.vstack([np.eye(3), -np.eye(3)]), np.r_[half, half][:, None]])])
-    centre, radius = chebyshev_center(h)
-    if not np.isfinite(radius) or radius <= 1e-6:
-        return None
+    if interior is not None and np.min(h[:, 3] - h[:, :3] @ interior) > 1e-6:
+        centre = np.asarray(interior, np.float64)
+    else:
+        from pipeline.polytope import chebyshev_center
+
+        centre, radius = chebyshev_center(h)
+        if not np.isfinite(radius) or radius <= 1e-6:
+            return None
     try:
         hs = HalfspaceIntersection(np.hstack([h[:, :3], -h[:, 3:4]]), centre)
         verts = hs.intersections
@@ -134,17 +147,20 @@ def polytope_mesh(h: np.ndarray, box: np.ndarray | None = None) -> tuple[np.ndar
     return verts, hull.simplices
 
 
-def corridor_volume(hpolys: list[np.ndarray], box: np.ndarray) -> float:
-    """Sum of the volumes of a corridor's polytopes inside the tile box [m³] (overlaps count twice)."""
-    from pipeline.polytope import box_hpoly, chebyshev_center_fast, volume
+def mesh_volume(verts: np.ndarray, tris: np.ndarray) -> float:
+    """Volume of a closed convex triangle mesh (tetrahedra from its centroid)."""
+    c = verts.mean(axis=0)
+    a, b, d = (verts[tris[:, k]] - c for k in range(3))
+    return float(np.abs(np.einsum("ij,ij->i", a, np.cross(b, d))).sum() / 6.0)
 
-    half = np.asarray(box, np.float64) / 2
-    clip = box_hpoly(-half, half)
+
+def corridor_volume(hpolys: list[np.ndarray], box: np.ndarray, interior: np.ndarray | None = None) -> float:
+    """Sum of the volumes of a corridor's polytopes inside the tile box [m³] (overlaps count twice);
+    `interior` (M,3): a point inside each polytope, if known (`piece_midpoints`)."""
     total = 0.0
-    for h in hpolys:
-        hb = np.vstack([np.asarray(h, np.float64), clip])
-        x, r = chebyshev_center_fast(hb)
-        total += volume(hb, x) if r > 1e-6 else 0.0
+    for i, h in enumerate(hpolys):
+        m = polytope_mesh(h, box, None if interior is None else interior[i])
+        total += mesh_volume(*m) if m is not None else 0.0
     return float(total)
 
 
@@ -262,8 +278,8 @@ def gather(listing: DatasetListing) -> tuple[dict[str, Any], dict[str, Any]]:
     vol, vol_env = [], []
     for p in P:
         box = np.asarray(p.attrs["tile_size"], np.float64)
-        for row, hp in p.corridors.items():
-            vol.append(corridor_volume(hp, box))
+        for row, c in p.corridors.items():
+            vol.append(corridor_volume(c.hpolys, box, piece_midpoints(c.coeffs, c.ref_times)))
             vol_env.append(p.environment[int(p.samples["tile"][row])])
 
     tile_env = np.array([x for p in P for x in p.environment], dtype=object)
@@ -695,7 +711,9 @@ def prepare_view(view: dict[str, Any], label: str) -> dict[str, Any]:
     """Add what the picture draws beyond the stored numbers: the evaluated trajectory, the polytopes'
     meshes (index kept, so colours match segment numbers) and the title."""
     view["traj"] = evaluate_trajectory(view["coeffs"], view["ref_times"])
-    view["polytopes"] = [(i, m) for i, h in enumerate(view["hpolys"]) if (m := polytope_mesh(h, view["tile_size"])) is not None]
+    inside = piece_midpoints(view["coeffs"], view["ref_times"])
+    meshes = (polytope_mesh(h, view["tile_size"], inside[i]) for i, h in enumerate(view["hpolys"]))
+    view["polytopes"] = [(i, m) for i, m in enumerate(meshes) if m is not None]
     view["title"] = (f"{label}  tile {view['tile_id']} ({view['environment']})  M={len(view['ref_times'])}  "
                      f"T={view['total_time']:.2f}s  qp_feasible={view['qp_feasible']}")
     return view

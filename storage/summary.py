@@ -72,6 +72,15 @@ class DatasetListing:
 
 
 @dataclass
+class StoredCorridor:
+    """One sample's used polytopes (F_i, 4) with its trajectory (coeffs (M,3,D), ref_times (M,)), float64."""
+
+    hpolys: list[np.ndarray]
+    coeffs: np.ndarray
+    ref_times: np.ndarray
+
+
+@dataclass
 class ShardNumbers:
     """The small per-sample fields, tiles and rejects of one shard (no polytopes except `corridors`)."""
 
@@ -85,7 +94,7 @@ class ShardNumbers:
     reject_tile: np.ndarray  # tile row of each reject; -1 for a rejected tile
     reject_stage: list[str]
     reject_reason: list[str]
-    corridors: dict[int, list[np.ndarray]] = field(default_factory=dict)  # row -> used polytopes (F_i, 4)
+    corridors: dict[int, StoredCorridor] = field(default_factory=dict)  # only the rows asked for
 
     @property
     def n_samples(self) -> int:
@@ -163,7 +172,9 @@ def read_shard_numbers(ref: ShardRef, corridor_rows: Sequence[int] = ()) -> Shar
         for row in sorted({int(r) for r in corridor_rows if 0 <= int(r) < n}):
             M, nf = int(samples["n_segments"][row]), samples["n_faces"][row]
             hp = s["hpolys"][row]
-            corridors[row] = [hp[i, : nf[i]].astype(np.float64) for i in range(M)]
+            corridors[row] = StoredCorridor([hp[i, : nf[i]].astype(np.float64) for i in range(M)],
+                                            s["coeffs"][row, :M].astype(np.float64),
+                                            s["ref_times"][row, :M].astype(np.float64))
         has_rejects = "rejects/stage" in f
         return ShardNumbers(
             attrs=attrs, keys=keys if isinstance(keys, dict) else {}, samples=samples, tile_id=tile_id,
@@ -222,5 +233,5 @@ def split_environments(folder: Path) -> tuple[list[np.ndarray], np.ndarray]:
     return [part.sample_tiles() for part in parts], np.array(ds.tile_environments, dtype=object)
 
 
-__all__ = ["DatasetListing", "NotADataset", "RowOutOfRange", "ShardNumbers", "ShardRef", "ShardUnreadable",
+__all__ = ["DatasetListing", "NotADataset", "RowOutOfRange", "ShardNumbers", "ShardRef", "ShardUnreadable", "StoredCorridor",
            "open_dataset", "read_sample", "read_shard_numbers", "split_environments"]

@@ -512,3 +512,19 @@ def test_report_page_in_headless_chromium_loads_every_image_without_errors(repor
     page = browser.open_page(chromium, bad / "index.html")
     assert [i["src"] for i in page.images if i["naturalWidth"] == 0] == ["rejects.png"]
     assert any("rejects.png" in e for e in page.errors), page.errors
+
+
+def test_piece_midpoints_are_inside_their_polytopes_and_give_the_lp_volume(dataset: Path) -> None:
+    from pipeline.report import corridor_volume, piece_midpoints
+
+    listing = open_dataset(dataset)
+    ref = next(r for r in listing.shards if r.n_samples)
+    for row in range(min(ref.n_samples, 4)):
+        v = load_sample(listing, ref, row)
+        mid = piece_midpoints(v["coeffs"], v["ref_times"])
+        tr = evaluate_trajectory(v["coeffs"], v["ref_times"], steps=2)
+        np.testing.assert_allclose(mid, tr["pos"][1::2], atol=1e-9)  # steps=2: odd rows are the midpoints
+        for h, x in zip(v["hpolys"], mid):
+            assert np.all(h[:, :3] @ x <= h[:, 3] + 1e-3)
+        assert corridor_volume(v["hpolys"], v["tile_size"], mid) == pytest.approx(
+            corridor_volume(v["hpolys"], v["tile_size"]), rel=1e-9)
