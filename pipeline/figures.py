@@ -11,6 +11,7 @@ import matplotlib
 matplotlib.use("Agg")  # headless: no display, no GUI toolkit
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection  # noqa: E402
@@ -99,7 +100,8 @@ def histograms(path: Path, hists: dict[str, dict[str, Any]]) -> None:
     names = list(hists)
     cols = 3
     rows = (len(names) + cols - 1) // cols
-    fig, axes = plt.subplots(rows, cols, figsize=(13, 3.3 * rows), layout="constrained", squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(13, 3.3 * rows), squeeze=False)
+    fig.subplots_adjust(left=0.05, right=0.99, bottom=0.25 / rows, top=1 - 0.12 / rows, wspace=0.2, hspace=0.5)  # fixed: half the cost of constrained layout
     envs = sorted({e for h in hists.values() for e in h.get("by_environment", {})})
     colors = {e: ENV_COLORS[k % len(ENV_COLORS)] for k, e in enumerate(envs)}
     for ax, name in zip(axes.flat, names):
@@ -226,6 +228,7 @@ def _scene(fig: plt.Figure, ax: Any, view: dict[str, Any], small: bool = False) 
         ax.set_ylabel("y [m]")
         ax.set_zlabel("z [m]")
         lines, names = ax.get_legend_handles_labels()
+        lines = [Line2D([], [], color=plt.cm.plasma(0.6), lw=3) if n == "trajectory" else h for h, n in zip(lines, names)]
         ax.legend(lines + handles, names + [h.get_label() for h in handles], loc="upper left", fontsize=8)
         ax.set_title(view["title"], fontsize=11)
     ax.view_init(elev=35, azim=-60)
