@@ -11,6 +11,7 @@ import argparse
 import importlib.util
 import json
 import logging
+import os
 import signal
 import sys
 import threading
@@ -24,6 +25,7 @@ import numpy as np
 
 from pipeline import __version__
 from pipeline.config import Workflow
+from pipeline.stages import STAGES
 from pipeline.workflow import ConfigError, UsageError, load_workflow
 from storage.atomic import fault_group
 from storage.manifest import MANIFEST_NAME, Manifest
@@ -90,7 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("build", help="build or update a dataset from a workflow")
     _workflow_options(p)
     _cluster_options(p)
-    p.add_argument("--until", choices=["tiles", "queries", "paths", "corridors", "labels"], help="stop after this stage")
+    p.add_argument("--until", choices=STAGES, help="stop after this stage")
     p.add_argument("--keep-going", action="store_true", help="build the other shards when one fails")
     _common(p)
 
@@ -121,7 +123,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("show", help="render one sample: tile, path, corridor, trajectory and limits")
     p.add_argument("dataset", help="dataset folder")
-    p.add_argument("--sample", required=True, metavar="SHARD_ID:ROW")
+    p.add_argument("--sample", default="random", metavar="SHARD_ID:ROW|N|random",
+                   help="the sample: SHARD_ID:ROW (e.g. sim-0000:3), a global index N (0-based, shards in manifest "
+                        "order, as the PyTorch reader numbers them) or 'random' (default; see --seed)")
+    p.add_argument("--seed", type=int, default=0, help="seed of --sample random (default 0)")
     p.add_argument("--out", help="PNG file (default: SHARD_ID-ROW.png)")
     _common(p)
     return parser
@@ -360,18 +365,59 @@ def plan_lines(view: PlanOverview) -> list[str]:
     return lines
 
 
+def _listing(arg: str):
+    from storage.summary import NotADataset, open_dataset
+
+    try:
+        return open_dataset(arg)
+    except NotADataset as e:
+        raise UsageError(str(e)) from None
+
+
 def _cmd_report(args: argparse.Namespace) -> int:
+    """`allocgen report DIR [--out FOLDER]`: write FOLDER/index.html (default DIR/report), print its path.
+    Exit 0 even for a dataset that fails validation (the page says so at the top)."""
     _needs_build_extra("report")
     from pipeline import report
 
-    return report.cmd_report(args)
+    listing = _listing(args.dataset)
+    out = Path(args.out) if args.out else listing.folder / "report"
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"{out}: exists and is not a folder")
+    rep = report.write_report(listing, out)
+    v = rep["validation"]
+    status = "valid" if v["valid"] else f"FAILS validation ({v['n_problems']} problem(s))"
+    print(f"report: {out / 'index.html'}  ({rep['dataset']['n_samples']} samples, {status})")
+    return EXIT_OK
 
 
 def _cmd_show(args: argparse.Namespace) -> int:
+    """`allocgen show DIR [--sample SHARD_ID:ROW | N | random] [--seed S] [--out FILE.png]`: draw one sample,
+    print the PNG path. Exit 1 when the shard's file is missing or unsafe or the dataset has no samples."""
     _needs_build_extra("show")
-    from pipeline import report
+    from pipeline import figures, report
 
-    return report.cmd_show(args)
+    listing = _listing(args.dataset)
+    out_arg = Path(args.out) if args.out else None
+    if out_arg is not None and out_arg.suffix.lower() != ".png":
+        raise UsageError(f"--out {out_arg}: expected a .png file name")
+    if out_arg is not None and not out_arg.parent.is_dir():
+        raise UsageError(f"--out {out_arg}: folder {out_arg.parent} does not exist")
+    try:
+        ref, row = report.resolve_sample(str(args.sample), listing, args.seed)
+        view = report.load_sample(listing, ref, row)
+    except report.DataProblem as e:
+        print(f"allocgen show: {e}", file=sys.stderr)
+        return EXIT_PROBLEMS
+    out = out_arg or Path(f"{ref.id}-{row}.png")
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}.png")
+    try:
+        figures.sample_view(tmp, view)
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    print(f"sample view: {out}  ({ref.id}:{row})")
+    return EXIT_OK
 
 
 COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
