@@ -130,6 +130,10 @@ def test_info_answers_at_a_glance(dataset, capsys) -> None:
     stages = {st: len({e["keys"][st] for e in m.shards}) for st in m.shards[0]["keys"]}
     assert lines["stage"] == "stage keys   " + ", ".join(f"{st} {n} distinct" for st, n in stages.items())
     assert "failed       2 shard(s) or source(s):\n  source urban (2): urban.pcd: no such file\n" in out
+    rc, out, _ = run(capsys, "info", str(dataset), "--shards")  # one line per shard: id, samples, size, keys
+    rows = [line.split() for line in out.splitlines() if line.startswith("  s0")]
+    assert rc == EXIT_OK and [(r[0], int(r[1])) for r in rows] == [(e["id"], e["n_samples"]) for e in m.shards]
+    assert all(f"labels={e['keys']['labels'][:8]}" in r for r, e in zip(rows, m.shards))
 
 
 def test_plan_summarises_unreadable_sources_once_and_check_fails(tmp_path, capsys, monkeypatch) -> None:
