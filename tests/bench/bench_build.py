@@ -9,9 +9,10 @@
         by wall time and by the CPU time of the build's whole process tree (the figure to trust on a shared
         machine: other load stretches wall time, not CPU time), plus each tree's
         per-stage worker CPU time per query from the manifests. Sets: `random` (default random tiles) and
-        `forest` (the current forest fixture data/fixtures/falcon_forest_fixture_global.pcd, written by
-        tests/fixtures/make_fixtures.py when missing). Each tree runs one untimed build first, so numba's cache
-        is warm for both.
+        `forest` (the M3ED-like forest fixture data/fixtures/falcon_forest_fixture/, written by
+        tests/fixtures/make_fixtures.py when missing, built as the demo builds it: kind m3ed with its poses,
+        max_range 25, so only observed space is flown; a tree without the m3ed kind reads the same map file
+        as kind pcd). Each tree runs one untimed build first, so numba's cache is warm for both.
 """
 
 from __future__ import annotations
@@ -30,7 +31,8 @@ from pathlib import Path
 import h5py
 
 REPO = Path(__file__).resolve().parents[2]
-FOREST = REPO / "data" / "fixtures" / "falcon_forest_fixture_global.pcd"
+FOREST_SEQ = REPO / "data" / "fixtures" / "falcon_forest_fixture"
+FOREST = FOREST_SEQ / "falcon_forest_fixture.pcd"
 
 
 def build(wf: Path, out: Path, *extra: str, tree: Path = REPO) -> float:
@@ -60,8 +62,16 @@ def samples(folder: Path) -> dict[str, bytes]:
     return out
 
 
-def workflow_text(kind: str, shards: int, queries: int) -> str:
-    if kind == "forest":
+def has_m3ed(tree: Path) -> bool:
+    """The tree reads M3ED sequence folders (kind m3ed, observed space from the poses)."""
+    return (tree / "pipeline" / "sources" / "m3ed.py").exists()
+
+
+def workflow_text(kind: str, shards: int, queries: int, tree: Path = REPO) -> str:
+    if kind == "forest" and has_m3ed(tree):
+        source = (f"  - kind: m3ed\n    name: forest\n    path: {FOREST_SEQ}\n    n_tiles: {shards}\n"
+                  "    options:\n      max_range: 25\n")
+    elif kind == "forest":
         source = f"  - kind: pcd\n    name: forest\n    path: {FOREST}\n    n_tiles: {shards}\n"
     else:
         source = f"  - kind: random\n    name: sim\n    n_tiles: {shards}\n"
@@ -98,16 +108,17 @@ def compare(args: argparse.Namespace, work: Path) -> int:
     try:
         trees = {"baseline": base, "candidate": REPO}
         if "forest" in args.sets and not FOREST.exists():
-            subprocess.run([sys.executable, str(REPO / "tests" / "fixtures" / "make_fixtures.py"), str(FOREST.parent)],
+            subprocess.run([sys.executable, str(REPO / "tests" / "fixtures" / "make_fixtures.py"), str(FOREST_SEQ.parent)],
                            check=True, stdout=subprocess.DEVNULL)
         print(f"baseline {args.baseline} ({rev}) vs candidate {head}{' + uncommitted changes' if dirty else ''}; "
               f"{args.shards} shards x 1 tile x {args.queries} queries per set, 1 worker, {args.reps} alternating reps")
         for kind in args.sets:
-            wf = work / f"{kind}.yaml"
-            wf.write_text(workflow_text(kind, args.shards, args.queries))
-            small = work / f"{kind}-warm.yaml"
-            small.write_text(workflow_text(kind, 1, 12))
+            wfs = {}
             for name, tree in trees.items():  # untimed: numba cache and OS file cache warm for both trees
+                wfs[name] = work / f"{kind}-{name}.yaml"
+                wfs[name].write_text(workflow_text(kind, args.shards, args.queries, tree))
+                small = work / f"{kind}-{name}-warm.yaml"
+                small.write_text(workflow_text(kind, 1, 12, tree))
                 build(small, work / f"warm-{kind}-{name}", "--workers", "1", tree=tree)
             rates: dict[str, list[float]] = {k: [] for k in trees}
             cpu_rates: dict[str, list[float]] = {k: [] for k in trees}
@@ -115,11 +126,13 @@ def compare(args: argparse.Namespace, work: Path) -> int:
             for r in range(args.reps):
                 for name, tree in trees.items():
                     out = work / f"{kind}-{name}-{r}"
-                    t, cpu = build_cpu(wf, out, "--workers", "1", tree=tree)
+                    t, cpu = build_cpu(wfs[name], out, "--workers", "1", tree=tree)
                     rates[name].append(n_samples(out) / t)
                     cpu_rates[name].append(n_samples(out) / cpu)
                     last[name] = out
-            print(f"== {kind}: verified samples/s per core, 1 worker")
+            print(f"== {kind}: verified samples/s per core, 1 worker"
+                  + (f" (source kind: {', '.join(f'{k} ' + ('m3ed' if has_m3ed(t) else 'pcd') for k, t in trees.items())})"
+                     if kind == "forest" else ""))
             for label, table in (("wall time of the whole build", rates),
                                  ("CPU time of the build's process tree (robust to other load)", cpu_rates)):
                 med = {k: statistics.median(v) for k, v in table.items()}
