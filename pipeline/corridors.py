@@ -102,6 +102,35 @@ def _seed_distance(q: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndar
 
 
 @numba.njit(cache=True)
+def _plane_normal(
+    q: np.ndarray, i: int, shift: np.ndarray, dist: np.ndarray, closest: np.ndarray, a: np.ndarray, b: np.ndarray,
+    center: np.ndarray, metric: np.ndarray, use_metric: bool, seed_margin: float, out: np.ndarray,
+) -> None:
+    """The normal of point i's plane into `out`: the ellipsoid's tangent direction when its plane keeps the
+    seed segment seed_margin inside, else the direction from the closest seed point (always keeps it inside)."""
+    if use_metric:
+        v0 = q[i, 0] - center[0]
+        v1 = q[i, 1] - center[1]
+        v2 = q[i, 2] - center[2]
+        w0 = metric[0, 0] * v0 + metric[0, 1] * v1 + metric[0, 2] * v2
+        w1 = metric[1, 0] * v0 + metric[1, 1] * v1 + metric[1, 2] * v2
+        w2 = metric[2, 0] * v0 + metric[2, 1] * v1 + metric[2, 2] * v2
+        wn = np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+        if wn > 0.0:
+            w0 /= wn
+            w1 /= wn
+            w2 /= wn
+            off = w0 * q[i, 0] + w1 * q[i, 1] + w2 * q[i, 2] - shift[i] - seed_margin
+            if w0 * a[0] + w1 * a[1] + w2 * a[2] <= off and w0 * b[0] + w1 * b[1] + w2 * b[2] <= off:
+                out[0] = w0
+                out[1] = w1
+                out[2] = w2
+                return
+    for k in range(3):
+        out[k] = (q[i, k] - closest[i, k]) / dist[i]
+
+
+@numba.njit(cache=True)
 def _greedy_planes(
     q: np.ndarray,
     shift: np.ndarray,
@@ -114,17 +143,36 @@ def _greedy_planes(
     use_metric: bool,
     box: np.ndarray,
     seed_margin: float,
-) -> np.ndarray:
-    """Separating planes for the points q (one inflation pass), nearest first in the chosen metric.
+) -> tuple[np.ndarray, np.ndarray]:
+    """Separating planes for the points q (one inflation pass), nearest first in the chosen metric, and for
+    each point the row of [box; planes] that keeps it out (the certificate `_uncertified` checks first).
 
     Plane of point i: normal n_i, offset n_i.q_i - shift_i. A point is done when some plane (or
-    box face) has n.q - b >= shift, i.e. its ball of radius shift lies outside.
+    box face) has n.q - b >= shift, i.e. its ball of radius shift lies outside. The points still
+    active are kept compacted in index order (contiguous coordinates, so each sweep is one linear
+    pass), and a normal is computed only for the points that get a plane.
     """
     n_pts = q.shape[0]
-    normals = np.empty((n_pts, 3))
-    key = np.empty(n_pts)
+    n_box = box.shape[0]
+    by = np.empty(n_pts, dtype=np.int64)
+    # active points (not kept out by a box face), in index order, with their keys
+    idx = np.empty(n_pts, dtype=np.int64)
+    xs = np.empty(n_pts)
+    ys = np.empty(n_pts)
+    zs = np.empty(n_pts)
+    ss = np.empty(n_pts)
+    ks = np.empty(n_pts)
+    n_active = 0
+    best = -1
     for i in range(n_pts):
-        done = False
+        out = -1
+        for f in range(n_box):
+            if box[f, 0] * q[i, 0] + box[f, 1] * q[i, 1] + box[f, 2] * q[i, 2] - box[f, 3] >= shift[i]:
+                out = f
+                break
+        if out >= 0:
+            by[i] = out
+            continue
         if use_metric:
             v0 = q[i, 0] - center[0]
             v1 = q[i, 1] - center[1]
@@ -132,69 +180,68 @@ def _greedy_planes(
             w0 = metric[0, 0] * v0 + metric[0, 1] * v1 + metric[0, 2] * v2
             w1 = metric[1, 0] * v0 + metric[1, 1] * v1 + metric[1, 2] * v2
             w2 = metric[2, 0] * v0 + metric[2, 1] * v1 + metric[2, 2] * v2
-            wn = np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
-            key[i] = v0 * w0 + v1 * w1 + v2 * w2
-            if wn > 0.0:
-                w0 /= wn
-                w1 /= wn
-                w2 /= wn
-                off = w0 * q[i, 0] + w1 * q[i, 1] + w2 * q[i, 2] - shift[i] - seed_margin
-                if w0 * a[0] + w1 * a[1] + w2 * a[2] <= off and w0 * b[0] + w1 * b[1] + w2 * b[2] <= off:
-                    normals[i, 0] = w0
-                    normals[i, 1] = w1
-                    normals[i, 2] = w2
-                    done = True
+            key = v0 * w0 + v1 * w1 + v2 * w2
         else:
-            key[i] = dist[i]
-        if not done:  # plane facing the closest seed point: always keeps the seed inside
-            for k in range(3):
-                normals[i, k] = (q[i, k] - closest[i, k]) / dist[i]
-    # points already kept out by a box face
-    active = np.empty(n_pts, dtype=np.int64)
-    n_active = 0
-    for i in range(n_pts):
-        out = False
-        for f in range(box.shape[0]):
-            if box[f, 0] * q[i, 0] + box[f, 1] * q[i, 1] + box[f, 2] * q[i, 2] - box[f, 3] >= shift[i]:
-                out = True
-                break
-        if not out:
-            active[n_active] = i
-            n_active += 1
+            key = dist[i]
+        idx[n_active] = i
+        xs[n_active] = q[i, 0]
+        ys[n_active] = q[i, 1]
+        zs[n_active] = q[i, 2]
+        ss[n_active] = shift[i]
+        ks[n_active] = key
+        if best < 0 or key < ks[best]:
+            best = n_active
+        n_active += 1
     planes = np.empty((n_active, 4))
+    normal = np.empty(3)
     n_planes = 0
-    best = -1
-    for j in range(n_active):
-        if best < 0 or key[active[j]] < key[best]:
-            best = active[j]
     while n_active > 0:
-        p0, p1, p2 = normals[best, 0], normals[best, 1], normals[best, 2]
-        off = p0 * q[best, 0] + p1 * q[best, 1] + p2 * q[best, 2] - shift[best]
+        i_best = idx[best]
+        _plane_normal(q, i_best, shift, dist, closest, a, b, center, metric, use_metric, seed_margin, normal)
+        p0, p1, p2 = normal[0], normal[1], normal[2]
+        off = p0 * q[i_best, 0] + p1 * q[i_best, 1] + p2 * q[i_best, 2] - shift[i_best]
         planes[n_planes, 0] = p0
         planes[n_planes, 1] = p1
         planes[n_planes, 2] = p2
         planes[n_planes, 3] = off
+        row = n_box + n_planes
+        by[i_best] = row
         n_planes += 1
         kept = 0
-        nxt = -1  # the sweep also finds the nearest remaining point
+        nxt = -1  # the sweep also finds the nearest remaining point (the first of equal keys)
         for j in range(n_active):
-            i = active[j]
-            if p0 * q[i, 0] + p1 * q[i, 1] + p2 * q[i, 2] - off < shift[i] and i != best:
-                active[kept] = i
+            if j == best:
+                continue
+            if p0 * xs[j] + p1 * ys[j] + p2 * zs[j] - off < ss[j]:
+                idx[kept] = idx[j]
+                xs[kept] = xs[j]
+                ys[kept] = ys[j]
+                zs[kept] = zs[j]
+                ss[kept] = ss[j]
+                ks[kept] = ks[j]
+                if nxt < 0 or ks[kept] < ks[nxt]:
+                    nxt = kept
                 kept += 1
-                if nxt < 0 or key[i] < key[nxt]:
-                    nxt = i
+            else:
+                by[idx[j]] = row
         n_active = kept
         best = nxt
-    return planes[:n_planes].copy()
+    return planes[:n_planes].copy(), by
 
 
 @numba.njit(cache=True)
-def _uncertified(q: np.ndarray, shift: np.ndarray, h: np.ndarray, tol: float) -> np.ndarray:
-    """Indices of points with no face n.q - b >= shift - tol (their inflated ball may touch the polytope)."""
+def _uncertified(q: np.ndarray, shift: np.ndarray, h: np.ndarray, tol: float, hint: np.ndarray) -> np.ndarray:
+    """Indices of points with no face n.q - b >= shift - tol (their inflated ball may touch the polytope).
+
+    Face hint[i] is tried first (the face that kept point i out when the planes were chosen), then every
+    face: the hint only orders the search, each point still passes only by a face of h it satisfies.
+    """
     bad = np.empty(q.shape[0], dtype=np.int64)
     n_bad = 0
     for i in range(q.shape[0]):
+        f = hint[i]
+        if 0 <= f < h.shape[0] and h[f, 0] * q[i, 0] + h[f, 1] * q[i, 1] + h[f, 2] * q[i, 2] - h[f, 3] >= shift[i] - tol:
+            continue
         ok = False
         for f in range(h.shape[0]):
             if h[f, 0] * q[i, 0] + h[f, 1] * q[i, 1] + h[f, 2] * q[i, 2] - h[f, 3] >= shift[i] - tol:
@@ -204,6 +251,16 @@ def _uncertified(q: np.ndarray, shift: np.ndarray, h: np.ndarray, tol: float) ->
             bad[n_bad] = i
             n_bad += 1
     return bad[:n_bad].copy()
+
+
+def guaranteed_clearance(cfg: CorridorConfig, safety_radius: float) -> float:
+    """The distance every accepted corridor keeps from every obstacle point, whatever the path: max(0, r -
+    cfg.clearance_slack) (README "Clearances"; shards store it as the root attribute `min_clearance`).
+
+    Holds because a seed closer than r - slack + SEED_MARGIN to a point is rejected ("path_clearance"), so
+    each point's certified radius min(r, dist(point, seed) - SEED_MARGIN) is at least r - slack (up to
+    CERT_TOL, and float32 rounding once stored)."""
+    return max(0.0, float(safety_radius) - float(cfg.clearance_slack))
 
 
 def local_box(cfg: CorridorConfig, size: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -242,7 +299,7 @@ def inflate(
     center, metric = mid, np.eye(3)
     h = box
     for it in range(max(iterations, 1)):
-        planes = _greedy_planes(q, shift, dist, closest, a, b, center, metric, it > 0, box, SEED_MARGIN)
+        planes, by = _greedy_planes(q, shift, dist, closest, a, b, center, metric, it > 0, box, SEED_MARGIN)
         h = np.vstack([box, planes])
         pruned = _centred_prune(h, mid)
         if pruned is None:
@@ -257,7 +314,7 @@ def inflate(
     # the pruned polytope must equal the full one (its vertices satisfy every face), and every
     # cropped point must be certified by a face of the full set; pruning may drop a certifying
     # face, but a dropped face is implied by the kept ones, so the ball stays outside
-    if np.max(verts @ h[:, :3].T - h[:, 3]) > 1e-9 or len(_uncertified(q, shift, h, CERT_TOL)):
+    if np.max(verts @ h[:, :3].T - h[:, 3]) > 1e-9 or len(_uncertified(q, shift, h, CERT_TOL, by)):
         return "inflation_failed"
     if np.any(h_pruned[:, :3] @ a - h_pruned[:, 3] > -SEED_MARGIN + 1e-9) or np.any(
         h_pruned[:, :3] @ b - h_pruned[:, 3] > -SEED_MARGIN + 1e-9
