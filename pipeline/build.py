@@ -130,13 +130,15 @@ def _cloud(source: SourceConfig, base_dir: str, content_hash: str):
 
 
 def _shard_meta(wf: Workflow, shard_id: str, keys: dict[str, str]):
+    from pipeline.corridors import guaranteed_clearance
     from storage.shard import ShardMeta
 
     lab = wf.label
     # every label setting is a root attribute of its own name (ShardMeta has a field for each)
     settings = {f.name: getattr(lab, f.name) for f in dataclasses.fields(lab)}
     return ShardMeta(shard_id=shard_id, M_max=wf.corridor.max_segments, F_max=wf.corridor.max_faces, kappa=lab.kappa,
-                     tile_size=tuple(wf.tile.size), keys=keys, **settings)
+                     tile_size=tuple(wf.tile.size), keys=keys, **settings,
+                     min_clearance=guaranteed_clearance(wf.corridor, wf.tile.safety_radius))
 
 
 def stored_candidates(path: Path) -> ShardResult:

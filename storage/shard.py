@@ -57,6 +57,8 @@ class ShardMeta:
     n_res: int = 20
     max_iterations: int = 2000
     tolerance: float = 1e-8
+    # the obstacle clearance every corridor of the shard keeps (pipeline.corridors.guaranteed_clearance); 0: not stated
+    min_clearance: float = 0.0
 
     @classmethod
     def from_attrs(cls, attrs: dict[str, Any]) -> ShardMeta:

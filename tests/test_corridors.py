@@ -344,3 +344,53 @@ def test_corridor_clearance_as_documented_on_pipeline_paths() -> None:
     assert checked >= 3
     graze = maps.box_surface([-0.5, 0.19, -2.5], [0.5, 1.0, 2.5])  # 0.19 m: below r - slack + SEED_MARGIN
     assert cover_path(CFG, graze, SIZE, RS, np.array([[-3.0, 0.0, 0.0], [3.0, 0.0, 0.0]])) == "path_clearance"
+
+
+def test_shards_state_the_clearance_their_corridors_keep(tmp_path) -> None:
+    """Every shard the build writes (random and scanned tiles; the build's per-shard worker function,
+    in-process) carries `min_clearance` = r - clearance_slack, and every stored polytope keeps every stored
+    map point of its tile at least that far, measured exactly (face certificate, else the closed-form
+    point-to-polytope distance); up to float32 rounding of the stored faces."""
+    import sys
+    from pathlib import Path
+
+    import h5py
+
+    from pipeline.build import plan_build, run_shard
+    from pipeline.corridors import guaranteed_clearance
+    from pipeline.workflow import load_workflow, workflow_to_dict
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent / "fixtures"))
+    from make_fixtures import write_m3ed_like_pcd
+
+    write_m3ed_like_pcd(str(tmp_path / "forest_global.pcd"), 150_000, seed=4)
+    (tmp_path / "wf.yaml").write_text(
+        "name: c\nseed: 3\nsources:\n  - kind: random\n    name: sim\n    n_tiles: 1\n"
+        "  - kind: pcd\n    name: forest\n    path: forest_global.pcd\n    n_tiles: 1\n"
+        "queries:\n  per_tile: 8\nshards:\n  tiles_per_shard: 1\n")
+    wf = load_workflow(tmp_path / "wf.yaml")
+    want = guaranteed_clearance(wf.corridor, wf.tile.safety_radius)
+    assert want == pytest.approx(RS - CFG.clearance_slack)
+    (tmp_path / "ds" / "shards").mkdir(parents=True)
+    checked = exact = 0
+    for plan in plan_build(wf, tmp_path / "ds"):
+        plan.dest = f"shards/{plan.shard_id}.h5"
+        out = run_shard(workflow_to_dict(wf), plan, str(tmp_path / "ds"))
+        assert "error" not in out and out["n_samples"] > 0, out
+        with h5py.File(tmp_path / "ds" / plan.dest, "r") as f:
+            assert f.attrs["min_clearance"] == want
+            offsets, points = f["tiles/point_offsets"][()], f["tiles/points"][()].astype(np.float64)
+            s = f["samples"]
+            tile, hpolys, n_faces, n_seg = s["tile"][()], s["hpolys"][()], s["n_faces"][()], s["n_segments"][()]
+        for i in range(len(tile)):
+            pts = points[offsets[tile[i]]:offsets[tile[i] + 1]]
+            for m in range(n_seg[i]):
+                h = hpolys[i, m, :n_faces[i, m]].astype(np.float64)
+                checked += 1
+                lower = np.max(pts @ h[:, :3].T - h[:, 3], axis=1)  # a lower bound of the distance
+                suspects = pts[lower < want - 1e-5]
+                verts = _vertices(h) if len(suspects) else None
+                for q in suspects:
+                    exact += 1
+                    assert exact_distance(h, q, verts) >= want - 1e-5
+    assert checked >= 8 and exact > 0  # some points need the exact distance (near polytope edges and corners)
