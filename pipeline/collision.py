@@ -21,6 +21,94 @@ from scipy.spatial import cKDTree
 
 
 
+def _occupancy(points: np.ndarray, size: np.ndarray, res: float, safety_radius: float, unknown: np.ndarray | None
+               ) -> tuple[np.ndarray, int, np.ndarray, np.ndarray, float]:
+    """(padded occupancy grid, pad in cells, grid origin, obstacle points, observed fraction) of a tile:
+    the cells holding points and the `unknown` cells; the points with the unknown-space boundary appended."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    shape = np.maximum(np.ceil(size / res - 1e-9).astype(int), 1)
+    origin = -shape * res / 2.0
+    # Pad so that points just outside the box still inflate into it.
+    pad = int(np.ceil(safety_radius / res)) + 2
+    occ = np.zeros(shape + 2 * pad, dtype=bool)
+    if len(points):
+        idx = np.floor((points - origin) / res).astype(np.int64) + pad
+        ok = np.all((idx >= 0) & (idx < occ.shape), axis=1)
+        occ[tuple(idx[ok].T)] = True
+    observed_fraction = 1.0
+    if unknown is not None and unknown.any():
+        unknown = np.asarray(unknown, dtype=bool)
+        if unknown.shape != tuple(shape):
+            raise ValueError(f"unknown grid has shape {unknown.shape}, the collision grid {tuple(shape)}")
+        observed_fraction = float(1.0 - unknown.mean())
+        inner = (slice(pad, -pad),) * 3
+        # boundary: unknown cells with an observed cell among their 6 face neighbours (a surface of
+        # points one cell apart: no convex polytope kept safety_radius >= resolution away crosses it)
+        near_known = ndimage.binary_dilation(~unknown)
+        boundary = origin + (np.argwhere(unknown & near_known) + 0.5) * res
+        occ[inner] |= unknown
+        points = np.concatenate([points, boundary]) if len(boundary) else points
+    return occ, pad, origin, points, observed_fraction
+
+
+def _shell_band(res: float) -> float:
+    """Half-width of the band around safety_radius where the grid distance is replaced by the exact one."""
+    return res * np.sqrt(3.0) / 2.0 + 1e-6
+
+
+def _ball_boxes(r2: float) -> list[tuple[int, int, int]]:
+    """Half-sizes (i, j, k) of the maximal boxes [-i, i] x [-j, j] x [-k, k] of integer offsets inside the
+    ball |o|^2 <= r2 (in cells^2): their union is exactly the ball's offsets (a box lies in the ball iff its
+    corner does), so a dilation by the ball is the union of separable box dilations."""
+    if r2 < 0:
+        return []
+    k = int(np.floor(np.sqrt(r2)))
+    inside = [(a, b, c) for a in range(k + 1) for b in range(k + 1) for c in range(k + 1) if a * a + b * b + c * c <= r2]
+    return [t for t in inside if not any(u != t and all(x >= y for x, y in zip(u, t)) for u in inside)]
+
+
+def _dilate_ball(grid: np.ndarray, r2: float) -> np.ndarray:
+    """grid dilated by every integer offset o with |o|^2 <= r2 (in cells^2; False where none)."""
+    out = np.zeros_like(grid)
+    for i, j, k in _ball_boxes(r2):
+        out |= ndimage.maximum_filter(grid, size=(2 * i + 1, 2 * j + 1, 2 * k + 1), mode="constant", cval=False)
+    return out
+
+
+def free_fraction_bound(points: np.ndarray, size, resolution: float, safety_radius: float,
+                        unknown: np.ndarray | None = None) -> float:
+    """An upper bound of `CollisionModel.build(...).free.mean()` at a fraction of its cost (no distance
+    transform, no exact distances), so `bound < threshold` proves `free.mean() < threshold`.
+
+    A cell is surely not free (true distance <= r - 1e-6 to an obstacle point of `build`, or a grid distance
+    below r outside the exact band) when
+    - a cell holding a point is within an offset o, |o| * res <= r - res*sqrt(3)/2 - 1e-6 (the point is
+      at most res*sqrt(3)/2 from its cell centre), or
+    - an unknown cell is within |o| * res <= r - 1e-6: on a lattice path from it to the (observed) cell, each
+      coordinate moving monotonically, the last unknown cell is a boundary cell (its centre is an obstacle
+      point) no farther than the unknown cell.
+    Both hold in `build`'s own float32 arithmetic: an unknown-cell offset counts only if the distance
+    `build` would store for it (grid or exact, within 1e-12 relative) is not > r."""
+    size = np.asarray(size, dtype=float)
+    res, r = float(resolution), float(safety_radius)
+    occ, pad, _, _, _ = _occupancy(points, size, res, r, None)
+    reach = (r - res * np.sqrt(3.0) / 2.0 - 1e-6) / res  # points: not grid-aligned, a margin
+    blocked = _dilate_ball(occ, reach * reach if reach >= 0 else -1.0)
+    inner = (slice(pad, -pad),) * 3
+    if unknown is not None and unknown.any():
+        n2 = -1
+        while True:  # the largest squared offset (cells^2) whose stored distance is surely not > r
+            d = np.sqrt(float(n2 + 1)) * res
+            stored = np.array([np.float32(np.sqrt(float(n2 + 1))) * np.float32(res), d * (1 + 1e-12)], dtype=np.float32)
+            if np.any(stored > safety_radius):
+                break
+            n2 += 1
+        unk = np.zeros_like(occ)
+        unk[inner] = np.asarray(unknown, dtype=bool)
+        blocked |= _dilate_ball(unk, float(n2))
+    return float((~blocked[inner]).mean())
+
+
 @dataclass
 class CollisionModel:
     """Inflated occupancy of one tile: a distance field on a regular grid covering the tile box (centred at 0).
@@ -70,30 +158,8 @@ class CollisionModel:
         Euclidean distance transform, then exact distances near the inflation surface (cKDTree) so that
         `free` does not depend on where points sit in their cells."""
         size = np.asarray(size, dtype=float)
-        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         res = float(resolution)
-        shape = np.maximum(np.ceil(size / res - 1e-9).astype(int), 1)
-        origin = -shape * res / 2.0
-        # Pad so that points just outside the box still inflate into it.
-        pad = int(np.ceil(safety_radius / res)) + 2
-        occ = np.zeros(shape + 2 * pad, dtype=bool)
-        if len(points):
-            idx = np.floor((points - origin) / res).astype(np.int64) + pad
-            ok = np.all((idx >= 0) & (idx < occ.shape), axis=1)
-            occ[tuple(idx[ok].T)] = True
-        observed_fraction = 1.0
-        if unknown is not None and unknown.any():
-            unknown = np.asarray(unknown, dtype=bool)
-            if unknown.shape != tuple(shape):
-                raise ValueError(f"unknown grid has shape {unknown.shape}, the collision grid {tuple(shape)}")
-            observed_fraction = float(1.0 - unknown.mean())
-            inner = (slice(pad, -pad),) * 3
-            # boundary: unknown cells with an observed cell among their 6 face neighbours (a surface of
-            # points one cell apart: no convex polytope kept safety_radius >= resolution away crosses it)
-            near_known = ndimage.binary_dilation(~unknown)
-            boundary = origin + (np.argwhere(unknown & near_known) + 0.5) * res
-            occ[inner] |= unknown
-            points = np.concatenate([points, boundary]) if len(boundary) else points
+        occ, pad, origin, points, observed_fraction = _occupancy(points, size, res, safety_radius, unknown)
         if occ.any():
             dist = ndimage.distance_transform_edt(~occ).astype(np.float32) * np.float32(res)
         else:
@@ -103,7 +169,7 @@ class CollisionModel:
             # The grid distance is within e = res*sqrt(3)/2 of the true one (a point vs its cell centre),
             # so only cells with |grid - safety_radius| <= e can be misclassified: those get exact
             # distances, which makes `free` exact at every cell centre.
-            band = res * np.sqrt(3.0) / 2.0 + 1e-6
+            band = _shell_band(res)
             shell = np.nonzero(np.abs(dist - safety_radius) <= band)
             if len(shell[0]):
                 centres = origin + (np.stack(shell, axis=1) + 0.5) * res
@@ -112,6 +178,10 @@ class CollisionModel:
                 d = np.where(np.isfinite(d), d, dist[shell])  # beyond the query bound: keep the grid value
                 dist[shell] = d.astype(np.float32)
         free = dist > safety_radius
+        if unknown is not None and unknown.any():
+            # an unknown cell is never free: with safety_radius below the band its grid distance 0 falls in
+            # the band, and the nearest obstacle point (a boundary centre) can be farther than the radius
+            free &= ~np.asarray(unknown, dtype=bool)
         return cls(
             size=size,
             resolution=res,

@@ -51,7 +51,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
-from pipeline.collision import CollisionModel, voxel_downsample
+from pipeline.collision import CollisionModel, free_fraction_bound, voxel_downsample
 from pipeline.config import SourceConfig, TileConfig
 from pipeline import observed as obs
 from pipeline.records import Reject, Tile
@@ -83,6 +83,35 @@ def tile_collision_model(points: np.ndarray, tile_cfg: TileConfig, observed: np.
     if observed is not None:
         model.observed_fraction = float(observed.mean())
     return model
+
+
+def cheap_free_space_reason(points: np.ndarray, tile_cfg: TileConfig, observed: np.ndarray | None = None):
+    """A `LateReason` when the free fraction is provably below tile.min_free_fraction (an upper bound,
+    `pipeline.collision.free_fraction_bound`, decides without building the collision model), else None.
+    Its detail, with the exact measured fraction, is computed only if the reason is reported."""
+    if len(points) < tile_cfg.min_points:
+        return None
+    unknown = ~observed if observed is not None and tile_cfg.unknown == "occupied" else None
+    bound = free_fraction_bound(points, np.asarray(tile_cfg.size, dtype=float), tile_cfg.grid_resolution,
+                                tile_cfg.safety_radius, unknown)
+    if bound >= tile_cfg.min_free_fraction:
+        return None
+    return LateReason("too_little_free_space", lambda: free_space_reason(points, tile_cfg, tile_collision_model(points, tile_cfg, observed)))
+
+
+@dataclass
+class LateReason:
+    """An attempt's reject reason whose code is already decided and whose text (with measured values) is
+    computed only when `_final_reason` reports it."""
+
+    code: str
+    detail: "object"  # () -> str, the full reason (its code must be `code`)
+
+    def text(self) -> str:
+        out = self.detail()
+        if out is None or reason_code(out) != self.code:  # the bound was proven; this would be a bug
+            raise RuntimeError(f"tile attempt: expected reason {self.code}, measured {out!r}")
+        return out
 
 
 def observed_reason(fraction: float, tile_cfg: TileConfig) -> str | None:
@@ -278,12 +307,14 @@ def crop(index: CropIndex, centre_xy: np.ndarray, tile_cfg: TileConfig, options:
     return col.astype(np.float64) - origin, origin
 
 
-def _final_reason(reasons: list[str]) -> str:
-    """The most frequent attempt code (ties: latest), with the latest detail of that code and the attempt count."""
-    codes = [reason_code(r) for r in reasons]
+def _final_reason(reasons: list) -> str:
+    """The most frequent attempt code (ties: latest), with the latest detail of that code and the attempt count
+    (reasons are strings or `LateReason`s, resolved only for the one reported)."""
+    codes = [r.code if isinstance(r, LateReason) else reason_code(r) for r in reasons]
     counts = Counter(codes)
     top = max(counts.values())
     last = [r for r, c in zip(reversed(reasons), reversed(codes)) if counts[c] == top][0]
+    last = last.text() if isinstance(last, LateReason) else last
     return last if len(reasons) == 1 else f"{last} ({top} of {len(reasons)} attempts)"
 
 
@@ -335,6 +366,8 @@ def make_tiles(
                 seen = tile_observed(index, origin, tile_cfg, source) if not is_random and scanned else None
                 if seen is not None:
                     reason = observed_reason(float(seen.mean()), tile_cfg)
+                if reason is None:
+                    reason = cheap_free_space_reason(pts, tile_cfg, seen)  # most rejected attempts end here
                 if reason is None:
                     model = tile_collision_model(pts, tile_cfg, seen)
             reason = reason or free_space_reason(pts, tile_cfg, model)

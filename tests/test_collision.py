@@ -113,3 +113,43 @@ def test_scalar_lookup_agrees_with_vectorized():
     vec = model.points_free(q)
     sca = np.array([model.point_free(*p) for p in q])
     np.testing.assert_array_equal(vec, sca)
+
+
+def test_free_fraction_bound_is_an_upper_bound_and_tight_enough_to_reject():
+    """The tiles stage rejects "too_little_free_space" attempts from `free_fraction_bound` without the
+    distance field: on clutter, on unknown space (blobs and a box-shaped hole of observed space) and at
+    other radii / resolutions the bound is never below the exact free fraction, and it is within a few
+    per cent of it, so crowded or mostly unobserved tiles are refused at a fraction of the cost."""
+    from pipeline.collision import _ball_boxes, free_fraction_bound
+
+    # the boxes cover exactly the ball's offsets
+    for radius in (0.0, 1.0, 2.134, 2.99999, 3.0, 4.5):
+        radius2 = radius * radius
+        o = np.arange(-5, 6)
+        ball = (o[:, None, None] ** 2 + o[None, :, None] ** 2 + o[None, None, :] ** 2) <= radius2
+        cover = np.zeros_like(ball)
+        for i, j, k in _ball_boxes(radius2):
+            cover[5 - i:6 + i, 5 - j:6 + j, 5 - k:6 + k] = True
+        assert np.array_equal(cover, ball), radius
+    rng = np.random.default_rng(8)
+    size = np.array([4.0, 3.0, 2.0])
+    for res, r in ((0.1, 0.3), (0.1, 0.45), (0.2, 0.3), (0.1, 0.05)):
+        shape = tuple(np.maximum(np.ceil(size / res - 1e-9).astype(int), 1))
+        for case in range(4):
+            pts = maps.pillars(rng, 30)[:, :3] * (size / 12.5) if case % 2 else rng.uniform(-size / 2, size / 2, (300, 3))
+            unknown = None
+            if case >= 2:  # unobserved blobs plus everything outside an observed box
+                unknown = rng.uniform(size=shape) < 0.02
+                unknown[:, :, : shape[2] // 4] = True
+            model = CollisionModel.build(pts, size, res, r, unknown)
+            bound = free_fraction_bound(pts, size, res, r, unknown)
+            exact = float(model.free.mean())
+            assert bound >= exact, (res, r, case, bound, exact)
+    # mostly unobserved, as scanned tiles are: the bound comes within a few per cent
+    shape = (40, 30, 20)
+    unknown = np.zeros(shape, bool)
+    unknown[:, :, :3] = unknown[:, :, 17:] = unknown[:8] = True
+    pts = np.zeros((0, 3))  # (isolated points are the loose part: a ball of r - res*sqrt(3)/2 instead of r)
+    bound = free_fraction_bound(pts, size, 0.1, 0.3, unknown)
+    exact = float(CollisionModel.build(pts, size, 0.1, 0.3, unknown).free.mean())
+    assert exact <= bound < exact + 0.03, (bound, exact)
