@@ -37,6 +37,10 @@ Tile i of a source is a pure function of (tile config, source, map, seed, i):
   "too_little_observed_space: ..." (with both numbers). With `tile.unknown: occupied` (default) the
   unobserved cells are obstacles of the collision model; with `free` they are only measured.
   Every tile records its observed fraction (1 for random and mesh maps).
+- An attempt whose free fraction is provably below `tile.min_free_fraction` (an upper bound from
+  dilations of the occupied and unknown cells, `pipeline.collision.free_fraction_bound`) is refused
+  without building its collision model; the measured fraction in the reason is computed only for the
+  attempt the reject reports, so the outcome is the same as measuring every attempt.
 
 Tile-related options read from SourceConfig.options (pcd, rosbag, mesh sources):
 - `floor_percentile` (float, default 2.0): percentile of z in the window taken as the ground.
