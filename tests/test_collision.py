@@ -153,3 +153,16 @@ def test_free_fraction_bound_is_an_upper_bound_and_tight_enough_to_reject():
     bound = free_fraction_bound(pts, size, 0.1, 0.3, unknown)
     exact = float(CollisionModel.build(pts, size, 0.1, 0.3, unknown).free.mean())
     assert exact <= bound < exact + 0.03, (bound, exact)
+
+
+def test_unknown_cells_are_never_free_even_below_the_exact_band():
+    """With safety_radius below the exact-distance band (res*sqrt(3)/2), an unknown cell's grid distance 0
+    fell in the band and its exact distance to the nearest boundary centre (one cell away) exceeded the
+    radius: interior unknown cells came out free. They never are."""
+    size = np.array([2.0, 2.0, 2.0])
+    unknown = np.zeros((20, 20, 20), bool)
+    unknown[5:15, 5:15, 5:15] = True
+    for r in (0.05, 0.08, 0.3):
+        model = CollisionModel.build(np.zeros((0, 3)), size, RES, r, unknown)
+        assert not model.free[unknown].any(), r
+        assert model.free[0, 0, 0]
