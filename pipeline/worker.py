@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.config import SourceConfig, Workflow
+from pipeline.corridors import guaranteed_clearance
 from pipeline.planning import ShardPlan
 from pipeline.shardwork import (
     Candidate,
@@ -91,7 +92,8 @@ def _shard_meta(wf: Workflow, shard_id: str, keys: dict[str, str]) -> ShardMeta:
     # every label setting is a root attribute of its own name (ShardMeta has a field for each)
     settings = {f.name: getattr(lab, f.name) for f in dataclasses.fields(lab)}
     return ShardMeta(shard_id=shard_id, M_max=wf.corridor.max_segments, F_max=wf.corridor.max_faces, kappa=lab.kappa,
-                     tile_size=tuple(wf.tile.size), keys=keys, **settings)
+                     tile_size=tuple(wf.tile.size), keys=keys, **settings,
+                     min_clearance=guaranteed_clearance(wf.corridor, wf.tile.safety_radius))
 
 
 def stored_candidates(path: Path) -> ShardResult:
