@@ -356,7 +356,8 @@ def test_shards_state_the_clearance_their_corridors_keep(tmp_path) -> None:
 
     import h5py
 
-    from pipeline.build import plan_build, run_shard
+    from pipeline.planning import plan_build
+    from pipeline.worker import run_shard
     from pipeline.corridors import guaranteed_clearance
     from pipeline.workflow import load_workflow, workflow_to_dict
 
@@ -376,7 +377,7 @@ def test_shards_state_the_clearance_their_corridors_keep(tmp_path) -> None:
     for plan in plan_build(wf, tmp_path / "ds"):
         plan.dest = f"shards/{plan.shard_id}.h5"
         out = run_shard(workflow_to_dict(wf), plan, str(tmp_path / "ds"))
-        assert "error" not in out and out["n_samples"] > 0, out
+        assert out.error is None and out.n_samples > 0, out
         with h5py.File(tmp_path / "ds" / plan.dest, "r") as f:
             assert f.attrs["min_clearance"] == want
             offsets, points = f["tiles/point_offsets"][()], f["tiles/points"][()].astype(np.float64)

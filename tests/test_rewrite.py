@@ -54,8 +54,10 @@ def test_compression_change_rewrites_shards_without_recomputing(tmp_path, capsys
 
     capsys.readouterr()
     assert main(["plan", *args, "--set", "shards.compression=gzip", "--check"]) == 1
-    lines = capsys.readouterr().out.splitlines()
-    assert len(lines) == 2 and all(line.split()[1] == "rewrite" for line in lines), lines
+    out = capsys.readouterr().out
+    shard_lines = [line for line in out.splitlines() if line.startswith("sim-")]
+    assert len(shard_lines) == 2 and all(line.split()[1] == "rewrite" for line in shard_lines), out
+    assert "summary: rewrite 2" in out, out
 
     assert main(["build", *args, "--quiet", "--workers", "1", "--set", "shards.compression=gzip"]) == 0
     manifest = json.loads((data / "manifest.json").read_text())
