@@ -66,7 +66,8 @@ browser-deps:
 	@if command -v chromium >/dev/null; then :; \
 	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
 		echo "installing chromium (for the report's browser test)"; \
-		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; \
+		{ apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; } \
+			|| echo "chromium could not be installed: the report's browser test is skipped"; \
 	else \
 		echo "the report's browser test needs chromium; run: sudo apt-get install -y chromium (skipped without it)"; \
 	fi
