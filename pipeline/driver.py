@@ -19,7 +19,7 @@ from pipeline.config import Workflow
 from pipeline.landing import FolderLock, ManifestKeeper, ensure_dataset_folder
 from pipeline.planning import ShardPlan, plan_build
 from pipeline.progress import BuildSummary, Progress
-from pipeline.worker import ShardOutcome, run_shard
+from pipeline.worker import PROGRESS_TOPIC, ShardOutcome, run_shard
 from pipeline.workflow import UsageError, workflow_from_dict, workflow_to_dict
 from storage.manifest import Manifest
 
@@ -140,7 +140,8 @@ def execute(wf: Workflow, folder: Path, plans: list[ShardPlan], opts: BuildOptio
         wf_data = workflow_to_dict(wf)
         futures = {client.submit(run_shard, wf_data, p, str(folder), until, key=f"shard-{p.shard_id}-{uuid.uuid4().hex[:8]}"): p
                    for p in todo}
-        progress = Progress(len(todo), quiet=opts.quiet)
+        progress = Progress({fut.key: plan for fut, plan in futures.items()}, wf.queries.per_tile, until, quiet=opts.quiet)
+        client.subscribe_topic(PROGRESS_TOPIC, progress.on_event)
         for fut in as_completed(list(futures)):
             plan = futures[fut]
             src_name = plan.spec.source.name if plan.spec else plan.shard_id
@@ -161,7 +162,7 @@ def execute(wf: Workflow, folder: Path, plans: list[ShardPlan], opts: BuildOptio
                     break
             elif keeper:
                 keeper.land(outcome)
-            progress.update(outcome)
+            progress.update(outcome, fut.key)
     finally:
         client.close(timeout=30)  # bounded: a stuck close must not keep a finished build from exiting
         if cluster is not None:

@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+import dataclasses
 import sys
+import threading
 import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
 
-from pipeline.records import STAGES
-from pipeline.worker import ShardOutcome
+from pipeline.planning import ShardPlan
+from pipeline.stages import STAGES
+from pipeline.worker import ShardOutcome, ShardProgress
 
 
 @dataclass
@@ -56,37 +59,68 @@ class BuildSummary:
 
 
 class Progress:
-    """A live line on a TTY, plain periodic lines otherwise."""
+    """A live line on a TTY (redrawn at most every 0.5 s), plain lines every 10 s otherwise: shards finished,
+    queries through the pipeline (finished shards and the running shards' own progress events), samples,
+    rate, ETA and rejects so far."""
 
-    def __init__(self, total: int, stream: TextIO | None = None, quiet: bool = False):
-        stream = stream or sys.stderr  # looked up per build: a default bound at import outlives a replaced stderr
-        self.total, self.done, self.samples, self.stream, self.quiet = total, 0, 0, stream, quiet
+    def __init__(self, tasks: dict[str, ShardPlan], per_tile: int, until: str, stream: TextIO | None = None,
+                 quiet: bool = False):
+        self.stream = stream or sys.stderr  # looked up per build: a default bound at import outlives a replaced stderr
+        self.quiet, self.until, self.tty = quiet, until, self.stream.isatty()
+        # the Dask key of each shard's task -> the queries it will try
+        self.queries_of = {key: len(p.spec.tile_indices) * per_tile if p.spec else 0 for key, p in tasks.items()}
+        self.total, self.total_queries = len(tasks), sum(self.queries_of.values())
+        self.done = self.samples = self.queries = 0
         self.rejects: Counter = Counter()
+        self.running: dict[str, ShardProgress] = {}  # task key -> latest progress of a shard still running
+        self.lock = threading.Lock()  # events arrive on the Dask client's thread, outcomes on the main thread
         self.t0 = time.monotonic()
         self.last = 0.0
-        self.tty = stream.isatty()
 
-    def update(self, outcome: ShardOutcome) -> None:
-        self.done += 1
-        self.samples += outcome.n_samples
-        for key, n in outcome.rejects.items():
-            self.rejects[key.split(":")[0]] += n
-        now = time.monotonic()
-        if self.quiet:
+    def on_event(self, event: tuple[float, dict]) -> None:
+        """A running shard's progress event (Dask `subscribe_topic` handler); other builds' shards are ignored."""
+        msg = event[1] if isinstance(event, tuple) and len(event) == 2 else None
+        if not isinstance(msg, dict) or msg.get("task") not in self.queries_of:
             return
-        if self.tty or now - self.last > 10 or self.done == self.total:
-            self.last = now
-            elapsed = now - self.t0
-            rate = self.samples / elapsed if elapsed > 0 else 0.0
-            eta = elapsed / self.done * (self.total - self.done) if self.done else 0.0
-            rej = " ".join(f"{s}={self.rejects[s]}" for s in STAGES if self.rejects[s])
-            line = (f"shards {self.done}/{self.total}  samples {self.samples}  {rate:.1f} samples/s  "
-                    f"ETA {eta:.0f}s  rejects: {rej or 'none'}")
-            if self.tty:
-                self.stream.write("\r" + line.ljust(100) + ("\n" if self.done == self.total else ""))
-            else:
-                self.stream.write(line + "\n")
-            self.stream.flush()
+        try:  # Dask adds its own fields (the worker's address); a malformed event is ignored, never raised
+            update = ShardProgress(**{f.name: msg[f.name] for f in dataclasses.fields(ShardProgress)})
+        except (KeyError, TypeError):
+            return
+        with self.lock:
+            if update.task in self.queries_of:
+                self.running[update.task] = update
+                self._show(final=False)
+
+    def update(self, outcome: ShardOutcome, task: str | None = None) -> None:
+        with self.lock:
+            self.running.pop(task, None)
+            self.done += 1
+            self.samples += outcome.n_samples
+            self.queries += self.queries_of.get(task, 0)
+            for key, n in outcome.rejects.items():
+                self.rejects[key.split(":")[0]] += n
+            self._show(final=self.done == self.total)
+
+    def _show(self, final: bool) -> None:
+        now = time.monotonic()
+        if self.quiet or not (final or now - self.last >= (0.5 if self.tty else 10.0)):
+            return
+        self.last = now
+        queries = min(self.total_queries, self.queries + sum(p.queries for p in self.running.values()))
+        samples = self.samples + sum(p.samples for p in self.running.values())
+        rejects = self.rejects + Counter({s: n for p in self.running.values() for s, n in p.rejects.items()})
+        elapsed = now - self.t0
+        rate = (samples if self.until == "labels" else queries) / elapsed if elapsed > 0 else 0.0
+        unit = "samples/s" if self.until == "labels" else "queries/s"
+        eta = elapsed / queries * (self.total_queries - queries) if queries else float("nan")
+        rej = " ".join(f"{s}={rejects[s]}" for s in STAGES if rejects[s])
+        line = (f"shards {self.done}/{self.total}  queries {queries}/{self.total_queries}  samples {samples}  "
+                f"{rate:.1f} {unit}  ETA {'?' if eta != eta else f'{eta:.0f}s'}  rejects: {rej or 'none'}")
+        if self.tty:
+            self.stream.write("\r" + line.ljust(110) + ("\n" if final else ""))
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
 
 
 def summary_lines(summary: BuildSummary, folder: Path, seconds: float, until: str) -> list[str]:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -55,6 +56,11 @@ class ShardResult:
     entered: Counter = field(default_factory=Counter)  # queries (tiles, for "tiles") that entered each stage
 
 
+# Called after every query (and every label) with the shard's result so far: the driver's live progress.
+# Observes only; what a shard computes never depends on it.
+Watcher = Callable[[ShardResult], None] | None
+
+
 def plan_shards(wf: Workflow) -> list[ShardSpec]:
     """Split every source's tiles into shards of `shards.tiles_per_shard`; shards never mix sources."""
     per = wf.shards.tiles_per_shard
@@ -89,7 +95,7 @@ def guarded(stage_call, *args):
         return f"{ERROR_PREFIX}{type(exc).__name__}"
 
 
-def corridor_candidates(wf: Workflow, spec: ShardSpec, cloud, until: str = "corridors") -> ShardResult:
+def corridor_candidates(wf: Workflow, spec: ShardSpec, cloud, until: str = "corridors", watch: Watcher = None) -> ShardResult:
     """Stages tiles .. corridors (or fewer, with `until`) for one shard."""
     from pipeline.tiles import (
         tile_collision_model,  # the stage modules load on first use (pipeline.stages)
@@ -127,6 +133,8 @@ def corridor_candidates(wf: Workflow, spec: ShardSpec, cloud, until: str = "corr
         for index in range(budget):
             if passed >= wanted:
                 break
+            if watch is not None:
+                watch(res)
             res.entered["queries"] += 1
             item = by_index[index]
             if isinstance(item, Reject):
@@ -164,11 +172,13 @@ def as_stored(a: np.ndarray) -> np.ndarray:
     return np.asarray(a, np.float32).astype(np.float64)
 
 
-def label_candidates(wf: Workflow, res: ShardResult) -> ShardResult:
+def label_candidates(wf: Workflow, res: ShardResult, watch: Watcher = None) -> ShardResult:
     """The labels stage over a shard's candidates; fills `res.samples` and label rejects in place."""
     label_corridor = STAGE["labels"].load()
     kappa = wf.label.kappa
     for cand in res.candidates:
+        if watch is not None:
+            watch(res)
         t0 = time.perf_counter()
         res.entered["labels"] += 1
         query = Query(cand.query.index, as_stored(resize_state(cand.query.start, kappa)), as_stored(resize_state(cand.query.goal, kappa)))
@@ -183,10 +193,10 @@ def label_candidates(wf: Workflow, res: ShardResult) -> ShardResult:
     return res
 
 
-def compute_shard(wf: Workflow, spec: ShardSpec, cloud, until: str = "labels") -> ShardResult:
+def compute_shard(wf: Workflow, spec: ShardSpec, cloud, until: str = "labels", watch: Watcher = None) -> ShardResult:
     """All stages of one shard up to `until`."""
-    res = corridor_candidates(wf, spec, cloud, until=min(until, "corridors", key=STAGES.index))
+    res = corridor_candidates(wf, spec, cloud, until=min(until, "corridors", key=STAGES.index), watch=watch)
     if until == "labels":
-        label_candidates(wf, res)
+        label_candidates(wf, res, watch=watch)
     res.rejects.sort(key=reject_order)
     return res

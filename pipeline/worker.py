@@ -6,6 +6,7 @@
 from __future__ import annotations
 
 import dataclasses
+import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,6 +18,7 @@ from pipeline.planning import ShardPlan
 from pipeline.shardwork import (
     Candidate,
     ShardResult,
+    Watcher,
     compute_shard,
     label_candidates,
     reject_order,
@@ -59,6 +61,51 @@ class ShardOutcome:
     bytes: int = 0
     keys: dict[str, str] = field(default_factory=dict)
     tiles: list[str] = field(default_factory=list)
+
+
+PROGRESS_TOPIC = "allocgen-progress"  # Dask event topic of in-shard progress (worker -> driver)
+PROGRESS_EVERY = 0.5  # seconds between a shard's progress events
+
+
+@dataclass
+class ShardProgress:
+    """How far one running shard is: `queries` of its tiles x per_tile have left the pipeline (a rejected tile
+    counts as all its queries; a query waiting for its label is not done yet)."""
+
+    task: str  # the Dask key of the shard's task, unique per build: the shard's own driver knows it
+    queries: int
+    samples: int
+    rejects: dict[str, int]  # stage -> rejects so far
+
+
+def shard_progress(task: str, res: ShardResult, per_tile: int, until: str) -> ShardProgress:
+    rejects = Counter(r.stage for r in res.rejects)
+    before_labels = sum(rejects.values()) - rejects["tiles"] - rejects["labels"]
+    # queries through the corridors stage: counted as they enter (a fresh build), or all of them at once
+    # (a relabel starts from the stored rejects and candidates)
+    through = max(res.entered["queries"], before_labels + len(res.candidates))
+    waiting = len(res.candidates) - res.entered["labels"] if until == "labels" else 0
+    return ShardProgress(task, per_tile * rejects["tiles"] + through - waiting, len(res.samples), dict(rejects))
+
+
+def progress_watcher(per_tile: int, until: str) -> Watcher:
+    """Inside a Dask worker: a watcher that sends the shard's progress to the driver at most every
+    PROGRESS_EVERY seconds (an event on PROGRESS_TOPIC). Elsewhere (in-process calls): None."""
+    try:  # imported here: the worker module imports without Dask (in-process runs, tests)
+        from distributed import get_worker
+
+        worker = get_worker()
+    except (ImportError, ValueError):
+        return None
+    task, last = str(worker.get_current_task()), [0.0]
+
+    def watch(res: ShardResult) -> None:
+        now = time.monotonic()
+        if now - last[0] >= PROGRESS_EVERY:
+            last[0] = now
+            worker.log_event(PROGRESS_TOPIC, dataclasses.asdict(shard_progress(task, res, per_tile, until)))
+
+    return watch
 
 
 _CLOUDS: dict[tuple[str, str, str], Any] = {}
@@ -117,14 +164,15 @@ def run_shard(wf_data: dict[str, Any], plan: ShardPlan, folder: str, until: str 
             _, tiles, samples, rejects = arrays_to_records(data)
             res = ShardResult(tiles=tiles, samples=samples, rejects=rejects)
         elif plan.action == "relabel":
-            res = label_candidates(wf, stored_candidates(shard_path(Path(folder), plan.old_path)))
+            watch = progress_watcher(wf.queries.per_tile, until)
+            res = label_candidates(wf, stored_candidates(shard_path(Path(folder), plan.old_path)), watch=watch)
             res.rejects.sort(key=reject_order)
         else:
             cloud = None
             if spec.source.kind != "random":
                 cloud = _cloud(spec.source, wf.base_dir, plan.source_hash)  # unreadable at plan time: raises SourceError here
                 out.warnings = list(cloud.warnings) + map_tile_warnings(cloud, wf.tile)
-            res = compute_shard(wf, spec, cloud, until=until)
+            res = compute_shard(wf, spec, cloud, until=until, watch=progress_watcher(wf.queries.per_tile, until))
     except (SourceError, SourceLoadError) as exc:
         out.error = str(exc)
         return out

@@ -1,0 +1,90 @@
+"""Progress inside shards: a running shard reports how many of its queries left the pipeline, the driver's
+line adds the running shards' reports to the finished ones, and the reports travel as Dask events."""
+
+from __future__ import annotations
+
+import io
+import time
+from pathlib import Path
+
+import pytest
+
+from pipeline.planning import plan_build
+from pipeline.progress import Progress
+from pipeline.shardwork import compute_shard, plan_shards
+from pipeline.worker import PROGRESS_TOPIC, ShardOutcome, shard_progress
+from pipeline.workflow import workflow_from_dict
+
+PER_TILE = 6
+
+
+def workflow(n_tiles: int = 2):
+    # max_segments 2: the corridor stage rejects some queries, so rejects and samples both move
+    return workflow_from_dict({"name": "w", "seed": 4, "sources": [{"kind": "random", "name": "sim", "n_tiles": n_tiles}],
+                               "queries": {"per_tile": PER_TILE}, "corridor": {"max_segments": 2},
+                               "shards": {"tiles_per_shard": n_tiles}})
+
+
+@pytest.mark.parametrize("until", ["paths", "corridors", "labels"])
+def test_a_running_shard_reports_queries_that_left_the_pipeline(until: str) -> None:
+    """Reported after every query and label: never decreasing, never the whole shard before it is done, and
+    the whole shard (tiles x per_tile) once it is; samples and rejects are those computed so far."""
+    wf = workflow()
+    seen = []
+    res = compute_shard(wf, plan_shards(wf)[0], None, until=until,
+                        watch=lambda r: seen.append(shard_progress("t", r, PER_TILE, until)))
+    total = 2 * PER_TILE
+    done = [p.queries for p in seen]
+    assert len(seen) >= total - 1 and done == sorted(done) and done[-1] < total, done
+    final = shard_progress("t", res, PER_TILE, until)
+    assert final.queries == total and final.samples == len(res.samples)
+    assert sum(final.rejects.values()) == len(res.rejects)
+    if until == "labels":
+        samples = [p.samples for p in seen]  # the last report comes before the last label
+        assert samples == sorted(samples) and samples[-1] >= len(res.samples) - 1 and res.samples
+
+
+def test_the_line_adds_running_shards_and_ignores_other_builds_events() -> None:
+    wf = workflow()
+    plans = plan_build(wf, Path("/nonexistent-folder"))
+    out = io.StringIO()
+    progress = Progress({"task-a": plans[0]}, PER_TILE, "labels", stream=out)
+    progress.last = -1e9  # draw at once
+    progress.on_event((time.time(), {"task": "task-a", "queries": 5, "samples": 3, "rejects": {"corridors": 2},
+                                     "worker": "tls://127.0.0.1:1"}))
+    assert "queries 5/12  samples 3" in out.getvalue() and "corridors=2" in out.getvalue()
+    before = out.getvalue()
+    progress.last = -1e9
+    progress.on_event((time.time(), {"task": "another-build", "queries": 9, "samples": 9, "rejects": {}}))
+    progress.on_event((time.time(), {"task": "task-a"}))  # malformed: ignored, never raised on Dask's thread
+    progress.on_event("garbage")
+    assert out.getvalue() == before
+    progress.update(ShardOutcome("sim-0000", "sim", n_samples=7), "task-a")
+    assert out.getvalue().splitlines()[-1].startswith("shards 1/1  queries 12/12  samples 7")
+
+
+@pytest.mark.e2e
+def test_progress_events_reach_the_driver_from_a_dask_worker() -> None:
+    """The events of a running shard arrive at the client before the shard's result, keyed by its task."""
+    from pipeline.driver import ClusterOptions, dask_client
+    from pipeline.worker import run_shard
+    from pipeline.workflow import workflow_to_dict
+
+    wf = workflow(n_tiles=3)
+    plan = plan_build(wf, Path("/nonexistent-folder"))[0]
+    client, cluster = dask_client(ClusterOptions(workers=1))
+    events = []
+    try:
+        client.subscribe_topic(PROGRESS_TOPIC, events.append)
+        fut = client.submit(run_shard, workflow_to_dict(wf), plan, "/nonexistent-folder", "corridors", key="shard-progress-test")
+        outcome = fut.result(timeout=300)
+        deadline = time.monotonic() + 10
+        while not events and time.monotonic() < deadline:
+            time.sleep(0.1)
+    finally:
+        client.close(timeout=30)
+        cluster.close(timeout=30)
+    assert outcome.error is None
+    msgs = [m for _, m in events]
+    assert msgs and all(m["task"] == "shard-progress-test" for m in msgs)
+    assert all(m["queries"] < 3 * PER_TILE for m in msgs)
