@@ -1,4 +1,5 @@
-# allocgen: `make demo` builds the demo dataset, `make test` runs the test suite.
+# allocgen: `make demo` builds the demo dataset, `make test` runs the test suite (`make test-fast`: all but the
+# end-to-end tier), `make lint` checks style, types of the core and kernels, and the import layers.
 # Both create .venv and install the pinned environment on first use; later runs install nothing.
 
 PYTHON ?= python3
@@ -8,7 +9,7 @@ STAMP  := $(VENV)/.installed-stamp
 WARM   := $(VENV)/.numba-warm-stamp
 OUT    ?= data/demo
 
-.PHONY: demo test bench clean system-deps lock
+.PHONY: demo test test-fast lint bench clean system-deps lock
 
 FIXTURES := data/fixtures/falcon_forest_fixture/falcon_forest_fixture.pcd
 
@@ -24,6 +25,16 @@ $(FIXTURES): tests/fixtures/make_fixtures.py | $(STAMP)
 
 test: $(STAMP) $(WARM)
 	$(BIN)/python -m pytest
+
+# The math and units tier: every test not marked e2e (no build, CLI run or Dask cluster end to end).
+test-fast: $(STAMP) $(WARM)
+	$(BIN)/python -m pytest -m "not e2e"
+
+# ruff (rules and per-file exceptions in pyproject.toml), mypy on the core and kernels, import-linter's layers.
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/mypy
+	$(BIN)/lint-imports
 
 bench: $(STAMP)
 	@for b in tests/bench/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done

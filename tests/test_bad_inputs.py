@@ -10,37 +10,32 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "bad_inputs"))
-import make_bad_inputs as bad  # noqa: E402
+import make_bad_inputs as bad
+from helpers import one_line_error
+from pipeline.cli import main as cli_main
+from pipeline.config import SourceConfig
+from pipeline.sources import SourceError, load_source
+from storage.manifest import Manifest
+from storage.validate import validate_dataset
 
-from pipeline.cli import main as cli_main  # noqa: E402
-from pipeline.config import SourceConfig  # noqa: E402
-from pipeline.sources import SourceError, load_source  # noqa: E402
-from storage.manifest import Manifest  # noqa: E402
-from storage.validate import validate_dataset  # noqa: E402
 
-REPO = Path(__file__).resolve().parent.parent
+def _build(wf: Path, out: Path, capfd: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
+    """`allocgen build WF --out OUT --workers 1` through the real CLI entry point, in-process (no interpreter
+    start); stdout and stderr captured at the file descriptors, so the Dask workers' output is in them too."""
+    capfd.readouterr()
+    rc = cli_main(["build", str(wf), "--out", str(out), "--workers", "1"])
+    cap = capfd.readouterr()
+    return rc, cap.out, cap.err
 
 
 @pytest.fixture(scope="module")
 def corpus(tmp_path_factory: pytest.TempPathFactory) -> dict[str, dict[str, str]]:
     return bad.write_bad_inputs(str(tmp_path_factory.mktemp("bad")))
-
-
-def _one_line_error(err: str, *must_contain: str) -> str:
-    lines = [line for line in err.strip().splitlines() if line.strip()]
-    assert len(lines) == 1, lines
-    assert "Traceback" not in err
-    for s in must_contain:
-        assert s in lines[0], (s, lines[0])
-    return lines[0]
 
 
 def _params(names: dict, needing_fix: dict, flaky: dict | None = None) -> list:
@@ -56,6 +51,7 @@ def _params(names: dict, needing_fix: dict, flaky: dict | None = None) -> list:
     return out
 
 
+@pytest.mark.e2e
 @pytest.mark.parametrize("name", _params(bad.WORKFLOWS, bad.WORKFLOWS_NEEDING_FIX))
 def test_bad_workflow_is_one_line_exit_2(corpus, tmp_path: Path, capsys, name: str) -> None:
     path = corpus["workflows"][name]
@@ -70,11 +66,12 @@ def test_bad_workflow_is_one_line_exit_2(corpus, tmp_path: Path, capsys, name: s
         os.chdir(cwd)
     cap = capsys.readouterr()
     assert rc == 2, (rc, cap.err)
-    _one_line_error(cap.err, f"allocgen {command}: ", path)
+    one_line_error(cap.err, f"allocgen {command}: ", path)
     assert not out.exists(), "a refused workflow created the output folder"
     assert not (tmp_path / "PWNED").exists()
 
 
+@pytest.mark.e2e
 @pytest.mark.parametrize("name", sorted(bad.OVERRIDES))
 def test_bad_override_is_one_line_exit_2(tmp_path: Path, capsys, name: str) -> None:
     wf = tmp_path / "ok.yaml"
@@ -83,26 +80,28 @@ def test_bad_override_is_one_line_exit_2(tmp_path: Path, capsys, name: str) -> N
     rc = cli_main(["build", str(wf), "--out", str(out), "--set", bad.OVERRIDES[name]])
     cap = capsys.readouterr()
     assert rc == 2, (rc, cap.err)
-    _one_line_error(cap.err, "allocgen build: ")
+    one_line_error(cap.err, "allocgen build: ")
     assert not out.exists()
 
 
+@pytest.mark.e2e
 def test_missing_workflow_and_out_is_a_file(tmp_path: Path, capsys) -> None:
     rc = cli_main(["build", str(tmp_path / "nope.yaml")])
     assert rc == 2
-    _one_line_error(capsys.readouterr().err, "nope.yaml", "no such workflow file")
+    one_line_error(capsys.readouterr().err, "nope.yaml", "no such workflow file")
     rc = cli_main(["validate", str(tmp_path / "nope")])
     assert rc == 2
-    _one_line_error(capsys.readouterr().err, "no such dataset folder")
+    one_line_error(capsys.readouterr().err, "no such dataset folder")
 
 
+@pytest.mark.e2e
 def test_out_is_a_file(tmp_path: Path, capsys) -> None:
     wf = tmp_path / "ok.yaml"
     wf.write_text(bad.BASE)
     (tmp_path / "file").write_text("x")
     rc = cli_main(["build", str(wf), "--out", str(tmp_path / "file")])
     assert rc == 2
-    _one_line_error(capsys.readouterr().err, "file")
+    one_line_error(capsys.readouterr().err, "file")
 
 
 @pytest.mark.parametrize("name", _params(bad.SOURCES, bad.SOURCES_NEEDING_FIX, bad.SOURCES_NONDETERMINISTIC))
@@ -116,10 +115,12 @@ def test_bad_map_file_is_a_source_error_naming_it(corpus, name: str) -> None:
 
 
 def _bad_sources_workflow(corpus, folder: Path) -> tuple[Path, dict[str, str]]:
-    """One workflow: a good random source plus every bad file that is a SourceError today, and paths outside the workflow's folder (relative ../.. and absolute) to a non-map file."""
+    """One workflow: a good random source plus every bad file that is a SourceError today, and paths outside the
+    workflow's folder (relative ../.. and absolute) to a non-map file."""
     sources = ["  - kind: random\n    name: good\n    n_tiles: 1\n"]
     expect: dict[str, str] = {}  # source name -> text the failure line must contain
-    entries = [(n, bad.SOURCES[n][0], corpus["sources"][n]) for n in sorted(bad.SOURCES) if n not in bad.SOURCES_NEEDING_FIX and n not in bad.SOURCES_NONDETERMINISTIC]
+    entries = [(n, bad.SOURCES[n][0], corpus["sources"][n]) for n in sorted(bad.SOURCES)
+               if n not in bad.SOURCES_NEEDING_FIX and n not in bad.SOURCES_NONDETERMINISTIC]
     for i, (name, kind, path) in enumerate(entries):
         sname = f"bad{i:02d}"
         options = f"    options: {json.dumps(bad.SOURCE_OPTIONS[name])}\n" if name in bad.SOURCE_OPTIONS else ""
@@ -136,14 +137,14 @@ def _bad_sources_workflow(corpus, folder: Path) -> tuple[Path, dict[str, str]]:
     return wf, expect
 
 
-def test_build_records_every_bad_source_and_builds_the_rest(corpus, tmp_path: Path) -> None:
+@pytest.mark.e2e
+def test_build_records_every_bad_source_and_builds_the_rest(corpus, tmp_path: Path, capfd) -> None:
     wf, expect = _bad_sources_workflow(corpus, tmp_path)
     out = tmp_path / "ds"
-    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "build", str(wf), "--out", str(out), "--workers", "1"],
-                       cwd=REPO, capture_output=True, text=True, timeout=300)
-    assert r.returncode == 1, (r.returncode, r.stdout[-2000:], r.stderr[-2000:])
-    assert "Traceback" not in r.stdout + r.stderr
-    failed = {line.split("FAILED shard ")[1].split(":")[0]: line for line in r.stdout.splitlines() if "FAILED shard" in line}
+    rc, stdout, stderr = _build(wf, out, capfd)
+    assert rc == 1, (rc, stdout[-2000:], stderr[-2000:])
+    assert "Traceback" not in stdout + stderr
+    failed = {line.split("FAILED shard ")[1].split(":")[0]: line for line in stdout.splitlines() if "FAILED shard" in line}
     for sname, text in expect.items():
         line = failed.get(f"{sname}-0000")
         assert line is not None, f"no FAILED line for {sname} ({text})"
@@ -157,22 +158,23 @@ def test_build_records_every_bad_source_and_builds_the_rest(corpus, tmp_path: Pa
     print(f"{len(expect)} bad sources recorded as failed; good shard built")
 
 
-def test_build_records_a_missing_source_file(tmp_path: Path) -> None:
+@pytest.mark.e2e
+def test_build_records_a_missing_source_file(tmp_path: Path, capfd) -> None:
     wf = tmp_path / "missing.yaml"
     wf.write_text("name: missing\nseed: 2\nsources:\n  - kind: pcd\n    name: gone\n    path: nowhere/map.pcd\n"
                   "  - kind: random\n    name: good\n    n_tiles: 1\nqueries:\n  per_tile: 2\n")
     out = tmp_path / "ds"
-    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "build", str(wf), "--out", str(out), "--workers", "1"],
-                       cwd=REPO, capture_output=True, text=True, timeout=300)
-    assert r.returncode == 1 and "Traceback" not in r.stderr
+    rc, stdout, stderr = _build(wf, out, capfd)
+    assert rc == 1 and "Traceback" not in stderr
     assert any("FAILED shard gone-0000" in line and "nowhere/map.pcd" in line and "not found" in line
-               for line in r.stdout.splitlines()), r.stdout
+               for line in stdout.splitlines()), stdout
     m = Manifest.load(out)
     assert [s["id"] for s in m.shards] == ["good-0000"] and {f["source"] for f in m.failed} == {"gone"}  # one record per failed shard
     assert validate_dataset(out) == []
 
 
-def test_build_with_no_usable_map_exits_1_and_says_why_once_per_source(tmp_path: Path) -> None:
+@pytest.mark.e2e
+def test_build_with_no_usable_map_exits_1_and_says_why_once_per_source(tmp_path: Path, capfd) -> None:
     """Maps a user can get wrong: a room smaller than the tile, a map in millimetres, an unreadable file; two
     shards each. The build exits 1 with 0 samples, each source's reason (with the numbers) and warning once."""
     rng = np.random.default_rng(0)
@@ -188,11 +190,9 @@ def test_build_with_no_usable_map_exits_1_and_says_why_once_per_source(tmp_path:
                   "  - {kind: pcd, name: mm, path: forest_mm.xyz, n_tiles: 4}\n"
                   "  - {kind: pcd, name: broken, path: broken.pcd, n_tiles: 4}\n"
                   "tile:\n  max_attempts: 2\nshards:\n  tiles_per_shard: 2\nqueries:\n  per_tile: 2\n")
-    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "build", str(wf), "--out", str(tmp_path / "ds"), "--workers", "1"],
-                       cwd=REPO, capture_output=True, text=True, timeout=300)
-    out = r.stdout
-    assert r.returncode == 1, (r.returncode, out, r.stderr)
-    assert "Traceback" not in out + r.stderr
+    rc, out, stderr = _build(wf, tmp_path / "ds", capfd)
+    assert rc == 1, (rc, out, stderr)
+    assert "Traceback" not in out + stderr
     assert "the dataset has 0 samples:" in out, out
     room_line = [line for line in out.splitlines() if line.startswith("  source room:")]
     assert len(room_line) == 1 and "map_smaller_than_tile" in room_line[0] and "8 x 6" in room_line[0] \
@@ -203,5 +203,5 @@ def test_build_with_no_usable_map_exits_1_and_says_why_once_per_source(tmp_path:
     assert len(mm_line) == 1 and "min_points 500" in mm_line[0], out
     failed = [line for line in out.splitlines() if "FAILED shard broken" in line]
     assert len(failed) == 1 and "broken.pcd" in failed[0] and "(and 1 more shards of source broken)" in failed[0], out
-    assert sum("broken.pcd" in line for line in r.stderr.splitlines()) <= 1, r.stderr  # logged once, not per shard
+    assert sum("broken.pcd" in line for line in stderr.splitlines()) <= 1, stderr  # logged once, not per shard
     assert validate_dataset(tmp_path / "ds") == []

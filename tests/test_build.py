@@ -11,10 +11,11 @@ import h5py
 import numpy as np
 import pytest
 
+from helpers import assert_same_samples, samples_by_shard
+from make_fixtures import write_m3ed_like_pcd
 from pipeline.cli import main
 
-sys.path.insert(0, str(Path(__file__).resolve().parent / "fixtures"))
-from make_fixtures import write_m3ed_like_pcd  # noqa: E402
+pytestmark = pytest.mark.e2e
 
 WORKFLOW = """\
 name: t
@@ -44,22 +45,6 @@ def workspace(tmp_path_factory) -> Path:
 
 def build(ws: Path, out: str, *extra: str) -> int:
     return main(["build", str(ws / "wf.yaml"), "--out", str(ws / out), "--quiet", *extra])
-
-
-def samples_by_shard(folder: Path) -> dict[str, dict[str, np.ndarray]]:
-    manifest = json.loads((folder / "manifest.json").read_text())
-    out = {}
-    for entry in manifest["shards"]:
-        with h5py.File(folder / entry["path"], "r") as f:
-            out[entry["id"]] = {k: f["samples"][k][()] for k in f["samples"]}
-    return out
-
-
-def assert_same_samples(a: dict, b: dict, keys: tuple[str, ...] | None = None) -> None:
-    assert a.keys() == b.keys()
-    for shard in a:
-        for k in keys or a[shard].keys():
-            assert a[shard][k].tobytes() == b[shard][k].tobytes(), f"{shard}/{k}"
 
 
 @pytest.fixture(scope="module")

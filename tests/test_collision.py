@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+import maps
 from pipeline.collision import CollisionModel
-from tests import maps
 
 RES = 0.1
 R = 0.3

@@ -13,6 +13,7 @@ import pytest
 from scipy.optimize import minimize
 from scipy.spatial import cKDTree
 
+import maps
 from pipeline import polytope as P
 from pipeline.collision import CollisionModel
 from pipeline.config import CorridorConfig, PathConfig, QueryConfig, TileConfig
@@ -21,7 +22,6 @@ from pipeline.paths import plan_path
 from pipeline.queries import sample_queries
 from pipeline.records import Corridor
 from pipeline.rng import stream
-from tests import maps
 
 SIZE = np.array(TileConfig().size)
 RS = TileConfig().safety_radius

@@ -238,6 +238,7 @@ def test_open_shards_are_bounded(many: Path) -> None:
     assert _open_fds() == base
 
 
+@pytest.mark.e2e  # a DataLoader with worker processes, in a subprocess under a file limit
 def test_dataloader_reads_any_number_of_shards_under_a_low_file_limit(many: Path) -> None:
     """300 shards through DataLoader(num_workers=2) with RLIMIT_NOFILE 256 (unbounded: 600 descriptors a
     worker, and the workers hang or fail): the epoch completes and sees every sample once."""

@@ -8,49 +8,25 @@ a dataset is refused as --out, unlisted files in shards/ are left alone and repo
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import os
 import shutil
-import sys
 from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 
-from pipeline.cli import main
+from helpers import build_dataset, random_workflow
+from helpers import cli as run  # the real CLI entry point in-process: (exit code, stdout, stderr)
 
-sys.path.insert(0, str(Path(__file__).resolve().parent / "fixtures"))
-
-WORKFLOW = """\
-name: safety
-seed: 3
-sources:
-  - kind: random
-    name: sim
-    n_tiles: 2
-queries:
-  per_tile: 2
-shards:
-  tiles_per_shard: 1
-"""
-
-
-def run(*argv: str) -> tuple[int, str, str]:
-    """The real CLI entry point in-process: (exit code, stdout, stderr)."""
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = main(list(argv))
-    return rc, out.getvalue(), err.getvalue()
+pytestmark = pytest.mark.e2e
+WORKFLOW = random_workflow("safety", seed=3, n_tiles=2, per_tile=2)
 
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("safety")
-    (root / "wf.yaml").write_text(WORKFLOW)
-    rc, _, err = run("build", str(root / "wf.yaml"), "--out", str(root / "ds"), "--workers", "1", "--quiet")
-    assert rc == 0, err
+    build_dataset(root, WORKFLOW)  # root/wf.yaml built into root/ds
     return root
 
 

@@ -9,15 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).parent))
-
-import corridor_cases as cc  # noqa: E402
-from pipeline import labels as L  # noqa: E402
-from pipeline.config import LabelConfig  # noqa: E402
-from pipeline.minco import control_energy, minco_coeffs  # noqa: E402
-from pipeline.records import Label  # noqa: E402
-from pipeline.trajopt import make_problem, optimize  # noqa: E402
-from pipeline.verify import verify_trajectory  # noqa: E402
+import corridor_cases as cc
+from pipeline import labels as L
+from pipeline.config import LabelConfig
+from pipeline.minco import control_energy, minco_coeffs
+from pipeline.records import Label
+from pipeline.trajopt import make_problem, optimize
+from pipeline.verify import verify_trajectory
 
 CFG = LabelConfig()
 SNAP = replace(LabelConfig(), order="snap")
@@ -209,6 +207,7 @@ print(labels, *cache_counts())
 """
 
 
+@pytest.mark.e2e
 def test_warm_up_leaves_nothing_to_compile_for_a_first_build():
     """After `python -m pipeline.warmup` (what make runs after installing), a new process running every stage
     on another tile loads all kernels from numba's cache and compiles none (a cold first build compiled ~30 s)."""

@@ -2,18 +2,14 @@
 
 from __future__ import annotations
 
-import sys
 from math import factorial
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).parent))
-
-import corridor_cases as cc  # noqa: E402
-from pipeline import minco  # noqa: E402
-from pipeline.trajopt import evaluate, make_problem, pack  # noqa: E402
+import corridor_cases as cc
+from pipeline import minco
+from pipeline.trajopt import evaluate, make_problem, pack
 
 
 def _random_problem(rng: np.random.Generator, kappa: int, M: int):

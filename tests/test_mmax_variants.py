@@ -9,11 +9,13 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+import pytest
 
 from pipeline.cli import main
 from pipeline.workflow import load_workflow
 from storage import ShardDataset
 
+pytestmark = pytest.mark.e2e
 REPO = Path(__file__).resolve().parent.parent
 CLUTTERED = """
 name: m{M}

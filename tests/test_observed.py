@@ -11,21 +11,18 @@ import dataclasses
 import json
 import os
 import shutil
-import sys
 from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
 
+import make_fixtures as fx
 from pipeline import observed as obs
 from pipeline.cli import main
 from pipeline.collision import CollisionModel
 from pipeline.config import SourceConfig
 from pipeline.sources import SourceError, load_source, source_content_hash
-
-sys.path.insert(0, str(Path(__file__).resolve().parent / "fixtures"))
-import make_fixtures as fx  # noqa: E402
 
 RES = 0.1  # the default collision grid, one voxel of tolerance
 
@@ -282,6 +279,7 @@ def _assert_observed(scene, pts_world: np.ndarray, what: str) -> None:
     assert ok.all(), f"{what}: {int((~ok).sum())} of {len(ok)} points farther than a voxel from observed space, e.g. {pts_world[~ok][:3]}"
 
 
+@pytest.mark.e2e
 @pytest.mark.parametrize("map_name, n_tiles, per_tile", [("download", 2, 6), ("build", 1, 6)])
 def test_cli_build_from_published_layout_keeps_every_sample_in_observed_space(tmp_path, map_name, n_tiles, per_tile):
     paths = fx.write_m3ed_sequence(str(tmp_path), map_name=map_name)

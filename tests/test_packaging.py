@@ -59,6 +59,22 @@ def test_ci_runs_the_readme_test_command():
     assert "make demo" in readme and "make test" in readme
 
 
+def test_ci_lints_before_it_tests_with_pinned_linters():
+    """`.ci/run` runs `make lint` (ruff, mypy, import-linter, pinned in the test extra) before `make test`, so
+    a style error, a type error in the core or kernels, or an import across the layers fails CI."""
+    run = [line.strip() for line in (REPO / ".ci" / "run").read_text().splitlines()]
+    assert "make lint" in run and run.index("make lint") < run.index("make test"), run
+    makefile = (REPO / "Makefile").read_text()
+    lint = makefile.split("\nlint:", 1)[1].split("\n\n", 1)[0]
+    assert all(tool in lint for tool in ("ruff check", "mypy", "lint-imports")), lint
+    pyproject = tomllib.loads((REPO / "pyproject.toml").read_text())
+    test_extra = _pins(pyproject["project"]["optional-dependencies"]["test"])
+    assert {"ruff", "mypy", "import-linter", "pytest"} <= set(test_extra), test_extra
+    pytest_ini = pyproject["tool"]["pytest"]["ini_options"]
+    assert "--strict-markers" in pytest_ini["addopts"] and any(m.startswith("e2e:") for m in pytest_ini["markers"])
+    assert re.search(r'test-fast:.*\n\t.*pytest -m "not e2e"', makefile), "make test-fast runs all but e2e"
+
+
 # ---------------------------------------------------------------------------------------------
 # the wheel, installed outside the source tree into a venv holding only the base requirements
 
@@ -98,6 +114,7 @@ def base_env(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     return {"top": top, "wheel": wheel, "python": python, "allocgen": venv / "bin" / "allocgen"}
 
 
+@pytest.mark.e2e
 def test_wheel_ships_the_schemas_and_declares_only_the_base(base_env: dict[str, Path]) -> None:
     with zipfile.ZipFile(base_env["wheel"]) as z:
         names = set(z.namelist())
@@ -111,8 +128,8 @@ def test_wheel_ships_the_schemas_and_declares_only_the_base(base_env: dict[str, 
     assert r.returncode == 0, r.stdout + r.stderr
 
 
+@pytest.mark.e2e
 def test_base_install_validates_and_reads_outside_the_source_tree(base_env: dict[str, Path], tmp_path: Path) -> None:
-    sys.path.insert(0, str(REPO / "tests"))
     from synthetic import make_dataset
 
     folder = tmp_path / "ds"
@@ -138,6 +155,7 @@ print("read", len(ds))
     assert r.returncode == 0 and "read 24" in r.stdout, r.stdout + r.stderr
 
 
+@pytest.mark.e2e
 def test_build_without_the_build_extra_says_what_to_install(base_env: dict[str, Path], tmp_path: Path) -> None:
     for command in (["build", str(REPO / "workflows" / "demo.yaml"), "--out", str(tmp_path / "x")],
                     ["report", str(tmp_path)]):

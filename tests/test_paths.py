@@ -13,13 +13,13 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+import maps
 from pipeline.collision import CollisionModel
 from pipeline.config import PathConfig, QueryConfig
 from pipeline.paths import CheckCounter, densify, path_free, plan_path, shortcut
 from pipeline.queries import sample_queries
 from pipeline.records import Query
 from pipeline.rng import stream
-from tests import maps
 
 SIZE = (12.5, 12.5, 5.0)
 RES, R = 0.1, 0.3

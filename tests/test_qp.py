@@ -2,20 +2,15 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-sys.path.insert(0, str(Path(__file__).parent))
-
-import corridor_cases as cc  # noqa: E402
-from pipeline import labels as L  # noqa: E402
-from pipeline.config import LabelConfig  # noqa: E402
-from pipeline.qp import fixed_time_qp  # noqa: E402
-from pipeline.records import Label  # noqa: E402
+import corridor_cases as cc
+from pipeline import labels as L
+from pipeline.config import LabelConfig
+from pipeline.qp import fixed_time_qp
+from pipeline.records import Label
 
 P = np.polynomial.polynomial
 JERK = LabelConfig()

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
+import maps
 from pipeline.collision import CollisionModel
 from pipeline.config import QueryConfig
 from pipeline.queries import sample_queries
 from pipeline.rng import stream
-from tests import maps
 
 SIZE = (12.5, 12.5, 5.0)
 V_MAX, A_MAX = 4.0, 6.0

@@ -13,36 +13,21 @@ import matplotlib.image as mpimg
 import numpy as np
 import pytest
 
+from helpers import build_dataset, random_workflow
 from pipeline.cli import main
 from pipeline.report import FIGURES, evaluate_trajectory, load_sample, polytope_mesh
 from storage.dataset import ShardDataset, split_by_tile
 from storage.manifest import Manifest
 from storage.shard import read_shard
 
+pytestmark = pytest.mark.e2e
 # max_segments 2 makes the corridor stage reject some queries, so reject counting is exercised
-WORKFLOW = """name: tiny
-seed: 3
-sources:
-  - kind: random
-    name: sim
-    n_tiles: 2
-queries:
-  per_tile: 4
-corridor:
-  max_segments: 2
-shards:
-  tiles_per_shard: 1
-"""
+WORKFLOW = random_workflow("tiny", seed=3, n_tiles=2, per_tile=4, corridor={"max_segments": 2})
 
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("report")
-    wf = root / "tiny.yaml"
-    wf.write_text(WORKFLOW)
-    out = root / "ds"
-    assert main(["build", str(wf), "--out", str(out), "--workers", "1", "--quiet"]) == 0
-    return out
+    return build_dataset(tmp_path_factory.mktemp("report"), WORKFLOW)
 
 
 @pytest.fixture(scope="module")

@@ -297,6 +297,7 @@ DAMAGES: dict[str, Callable[[Path], str]] = {
 MANIFEST_LINE = {"duplicate_id"}
 
 
+@pytest.mark.e2e
 @pytest.mark.parametrize("kind", sorted(DAMAGES))
 def test_validate_reports_the_damage(ds: Path, kind: str) -> None:
     rc, lines, _ = _validate(ds)
@@ -340,6 +341,7 @@ def test_reader_refuses_the_damage(ds: Path, kind: str, verify: str | None) -> N
     assert "\n" not in msg and len(msg) <= MAX_LINE + 200, msg[:500]
 
 
+@pytest.mark.e2e
 def test_validate_and_reader_accept_the_clean_folder(ds: Path) -> None:
     """The control for the kinds above."""
     assert _validate(ds)[0] == 0
@@ -376,6 +378,7 @@ def _manifest_with(ds: Path, edit: Callable[[dict], None]) -> None:
     _manifest_text(ds, json.dumps(d))
 
 
+@pytest.mark.e2e
 @pytest.mark.parametrize("case,phrase", [
     ("no_path", "manifest.json: shards/1: 'path' is a required property"),
     ("shards_not_list", "manifest.json: shards: 7 is not of type 'array'"),

@@ -6,17 +6,15 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
-import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "fixtures"))
-import make_fixtures as fx  # noqa: E402
-
-from pipeline.config import SourceConfig  # noqa: E402
-from pipeline.sources import SourceError, infer_environment, load_source, source_content_hash  # noqa: E402
+import make_fixtures as fx
+from pipeline.config import SourceConfig
+from pipeline.sources import SourceError, infer_environment, load_source, source_content_hash
 
 N_POINTS = 120_000
 
@@ -42,7 +40,7 @@ def _world(cloud) -> np.ndarray:
     return cloud.points.astype(np.float64) + getattr(cloud, "offset", np.zeros(3))
 
 
-def _load(kind: str, path: str, **options) -> "object":
+def _load(kind: str, path: str, **options) -> object:
     return load_source(SourceConfig(kind=kind, name="s", path=path, options=options), "/")
 
 
@@ -140,7 +138,7 @@ def test_content_hash(files, tmp_path):
     r2 = source_content_hash(SourceConfig(kind="random", name="r", options={"pillars": [1, 3], "density": 50}), ".")
     assert r1 == r2 and r1.startswith("random:")
     copy = tmp_path / "c.xyz"
-    copy.write_bytes(open(files["xyz"], "rb").read() + b"1 2 3\n")
+    copy.write_bytes(Path(files["xyz"]).read_bytes() + b"1 2 3\n")
     assert source_content_hash(SourceConfig(kind="pcd", name="s", path=str(copy)), "/") != source_content_hash(cfg, base)
 
 

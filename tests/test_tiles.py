@@ -3,20 +3,16 @@
 from __future__ import annotations
 
 import dataclasses
-import os
-import sys
 
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "fixtures"))
-import make_fixtures as fx  # noqa: E402
-
-from pipeline.config import SourceConfig, TileConfig  # noqa: E402
-from pipeline.sources import MapCloud, load_source  # noqa: E402
-from pipeline.collision import voxel_downsample  # noqa: E402
-from pipeline.tiles import free_space_reason, make_tiles, map_tile_warnings, reason_code  # noqa: E402
+import make_fixtures as fx
+from pipeline.collision import voxel_downsample
+from pipeline.config import SourceConfig, TileConfig
+from pipeline.sources import MapCloud, load_source
+from pipeline.tiles import free_space_reason, make_tiles, map_tile_warnings, reason_code
 
 TC = TileConfig()
 HALF = np.asarray(TC.size) / 2

@@ -15,6 +15,7 @@ import torch
 from storage import ShardDataset, collate_batch, split_by_tile
 from synthetic import make_dataset
 
+pytestmark = pytest.mark.e2e
 REPO = Path(__file__).resolve().parent.parent
 SCRIPT = REPO / "examples" / "train_allocnet.py"
 

@@ -168,6 +168,7 @@ def _cli(*argv: str) -> tuple[int, str]:
     return rc, err.getvalue()
 
 
+@pytest.mark.e2e
 @pytest.mark.parametrize("name", sorted(HOSTILE))
 def test_hostile_yaml_is_one_line_exit_2(tmp_path, name):
     """A 9-level alias bomb made `plan` hang with RSS growing; recursion and deep nesting gave RecursionError, exit 1."""
@@ -183,6 +184,7 @@ def test_hostile_yaml_is_one_line_exit_2(tmp_path, name):
     assert not (tmp_path / "d").exists()
 
 
+@pytest.mark.e2e
 @pytest.mark.parametrize("value,phrase", [("&a [*a]", "recursive YAML alias"), ("[" * 3000 + "]" * 3000, "nested too deeply")])
 def test_hostile_set_value_is_one_line_exit_2(tmp_path, value, phrase):
     rc, err = _cli("plan", str(write(tmp_path, MINIMAL)), "--set", f"label.w_t={value}")
@@ -208,6 +210,7 @@ def test_unnamed_source_gets_a_valid_name_from_its_file(tmp_path, stem, name):
     assert re.match(r"^[A-Za-z0-9_.-]+$", f"{name}-0000")
 
 
+@pytest.mark.e2e
 def test_unnamed_source_without_a_usable_stem_is_refused(tmp_path):
     path = write(tmp_path, "name: t\nseed: 1\nsources:\n  - kind: random\n  - kind: pcd\n    path: \"(((.pcd\"\n")
     rc, err = _cli("plan", str(path))

@@ -1,0 +1,51 @@
+"""Suite-wide test setup.
+
+Helper modules are imported by plain name (`helpers`, `synthetic`, `maps`, `corridor_cases`, `make_fixtures`,
+`make_bad_inputs`): pyproject's pytest `pythonpath` puts their folders on sys.path, so no test edits sys.path.
+
+Tiers: tests marked `e2e` run a build, the CLI or a Dask cluster end to end; `make test-fast` runs the rest
+(the math and units tier, `-m "not e2e"`), `make test` runs everything.
+
+`--cpu-durations=N` lists the N tests that used the most CPU time (this process and the child processes it
+waited for: CLI builds and their Dask workers), a figure that, unlike `--durations`, does not depend on what
+else the machine runs.
+"""
+
+from __future__ import annotations
+
+import resource
+
+import pytest
+
+_cpu: dict[str, float] = {}
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption("--cpu-durations", type=int, default=None, metavar="N",
+                     help="list the N tests that used the most CPU seconds (with their child processes)")
+
+
+def _cpu_seconds() -> float:
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None):
+    """CPU seconds of a test's setup, call and teardown (a module fixture counts toward its first test)."""
+    if item.config.getoption("cpu_durations") is None:
+        yield
+        return
+    t0 = _cpu_seconds()
+    yield
+    _cpu[item.nodeid] = _cpu_seconds() - t0
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus: int, config: pytest.Config) -> None:
+    n = config.getoption("cpu_durations")
+    if n is None or not _cpu:
+        return
+    terminalreporter.section(f"CPU seconds of the {n} costliest tests (with child processes)")
+    for nodeid, secs in sorted(_cpu.items(), key=lambda kv: -kv[1])[:n]:
+        terminalreporter.write_line(f"{secs:8.2f}s  {nodeid}")
+    terminalreporter.write_line(f"{sum(_cpu.values()):8.2f}s  in all {len(_cpu)} tests")
