@@ -6,7 +6,9 @@ admits only its own build (per-build TLS); a TLS scheduler is reachable through 
 A kill at every write point (ALLOCGEN_FAULT_AT) of a relabel and of a fresh build leaves a valid folder;
 `validate` and the reader during a relabel see one generation; SIGTERM stops a build like Ctrl-C.
 
-Every build runs the real CLI in a subprocess on a real LocalCluster; one reference build is shared.
+Every build runs the real CLI in a subprocess on a real LocalCluster. Two reference builds are shared: `small`
+(2 tiles, 2 shards; what most tests kill and compare against, since a kill's outcome does not depend on the
+dataset's size) and `reference` (4 shards, for the tests that need shards in flight on two workers).
 """
 
 from __future__ import annotations
@@ -14,7 +16,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import fcntl
-import io
 import json
 import os
 import resource
@@ -32,8 +33,8 @@ import numpy as np
 import psutil
 import pytest
 
+from helpers import assert_same_samples, cli, samples_by_shard
 from pipeline.build import FolderLock
-from pipeline.cli import main as cli_main
 from storage.manifest import Manifest
 from storage.shard import sha256_file
 from storage.validate import validate_dataset
@@ -54,11 +55,11 @@ shards:
   tiles_per_shard: 1
 """
 N_SHARDS = 4
+SMALL_WF = WORKFLOW.replace("n_tiles: 4", "n_tiles: 2").replace("per_tile: 3", "per_tile: 2")
+N_SMALL = 2
 N_KILLS = 4  # random moments; every write point is also killed deterministically below
 KILL_SEED = 20240613
-# Fields allowed to differ slightly between identical builds (none: OSQP's rho adaptation is on a fixed
-# iteration interval, not on measured setup time, so even qp_effort is byte-identical).
-TIMING_DEPENDENT: set[str] = set()
+RELABEL = ["--set", "label.w_t=25"]
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -106,33 +107,25 @@ def _intruder_outcomes(address: str, kinds: list[str]) -> dict[str, str]:
 
 def _validate(folder: Path) -> tuple[int, str]:
     """`allocgen validate FOLDER` through the real CLI entry point (in-process: no interpreter start)."""
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = cli_main(["validate", str(folder)])
-    return rc, out.getvalue() + err.getvalue()
+    r = cli("validate", folder)
+    return r.rc, r.out + r.err
 
 
-def samples_by_shard(folder: Path) -> dict[str, dict[str, np.ndarray]]:
-    """/samples arrays of every listed shard, keyed by shard id (file names carry a random suffix)."""
-    out = {}
-    for e in Manifest.load(folder).shards:
-        with h5py.File(folder / e["path"], "r") as f:
-            out[e["id"]] = {k: v[()] for k, v in f["samples"].items()}
-    return out
-
-
-def assert_same_samples(got: dict, want: dict, only: set[str] | None = None) -> None:
-    ids = set(want) if only is None else only
-    assert set(got) == ids, (sorted(got), sorted(ids))
-    for sid in ids:
-        assert set(got[sid]) == set(want[sid]), sid
-        for name, a in want[sid].items():
-            b = got[sid][name]
-            assert a.dtype == b.dtype and a.shape == b.shape, (sid, name)
-            if name in TIMING_DEPENDENT:
-                np.testing.assert_allclose(b, a, rtol=1e-3, err_msg=f"{sid} /samples/{name}")
-                continue
-            assert a.tobytes() == b.tobytes(), f"{sid} /samples/{name} differs"
+def _run_pairs(jobs: list[tuple[list[str], dict[str, str] | None]], timeout: float = 180) -> list[tuple[int, str]]:
+    """Run the commands two at a time (each its own session, so a fault point can kill its whole group; the
+    machine has two cores and a build alone keeps about one busy): [(exit code, stderr)] in order."""
+    results: list[tuple[int, str]] = []
+    for i in range(0, len(jobs), 2):
+        procs = [subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                  start_new_session=True) for cmd, env in jobs[i:i + 2]]
+        for p in procs:
+            try:
+                _, err = p.communicate(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                _, err = p.communicate()
+            results.append((p.returncode, err))
+    return results
 
 
 def _tree(pid: int) -> list[psutil.Process]:
@@ -151,6 +144,10 @@ def _reap(procs: list[psutil.Process], timeout: float = 15.0) -> list[int]:
     return [p.pid for p in alive]
 
 
+def _steps(trace: Path) -> list[str]:
+    return [line.split()[1] for line in trace.read_text().splitlines()]
+
+
 @pytest.fixture(scope="module")
 def wf(tmp_path_factory: pytest.TempPathFactory) -> Path:
     p = tmp_path_factory.mktemp("wf") / "faults.yaml"
@@ -160,14 +157,35 @@ def wf(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def reference(wf: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
-    """One uninterrupted build: its folder, samples and duration (the kill moments are drawn across it)."""
+    """One uninterrupted 4-shard build: its folder and samples."""
     out = tmp_path_factory.mktemp("ref") / "ds"
-    t0 = time.monotonic()
     r = _run(_build_cmd(wf, out))
-    duration = time.monotonic() - t0
     assert r.returncode == 0, r.stderr
     assert len(Manifest.load(out).shards) == N_SHARDS
-    return {"folder": out, "samples": samples_by_shard(out), "duration": duration}
+    return {"folder": out, "samples": samples_by_shard(out)}
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """An uninterrupted 2-shard build and its clean relabel (RELABEL): workflow, folder, samples before and after
+    the relabel, the build's duration (kill moments are drawn across it) and the write points each passed
+    (ALLOCGEN_FAULT_TRACE)."""
+    root = tmp_path_factory.mktemp("small")
+    wf = root / "wf.yaml"
+    wf.write_text(SMALL_WF)
+    base = root / "base"
+    t0 = time.monotonic()
+    r = _run(_build_cmd(wf, base), env={**os.environ, "ALLOCGEN_FAULT_TRACE": str(root / "trace-build")})
+    duration = time.monotonic() - t0
+    assert r.returncode == 0, r.stderr
+    assert len(Manifest.load(base).shards) == N_SMALL
+    relabelled = root / "relabelled"
+    shutil.copytree(base, relabelled)
+    r = _run(_build_cmd(wf, relabelled) + RELABEL, env={**os.environ, "ALLOCGEN_FAULT_TRACE": str(root / "trace-relabel")})
+    assert r.returncode == 0, r.stderr
+    return {"wf": wf, "folder": base, "samples": samples_by_shard(base), "new": samples_by_shard(relabelled),
+            "duration": duration, "build_steps": _steps(root / "trace-build"),
+            "relabel_steps": _steps(root / "trace-relabel")}
 
 
 # ----------------------------------------------------------------------------- driver SIGKILL
@@ -180,15 +198,17 @@ def _check_after_kill(out: Path, reference: dict, what: str) -> int:
     rc, text = _validate(out)
     assert rc == 0, f"{what}: {text}"
     listed = samples_by_shard(out)
-    assert len(listed) <= N_SHARDS
+    assert len(listed) <= len(reference["samples"])
     assert_same_samples(listed, reference["samples"], only=set(listed))
     return len(listed)
 
 
-def test_driver_sigkill_at_random_moments(wf: Path, reference: dict, tmp_path: Path) -> None:
+@pytest.mark.e2e
+def test_driver_sigkill_at_random_moments(small: dict, tmp_path: Path) -> None:
     """SIGKILL of `allocgen build` at N_KILLS seeded random moments of its duration: the folder validates right
     after each kill (its shards equal the reference's), no worker outlives the driver, and a rerun completes
     with /samples byte-identical to the uninterrupted build. Two trials run side by side to halve the time."""
+    wf, reference = small["wf"], small
     rng = np.random.default_rng(KILL_SEED)
     delays = rng.uniform(0.05, 0.95, N_KILLS) * reference["duration"]
     listed_at_kill: list[int] = []
@@ -197,7 +217,7 @@ def test_driver_sigkill_at_random_moments(wf: Path, reference: dict, tmp_path: P
         t0 = time.monotonic()
         procs = {i: subprocess.Popen(_build_cmd(wf, out), cwd=REPO, stdout=subprocess.DEVNULL,
                                      stderr=subprocess.DEVNULL) for i, _, out in trials}
-        for i, delay, out in sorted(trials, key=lambda t: t[1]):
+        for i, delay, _out in sorted(trials, key=lambda t: t[1]):
             time.sleep(max(0.0, t0 + delay - time.monotonic()))
             children = _tree(procs[i].pid)
             procs[i].send_signal(signal.SIGKILL)
@@ -218,9 +238,10 @@ def test_driver_sigkill_at_random_moments(wf: Path, reference: dict, tmp_path: P
           f"shards listed at kill (-1: no manifest yet): {listed_at_kill}")
 
 
-def test_folder_without_manifest_is_never_left(wf: Path, tmp_path: Path) -> None:
+@pytest.mark.e2e
+def test_folder_without_manifest_is_never_left(small: dict, tmp_path: Path) -> None:
     out = tmp_path / "until"
-    r = _run(_build_cmd(wf, out) + ["--until", "tiles"])
+    r = _run(_build_cmd(small["wf"], out) + ["--until", "tiles"])
     assert r.returncode == 0, r.stderr
     assert not out.exists() or _validate(out)[0] == 0
 
@@ -244,6 +265,7 @@ def _cmdline(p: psutil.Process) -> str:
         return ""
 
 
+@pytest.mark.e2e
 def test_worker_sigkill_mid_shard_loses_nothing(wf: Path, reference: dict, tmp_path: Path) -> None:
     """SIGKILL of a Dask worker while it computes a shard: the build completes (the task is rerun), every
     sample is there once, identical to the reference; and every socket of the build listens on loopback."""
@@ -281,7 +303,9 @@ def _fsize_limit(nbytes: int) -> Callable[[], None]:
     return apply
 
 
-def test_disk_full_is_a_clear_error_and_the_next_run_completes(wf: Path, reference: dict, tmp_path: Path) -> None:
+@pytest.mark.e2e
+def test_disk_full_is_a_clear_error_and_the_next_run_completes(small: dict, tmp_path: Path) -> None:
+    wf, reference = small["wf"], small
     out = tmp_path / "full"
     smallest = min(e["bytes"] for e in Manifest.load(reference["folder"]).shards)
     r = _run(_build_cmd(wf, out), preexec_fn=_fsize_limit(smallest // 2))
@@ -302,18 +326,24 @@ def test_disk_full_is_a_clear_error_and_the_next_run_completes(wf: Path, referen
 
 # ----------------------------------------------------------------------------- concurrency
 
-def test_second_build_is_refused_while_one_runs(wf: Path, tmp_path: Path) -> None:
-    out = tmp_path / "busy"
+@pytest.mark.e2e
+def test_second_build_is_refused_while_one_runs(small: dict, tmp_path: Path) -> None:
+    """A second `allocgen build` of a folder a running build holds (here the real CLI in-process, so it asks while
+    the first surely runs) exits 2 with one line naming the folder and the holder's pid."""
+    wf, out = small["wf"], tmp_path / "busy"
     first = subprocess.Popen(_build_cmd(wf, out), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    lock = out / ".lock"
     deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and not ((out / ".lock").exists() and (out / ".lock").read_text().strip() == str(first.pid)):
+    while time.monotonic() < deadline and not (lock.exists() and lock.read_text().strip() == str(first.pid)):
         time.sleep(0.02)
-    second = _run(_build_cmd(wf, out))
-    assert second.returncode == 2, second
-    lines = second.stderr.strip().splitlines()
-    assert len(lines) == 1 and str(out) in lines[0] and "in use by another build" in lines[0] and str(first.pid) in lines[0]
+    second = cli(*_build_cmd(wf, out)[3:])
+    assert second.rc == 2, second
+    lines = second.err.strip().splitlines()
+    assert len(lines) == 1 and str(out) in lines[0] and "in use by another build" in lines[0], lines
+    assert str(first.pid) in lines[0], lines
+    assert first.poll() is None, "the first build ended before the second asked"
     assert first.wait(timeout=120) == 0, first.stderr.read()
-    assert _validate(out)[0] == 0 and len(Manifest.load(out).shards) == N_SHARDS
+    assert _validate(out)[0] == 0 and len(Manifest.load(out).shards) == N_SMALL
 
 
 def test_stale_lock_of_a_killed_build_is_taken_over(tmp_path: Path) -> None:
@@ -326,18 +356,15 @@ def test_stale_lock_of_a_killed_build_is_taken_over(tmp_path: Path) -> None:
     assert holder.stdout.readline().strip() == "locked"
     from pipeline.workflow import ConfigError
 
-    with pytest.raises(ConfigError, match=f"in use by another build \\(pid {holder.pid}\\)"):
-        with FolderLock(folder):
-            pass
+    with pytest.raises(ConfigError, match=f"in use by another build \\(pid {holder.pid}\\)"), FolderLock(folder):
+        pass
     holder.send_signal(signal.SIGKILL)
     holder.wait(timeout=10)
     assert (folder / ".lock").read_text().strip() == str(holder.pid)  # the stale file stays; its flock died
     with FolderLock(folder):
         assert (folder / ".lock").read_text().strip() == str(os.getpid())
-        fh = open(folder / ".lock")
-        with pytest.raises(BlockingIOError):
+        with open(folder / ".lock") as fh, pytest.raises(BlockingIOError):
             fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        fh.close()
 
 
 # ----------------------------------------------------------------------------- validate: every damage kind, every size
@@ -574,6 +601,7 @@ DAMAGES: dict[str, Callable[[Path], str]] = {
 }
 
 
+@pytest.mark.e2e
 @pytest.mark.parametrize("size", sorted(SIZES))
 @pytest.mark.parametrize("kind", sorted(DAMAGES))
 def test_validate_catches_damage_at_every_size(sized: dict[str, Path], tmp_path: Path, kind: str, size: str) -> None:
@@ -694,6 +722,7 @@ def test_reader_refuses_symlink_out_of_the_folder(small_ds: Path) -> None:
 PICKLE_PREFIXES = (b"\x80\x02", b"\x80\x03", b"\x80\x04", b"\x80\x05", b"cos\n", b"c__builtin__")
 
 
+@pytest.mark.e2e
 def test_stored_data_holds_nothing_pickled(reference: dict) -> None:
     folder = reference["folder"]
     text = (folder / "manifest.json").read_text(encoding="utf-8")
@@ -702,7 +731,7 @@ def test_stored_data_holds_nothing_pickled(reference: dict) -> None:
     for e in Manifest.load(folder).shards:
         with h5py.File(folder / e["path"], "r") as f:
             objects: list = []
-            f.visititems(lambda name, obj: objects.append((name, obj)))
+            f.visititems(lambda name, obj, found=objects: found.append((name, obj)))
             for obj in [f] + [o for _, o in objects]:
                 for k, v in obj.attrs.items():
                     assert isinstance(v, (str, bytes, np.ndarray, np.number, int, float)), (e["path"], k, type(v))
@@ -737,10 +766,12 @@ def _certs(folder: Path) -> tuple[Path, Path]:
     return cert, key
 
 
+@pytest.mark.e2e
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl CLI not available")
-def test_build_on_a_tls_scheduler(wf: Path, reference: dict, tmp_path: Path) -> None:
+def test_build_on_a_tls_scheduler(small: dict, tmp_path: Path) -> None:
     """A real TLS scheduler and worker (self-signed certificate): `allocgen build --scheduler tls://...
     --tls-ca-file/--tls-cert/--tls-key` builds the reference samples; a plain-TCP client is refused."""
+    wf, reference = small["wf"], small
     cert, key = _certs(tmp_path)
     tls = ["--tls-ca-file", str(cert), "--tls-cert", str(cert), "--tls-key", str(key)]
     sched_file = tmp_path / "scheduler.json"
@@ -759,7 +790,7 @@ def test_build_on_a_tls_scheduler(wf: Path, reference: dict, tmp_path: Path) -> 
         assert address.startswith("tls://127.0.0.1:")
         worker = subprocess.Popen([dask, "worker", address, "--nworkers", "1", "--nthreads", "1", "--host", "127.0.0.1",
                                    "--no-dashboard", *tls], cwd=tmp_path, env=env, stdout=subprocess.DEVNULL,
-                                  stderr=open(tmp_path / "worker.log", "w"))
+                                  stderr=open(tmp_path / "worker.log", "w"))  # noqa: SIM115 (the worker writes it until killed)
         out = tmp_path / "tls-ds"
         r = _run([PY, "-m", "pipeline.cli", "build", str(wf), "--out", str(out), "--scheduler", address, *tls])
         assert r.returncode == 0, r.stderr + (tmp_path / "worker.log").read_text()[-3000:]
@@ -778,10 +809,6 @@ def test_build_on_a_tls_scheduler(wf: Path, reference: dict, tmp_path: Path) -> 
 
 # ----------------------------------------------------------------------------- a kill at every write point
 
-FAULT_WF = WORKFLOW.replace("n_tiles: 4", "n_tiles: 2").replace("per_tile: 3", "per_tile: 2")
-FAULT_RELABEL = ["--set", "label.w_t=25"]
-
-
 def _listed_samples_match(folder: Path, *sets: dict) -> None:
     """Every listed shard holds the samples of one of the given builds (old or new labels), byte for byte."""
     for sid, got in samples_by_shard(folder).items():
@@ -794,92 +821,95 @@ def _own_files_only(folder: Path) -> None:
     assert not (folder / ".lock").exists()
 
 
-@pytest.fixture(scope="module")
-def fault_base(tmp_path_factory: pytest.TempPathFactory) -> dict:
-    """A 2-shard dataset, and its clean relabel with the write points it passed (ALLOCGEN_FAULT_TRACE)."""
-    root = tmp_path_factory.mktemp("faultbase")
-    wf = root / "wf.yaml"
-    wf.write_text(FAULT_WF)
-    base = root / "base"
-    r = _run(_build_cmd(wf, base))
-    assert r.returncode == 0, r.stderr
-    relabelled = root / "relabelled"
-    shutil.copytree(base, relabelled)
-    trace = root / "trace"
-    r = _run(_build_cmd(wf, relabelled) + FAULT_RELABEL, env={**os.environ, "ALLOCGEN_FAULT_TRACE": str(trace)})
-    assert r.returncode == 0, r.stderr
-    steps = [line.split()[1] for line in trace.read_text().splitlines()]
-    return {"wf": wf, "base": base, "old": samples_by_shard(base), "new": samples_by_shard(relabelled), "steps": steps}
+def _points(steps: list[str]) -> list[str]:
+    """`step#n` for every step of a trace (n: its occurrence), as ALLOCGEN_FAULT_AT names them."""
+    seen: Counter = Counter()
+    out = []
+    for step in steps:
+        seen[step] += 1
+        out.append(f"{step}#{seen[step]}")
+    return out
 
 
-def test_kill_at_every_write_point_of_a_relabel(fault_base: dict, tmp_path: Path) -> None:
-    """SIGKILL of the whole build (driver and workers) at every manifest replace (before and after the rename),
-    every shard write (temporary complete, renamed) and every delete of a relabel: the folder validates right
-    after each, every listed shard is an old or a new one, and a rerun ends byte-identical to a clean relabel.
+def _killed_at(points: list[str], command: Callable[[Path], list[str]], tmp_path: Path,
+               copy_from: Path | None = None) -> dict[str, Path]:
+    """The build `command(folder)` killed (SIGKILL of its whole process group) at each point, two at a time:
+    {point: its folder}."""
+    folders = {at: tmp_path / at.replace(":", "-").replace("#", "-") for at in points}
+    if copy_from is not None:
+        for out in folders.values():
+            shutil.copytree(copy_from, out)
+    results = _run_pairs([(command(out), {**os.environ, "ALLOCGEN_FAULT_AT": at}) for at, out in folders.items()])
+    for at, (rc, err) in zip(points, results):
+        assert rc == -signal.SIGKILL, (at, rc, err[-2000:])
+    return folders
+
+
+@pytest.mark.e2e
+def test_kill_at_every_write_point_of_a_relabel(small: dict, tmp_path: Path) -> None:
+    """SIGKILL of the whole build (driver and workers) at every step of a relabel's landing of a shard (the
+    manifest replace staging it, before and after the rename; the shard file written and renamed; the replace
+    listing it; the old file's delete) and of its final save: the folder validates right after each, every
+    listed shard is an old or a new one, and a rerun ends byte-identical to a clean relabel. The second shard
+    repeats the first one's steps in the same order through the same code, so its points add no step.
     `land()` used to save the manifest without the old shard and stage it in a second save: a kill between
     left `shards/...h5: not listed in manifest`."""
-    counts = Counter(fault_base["steps"])
-    assert {"json:written", "json:replaced", "h5:written", "h5:replaced", "unlink:done"} <= set(counts), counts
-    points = [f"{step}#{n}" for step in sorted(counts) for n in range(1, counts[step] + 1)]
-    for at in points:
-        out = tmp_path / at.replace(":", "-").replace("#", "-")
-        shutil.copytree(fault_base["base"], out)
-        r = _run(_build_cmd(fault_base["wf"], out) + FAULT_RELABEL, env={**os.environ, "ALLOCGEN_FAULT_AT": at},
-                 start_new_session=True)
-        assert r.returncode == -signal.SIGKILL, (at, r.returncode, r.stderr[-2000:])
+    steps = small["relabel_steps"]
+    assert {"json:written", "json:replaced", "h5:written", "h5:replaced", "unlink:done"} <= set(steps), steps
+    every = _points(steps)
+    first_shard = every[: steps.index("unlink:done") + 1]
+    points = first_shard + [p for p in every[-2:] if p not in first_shard]  # and the final save
+    assert {p.split("#")[0] for p in points} == set(steps), points
+    wf = small["wf"]
+    folders = _killed_at(points, lambda out: _build_cmd(wf, out) + RELABEL, tmp_path, copy_from=small["folder"])
+    for at, out in folders.items():
         rc, text = _validate(out)
         assert rc == 0, f"killed at {at}: {text}"
-        _listed_samples_match(out, fault_base["old"], fault_base["new"])
-        r = _run(_build_cmd(fault_base["wf"], out) + FAULT_RELABEL)
-        assert r.returncode == 0, (at, r.stderr)
+        _listed_samples_match(out, small["samples"], small["new"])
+    reruns = _run_pairs([(_build_cmd(wf, out) + RELABEL, None) for out in folders.values()])
+    for (at, out), (rc, err) in zip(folders.items(), reruns):
+        assert rc == 0, (at, err)
         assert _validate(out)[0] == 0
-        assert_same_samples(samples_by_shard(out), fault_base["new"])
+        assert_same_samples(samples_by_shard(out), small["new"])
         _own_files_only(out)
-    print(f"killed at {len(points)} write points: {points}")
+    print(f"killed at {len(points)} of the {len(every)} write points: {points}")
 
 
-def test_kill_at_every_write_point_of_a_fresh_build(fault_base: dict, tmp_path: Path) -> None:
+@pytest.mark.e2e
+def test_kill_at_every_write_point_of_a_fresh_build(small: dict, tmp_path: Path) -> None:
     """The same for the steps of a build into a new folder: it appears complete, with its manifest, or not at
     all (a hidden half-made `.NAME.new-*` folder of the killed build is removed by the next build)."""
-    trace = tmp_path / "trace"
-    r = _run(_build_cmd(fault_base["wf"], tmp_path / "traced"), env={**os.environ, "ALLOCGEN_FAULT_TRACE": str(trace)})
-    assert r.returncode == 0, r.stderr
-    steps = [line.split()[1] for line in trace.read_text().splitlines()]
+    steps = small["build_steps"]
     assert "dataset:renamed" in steps
     # The points until the first shard is staged: making the folder (its manifest written in a hidden folder,
     # which is renamed) and the first save in it; the shard steps after those are the relabel test's.
-    seen: Counter = Counter()
-    points = []
-    for step in steps[: steps.index("dataset:renamed") + 3]:
-        seen[step] += 1
-        points.append(f"{step}#{seen[step]}")
+    points = _points(steps)[: steps.index("dataset:renamed") + 3]
     assert points[:3] == ["json:written#1", "json:replaced#1", "dataset:renamed#1"], points
-    for at in points:
-        out = tmp_path / at.replace(":", "-").replace("#", "-")
-        r = _run(_build_cmd(fault_base["wf"], out), env={**os.environ, "ALLOCGEN_FAULT_AT": at}, start_new_session=True)
-        assert r.returncode == -signal.SIGKILL, (at, r.returncode, r.stderr[-2000:])
+    wf = small["wf"]
+    folders = _killed_at(points, lambda out: _build_cmd(wf, out), tmp_path)
+    for at, out in folders.items():
         if out.exists():
             rc, text = _validate(out)
             assert rc == 0, f"killed at {at}: {text}"
-            _listed_samples_match(out, fault_base["old"])
-        r = _run(_build_cmd(fault_base["wf"], out))
-        assert r.returncode == 0, (at, r.stderr)
-        assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")], "a half-made folder is left"
-        assert_same_samples(samples_by_shard(out), fault_base["old"])
+            _listed_samples_match(out, small["samples"])
+    reruns = _run_pairs([(_build_cmd(wf, out), None) for out in folders.values()])
+    for (at, out), (rc, err) in zip(folders.items(), reruns):
+        assert rc == 0, (at, err)
+        assert_same_samples(samples_by_shard(out), small["samples"])
         _own_files_only(out)
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")], "a half-made folder is left"
 
 
 # ----------------------------------------------------------------------------- readers during a relabel
 
-def test_validate_and_reader_during_a_relabel_see_one_generation(fault_base: dict, tmp_path: Path) -> None:
-    """`validate` and the reader, looping while a real relabel replaces and deletes every shard, never report
-    a problem (they used to report "listed in manifest but missing" in 4 of 13 runs)."""
+@pytest.mark.e2e
+def test_validate_and_reader_during_a_relabel_see_one_generation(wf: Path, reference: dict, tmp_path: Path) -> None:
+    """`validate` and the reader, looping while two real relabels replace and delete every shard of a 4-shard
+    dataset, never report a problem (they used to report "listed in manifest but missing" in 4 of 13 runs)."""
     from storage.dataset import ShardDataset, ShardReadError
 
     out = tmp_path / "live"
-    wf = tmp_path / "wf.yaml"
-    wf.write_text(WORKFLOW.replace("n_tiles: 4", "n_tiles: 6").replace("per_tile: 3", "per_tile: 1"))
-    assert _run(_build_cmd(wf, out)).returncode == 0
+    shutil.copytree(reference["folder"], out)
     n_checks, refused, generations = 0, 0, set()
     for w_t in ("25", "30"):
         proc = subprocess.Popen(_build_cmd(wf, out) + ["--set", f"label.w_t={w_t}", "--quiet"], cwd=REPO,
@@ -901,9 +931,11 @@ def test_validate_and_reader_during_a_relabel_see_one_generation(fault_base: dic
 
 # ----------------------------------------------------------------------------- SIGTERM
 
-def test_sigterm_stops_a_build_like_ctrl_c(wf: Path, reference: dict, tmp_path: Path) -> None:
+@pytest.mark.e2e
+def test_sigterm_stops_a_build_like_ctrl_c(small: dict, tmp_path: Path) -> None:
     """SIGTERM to `allocgen build` mid-build: one line, exit 143, no traceback or leaked-semaphore warning, no
     process left, no DIR/.lock, a valid folder; the next build completes with the reference samples."""
+    wf, reference = small["wf"], small
     out = tmp_path / "term"
     proc = subprocess.Popen(_build_cmd(wf, out), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120
@@ -930,6 +962,7 @@ def test_sigterm_stops_a_build_like_ctrl_c(wf: Path, reference: dict, tmp_path: 
 
 # ----------------------------------------------------------------------------- the local cluster admits only its build
 
+@pytest.mark.e2e
 def test_local_cluster_refuses_clients_without_its_credentials() -> None:
     """The build's LocalCluster spoke plain TCP on 127.0.0.1: any local process could `Client(...).run(...)` code
     as the builder. Now it speaks mutual TLS with per-build credentials: its own client runs on the workers
