@@ -8,16 +8,18 @@ Tiers: tests marked `e2e` run a build, the CLI or a Dask cluster end to end; `ma
 
 `--cpu-durations=N` lists the N tests that used the most CPU time (this process and the child processes it
 waited for: CLI builds and their Dask workers), a figure that, unlike `--durations`, does not depend on what
-else the machine runs.
+else the machine runs, and the wall and CPU seconds of each tier.
 """
 
 from __future__ import annotations
 
 import resource
+import time
 
 import pytest
 
 _cpu: dict[str, float] = {}
+_tier: dict[str, tuple[str, float, float]] = {}  # nodeid: (tier, wall seconds, CPU seconds)
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
@@ -36,9 +38,11 @@ def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None):
     if item.config.getoption("cpu_durations") is None:
         yield
         return
-    t0 = _cpu_seconds()
+    t0, w0 = _cpu_seconds(), time.perf_counter()
     yield
     _cpu[item.nodeid] = _cpu_seconds() - t0
+    tier = "e2e" if item.get_closest_marker("e2e") else "fast"
+    _tier[item.nodeid] = (tier, time.perf_counter() - w0, _cpu[item.nodeid])
 
 
 def pytest_terminal_summary(terminalreporter, exitstatus: int, config: pytest.Config) -> None:
@@ -49,3 +53,7 @@ def pytest_terminal_summary(terminalreporter, exitstatus: int, config: pytest.Co
     for nodeid, secs in sorted(_cpu.items(), key=lambda kv: -kv[1])[:n]:
         terminalreporter.write_line(f"{secs:8.2f}s  {nodeid}")
     terminalreporter.write_line(f"{sum(_cpu.values()):8.2f}s  in all {len(_cpu)} tests")
+    for tier in ("fast", "e2e"):
+        rows = [(w, c) for t, w, c in _tier.values() if t == tier]
+        terminalreporter.write_line(f"tier {tier}: {len(rows)} tests, {sum(w for w, _ in rows):.1f} s wall, "
+                                    f"{sum(c for _, c in rows):.1f} s CPU")
