@@ -23,12 +23,16 @@ demo: $(STAMP) $(WARM) $(FIXTURES)
 $(FIXTURES): tests/fixtures/make_fixtures.py | $(STAMP)
 	$(BIN)/python tests/fixtures/make_fixtures.py data/fixtures
 
+# Two pytest processes, a test module each at a time (its module fixtures are built once): the builds and
+# clusters of the end-to-end tests wait on processes and disks as much as they compute.
+PYTEST := $(BIN)/python -m pytest -n 2 --dist loadfile
+
 test: $(STAMP) $(WARM)
-	$(BIN)/python -m pytest
+	$(PYTEST)
 
 # The math and units tier: every test not marked e2e (no build, CLI run or Dask cluster end to end).
 test-fast: $(STAMP) $(WARM)
-	$(BIN)/python -m pytest -m "not e2e"
+	$(PYTEST) -m "not e2e"
 
 # ruff (rules and per-file exceptions in pyproject.toml), mypy on the core and kernels, import-linter's layers.
 lint: $(STAMP)

@@ -8,7 +8,8 @@ Tiers: tests marked `e2e` run a build, the CLI or a Dask cluster end to end; `ma
 
 `--cpu-durations=N` lists the N tests that used the most CPU time (this process and the child processes it
 waited for: CLI builds and their Dask workers), a figure that, unlike `--durations`, does not depend on what
-else the machine runs, and the wall and CPU seconds of each tier.
+else the machine runs, and the wall and CPU seconds of each tier (in a serial run: `make test` runs two
+pytest-xdist processes, whose figures this does not collect).
 """
 
 from __future__ import annotations

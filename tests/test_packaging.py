@@ -72,7 +72,7 @@ def test_ci_lints_before_it_tests_with_pinned_linters():
     assert {"ruff", "mypy", "import-linter", "pytest"} <= set(test_extra), test_extra
     pytest_ini = pyproject["tool"]["pytest"]["ini_options"]
     assert "--strict-markers" in pytest_ini["addopts"] and any(m.startswith("e2e:") for m in pytest_ini["markers"])
-    assert re.search(r'test-fast:.*\n\t.*pytest -m "not e2e"', makefile), "make test-fast runs all but e2e"
+    assert re.search(r'test-fast:.*\n\t\$\(PYTEST\) -m "not e2e"', makefile), "make test-fast runs all but e2e"
 
 
 # ---------------------------------------------------------------------------------------------
