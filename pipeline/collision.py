@@ -20,7 +20,6 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 
-
 def _occupancy(points: np.ndarray, size: np.ndarray, res: float, safety_radius: float, unknown: np.ndarray | None
                ) -> tuple[np.ndarray, int, np.ndarray, np.ndarray, float]:
     """(padded occupancy grid, pad in cells, grid origin, obstacle points, observed fraction) of a tile:
@@ -127,7 +126,7 @@ class CollisionModel:
     origin: np.ndarray = field(default=None)  # (3,) corner of cell (0,0,0)
     observed_fraction: float = 1.0  # fraction of grid cells observed (1: fully known map)
     _free_flat: np.ndarray = field(default=None, repr=False, compare=False)
-    _scalar: "ScalarLookup | None" = field(default=None, repr=False, compare=False)
+    _scalar: ScalarLookup | None = field(default=None, repr=False, compare=False)
     _components: tuple | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -153,7 +152,7 @@ class CollisionModel:
 
     @classmethod
     def build(cls, points: np.ndarray, size, resolution: float, safety_radius: float,
-              unknown: np.ndarray | None = None) -> "CollisionModel":
+              unknown: np.ndarray | None = None) -> CollisionModel:
         """Mark the cells holding points (and the `unknown` cells, a bool grid of the model's shape),
         Euclidean distance transform, then exact distances near the inflation surface (cKDTree) so that
         `free` does not depend on where points sit in their cells."""
@@ -214,7 +213,7 @@ class CollisionModel:
         flat, inside = self._cells(xyz)
         return self._free_flat[flat] & inside
 
-    def scalar_lookup(self) -> "ScalarLookup":
+    def scalar_lookup(self) -> ScalarLookup:
         """Cached pure-Python view of the grid for per-point tests (the planner's callbacks)."""
         if self._scalar is None:
             self._scalar = ScalarLookup(self)

@@ -100,7 +100,8 @@ def histograms(path: Path, hists: dict[str, dict[str, Any]]) -> None:
     cols = 3
     rows = (len(names) + cols - 1) // cols
     fig, axes = plt.subplots(rows, cols, figsize=(13, 3.3 * rows), squeeze=False)
-    fig.subplots_adjust(left=0.05, right=0.99, bottom=0.25 / rows, top=1 - 0.12 / rows, wspace=0.2, hspace=0.5)  # fixed: half the cost of constrained layout
+    # fixed margins: half the cost of constrained layout
+    fig.subplots_adjust(left=0.05, right=0.99, bottom=0.25 / rows, top=1 - 0.12 / rows, wspace=0.2, hspace=0.5)
     envs = sorted({e for h in hists.values() for e in h.get("by_environment", {})})
     colors = {e: ENV_COLORS[k % len(ENV_COLORS)] for k, e in enumerate(envs)}
     for ax, name in zip(axes.flat, names):

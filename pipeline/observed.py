@@ -52,7 +52,7 @@ class RayOptions:
     pose_spacing: float = 1.0  # [m]
 
     @classmethod
-    def from_options(cls, options: dict) -> "RayOptions":
+    def from_options(cls, options: dict) -> RayOptions:
         return cls(float(options.get("max_range") or cls.max_range), int(options.get("rays_per_return", cls.rays_per_return)),
                    float(options.get("pose_spacing", cls.pose_spacing)))
 

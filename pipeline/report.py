@@ -544,7 +544,7 @@ def render_html(rep: dict[str, Any]) -> str:
     out.append(fig("rejects.png"))
     out.append("<h2>Distributions</h2>")
     hrows = []
-    for k, h in rep["histograms"].items():
+    for h in rep["histograms"].values():
         stats = ("n/a" if h[s] is None else float(h[s]) for s in ("min", "p5", "median", "mean", "p95", "max"))
         hrows.append([h["title"], h["xlabel"], h["n"], h["unit"], *stats])
     out.append(_table(["quantity", "x axis", "n", "per", "min", "p5", "median", "mean", "p95", "max"], hrows))

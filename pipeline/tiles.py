@@ -55,9 +55,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
+from pipeline import observed as obs
 from pipeline.collision import CollisionModel, free_fraction_bound, voxel_downsample
 from pipeline.config import SourceConfig, TileConfig
-from pipeline import observed as obs
 from pipeline.records import Reject, Tile
 from pipeline.rng import stream
 from pipeline.sources import MapCloud, infer_environment
@@ -100,7 +100,8 @@ def cheap_free_space_reason(points: np.ndarray, tile_cfg: TileConfig, observed: 
                                 tile_cfg.safety_radius, unknown)
     if bound >= tile_cfg.min_free_fraction:
         return None
-    return LateReason("too_little_free_space", lambda: free_space_reason(points, tile_cfg, tile_collision_model(points, tile_cfg, observed)))
+    return LateReason("too_little_free_space",
+                      lambda: free_space_reason(points, tile_cfg, tile_collision_model(points, tile_cfg, observed)))
 
 
 @dataclass
@@ -109,7 +110,7 @@ class LateReason:
     computed only when `_final_reason` reports it."""
 
     code: str
-    detail: "object"  # () -> str, the full reason (its code must be `code`)
+    detail: object  # () -> str, the full reason (its code must be `code`)
 
     def text(self) -> str:
         out = self.detail()
@@ -126,7 +127,7 @@ def observed_reason(fraction: float, tile_cfg: TileConfig) -> str | None:
     return None
 
 
-def tile_observed(index: "CropIndex", origin: np.ndarray, tile_cfg: TileConfig, source: SourceConfig) -> np.ndarray:
+def tile_observed(index: CropIndex, origin: np.ndarray, tile_cfg: TileConfig, source: SourceConfig) -> np.ndarray:
     """(nx,ny,nz) bool observed grid of the tile box centred at `origin` (map frame)."""
     size = np.asarray(tile_cfg.size, dtype=float)
     w = obs.RAY_WINDOW
@@ -220,7 +221,7 @@ class CropIndex:
         return self.cell * (2.0 if self.positions is not None else 1.0)
 
     @classmethod
-    def build(cls, points: np.ndarray, cell: float) -> "CropIndex":
+    def build(cls, points: np.ndarray, cell: float) -> CropIndex:
         pts = np.asarray(points, dtype=np.float32).reshape(-1, 3)
         lo = pts[:, :2].min(axis=0).astype(np.float64) if len(pts) else np.zeros(2)
         ij = np.floor((pts[:, :2] - lo) / cell).astype(np.int64) if len(pts) else np.zeros((0, 2), np.int64)

@@ -107,11 +107,10 @@ def atomic_path(final: Path) -> Iterator[Path]:
 
 def atomic_write_bytes(final: Path, data: bytes) -> None:
     """Replace `final` with `data` atomically."""
-    with atomic_path(final) as tmp:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
+    with atomic_path(final) as tmp, open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
 
 
 def atomic_write_text(final: Path, text: str) -> None:

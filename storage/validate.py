@@ -411,7 +411,7 @@ def _check_invariants(f: h5py.File, rep: ProblemReport) -> dict[str, Any]:
         total = samples["total_time"][sl]
         objective, effort = samples["objective"][sl].astype(np.float64), samples["control_effort"][sl].astype(np.float64)
 
-        for r in np.flatnonzero((M < 1) | (M > M_max)):
+        for r in np.flatnonzero((M < 1) | (M_max < M)):
             rep.add(f"/samples/n_segments row {lo + r}: {M[r]} not in [1, {M_max}]", "n_segments out of range")
         Mc = np.clip(M, 1, M_max)
         used = ar[None, :] < Mc[:, None]  # (B, M_max) polytope i < M
@@ -613,7 +613,7 @@ def _check_entry(folder: Path, k: int, e: dict[str, Any], st: _DatasetState) -> 
     if "n_rejects" in e:
         with h5py.File(p, "r") as f:
             R = f["rejects/tile"].shape[0]
-        if R != e["n_rejects"]:
+        if e["n_rejects"] != R:
             lines.append(f"{rel}: {R} rejects stored, manifest says {e['n_rejects']}")
     if isinstance(e.get("tiles"), list) and sorted(map(str, e["tiles"])) != sorted(info["tile_ids"]):
         lines.append(clip(f"{rel}: manifest tiles differ from /tiles/tile_id {sorted(info['tile_ids'])[:5]}"))

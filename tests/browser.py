@@ -8,6 +8,7 @@ process group is killed in a `finally`, so a hung browser cannot hang the test s
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import json
 import os
@@ -179,9 +180,7 @@ def open_page(chromium: str, page: Path, timeout: float = 60.0) -> PageReport:
     finally:
         for fd in (to_w, from_r):
             os.close(fd)
-        try:
+        with contextlib.suppress(ProcessLookupError):
             os.killpg(proc.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
         proc.wait(timeout=30)
         shutil.rmtree(profile, ignore_errors=True)

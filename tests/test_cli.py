@@ -11,10 +11,10 @@ from pathlib import Path
 
 import h5py
 import pytest
-from synthetic import make_dataset
 
 from pipeline.cli import EXIT_OK, EXIT_PROBLEMS, EXIT_USAGE, main
 from storage.manifest import Manifest
+from synthetic import make_dataset
 
 REPO = Path(__file__).resolve().parent.parent
 

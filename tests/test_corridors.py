@@ -356,9 +356,9 @@ def test_shards_state_the_clearance_their_corridors_keep(tmp_path) -> None:
 
     import h5py
 
+    from pipeline.corridors import guaranteed_clearance
     from pipeline.planning import plan_build
     from pipeline.worker import run_shard
-    from pipeline.corridors import guaranteed_clearance
     from pipeline.workflow import load_workflow, workflow_to_dict
 
     sys.path.insert(0, str(Path(__file__).resolve().parent / "fixtures"))

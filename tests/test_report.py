@@ -16,10 +16,10 @@ import pytest
 from helpers import build_dataset, random_workflow
 from pipeline.cli import main
 from pipeline.report import FIGURES, evaluate_trajectory, load_sample, polytope_mesh
-from storage.summary import open_dataset
 from storage.dataset import ShardDataset, split_by_tile
 from storage.manifest import Manifest
 from storage.shard import read_shard
+from storage.summary import open_dataset
 
 pytestmark = pytest.mark.e2e
 # max_segments 2 makes the corridor stage reject some queries, so reject counting is exercised
@@ -334,7 +334,7 @@ def test_every_histogram_has_an_x_label_with_units_and_per_environment_counts(re
         assert "[" in h[name]["xlabel"] and h[name]["xlabel"].endswith("]"), (name, h[name]["xlabel"])
     assert "jerk" in h["control_effort"]["xlabel"] and "m²/s⁵" in h["control_effort"]["xlabel"]  # kappa 3
     v = h["corridor_volume"]
-    assert v["n"] > 0 and 0 < v["min"] and v["max"] <= 5 * 12.5 * 12.5 * 5  # M_max polytopes inside the tile
+    assert v["n"] > 0 and v["min"] > 0 and v["max"] <= 5 * 12.5 * 12.5 * 5  # M_max polytopes inside the tile
 
 
 def test_corridor_volume_of_known_boxes() -> None:

@@ -11,9 +11,9 @@ import h5py
 import numpy as np
 import pytest
 
-from pipeline.worker import _shard_meta
 from pipeline.config import LabelConfig
 from pipeline.keys import stage_keys
+from pipeline.worker import _shard_meta
 from pipeline.workflow import load_workflow
 from storage.shard import ShardMeta, read_shard, write_shard, write_shard_arrays
 from synthetic import make_records
