@@ -8,7 +8,7 @@
         baseline and candidate `--reps` times per set (each tree imports its own code), medians and their ratio
         by wall time and by the CPU time of the build's whole process tree (the figure to trust on a shared
         machine: other load stretches wall time, not CPU time), plus each tree's
-        per-stage worker CPU time per query from the manifests. Sets: `random` (default random tiles) and
+        per-stage worker time per query from the manifests (wall clock of the stage calls: stretched by other load). Sets: `random` (default random tiles) and
         `forest` (the M3ED-like forest fixture data/fixtures/falcon_forest_fixture/, written by
         tests/fixtures/make_fixtures.py when missing, built as the demo builds it: kind m3ed with its poses,
         max_range 25, so only observed space is flown; a tree without the m3ed kind reads the same map file
@@ -143,9 +143,9 @@ def compare(args: argparse.Namespace, work: Path) -> int:
                           f"({n_samples(last[k])} samples of {args.shards * args.queries} queries)")
                 print(f"    ratio candidate / baseline: {ratio:.2f}x")
             sb, sc = stage_ms(last["baseline"], args.shards * args.queries), stage_ms(last["candidate"], args.shards * args.queries)
-            print("  worker CPU per query entering the pipeline [ms] (last run): " + "  ".join(
+            print("  stage time per query entering the pipeline [ms] (manifest, wall clock, last run): " + "  ".join(
                 f"{k} {sb[k]:.1f} -> {sc.get(k, float('nan')):.1f}" for k in sb))
-            print(f"  CPU per query, all stages: {sum(sb.values()):.1f} -> {sum(sc.values()):.1f} ms "
+            print(f"  stage time per query, all stages: {sum(sb.values()):.1f} -> {sum(sc.values()):.1f} ms "
                   f"({sum(sb.values()) / max(sum(sc.values()), 1e-9):.2f}x)")
         return 0
     finally:
