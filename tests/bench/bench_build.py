@@ -7,8 +7,9 @@
         temporary folder and removed afterwards, or kept in --baseline-dir): builds with one worker, alternating
         baseline and candidate `--reps` times per set (each tree imports its own code), medians and their ratio
         by wall time and by the CPU time of the build's whole process tree (the figure to trust on a shared
-        machine: other load stretches wall time, not CPU time), plus each tree's
-        per-stage worker time per query from the manifests (wall clock of the stage calls: stretched by other load). Sets: `random` (default random tiles) and
+        machine: other load stretches wall time, not CPU time), plus each tree's per-stage worker time per
+        query from the manifests (wall clock of the stage calls: stretched by other load). Sets: `random`
+        (default random tiles) and
         `forest` (the M3ED-like forest fixture data/fixtures/falcon_forest_fixture/, written by
         tests/fixtures/make_fixtures.py when missing, built as the demo builds it: kind m3ed with its poses,
         max_range 25, so only observed space is flown; a tree without the m3ed kind reads the same map file
