@@ -15,8 +15,6 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.stages import STAGES  # noqa: F401 - the stage names, for the modules that still import them from here
-
 
 @dataclass
 class Reject:

@@ -18,9 +18,9 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.records import STAGES
+from pipeline.stages import STAGES
 from pipeline.workflow import UsageError
-from storage.shard import jsonable
+from storage.schema import jsonable
 from storage.summary import (
     DatasetListing,
     RowOutOfRange,

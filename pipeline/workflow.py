@@ -11,7 +11,6 @@ from __future__ import annotations
 import copy
 import dataclasses
 import difflib
-import json
 import math
 import os
 import re
@@ -37,7 +36,7 @@ from pipeline.config import (
     TileConfig,
     Workflow,
 )
-from storage.validate import SCHEMA_DIR
+from storage.schema import load_schema
 
 SECTIONS: dict[str, type] = {
     "tile": TileConfig,
@@ -59,7 +58,7 @@ class UsageError(ConfigError):
 
 @cache
 def workflow_schema() -> dict[str, Any]:
-    return json.loads((SCHEMA_DIR / "workflow.schema.json").read_text())
+    return load_schema("workflow")
 
 
 def _key_lines(node: yaml.Node, label: str, prefix: tuple = ()) -> dict[tuple, int]:

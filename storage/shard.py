@@ -22,7 +22,7 @@ import numpy as np
 
 from pipeline.records import Corridor, Label, Query, Reject, Sample, Tile
 from storage.atomic import atomic_path, sha256_file
-from storage.schema import conventions, dataset_docs, jsonable  # noqa: F401 - jsonable: pipeline.report imports it from here
+from storage.schema import conventions, dataset_docs
 from storage.validate import validate_shard
 
 SCHEMA_VERSION = "1.0"

@@ -20,7 +20,7 @@ import numpy as np
 from pipeline.stages import STAGES
 from storage.atomic import is_temp, sha256_file
 from storage.paths import manifest_bytes, manifest_path_problems, safe_shard_path
-from storage.schema import SCHEMA_DIR, jsonable, load_schema  # noqa: F401 - SCHEMA_DIR: pipeline.workflow reads it from here
+from storage.schema import jsonable, load_schema
 
 BLOCK_ROWS = 4096  # samples checked per block (bounds memory on big shards)
 MAX_PER_KIND = 5  # lines reported per kind of problem per shard; the rest is summarised
