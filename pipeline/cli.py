@@ -374,6 +374,18 @@ def _listing(arg: str):
         raise UsageError(str(e)) from None
 
 
+def _check_report_folder(out: Path, dataset: Path) -> None:
+    """The report replaces `out` whole: refuse a folder that is not an earlier report (a user's own files, the
+    dataset itself, one of its parents or its shards)."""
+    if out.is_symlink() or (out.exists() and not out.is_dir()):
+        raise UsageError(f"--out {out}: exists and is not a folder")
+    where, data = out.resolve(), dataset.resolve()
+    if where == data or where in data.parents or data / "shards" in (where, *where.parents):
+        raise UsageError(f"--out {out}: is the dataset folder, one of its parents or inside its shards")
+    if out.is_dir() and any(out.iterdir()) and not (out / "report.json").is_file():
+        raise UsageError(f"--out {out}: a folder of other files (no report.json); the report replaces its folder whole")
+
+
 def _cmd_report(args: argparse.Namespace) -> int:
     """`allocgen report DIR [--out FOLDER]`: write FOLDER/index.html (default DIR/report), print its path.
     Exit 0 even for a dataset that fails validation (the page says so at the top)."""
@@ -382,8 +394,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
     listing = _listing(args.dataset)
     out = Path(args.out) if args.out else listing.folder / "report"
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"{out}: exists and is not a folder")
+    _check_report_folder(out, listing.folder)
     rep = report.write_report(listing, out)
     v = rep["validation"]
     status = "valid" if v["valid"] else f"FAILS validation ({v['n_problems']} problem(s))"

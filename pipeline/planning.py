@@ -18,6 +18,7 @@ from pipeline.keys import plan_change, shard_keys
 from pipeline.shardwork import ShardSpec, plan_shards
 from pipeline.sources import source_content_hash
 from pipeline.workflow import workflow_to_dict
+from storage.atomic import sha256_file
 from storage.manifest import Manifest
 from storage.paths import shard_path
 
@@ -39,6 +40,13 @@ class ShardPlan:
     source_hash: str = ""  # content hash of the source file(s) at plan time
     dest: str | None = None  # where the worker writes the new file, relative to the dataset folder
     source_error: str | None = None  # why the source cannot be read (action build, reason "source unreadable")
+
+
+def _intact(path: Path, sha256: str | None) -> bool:
+    try:
+        return bool(sha256) and sha256_file(path) == sha256
+    except OSError:
+        return False
 
 
 def plan_build(wf: Workflow, folder: Path) -> list[ShardPlan]:
@@ -69,6 +77,9 @@ def plan_build(wf: Workflow, folder: Path) -> list[ShardPlan]:
             plans.append(ShardPlan(spec.shard_id, "build", "listed file missing", spec, keys, source_hash=h))
             continue
         action, why = plan_change(old.get("keys", {}), keys)
+        if action in ("relabel", "rewrite") and not _intact(shard_path(folder, old["path"]), old.get("sha256")):
+            # relabel and rewrite copy the stored file's data: a damaged file is rebuilt, never laundered
+            action, why = "build", "stored file damaged (its sha256 differs from the manifest's)"
         plans.append(ShardPlan(spec.shard_id, action, why, spec, keys, old_path=old["path"], source_hash=h))
     wanted = {p.shard_id for p in plans}
     for shard_id, entry in listed.items():

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import sys
 import threading
 import time
@@ -58,6 +57,19 @@ class BuildSummary:
         return False
 
 
+def _progress_of(event: object) -> ShardProgress | None:
+    """The ShardProgress in a Dask event `(time, msg)`, or None for anything malformed (Dask adds its own fields,
+    such as the worker's address; anyone on a shared scheduler can log to the topic): never raised."""
+    msg = event[1] if isinstance(event, tuple) and len(event) == 2 else None
+    if not isinstance(msg, dict):
+        return None
+    task, queries, samples, rejects = (msg.get(k) for k in ("task", "queries", "samples", "rejects"))
+    counts = isinstance(rejects, dict) and all(isinstance(k, str) and type(v) is int for k, v in rejects.items())
+    if isinstance(task, str) and type(queries) is int and type(samples) is int and counts:
+        return ShardProgress(task, queries, samples, dict(rejects))
+    return None
+
+
 class Progress:
     """A live line on a TTY (redrawn at most every 0.5 s), plain lines every 10 s otherwise: shards finished,
     queries through the pipeline (finished shards and the running shards' own progress events), samples,
@@ -79,17 +91,14 @@ class Progress:
 
     def on_event(self, event: tuple[float, dict]) -> None:
         """A running shard's progress event (Dask `subscribe_topic` handler); other builds' shards are ignored."""
-        msg = event[1] if isinstance(event, tuple) and len(event) == 2 else None
-        if not isinstance(msg, dict) or msg.get("task") not in self.queries_of:
+        update = _progress_of(event)
+        if update is None or update.task not in self.queries_of:
             return
-        try:  # Dask adds its own fields (the worker's address); a malformed event is ignored, never raised
-            update = ShardProgress(**{f.name: msg[f.name] for f in dataclasses.fields(ShardProgress)})
-        except (KeyError, TypeError):
-            return
+        # a shard with a query budget (queries.max_per_tile) tries more than its share: the line never passes it
+        update.queries = min(update.queries, self.queries_of[update.task])
         with self.lock:
-            if update.task in self.queries_of:
-                self.running[update.task] = update
-                self._show(final=False)
+            self.running[update.task] = update
+            self._show(final=False)
 
     def update(self, outcome: ShardOutcome, task: str | None = None) -> None:
         with self.lock:

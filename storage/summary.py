@@ -20,7 +20,7 @@ import h5py
 import numpy as np
 
 from storage.manifest import Manifest, read_manifest_json
-from storage.paths import ManifestError, UnsafePath, safe_shard_path
+from storage.paths import UnsafePath, safe_shard_path
 
 SAMPLE_FIELDS = ("tile", "n_segments", "n_faces", "ref_times", "total_time", "control_effort", "objective",
                  "qp_feasible")
@@ -102,7 +102,7 @@ class ShardNumbers:
 
 
 def open_dataset(folder: Path | str) -> DatasetListing:
-    """The listing of a dataset folder, or NotADataset (one line). Unsafe shard paths do not stop it: such an
+    """The listing of a dataset folder, or NotADataset (one line; ManifestError for a manifest that cannot be used). Unsafe shard paths do not stop it: such an
     entry's `problem` says why it is not read (the report shows a damaged dataset; `show` refuses that shard)."""
     folder = Path(folder)
     if not folder.is_dir():
@@ -119,8 +119,6 @@ def open_dataset(folder: Path | str) -> DatasetListing:
                             shards=list(d.get("shards", [])), failed=list(d.get("failed", [])),
                             staging=list(d.get("staging", [])), created=str(d.get("created", "")),
                             schema_version=str(d.get("schema_version", "")))
-    except ManifestError as e:
-        raise NotADataset(f"{e}; not a dataset folder") from None
     refs = []
     for e in manifest.shards:
         rel = e.get("path")

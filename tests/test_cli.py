@@ -82,7 +82,7 @@ def test_exit_codes_on_data(dataset, tmp_path, capsys, monkeypatch) -> None:
     rc, _, err = run(capsys, "info", str(broken))
     assert rc == EXIT_PROBLEMS and "missing" in err
     (broken / "manifest.json").write_text("{not json")
-    for command in ("validate", "info"):
+    for command in ("validate", "info", "report", "show"):  # report/show said 2 ("not a dataset")
         rc, _, err = run(capsys, command, str(broken))
         assert rc == EXIT_PROBLEMS, (command, err)
     # usage errors of the workflow commands

@@ -88,3 +88,26 @@ def test_progress_events_reach_the_driver_from_a_dask_worker() -> None:
     msgs = [m for _, m in events]
     assert msgs and all(m["task"] == "shard-progress-test" for m in msgs)
     assert all(m["queries"] < 3 * PER_TILE for m in msgs)
+
+
+def test_the_line_never_passes_a_shards_share_nor_takes_events_of_the_wrong_shape() -> None:
+    """With a query budget a shard tries more than tiles x per_tile: the line reached the total with 'ETA 0s' and
+    then went back. Events whose fields have the wrong types were stored and raised in every later redraw."""
+    wf = workflow_from_dict({"name": "w", "seed": 4, "sources": [{"kind": "random", "name": "sim", "n_tiles": 2}],
+                             "queries": {"per_tile": 2, "max_per_tile": 30}, "corridor": {"max_segments": 2},
+                             "shards": {"tiles_per_shard": 1}})
+    plans = plan_build(wf, Path("/nonexistent-folder"))
+    out = io.StringIO()
+    progress = Progress({"a": plans[0], "b": plans[1]}, 2, "labels", stream=out)
+    for bad in ({"task": ["a"], "queries": 1, "samples": 0, "rejects": {}},
+                {"task": "a", "queries": 1, "samples": 0, "rejects": None},
+                {"task": "a", "queries": "1", "samples": 0, "rejects": {}},
+                {"task": "a", "queries": 1, "samples": 0, "rejects": {"paths": "2"}}):
+        progress.on_event((0.0, bad))
+    assert progress.running == {}
+    progress.last = -1e9
+    progress.on_event((0.0, {"task": "a", "queries": 19, "samples": 1, "rejects": {"corridors": 18}}))
+    assert "queries 2/4" in out.getvalue(), out.getvalue()
+    progress.last = -1e9
+    progress.update(ShardOutcome("sim-0000", "sim", n_samples=2), "a")
+    assert out.getvalue().splitlines()[-1].startswith("shards 1/2  queries 2/4")

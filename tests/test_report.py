@@ -13,7 +13,7 @@ import matplotlib.image as mpimg
 import numpy as np
 import pytest
 
-from helpers import build_dataset, random_workflow
+from helpers import build_dataset, one_line_error, random_workflow
 from pipeline.cli import main
 from pipeline.report import FIGURES, evaluate_trajectory, load_sample, polytope_mesh
 from storage.dataset import ShardDataset, split_by_tile
@@ -142,12 +142,13 @@ def test_invalid_dataset_is_reported_with_a_warning(dataset: Path, tmp_path: Pat
 
 
 def test_missing_or_invalid_folder_is_one_line_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Not a dataset (no folder, no manifest.json): 2; a manifest.json that cannot be used is data: 1."""
     assert main(["report", str(tmp_path / "nope")]) == 2
     (tmp_path / "empty").mkdir()
     assert main(["report", str(tmp_path / "empty")]) == 2
     (tmp_path / "junk").mkdir()
     (tmp_path / "junk" / "manifest.json").write_text("{not json")
-    assert main(["show", str(tmp_path / "junk"), "--sample", "a:0"]) == 2
+    assert main(["show", str(tmp_path / "junk"), "--sample", "a:0"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 3 and all(line.startswith("allocgen ") for line in err)
     assert "Traceback" not in "".join(err)
@@ -247,11 +248,27 @@ def test_missing_shard_still_reported_and_show_says_so(dataset: Path, tmp_path: 
 
 def test_rerun_replaces_the_report_folder(dataset: Path, tmp_path: Path) -> None:
     out = tmp_path / "r"
-    out.mkdir()
+    assert main(["report", str(dataset), "--out", str(out), "--quiet"]) == 0
     (out / "stale.png").write_bytes(b"x")
     assert main(["report", str(dataset), "--out", str(out), "--quiet"]) == 0
     assert not (out / "stale.png").exists() and (out / "index.html").is_file()
     assert [p.name for p in tmp_path.iterdir()] == ["r"], "no temporary folders left behind"
+
+
+def test_report_never_replaces_a_folder_that_is_not_a_report(dataset: Path, tmp_path: Path,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    """The report replaces its folder whole: `--out` at a user's own folder, the dataset, a parent of it or its
+    shards deleted them. Now each is refused (exit 2, one line) and left as it was."""
+    mine = tmp_path / "mydocs"
+    mine.mkdir()
+    (mine / "thesis.tex").write_text("mine")
+    before = sorted(p.name for p in dataset.rglob("*"))
+    for out in (mine, dataset, dataset.parent, dataset / "shards"):
+        capsys.readouterr()
+        assert main(["report", str(dataset), "--out", str(out)]) == 2, out
+        one_line_error(capsys.readouterr().err, "--out")
+    assert (mine / "thesis.tex").read_text() == "mine"
+    assert sorted(p.name for p in dataset.rglob("*")) == before
 
 
 def test_cli_module_usage_error_is_exit_2_without_traceback(tmp_path: Path) -> None:

@@ -83,3 +83,28 @@ def test_compression_change_rewrites_shards_without_recomputing(tmp_path, capsys
     assert main(["validate", str(data)]) == 0
     capsys.readouterr()
     assert main(["plan", *args, "--set", "shards.compression=gzip", "--check"]) == 0
+
+
+def test_a_damaged_stored_shard_is_rebuilt_not_rewritten_or_relabelled(tmp_path, capsys):
+    """Rewrite and relabel copy the stored file's data: a value changed on disk (which no structure check sees)
+    was carried into the new file and its fresh checksum listed, so `validate` passed afterwards. Now a stored
+    file whose sha256 differs from the manifest's is rebuilt from its source."""
+    (tmp_path / "wf.yaml").write_text(WORKFLOW)
+    data = tmp_path / "data"
+    args = [str(tmp_path / "wf.yaml"), "--out", str(data)]
+    assert main(["build", *args, "--quiet", "--workers", "1"]) == 0
+    before = _contents(data)
+    damaged = json.loads((data / "manifest.json").read_text())["shards"][0]
+    with h5py.File(data / damaged["path"], "r+") as f:
+        f["tiles/points"][0, 0] += 0.01
+    assert main(["validate", str(data)]) == 1
+    for change in (["--set", "shards.compression=gzip"], ["--set", "shards.compression=gzip", "--set", "label.w_t=20"]):
+        capsys.readouterr()
+        assert main(["plan", *args, *change]) == 0
+        lines = {line.split()[0]: line for line in capsys.readouterr().out.splitlines() if line.startswith("sim-")}
+        assert "build" in lines[damaged["id"]] and "stored file damaged" in lines[damaged["id"]], lines
+        assert all("build" not in line for sid, line in lines.items() if sid != damaged["id"]), lines
+    assert main(["build", *args, "--quiet", "--workers", "1", "--set", "shards.compression=gzip"]) == 0
+    assert main(["validate", str(data)]) == 0
+    after = _contents(data)
+    assert after[damaged["id"]]["tiles/points"][2] == before[damaged["id"]]["tiles/points"][2]  # rebuilt as built
