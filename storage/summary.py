@@ -104,8 +104,7 @@ class ShardNumbers:
 def open_dataset(folder: Path | str) -> DatasetListing:
     """The listing of a dataset folder, or NotADataset (one line; ManifestError for a manifest that cannot be
     used). Unsafe shard paths do not stop it: such an entry's `problem` says why it is not read (the report
-    shows a damaged dataset; `show` refuses that shard)."""The listing of a dataset folder, or NotADataset (one line; ManifestError for a manifest that cannot be used). Unsafe shard paths do not stop it: such an
-    entry's `problem` says why it is not read (the report shows a damaged dataset; `show` refuses that shard)."""
+    shows a damaged dataset; `show` refuses that shard)."""
     folder = Path(folder)
     if not folder.is_dir():
         raise NotADataset(f"{folder}: no such dataset folder")
