@@ -101,6 +101,18 @@ def _seed_distance(q: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndar
     return dist, closest
 
 
+@numba.njit(cache=True, inline="always")
+def _metric_image(q: np.ndarray, i: int, center: np.ndarray, metric: np.ndarray) -> tuple[float, float, float, float, float, float]:
+    """v = q_i - center and w = metric @ v, component by component (the ellipsoid's metric at point i)."""
+    v0 = q[i, 0] - center[0]
+    v1 = q[i, 1] - center[1]
+    v2 = q[i, 2] - center[2]
+    w0 = metric[0, 0] * v0 + metric[0, 1] * v1 + metric[0, 2] * v2
+    w1 = metric[1, 0] * v0 + metric[1, 1] * v1 + metric[1, 2] * v2
+    w2 = metric[2, 0] * v0 + metric[2, 1] * v1 + metric[2, 2] * v2
+    return v0, v1, v2, w0, w1, w2
+
+
 @numba.njit(cache=True)
 def _plane_normal(
     q: np.ndarray, i: int, shift: np.ndarray, dist: np.ndarray, closest: np.ndarray, a: np.ndarray, b: np.ndarray,
@@ -109,12 +121,7 @@ def _plane_normal(
     """The normal of point i's plane into `out`: the ellipsoid's tangent direction when its plane keeps the
     seed segment seed_margin inside, else the direction from the closest seed point (always keeps it inside)."""
     if use_metric:
-        v0 = q[i, 0] - center[0]
-        v1 = q[i, 1] - center[1]
-        v2 = q[i, 2] - center[2]
-        w0 = metric[0, 0] * v0 + metric[0, 1] * v1 + metric[0, 2] * v2
-        w1 = metric[1, 0] * v0 + metric[1, 1] * v1 + metric[1, 2] * v2
-        w2 = metric[2, 0] * v0 + metric[2, 1] * v1 + metric[2, 2] * v2
+        _, _, _, w0, w1, w2 = _metric_image(q, i, center, metric)
         wn = np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
         if wn > 0.0:
             w0 /= wn
@@ -174,12 +181,7 @@ def _greedy_planes(
             by[i] = out
             continue
         if use_metric:
-            v0 = q[i, 0] - center[0]
-            v1 = q[i, 1] - center[1]
-            v2 = q[i, 2] - center[2]
-            w0 = metric[0, 0] * v0 + metric[0, 1] * v1 + metric[0, 2] * v2
-            w1 = metric[1, 0] * v0 + metric[1, 1] * v1 + metric[1, 2] * v2
-            w2 = metric[2, 0] * v0 + metric[2, 1] * v1 + metric[2, 2] * v2
+            v0, v1, v2, w0, w1, w2 = _metric_image(q, i, center, metric)
             key = v0 * w0 + v1 * w1 + v2 * w2
         else:
             key = dist[i]
