@@ -85,6 +85,7 @@ class Progress:
         self.done = self.samples = self.queries = 0
         self.rejects: Counter = Counter()
         self.running: dict[str, ShardProgress] = {}  # task key -> latest progress of a shard still running
+        self.finished: set[str] = set()  # a shard's last event may arrive after its outcome: it is not running
         self.lock = threading.Lock()  # events arrive on the Dask client's thread, outcomes on the main thread
         self.t0 = time.monotonic()
         self.last = 0.0
@@ -97,12 +98,15 @@ class Progress:
         # a shard with a query budget (queries.max_per_tile) tries more than its share: the line never passes it
         update.queries = min(update.queries, self.queries_of[update.task])
         with self.lock:
-            self.running[update.task] = update
-            self._show(final=False)
+            if update.task not in self.finished:
+                self.running[update.task] = update
+                self._show(final=False)
 
     def update(self, outcome: ShardOutcome, task: str | None = None) -> None:
         with self.lock:
             self.running.pop(task, None)
+            if task is not None:
+                self.finished.add(task)
             self.done += 1
             self.samples += outcome.n_samples
             self.queries += self.queries_of.get(task, 0)

@@ -61,6 +61,8 @@ def test_the_line_adds_running_shards_and_ignores_other_builds_events() -> None:
     assert out.getvalue() == before
     progress.update(ShardOutcome("sim-0000", "sim", n_samples=7), "task-a")
     assert out.getvalue().splitlines()[-1].startswith("shards 1/1  queries 12/12  samples 7")
+    progress.on_event((time.time(), {"task": "task-a", "queries": 11, "samples": 6, "rejects": {}}))  # late
+    assert progress.running == {}, "a finished shard's late event counted it twice"
 
 
 @pytest.mark.e2e
