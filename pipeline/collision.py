@@ -17,7 +17,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import ndimage
-from scipy.spatial import cKDTree
+
+from pipeline.distance_field import nearest_point_distances, squared_edt
 
 
 def _occupancy(points: np.ndarray, size: np.ndarray, res: float, safety_radius: float, unknown: np.ndarray | None
@@ -154,15 +155,14 @@ class CollisionModel:
     def build(cls, points: np.ndarray, size, resolution: float, safety_radius: float,
               unknown: np.ndarray | None = None) -> CollisionModel:
         """Mark the cells holding points (and the `unknown` cells, a bool grid of the model's shape),
-        Euclidean distance transform, then exact distances near the inflation surface (cKDTree) so that
+        Euclidean distance transform, then exact distances near the inflation surface so that
         `free` does not depend on where points sit in their cells."""
         size = np.asarray(size, dtype=float)
         res = float(resolution)
         occ, pad, origin, points, observed_fraction = _occupancy(points, size, res, safety_radius, unknown)
-        if occ.any():
-            dist = ndimage.distance_transform_edt(~occ).astype(np.float32) * np.float32(res)
-        else:
-            dist = np.full(occ.shape, np.inf, dtype=np.float32)
+        # sqrt in float64 of exact integer squares, then float32: scipy's distance_transform_edt(~occ), bit for bit
+        cells = np.sqrt(squared_edt(occ)) if occ.any() else np.full(occ.shape, np.inf)
+        dist = cells.astype(np.float32) * np.float32(res)
         dist = dist[pad:-pad, pad:-pad, pad:-pad]
         if len(points):
             # The grid distance is within e = res*sqrt(3)/2 of the true one (a point vs its cell centre),
@@ -171,10 +171,9 @@ class CollisionModel:
             band = _shell_band(res)
             shell = np.nonzero(np.abs(dist - safety_radius) <= band)
             if len(shell[0]):
-                centres = origin + (np.stack(shell, axis=1) + 0.5) * res
-                tree = cKDTree(points)
-                d, _ = tree.query(centres, k=1, distance_upper_bound=safety_radius + 2.0 * band)
-                d = np.where(np.isfinite(d), d, dist[shell])  # beyond the query bound: keep the grid value
+                d = nearest_point_distances(points, origin, res, occ.shape, pad, np.stack(shell, axis=1),
+                                            safety_radius + 2.0 * band)
+                d = np.where(np.isfinite(d), d, dist[shell])  # beyond the bound: keep the grid value
                 dist[shell] = d.astype(np.float32)
         free = dist > safety_radius
         if unknown is not None and unknown.any():

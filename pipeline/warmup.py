@@ -22,7 +22,7 @@ from dataclasses import replace
 
 import numpy as np
 
-KERNEL_MODULES = ("minco", "trajopt", "verify", "qp", "paths", "corridors", "polytope")
+KERNEL_MODULES = ("minco", "trajopt", "verify", "qp", "paths", "corridors", "polytope", "distance_field")
 
 
 def kernels() -> dict[str, object]:

@@ -1,0 +1,186 @@
+"""Exact distance fields on a regular grid, compiled: the two costly steps of `CollisionModel.build`.
+
+- `squared_edt`: the squared Euclidean distance (in cells^2) from every cell to the nearest occupied
+  cell, by Felzenszwalb & Huttenlocher's separable transform (2012): along each axis in turn, the lower
+  envelope of the parabolas (q - p)^2 + f(p). All values are integers held exactly in float64, so
+  sqrt(squared_edt(occ)) equals scipy's `distance_transform_edt(~occ)` bit for bit.
+- `nearest_point_distances`: the exact distance from given cell centres to the nearest of a point set,
+  within an upper bound, by visiting the cells around each centre nearest first and stopping once no
+  unvisited cell can hold a nearer point (every point lies within res*sqrt(3)/2 of its cell's centre).
+  The sum (dx^2 + dy^2) + dz^2, the strict bound test on squares and the final sqrt are those of scipy's
+  cKDTree query, so the distances equal it bit for bit (tests/test_collision.py).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+_FAR = 1e30  # "no occupied cell on this line yet" in the separable passes (exact squares stay far below)
+
+
+@numba.njit(cache=True, inline="always")
+def _envelope(f: np.ndarray, n: int, out: np.ndarray, v: np.ndarray, z: np.ndarray) -> None:
+    """out[q] = min_p (q - p)^2 + f[p] over the finite f[p] (_FAR where none): the lower envelope of the
+    parabolas rooted at v[0..k], which take over from each other at z[1..k]."""
+    k = -1
+    for q in range(n):
+        if f[q] >= _FAR:
+            continue
+        fq = f[q] + q * q
+        while k >= 0:
+            p = v[k]
+            if (fq - (f[p] + p * p)) / (2.0 * (q - p)) <= z[k]:
+                k -= 1  # parabola p is below the new one nowhere right of where it took over
+            else:
+                break
+        k += 1
+        v[k] = q
+        if k > 0:
+            p = v[k - 1]
+            z[k] = (fq - (f[p] + p * p)) / (2.0 * (q - p))
+        else:
+            z[k] = -np.inf
+    if k < 0:
+        for q in range(n):
+            out[q] = _FAR
+        return
+    j = 0
+    for q in range(n):
+        while j < k and z[j + 1] < q:
+            j += 1
+        p = v[j]
+        out[q] = (q - p) * (q - p) + f[p]
+
+
+@numba.njit(cache=True)
+def squared_edt(occupied: np.ndarray) -> np.ndarray:
+    """(nx, ny, nz) float64: squared distance in cells^2 from each cell centre to the nearest occupied one
+    (0 on occupied cells); the grid must hold at least one occupied cell."""
+    nx, ny, nz = occupied.shape
+    g = np.empty((nx, ny, nz))
+    for i in range(nx):  # along z: distance to the nearest occupied cell of the line, from both sides
+        for j in range(ny):
+            last = -1
+            for k in range(nz):
+                if occupied[i, j, k]:
+                    last = k
+                    g[i, j, k] = 0.0
+                else:
+                    g[i, j, k] = _FAR if last < 0 else float((k - last) * (k - last))
+            last = -1
+            for k in range(nz - 1, -1, -1):
+                if occupied[i, j, k]:
+                    last = k
+                elif last >= 0:
+                    g[i, j, k] = min(g[i, j, k], float((last - k) * (last - k)))
+    m = max(nx, ny, nz)
+    f, line = np.empty(m), np.empty(m)
+    v, z = np.empty(m, dtype=np.int64), np.empty(m + 1)
+    for i in range(nx):  # along y
+        for k in range(nz):
+            for j in range(ny):
+                f[j] = g[i, j, k]
+            _envelope(f, ny, line, v, z)
+            for j in range(ny):
+                g[i, j, k] = line[j]
+    for j in range(ny):  # along x
+        for k in range(nz):
+            for i in range(nx):
+                f[i] = g[i, j, k]
+            _envelope(f, nx, line, v, z)
+            for i in range(nx):
+                g[i, j, k] = line[i]
+    return g
+
+
+_BLOCK = 4  # cells per axis of the blocks of centres that share one candidate list
+
+
+@numba.njit(cache=True)
+def _nearest(points: np.ndarray, cells: np.ndarray, origin: np.ndarray, res: float, shape: np.ndarray, pad: int,
+             centres: np.ndarray, bound: float) -> np.ndarray:
+    nb = _BLOCK
+    bx, by, bz = (shape[0] + nb - 1) // nb, (shape[1] + nb - 1) // nb, (shape[2] + nb - 1) // nb
+    n_blocks = bx * by * bz
+    # points by block of the padded grid (CSR); a point outside it is never within `bound` of a centre
+    start = np.zeros(n_blocks + 1, dtype=np.int64)
+    for p in range(points.shape[0]):
+        if cells[p, 0] >= 0:
+            start[((cells[p, 0] // nb) * by + cells[p, 1] // nb) * bz + cells[p, 2] // nb + 1] += 1
+    for b in range(n_blocks):
+        start[b + 1] += start[b]
+    fill = start[:-1].copy()
+    members = np.empty(start[n_blocks], dtype=np.int64)
+    for p in range(points.shape[0]):
+        if cells[p, 0] >= 0:
+            b = ((cells[p, 0] // nb) * by + cells[p, 1] // nb) * bz + cells[p, 2] // nb
+            members[fill[b]] = p
+            fill[b] += 1
+    # centres by block, in order
+    block_of = np.empty(centres.shape[0], dtype=np.int64)
+    for s in range(centres.shape[0]):
+        block_of[s] = (((centres[s, 0] + pad) // nb) * by + (centres[s, 1] + pad) // nb) * bz + (centres[s, 2] + pad) // nb
+    order = np.argsort(block_of, kind="mergesort")
+    # a point within `bound` of a cell centre lies in a cell at most `reach` cells away along each axis
+    reach = int(math.ceil(bound / res)) + 1
+    bound2 = bound * bound
+    out = np.full(centres.shape[0], np.inf)
+    cand = np.empty((max(points.shape[0], 1), 3))
+    first = 0
+    while first < order.shape[0]:
+        b = block_of[order[first]]
+        last = first
+        while last < order.shape[0] and block_of[order[last]] == b:
+            last += 1
+        i0, j0, k0 = (b // (by * bz)) * nb, ((b // bz) % by) * nb, (b % bz) * nb
+        lo0, lo1, lo2 = i0 - reach, j0 - reach, k0 - reach
+        hi0, hi1, hi2 = i0 + nb - 1 + reach, j0 + nb - 1 + reach, k0 + nb - 1 + reach
+        n_cand = 0
+        for qi in range(max(lo0, 0) // nb, min(hi0, shape[0] - 1) // nb + 1):
+            for qj in range(max(lo1, 0) // nb, min(hi1, shape[1] - 1) // nb + 1):
+                for qk in range(max(lo2, 0) // nb, min(hi2, shape[2] - 1) // nb + 1):
+                    q = (qi * by + qj) * bz + qk
+                    for m in range(start[q], start[q + 1]):
+                        p = members[m]
+                        if (lo0 <= cells[p, 0] <= hi0 and lo1 <= cells[p, 1] <= hi1 and lo2 <= cells[p, 2] <= hi2):
+                            cand[n_cand, 0] = points[p, 0]
+                            cand[n_cand, 1] = points[p, 1]
+                            cand[n_cand, 2] = points[p, 2]
+                            n_cand += 1
+        for t in range(first, last):
+            s = order[t]
+            x = origin[0] + (centres[s, 0] + 0.5) * res
+            y = origin[1] + (centres[s, 1] + 0.5) * res
+            z = origin[2] + (centres[s, 2] + 0.5) * res
+            best = np.inf
+            for c in range(n_cand):
+                dx = x - cand[c, 0]
+                dy = y - cand[c, 1]
+                dz = z - cand[c, 2]
+                d2 = dx * dx + dy * dy
+                d2 += dz * dz
+                best = min(best, d2)
+            if best < bound2:
+                out[s] = math.sqrt(best)
+        first = last
+    return out
+
+
+def nearest_point_distances(points: np.ndarray, origin: np.ndarray, res: float, shape: tuple[int, ...], pad: int,
+                            centres: np.ndarray, bound: float) -> np.ndarray:
+    """(S,) distance from the centre of each cell `centres[s]` (indices of the grid at `origin` with cell `res`) to
+    the nearest of `points`, or inf when none is nearer than `bound`. Points are bucketed in that grid padded by
+    `pad` cells (`shape`: the padded shape); one outside it must be farther than `bound` from every centre,
+    which holds when (pad + 1/2) * res > bound (checked)."""
+    if not (pad + 0.5) * res > bound:
+        raise ValueError(f"a pad of {pad} cells of {res} m does not reach the bound {bound} m")
+    points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    origin = np.asarray(origin, dtype=np.float64)
+    shape_a = np.asarray(shape, dtype=np.int64)
+    cells = np.floor((points - origin) / res).astype(np.int64) + pad  # the cell `_occupancy` marks for a point
+    cells[~np.all((cells >= 0) & (cells < shape_a), axis=1)] = -1
+    return _nearest(points, cells, origin, float(res), shape_a, int(pad), np.ascontiguousarray(centres, dtype=np.int64),
+                    float(bound))

@@ -1,0 +1,67 @@
+"""The compiled distance fields of the collision model, against scipy's exact references, bit for bit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+import maps
+from pipeline.collision import CollisionModel, _occupancy, _shell_band
+from pipeline.distance_field import nearest_point_distances, squared_edt
+
+
+@pytest.mark.parametrize("shape, density", [((1, 1, 1), 1.0), ((1, 7, 1), 0.2), ((9, 1, 13), 0.1), ((30, 20, 15), 0.002),
+                                            ((24, 31, 17), 0.05), ((20, 20, 20), 0.6), ((40, 12, 9), 0.0)])
+def test_squared_edt_is_scipys_transform_squared(shape, density):
+    rng = np.random.default_rng(sum(shape))
+    occ = rng.random(shape) < density
+    occ[tuple(rng.integers(0, n) for n in shape)] = True  # at least one occupied cell
+    ref = ndimage.distance_transform_edt(~occ)
+    got = squared_edt(occ)
+    assert np.array_equal(np.sqrt(got), ref)
+    assert np.array_equal(got, np.round(got)) and got[occ].max() == 0.0
+
+
+def _maps(rng):
+    size = np.array([12.5, 12.5, 5.0])
+    scattered = rng.uniform(-size / 2, size / 2, size=(3000, 3))  # several points per cell in places, off-grid
+    outside = rng.uniform(-size / 2 - 2.0, size / 2 + 2.0, size=(500, 3))  # beyond the box and the padding
+    return size, [maps.pillars(rng, 25), maps.forest(rng, 0.3), np.concatenate([scattered, outside])]
+
+
+@pytest.mark.parametrize("radius", [0.3, 0.12, 0.45])
+def test_nearest_point_distances_are_cKDTrees_within_the_bound(radius):
+    rng = np.random.default_rng(int(radius * 100))
+    size, clouds = _maps(rng)
+    for pts in clouds:
+        occ, pad, origin, pts64, _ = _occupancy(pts, size, 0.1, radius, None)
+        inner_shape = np.array(occ.shape) - 2 * pad
+        centres = np.argwhere(rng.random(inner_shape) < 0.05)
+        bound = radius + 2.0 * _shell_band(0.1)
+        ref, _ = cKDTree(pts64).query(origin + (centres + 0.5) * 0.1, k=1, distance_upper_bound=bound)
+        got = nearest_point_distances(pts64, origin, 0.1, occ.shape, pad, centres, bound)
+        assert np.isinf(ref).any() and np.isfinite(ref).any()
+        assert np.array_equal(got, ref)
+
+
+def test_nearest_point_distances_refuse_a_pad_that_does_not_reach_the_bound():
+    with pytest.raises(ValueError, match="does not reach"):
+        nearest_point_distances(np.zeros((1, 3)), np.zeros(3), 0.1, (4, 4, 4), 1, np.zeros((1, 3), np.int64), 0.3)
+
+
+def test_collision_model_equals_the_scipy_construction_on_real_maps():
+    """The distance field is the one scipy's EDT and k-d tree give, bit for bit (stages downstream read it)."""
+    rng = np.random.default_rng(11)
+    size, clouds = _maps(rng)
+    for pts in clouds:
+        model = CollisionModel.build(pts, size, 0.1, 0.3)
+        occ, pad, origin, pts64, _ = _occupancy(pts, size, 0.1, 0.3, None)
+        ref = (ndimage.distance_transform_edt(~occ).astype(np.float32) * np.float32(0.1))[pad:-pad, pad:-pad, pad:-pad]
+        shell = np.nonzero(np.abs(ref - 0.3) <= _shell_band(0.1))
+        d, _ = cKDTree(pts64).query(origin + (np.stack(shell, axis=1) + 0.5) * 0.1, k=1,
+                                    distance_upper_bound=0.3 + 2.0 * _shell_band(0.1))
+        ref[shell] = np.where(np.isfinite(d), d, ref[shell]).astype(np.float32)
+        assert np.array_equal(model.distance, ref)
+        assert np.array_equal(model.free, ref > 0.3)
