@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numba as nb
 import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
@@ -74,6 +75,97 @@ def _dilate_ball(grid: np.ndarray, r2: float) -> np.ndarray:
     return out
 
 
+_FAR = 1 << 20  # a squared cell distance beyond any ball radius of `_yz_sq_dist`
+
+
+@nb.njit(cache=True, nogil=True)
+def _yz_sq_dist(grid, reach):  # pragma: no cover - compiled
+    """(nx,ny,nz) int32: min over set cells s = c + (0, dj, dk) with |dj|, |dk| <= reach of dj^2 + dk^2
+    (_FAR where none): the first two passes of a windowed separable squared distance transform."""
+    nx, ny, nz = grid.shape
+    cap = reach + 1
+    g1 = np.empty((nx, ny, nz), np.int32)
+    for i in range(nx):
+        for j in range(ny):
+            d = cap
+            for k in range(nz):  # |dk| to the nearest set cell along z, capped at reach + 1
+                if grid[i, j, k]:
+                    d = 0
+                elif d < cap:
+                    d += 1
+                g1[i, j, k] = d
+            d = cap
+            for k in range(nz - 1, -1, -1):
+                if grid[i, j, k]:
+                    d = 0
+                elif d < cap:
+                    d += 1
+                v = min(d, g1[i, j, k])
+                g1[i, j, k] = v * v if v <= reach else _FAR
+    g2 = np.empty((nx, ny, nz), np.int32)
+    for i in range(nx):
+        for j in range(ny):
+            row = g2[i, j]
+            row[:] = _FAR
+            for dj in range(max(-reach, -j), min(reach, ny - 1 - j) + 1):
+                src = g1[i, j + dj]
+                w = dj * dj
+                for k in range(nz):
+                    v = src[k] + w
+                    if v < row[k]:
+                        row[k] = v
+    return g2
+
+
+@nb.njit(cache=True, nogil=True)
+def _count_clear(shape, g_occ, r_occ, n_occ, g_unk, r_unk, n_unk, pad):  # pragma: no cover - compiled
+    """Number of cells of the inner grid (pad cells off each face) with no set cell of the first grid within
+    squared offset n_occ and none of the second within n_unk: the last pass, over x, of `_yz_sq_dist`'s
+    fields (a field with reach -1 is never read: nothing is within any offset)."""
+    nx, ny, nz = shape
+    count = 0
+    m = nz - 2 * pad
+    best_o = np.empty(m, np.int32)
+    best_u = np.empty(m, np.int32)
+    for i in range(pad, nx - pad):
+        for j in range(pad, ny - pad):
+            best_o[:] = _FAR
+            best_u[:] = _FAR
+            for di in range(max(-r_occ, -i), min(r_occ, nx - 1 - i) + 1):
+                src = g_occ[i + di, j]
+                w = di * di
+                for k in range(m):
+                    v = src[pad + k] + w
+                    if v < best_o[k]:
+                        best_o[k] = v
+            for di in range(max(-r_unk, -i), min(r_unk, nx - 1 - i) + 1):
+                src = g_unk[i + di, j]
+                w = di * di
+                for k in range(m):
+                    v = src[pad + k] + w
+                    if v < best_u[k]:
+                        best_u[k] = v
+            for k in range(m):
+                if best_o[k] > n_occ and best_u[k] > n_unk:
+                    count += 1
+    return count
+
+
+def _ball_clear_count(occ: np.ndarray, r2_occ: float, unk: np.ndarray | None, r2_unk: float, pad: int) -> int:
+    """Number of inner cells (pad off each face) outside `_dilate_ball(occ, r2_occ) | _dilate_ball(unk, r2_unk)`
+    (`unk` None: no second dilation), from exact integer squared offsets instead of box filters: o^2 <= r2 iff
+    o^2 <= floor(r2), and every component of such an offset is within floor(sqrt(r2))."""
+    def field(grid: np.ndarray | None, r2: float) -> tuple[np.ndarray, int, int]:
+        if grid is None or r2 < 0:
+            return np.zeros((1, 1, 1), np.int32), -1, -1  # the empty ball
+        reach = int(np.floor(np.sqrt(r2)))
+        return _yz_sq_dist(np.ascontiguousarray(grid, dtype=np.bool_), reach), reach, int(np.floor(r2))
+
+    g_o, reach_o, n_o = field(occ, r2_occ)
+    g_u, reach_u, n_u = field(unk, r2_unk)
+    return int(_count_clear(occ.shape, g_o, reach_o, n_o, g_u, reach_u, n_u, pad))
+
+
 def free_fraction_bound(points: np.ndarray, size, resolution: float, safety_radius: float,
                         unknown: np.ndarray | None = None) -> float:
     """An upper bound of `CollisionModel.build(...).free.mean()` at a fraction of its cost (no distance
@@ -92,8 +184,9 @@ def free_fraction_bound(points: np.ndarray, size, resolution: float, safety_radi
     res, r = float(resolution), float(safety_radius)
     occ, pad, _, _, _ = _occupancy(points, size, res, r, None)
     reach = (r - res * np.sqrt(3.0) / 2.0 - 1e-6) / res  # points: not grid-aligned, a margin
-    blocked = _dilate_ball(occ, reach * reach if reach >= 0 else -1.0)
+    r2_occ = reach * reach if reach >= 0 else -1.0
     inner = (slice(pad, -pad),) * 3
+    unk, n2 = None, -1
     if unknown is not None and unknown.any():
         n2 = -1
         while True:  # the largest squared offset (cells^2) whose stored distance is surely not > r
@@ -104,8 +197,9 @@ def free_fraction_bound(points: np.ndarray, size, resolution: float, safety_radi
             n2 += 1
         unk = np.zeros_like(occ)
         unk[inner] = np.asarray(unknown, dtype=bool)
-        blocked |= _dilate_ball(unk, float(n2))
-    return float((~blocked[inner]).mean())
+    # the cells outside both dilations (`_dilate_ball`, the reference), counted without building them
+    n_inner = int(np.prod(np.asarray(occ.shape) - 2 * pad))
+    return _ball_clear_count(occ, r2_occ, unk, float(n2), pad) / n_inner
 
 
 @dataclass

@@ -76,90 +76,110 @@ def grid_shape(size: np.ndarray, resolution: float) -> np.ndarray:
     return np.maximum(np.ceil(np.asarray(size, float) / resolution - 1e-9).astype(int), 1)
 
 
+@nb.njit(cache=True, nogil=True, inline="always")
+def _clip(o, d, lo, hi, t0, t1):  # pragma: no cover - compiled
+    """The slab test of one axis on the segment's parameter interval [t0, t1]."""
+    if d == 0.0:
+        if o < lo or o >= hi:
+            return 1.0, 0.0
+        return t0, t1
+    ta = (lo - o) / d
+    tb = (hi - o) / d
+    if ta > tb:
+        ta, tb = tb, ta
+    return max(t0, ta), min(t1, tb)
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _start(o, d, tm, lo, res, n):  # pragma: no cover - compiled
+    """(cell, step, tmax, tdelta) of one axis for the traversal entering at o + tm d."""
+    c = int(np.floor((o + tm * d - lo) / res))
+    c = min(max(c, 0), n - 1)
+    if d > 0.0:
+        return c, 1, (lo + (c + 1) * res - o) / d, res / d
+    if d < 0.0:
+        return c, -1, (lo + c * res - o) / d, -res / d
+    return c, 0, np.inf, np.inf
+
+
 @nb.njit(cache=True, nogil=True)
 def _cast(origins, ends, occ, lo, res, end_tol, seen, buf):  # pragma: no cover - compiled
+    """Amanatides-Woo traversal of every ray clipped to the grid; the cells of the rays not blocked by a cell
+    holding a return (entered before END_TOLERANCE of the end) are marked in `seen`. Scalar per-axis state and
+    flat cell indices (no per-ray allocation); the float arithmetic of every step is the per-axis formula."""
     nx, ny, nz = occ.shape
-    dims = (nx, ny, nz)
-    hi0 = lo[0] + nx * res
-    hi1 = lo[1] + ny * res
-    hi2 = lo[2] + nz * res
-    hi = (hi0, hi1, hi2)
+    occf = occ.reshape(occ.size)  # views (both C-contiguous)
+    seenf = seen.reshape(seen.size)
+    sy, sx = nz, ny * nz
+    lo0, lo1, lo2 = lo[0], lo[1], lo[2]
+    hi0 = lo0 + nx * res
+    hi1 = lo1 + ny * res
+    hi2 = lo2 + nz * res
+    nbuf = buf.shape[0]
     n_valid = 0
     for r in range(origins.shape[0]):
         o0, o1, o2 = origins[r, 0], origins[r, 1], origins[r, 2]
-        d = (ends[r, 0] - o0, ends[r, 1] - o1, ends[r, 2] - o2)
-        o = (o0, o1, o2)
-        length = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+        d0, d1, d2 = ends[r, 0] - o0, ends[r, 1] - o1, ends[r, 2] - o2
+        length = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
         if length <= 0.0:
             continue
         # clip the segment o + t d, t in [0, 1], to the grid box
-        t0, t1 = 0.0, 1.0
-        for a in range(3):
-            if d[a] == 0.0:
-                if o[a] < lo[a] or o[a] >= hi[a]:
-                    t0, t1 = 1.0, 0.0
-            else:
-                ta = (lo[a] - o[a]) / d[a]
-                tb = (hi[a] - o[a]) / d[a]
-                if ta > tb:
-                    ta, tb = tb, ta
-                t0 = max(t0, ta)
-                t1 = min(t1, tb)
+        t0, t1 = _clip(o0, d0, lo0, hi0, 0.0, 1.0)
+        t0, t1 = _clip(o1, d1, lo1, hi1, t0, t1)
+        t0, t1 = _clip(o2, d2, lo2, hi2, t0, t1)
         if t0 > t1:
             continue
-        # Amanatides-Woo traversal from the entry point
         tm = (t0 + t1) * 0.5 if t1 - t0 < 1e-12 else t0
-        cell = np.empty(3, np.int64)
-        step = np.empty(3, np.int64)
-        tmax = np.empty(3)
-        tdelta = np.empty(3)
-        for a in range(3):
-            p = o[a] + tm * d[a]
-            c = int(np.floor((p - lo[a]) / res))
-            c = min(max(c, 0), dims[a] - 1)
-            cell[a] = c
-            if d[a] > 0.0:
-                step[a] = 1
-                tmax[a] = (lo[a] + (c + 1) * res - o[a]) / d[a]
-                tdelta[a] = res / d[a]
-            elif d[a] < 0.0:
-                step[a] = -1
-                tmax[a] = (lo[a] + c * res - o[a]) / d[a]
-                tdelta[a] = -res / d[a]
-            else:
-                step[a] = 0
-                tmax[a] = np.inf
-                tdelta[a] = np.inf
+        i, si, tmax0, td0 = _start(o0, d0, tm, lo0, res, nx)
+        j, sj, tmax1, td1 = _start(o1, d1, tm, lo1, res, ny)
+        k, sk, tmax2, td2 = _start(o2, d2, tm, lo2, res, nz)
+        flat = i * sx + j * sy + k
         t_ok = 1.0 - end_tol / length  # a cell entered before this t must not hold a return
         n = 0
         t_enter = t0
         blocked = False
         while True:
-            i, j, k = cell[0], cell[1], cell[2]
-            if occ[i, j, k] and t_enter < t_ok:
+            if occf[flat] and t_enter < t_ok:
                 blocked = True
                 break
-            buf[n, 0] = i
-            buf[n, 1] = j
-            buf[n, 2] = k
+            buf[n] = flat
             n += 1
-            a = 0
-            if tmax[1] < tmax[a]:
-                a = 1
-            if tmax[2] < tmax[a]:
-                a = 2
-            if tmax[a] > t1 or n >= buf.shape[0]:
-                break
-            t_enter = tmax[a]
-            cell[a] += step[a]
-            if cell[a] < 0 or cell[a] >= dims[a]:
-                break
-            tmax[a] += tdelta[a]
+            if tmax1 < tmax0:
+                a = 2 if tmax2 < tmax1 else 1
+            else:
+                a = 2 if tmax2 < tmax0 else 0
+            if a == 0:
+                if tmax0 > t1 or n >= nbuf:
+                    break
+                t_enter = tmax0
+                i += si
+                if i < 0 or i >= nx:
+                    break
+                flat += si * sx
+                tmax0 += td0
+            elif a == 1:
+                if tmax1 > t1 or n >= nbuf:
+                    break
+                t_enter = tmax1
+                j += sj
+                if j < 0 or j >= ny:
+                    break
+                flat += sj * sy
+                tmax1 += td1
+            else:
+                if tmax2 > t1 or n >= nbuf:
+                    break
+                t_enter = tmax2
+                k += sk
+                if k < 0 or k >= nz:
+                    break
+                flat += sk
+                tmax2 += td2
         if blocked:
             continue
         n_valid += 1
         for m in range(n):
-            seen[buf[m, 0], buf[m, 1], buf[m, 2]] = True
+            seenf[buf[m]] = True
     return n_valid
 
 
@@ -172,7 +192,7 @@ def cast_rays(origins: np.ndarray, ends: np.ndarray, occupied: np.ndarray, lo: n
     ends = np.ascontiguousarray(ends, dtype=np.float64).reshape(-1, 3)
     if len(origins) == 0:
         return seen, 0
-    buf = np.empty((int(sum(occupied.shape)) + 8, 3), np.int64)
+    buf = np.empty(int(sum(occupied.shape)) + 8, np.int64)
     n = _cast(origins, ends, np.ascontiguousarray(occupied), np.asarray(lo, np.float64), float(resolution),
               float(end_tolerance), seen, buf)
     return seen, int(n)
