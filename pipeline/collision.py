@@ -371,17 +371,76 @@ class ScalarLookup:
         return self.values[i * self.strides[0] + j * self.strides[1] + k]
 
 
+@nb.njit(cache=True, nogil=True)
+def _voxel_keys(points, voxel, lo):  # pragma: no cover - compiled
+    """(key of each point's voxel, number of possible keys): floor((p - lo) / voxel) per axis, shifted to start
+    at 0, as a row-major index over the occupied index box."""
+    n = points.shape[0]
+    idx = np.empty((n, 3), np.int64)
+    mn = np.empty(3, np.int64)
+    mx = np.empty(3, np.int64)
+    for i in range(n):
+        for a in range(3):
+            v = np.int64(np.floor((points[i, a] - lo[a]) / voxel))
+            idx[i, a] = v
+            if i == 0 or v < mn[a]:
+                mn[a] = v
+            if i == 0 or v > mx[a]:
+                mx[a] = v
+    d1 = mx[1] - mn[1] + 1
+    d2 = mx[2] - mn[2] + 1
+    key = np.empty(n, np.int64)
+    for i in range(n):
+        key[i] = ((idx[i, 0] - mn[0]) * d1 + (idx[i, 1] - mn[1])) * d2 + (idx[i, 2] - mn[2])
+    return key, float(mx[0] - mn[0] + 1) * float(d1) * float(d2)
+
+
+@nb.njit(cache=True, nogil=True)
+def _voxel_means(points, key, order):  # pragma: no cover - compiled
+    """Mean of the points of each distinct key, in increasing key order, sums accumulated in input order (as
+    np.bincount's). `order` sorts the keys; empty: keys are ranked through a table over 0..max(key)."""
+    n = key.shape[0]
+    group = np.empty(n, np.int64)
+    if order.shape[0] == 0:
+        table = np.zeros(key.max() + 1, np.int64)
+        for i in range(n):
+            table[key[i]] = 1
+        g = 0
+        for v in range(table.shape[0]):
+            if table[v]:
+                table[v] = g
+                g += 1
+        for i in range(n):
+            group[i] = table[key[i]]
+    else:
+        g = -1
+        last = -1
+        for q in range(n):
+            i = order[q]
+            if g < 0 or key[i] != last:
+                g += 1
+                last = key[i]
+            group[i] = g
+        g += 1
+    sums = np.zeros((g, 3))
+    counts = np.zeros(g, np.int64)
+    for i in range(n):
+        c = group[i]
+        counts[c] += 1
+        for a in range(3):
+            sums[c, a] += points[i, a]
+    for c in range(g):
+        for a in range(3):
+            sums[c, a] = sums[c, a] / counts[c]
+    return sums
+
+
 def voxel_downsample(points: np.ndarray, voxel: float, lo: np.ndarray) -> np.ndarray:
     """Mean of the points in each voxel of a grid anchored at lo, ordered by voxel (deterministic)."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     if len(points) == 0 or voxel <= 0:
         return points
-    idx = np.floor((points - lo) / voxel).astype(np.int64)
-    idx -= idx.min(axis=0)
-    dims = idx.max(axis=0) + 1
-    key = (idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2]
-    uniq, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
-    out = np.empty((len(uniq), 3))
-    for a in range(3):
-        out[:, a] = np.bincount(inverse, weights=points[:, a], minlength=len(uniq)) / counts
-    return out
+    # = np.unique of the voxel keys with each voxel's mean by np.bincount, compiled (tests/test_tiles.py checks it)
+    key, n_keys = _voxel_keys(points, float(voxel), np.broadcast_to(np.asarray(lo, np.float64), (3,)).copy())
+    order = np.zeros(0, np.int64) if n_keys <= 16 * len(points) + 1024 else np.argsort(key, kind="stable")
+    return _voxel_means(points, key, order)

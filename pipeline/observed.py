@@ -205,6 +205,105 @@ def cell_indices(points: np.ndarray, lo: np.ndarray, resolution: float, shape) -
     return idx, ok
 
 
+NEAREST_TIE = 1e-9  # relative: squared distances this close to each other or to the range decide nothing
+MAX_BRUTE_POSITIONS = 256  # more candidate positions than this: the k-d tree answers
+
+
+@nb.njit(cache=True, nogil=True)
+def _nearest_within(ends, cand, k, bound2, tie):  # pragma: no cover - compiled
+    """(which (N,k) int64: indices into `cand` of the k nearest candidates with squared distance < bound2, by
+    distance, -1 when fewer; unsure (N,) bool: an end whose answer a rounding difference could change (the k-th
+    and (k+1)-th distances within `tie` of each other, or one of them within `tie` of the bound))."""
+    n, m = ends.shape[0], cand.shape[0]
+    which = np.full((n, k), -1, np.int64)
+    unsure = np.zeros(n, np.bool_)
+    top_d = np.empty(k + 1)
+    top_i = np.empty(k + 1, np.int64)
+    hi = bound2 * (1.0 + tie)
+    lo = bound2 * (1.0 - tie)
+    for e in range(n):
+        e0, e1, e2 = ends[e, 0], ends[e, 1], ends[e, 2]
+        size = 0
+        for p in range(m):
+            x0, x1, x2 = e0 - cand[p, 0], e1 - cand[p, 1], e2 - cand[p, 2]
+            d = x0 * x0 + x1 * x1 + x2 * x2
+            if d >= hi or (size == k + 1 and d >= top_d[k]):
+                continue
+            q = size if size < k + 1 else k  # insert, keeping the k+1 smallest in order
+            while q > 0 and top_d[q - 1] > d:
+                if q < k + 1:
+                    top_d[q] = top_d[q - 1]
+                    top_i[q] = top_i[q - 1]
+                q -= 1
+            top_d[q] = d
+            top_i[q] = p
+            if size < k + 1:
+                size += 1
+        for q in range(min(size, k + 1)):
+            if top_d[q] > lo:  # near (or beyond) the range: the tree's rounding decides
+                if top_d[q] < hi:
+                    unsure[e] = True
+        if size == k + 1 and top_d[k] - top_d[k - 1] <= tie * top_d[k]:
+            unsure[e] = True
+        c = 0
+        for q in range(min(size, k)):
+            if top_d[q] < bound2:
+                which[e, c] = top_i[q]
+                c += 1
+    return which, unsure
+
+
+@nb.njit(cache=True, nogil=True)
+def _rays(ends, positions, which):  # pragma: no cover - compiled
+    """(origins, ends) of the rays from positions[which[e, :]] (entries >= 0) to ends[e], end-major."""
+    n, k = which.shape
+    count = 0
+    for e in range(n):
+        for q in range(k):
+            if which[e, q] >= 0:
+                count += 1
+    o = np.empty((count, 3))
+    t = np.empty((count, 3))
+    r = 0
+    for e in range(n):
+        for q in range(k):
+            w = which[e, q]
+            if w >= 0:
+                for a in range(3):
+                    o[r, a] = positions[w, a]
+                    t[r, a] = ends[e, a]
+                r += 1
+    return o, t
+
+
+def nearest_positions(ends: np.ndarray, positions: np.ndarray, k: int, max_range: float,
+                      tree: cKDTree | None = None) -> np.ndarray:
+    """(N,k) int64: for each end, the indices of its k nearest positions closer than max_range, nearest first,
+    -1 for none: the sets `cKDTree.query(ends, k, distance_upper_bound=max_range)` returns. Positions farther
+    than max_range from the ends' bounding box cannot be among them; the rest are compared by brute force
+    (compiled), and the ends whose answer rests on a near-tie or lies near the range are asked of the tree."""
+    ends = np.ascontiguousarray(ends, np.float64).reshape(-1, 3)
+    positions = np.ascontiguousarray(positions, np.float64).reshape(-1, 3)
+
+    def from_tree(points: np.ndarray) -> np.ndarray:
+        t = tree if tree is not None else cKDTree(positions)
+        dist, idx = t.query(points, k=k, distance_upper_bound=max_range)
+        dist, idx = dist.reshape(len(points), k), idx.reshape(len(points), k)
+        return np.where(np.isfinite(dist), idx, -1).astype(np.int64)
+
+    if len(ends) == 0:
+        return np.zeros((0, k), np.int64)
+    gap = np.maximum(np.maximum(ends.min(axis=0) - positions, positions - ends.max(axis=0)), 0.0)
+    keep = np.nonzero(np.sqrt((gap * gap).sum(axis=1)) <= max_range * (1 + 1e-6) + 1e-9)[0]
+    if len(keep) > MAX_BRUTE_POSITIONS:
+        return from_tree(ends)
+    which, unsure = _nearest_within(ends, positions[keep], k, max_range * max_range, NEAREST_TIE)
+    which = np.where(which >= 0, keep[np.maximum(which, 0)], -1)
+    if unsure.any():
+        which[unsure] = from_tree(ends[unsure])
+    return which
+
+
 def observed_from_rays(returns: np.ndarray, positions: np.ndarray, size: np.ndarray, resolution: float,
                        opts: RayOptions, tree: cKDTree | None = None) -> np.ndarray:
     """(nx,ny,nz) bool observed cells of a tile grid (tile frame, box [-size/2, size/2]).
@@ -222,13 +321,9 @@ def observed_from_rays(returns: np.ndarray, positions: np.ndarray, size: np.ndar
     # one ray end per grid cell holding returns (the cell's mean return): rays to points of one cell
     # cross the same cells within a voxel, at a fraction of the cost
     ends = voxel_downsample(returns, resolution, lo)
-    tree = tree if tree is not None else cKDTree(positions)
     k = max(1, min(opts.rays_per_return, len(positions)))
-    dist, which = tree.query(ends, k=k, distance_upper_bound=opts.max_range)
-    dist, which = dist.reshape(len(ends), k), which.reshape(len(ends), k)
-    hit = np.isfinite(dist)
-    ray_end = np.repeat(ends, k, axis=0)[hit.ravel()]
-    ray_origin = positions[which[hit]]
+    which = nearest_positions(ends, positions, k, opts.max_range, tree)
+    ray_origin, ray_end = _rays(ends, np.ascontiguousarray(positions, np.float64), which)
     seen, _ = cast_rays(ray_origin, ray_end, occ, lo, resolution)
     return seen | occ
 
