@@ -75,16 +75,17 @@ def _dilate_ball(grid: np.ndarray, r2: float) -> np.ndarray:
     return out
 
 
-_FAR = 1 << 20  # a squared cell distance beyond any ball radius of `_yz_sq_dist`
+_FAR = 1 << 14  # a squared cell distance beyond every ball of `_yz_sq_dist` (int16; reach <= _MAX_REACH)
+_MAX_REACH = 64  # cells: squared offsets (<= 3 * 64^2) stay below _FAR
 
 
 @nb.njit(cache=True, nogil=True)
 def _yz_sq_dist(grid, reach):  # pragma: no cover - compiled
-    """(nx,ny,nz) int32: min over set cells s = c + (0, dj, dk) with |dj|, |dk| <= reach of dj^2 + dk^2
+    """(nx,ny,nz) int16: min over set cells s = c + (0, dj, dk) with |dj|, |dk| <= reach of dj^2 + dk^2
     (_FAR where none): the first two passes of a windowed separable squared distance transform."""
     nx, ny, nz = grid.shape
     cap = reach + 1
-    g1 = np.empty((nx, ny, nz), np.int32)
+    g1 = np.empty((nx, ny, nz), np.int16)
     for i in range(nx):
         for j in range(ny):
             d = cap
@@ -102,7 +103,7 @@ def _yz_sq_dist(grid, reach):  # pragma: no cover - compiled
                     d += 1
                 v = min(d, g1[i, j, k])
                 g1[i, j, k] = v * v if v <= reach else _FAR
-    g2 = np.empty((nx, ny, nz), np.int32)
+    g2 = np.empty((nx, ny, nz), np.int16)
     for i in range(nx):
         for j in range(ny):
             row = g2[i, j]
@@ -125,28 +126,22 @@ def _count_clear(shape, g_occ, r_occ, n_occ, g_unk, r_unk, n_unk, pad):  # pragm
     nx, ny, nz = shape
     count = 0
     m = nz - 2 * pad
-    best_o = np.empty(m, np.int32)
-    best_u = np.empty(m, np.int32)
+    near = np.empty(m, np.bool_)
     for i in range(pad, nx - pad):
         for j in range(pad, ny - pad):
-            best_o[:] = _FAR
-            best_u[:] = _FAR
+            near[:] = False
             for di in range(max(-r_occ, -i), min(r_occ, nx - 1 - i) + 1):
-                src = g_occ[i + di, j]
-                w = di * di
+                src = g_occ[i + di, j, pad:pad + m]
+                limit = n_occ - di * di
                 for k in range(m):
-                    v = src[pad + k] + w
-                    if v < best_o[k]:
-                        best_o[k] = v
+                    near[k] |= src[k] <= limit
             for di in range(max(-r_unk, -i), min(r_unk, nx - 1 - i) + 1):
-                src = g_unk[i + di, j]
-                w = di * di
+                src = g_unk[i + di, j, pad:pad + m]
+                limit = n_unk - di * di
                 for k in range(m):
-                    v = src[pad + k] + w
-                    if v < best_u[k]:
-                        best_u[k] = v
+                    near[k] |= src[k] <= limit
             for k in range(m):
-                if best_o[k] > n_occ and best_u[k] > n_unk:
+                if not near[k]:
                     count += 1
     return count
 
@@ -157,10 +152,13 @@ def _ball_clear_count(occ: np.ndarray, r2_occ: float, unk: np.ndarray | None, r2
     o^2 <= floor(r2), and every component of such an offset is within floor(sqrt(r2))."""
     def field(grid: np.ndarray | None, r2: float) -> tuple[np.ndarray, int, int]:
         if grid is None or r2 < 0:
-            return np.zeros((1, 1, 1), np.int32), -1, -1  # the empty ball
+            return np.zeros((1, 1, 1), np.int16), -1, -1  # the empty ball
         reach = int(np.floor(np.sqrt(r2)))
         return _yz_sq_dist(np.ascontiguousarray(grid, dtype=np.bool_), reach), reach, int(np.floor(r2))
 
+    if max(r2_occ, r2_unk) > _MAX_REACH**2:  # a radius of many cells: the box filters (the reference)
+        blocked = _dilate_ball(occ, r2_occ) | (_dilate_ball(unk, r2_unk) if unk is not None else False)
+        return int(np.count_nonzero(~blocked[(slice(pad, -pad),) * 3]))
     g_o, reach_o, n_o = field(occ, r2_occ)
     g_u, reach_u, n_u = field(unk, r2_unk)
     return int(_count_clear(occ.shape, g_o, reach_o, n_o, g_u, reach_u, n_u, pad))
