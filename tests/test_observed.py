@@ -199,6 +199,135 @@ def test_crop_centres_follow_the_trajectory_without_repeating_tiles(sequence, cl
     assert overlap.max(axis=1).max() <= 0.5 + 1e-9
 
 
+# ---- compiled kernels of the tiles stage against their references, on scanned tiles ---------------------
+def _reference_cast(origins, ends, occ, lo, res, end_tol):
+    """The traversal as first written (per-axis arrays, a cell list per ray), in plain Python: (seen, n_valid)."""
+    seen = np.zeros(occ.shape, bool)
+    dims, hi = occ.shape, [lo[a] + occ.shape[a] * res for a in range(3)]
+    n_valid = 0
+    for o, e in zip(origins, ends):
+        d = e - o
+        length = float(np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]))
+        if length <= 0.0:
+            continue
+        t0, t1 = 0.0, 1.0
+        for a in range(3):
+            if d[a] == 0.0:
+                if o[a] < lo[a] or o[a] >= hi[a]:
+                    t0, t1 = 1.0, 0.0
+            else:
+                ta, tb = sorted(((lo[a] - o[a]) / d[a], (hi[a] - o[a]) / d[a]))
+                t0, t1 = max(t0, ta), min(t1, tb)
+        if t0 > t1:
+            continue
+        tm = (t0 + t1) * 0.5 if t1 - t0 < 1e-12 else t0
+        cell, step, tmax, tdelta = [0] * 3, [0] * 3, [0.0] * 3, [0.0] * 3
+        for a in range(3):
+            c = min(max(int(np.floor((o[a] + tm * d[a] - lo[a]) / res)), 0), dims[a] - 1)
+            cell[a] = c
+            if d[a] > 0.0:
+                step[a], tmax[a], tdelta[a] = 1, (lo[a] + (c + 1) * res - o[a]) / d[a], res / d[a]
+            elif d[a] < 0.0:
+                step[a], tmax[a], tdelta[a] = -1, (lo[a] + c * res - o[a]) / d[a], -res / d[a]
+            else:
+                step[a], tmax[a], tdelta[a] = 0, np.inf, np.inf
+        t_ok, t_enter, cells, blocked = 1.0 - end_tol / length, t0, [], False
+        while True:
+            if occ[tuple(cell)] and t_enter < t_ok:
+                blocked = True
+                break
+            cells.append(tuple(cell))
+            a = 0
+            if tmax[1] < tmax[a]:
+                a = 1
+            if tmax[2] < tmax[a]:
+                a = 2
+            if tmax[a] > t1 or len(cells) >= sum(dims) + 8:
+                break
+            t_enter = tmax[a]
+            cell[a] += step[a]
+            if cell[a] < 0 or cell[a] >= dims[a]:
+                break
+            tmax[a] += tdelta[a]
+        if not blocked:
+            n_valid += 1
+            for c in cells:
+                seen[c] = True
+    return seen, n_valid
+
+
+def _reference_voxel_downsample(points, voxel, lo):
+    """voxel_downsample as first written (np.unique, np.bincount)."""
+    idx = np.floor((points - lo) / voxel).astype(np.int64)
+    idx -= idx.min(axis=0)
+    dims = idx.max(axis=0) + 1
+    key = (idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2]
+    uniq, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    return np.stack([np.bincount(inverse, weights=points[:, a], minlength=len(uniq)) / counts for a in range(3)], axis=1)
+
+
+def test_compiled_tile_kernels_equal_their_references_on_occluded_scans(sequence, cloud):
+    """Ray casting, the nearest sensor positions, voxel means and the free-fraction bound are compiled
+    rewrites of numpy/scipy code (and of the first traversal); on attempts of scanned forest tiles (occluded
+    returns, unobserved space) each gives exactly the reference's answer, so tiles stay bit-identical."""
+    from scipy.spatial import cKDTree
+
+    from pipeline.collision import _dilate_ball, _occupancy, free_fraction_bound, voxel_downsample
+    from pipeline.config import TileConfig
+    from pipeline.tiles import crop, crop_index, primary_centres
+
+    tc = TileConfig()
+    src = _src(sequence["folder"], n_tiles=2)
+    index = crop_index(cloud, tc, src.options)
+    size, res, w = np.asarray(tc.size, float), tc.grid_resolution, obs.RAY_WINDOW
+    shape = obs.grid_shape(size, res)
+    lo = -shape * res / 2.0
+    rng = np.random.default_rng(4)
+    for centre in primary_centres(index, src, tc, 11, 2):
+        pts, origin = crop(index, centre, tc, src.options)
+        near = index.window(origin[0] - size[0] / 2 - w, origin[0] + size[0] / 2 + w,
+                            origin[1] - size[1] / 2 - w, origin[1] + size[1] / 2 + w).astype(np.float64) - origin
+        near = near[np.abs(near[:, 2]) <= size[2] / 2 + w]
+        positions = index.positions - origin
+        # voxel means: by the table of keys (coarse voxels) and by sorting (fine ones, the wider ray window)
+        inside = pts[np.all(np.abs(pts) <= size / 2, axis=1)]
+        for p, v in ((inside, tc.voxel), (inside, 0.25), (near, 0.5), (near, res), (near, 0.013)):
+            np.testing.assert_array_equal(voxel_downsample(p, v, lo), _reference_voxel_downsample(p, v, lo))
+        ends = voxel_downsample(near, res, lo)
+        # nearest positions: the same sets as the k-d tree's, also for ranges that cut through them
+        for k, max_range in ((3, 25.0), (3, 4.0), (1, 2.5), (5, 12.0)):
+            dist, idx = cKDTree(positions).query(ends, k=k, distance_upper_bound=max_range)
+            dist, idx = dist.reshape(len(ends), k), idx.reshape(len(ends), k)
+            got = obs.nearest_positions(ends, positions, k, max_range)
+            want = np.sort(np.where(np.isfinite(dist), idx, -1), axis=1)  # each end's set, as sorted rows
+            assert np.array_equal(np.sort(got, axis=1), want), (k, max_range)
+        # ray casting: a sample of the attempt's rays, many of them occluded
+        which = obs.nearest_positions(ends, positions, 3, 25.0)
+        e, q = np.nonzero(which >= 0)
+        pick = rng.choice(len(e), size=min(500, len(e)), replace=False)
+        occ = np.zeros(tuple(shape), bool)
+        cidx, ok = obs.cell_indices(near, lo, res, shape)
+        occ[tuple(cidx[ok].T)] = True
+        o_rays, e_rays = positions[which[e[pick], q[pick]]], ends[e[pick]]
+        seen, n = obs.cast_rays(o_rays, e_rays, occ, lo, res)
+        ref_seen, ref_n = _reference_cast(o_rays, e_rays, occ, lo, res, obs.END_TOLERANCE)
+        assert n == ref_n and 0 < n < len(pick) and np.array_equal(seen, ref_seen)
+        # the free-fraction bound against its definition by box-filter dilations, on the attempt's unknown space
+        unknown = ~obs.observed_from_rays(near, positions, size, res, index.ray_options)
+        assert 0.3 < unknown.mean() < 0.9
+        for r in (0.05, 0.3, 0.45):
+            occ_p, pad, _, _, _ = _occupancy(pts, size, res, r, None)
+            inner = (slice(pad, -pad),) * 3
+            reach = (r - res * np.sqrt(3.0) / 2.0 - 1e-6) / res
+            n2 = -1  # the largest squared offset whose stored distance is not > r (as free_fraction_bound finds it)
+            while np.float32(np.sqrt(n2 + 1.0)) * np.float32(res) <= r and np.float32(np.sqrt(n2 + 1.0) * res * (1 + 1e-12)) <= r:
+                n2 += 1
+            unk = np.zeros_like(occ_p)
+            unk[inner] = unknown
+            blocked = _dilate_ball(occ_p, reach * reach if reach >= 0 else -1.0) | _dilate_ball(unk, float(n2))
+            assert free_fraction_bound(pts, size, res, r, unknown) == float((~blocked[inner]).mean()), r
+
+
 @pytest.mark.parametrize("unknown", ["occupied", "free"])
 def test_free_cells_of_scanned_tiles_are_seen_by_the_sensor_only_when_unknown_is_occupied(sequence, cloud, unknown):
     """Free cells of the collision model vs the analytic scene's line of sight: with unknown space as

@@ -1,11 +1,12 @@
 """Tiles-stage CPU time per forest tile, this tree against another tree, in the same run, with identical results.
 
-    python tests/bench/bench_forest_tiles.py [--against /path/to/other/tree] [--tiles 12] [--reps 3]
+    python tests/bench/bench_forest_tiles.py [--against REV_OR_TREE] [--tiles 12] [--reps 2]
 
 The forest set of `bench_build.py` (the M3ED-like fixture data/fixtures/falcon_forest_fixture/, kind m3ed,
 max_range 25, seed 5, one tile per call as with `tiles_per_shard: 1`): `make_tiles` for tiles 0..N-1 in a
 fresh subprocess per tree and rep (each imports its own tree's code; one untimed warm-up call first so numba's
-cache is loaded), alternating the trees. Prints the median CPU seconds per tile of each tree and their ratio,
+cache is loaded), alternating the trees. --against takes a folder holding another checkout, or a git revision
+(checked out with `git worktree` into a temporary folder, removed afterwards); both trees read this tree's fixture. Prints the median CPU seconds per tile of each tree and their ratio,
 and checks that both trees produced the same tiles (points, origin, observed fraction, collision model
 arrays) and reject reasons; exit 1 when they differ.
 """
@@ -19,6 +20,7 @@ import os
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -64,9 +66,9 @@ def run_tree(tree: Path, seq: Path, n_tiles: int) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--against", type=Path, help="another tree (e.g. a main checkout) to compare with")
+    ap.add_argument("--against", help="another checkout (a folder) or a git revision to compare with")
     ap.add_argument("--tiles", type=int, default=12)
-    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--reps", type=int, default=2)
     ap.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -75,9 +77,20 @@ def main() -> int:
     if not FOREST_SEQ.exists():
         subprocess.run([sys.executable, str(REPO / "tests" / "fixtures" / "make_fixtures.py"), str(FOREST_SEQ.parent)],
                        check=True, stdout=subprocess.DEVNULL, timeout=600)
-    trees = {"this": REPO}
-    if args.against is not None:
-        trees = {"against": args.against.resolve(), "this": REPO}
+    if args.against is None or Path(args.against).is_dir():
+        return measure(Path(args.against).resolve() if args.against else None, args)
+    with tempfile.TemporaryDirectory() as tmp:
+        tree = Path(tmp) / "against"
+        subprocess.run(["git", "worktree", "add", "--detach", str(tree), args.against], cwd=REPO, check=True,
+                       capture_output=True, timeout=300)
+        try:
+            return measure(tree, args)
+        finally:
+            subprocess.run(["git", "worktree", "remove", "--force", str(tree)], cwd=REPO, capture_output=True, timeout=300)
+
+
+def measure(against: Path | None, args: argparse.Namespace) -> int:
+    trees = {"this": REPO} if against is None else {"against": against, "this": REPO}
     cpu: dict[str, list[float]] = {k: [] for k in trees}
     digests: dict[str, list[str]] = {}
     for _ in range(args.reps):
