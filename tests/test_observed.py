@@ -266,6 +266,23 @@ def _reference_voxel_downsample(points, voxel, lo):
     return np.stack([np.bincount(inverse, weights=points[:, a], minlength=len(uniq)) / counts for a in range(3)], axis=1)
 
 
+def test_nearest_positions_are_the_k_d_trees_sets_with_ties_and_many_positions():
+    """Gridded positions and ends make exact distance ties (at the k-th neighbour and at the range), the
+    cases where a brute-force answer could differ from the k-d tree's; more positions than the brute-force
+    limit go to the tree. Each end's set of positions is the tree's."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(2)
+    for n_pos in (1, 5, 40, obs.MAX_BRUTE_POSITIONS + 50):
+        pos = rng.integers(-6, 7, size=(n_pos, 3)).astype(float) * 0.5
+        ends = rng.integers(-12, 13, size=(400, 3)).astype(float) * 0.25
+        for k, max_range in ((1, 1.0), (3, 2.5), (4, 100.0)):
+            k = min(k, n_pos)
+            dist, idx = cKDTree(pos).query(ends, k=k, distance_upper_bound=max_range)
+            want = np.sort(np.where(np.isfinite(dist), idx, -1).reshape(len(ends), k), axis=1)
+            got = obs.nearest_positions(ends, pos, k, max_range)
+            assert np.array_equal(np.sort(got, axis=1), want), (n_pos, k, max_range)
+
 def test_compiled_tile_kernels_equal_their_references_on_occluded_scans(sequence, cloud):
     """Ray casting, the nearest sensor positions, voxel means and the free-fraction bound are compiled
     rewrites of numpy/scipy code (and of the first traversal); on attempts of scanned forest tiles (occluded
