@@ -144,10 +144,7 @@ def _cast(origins, ends, occ, lo, res, end_tol, seen, buf):  # pragma: no cover 
                 break
             buf[n] = flat
             n += 1
-            if tmax1 < tmax0:
-                a = 2 if tmax2 < tmax1 else 1
-            else:
-                a = 2 if tmax2 < tmax0 else 0
+            a = (2 if tmax2 < tmax1 else 1) if tmax1 < tmax0 else (2 if tmax2 < tmax0 else 0)  # the earliest boundary
             if a == 0:
                 if tmax0 > t1 or n >= nbuf:
                     break
@@ -240,9 +237,8 @@ def _nearest_within(ends, cand, k, bound2, tie):  # pragma: no cover - compiled
             if size < k + 1:
                 size += 1
         for q in range(min(size, k + 1)):
-            if top_d[q] > lo:  # near (or beyond) the range: the tree's rounding decides
-                if top_d[q] < hi:
-                    unsure[e] = True
+            if lo < top_d[q] < hi:  # near the range: the tree's rounding decides
+                unsure[e] = True
         if size == k + 1 and top_d[k] - top_d[k - 1] <= tie * top_d[k]:
             unsure[e] = True
         c = 0

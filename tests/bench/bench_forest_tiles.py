@@ -6,9 +6,10 @@ The forest set of `bench_build.py` (the M3ED-like fixture data/fixtures/falcon_f
 max_range 25, seed 5, one tile per call as with `tiles_per_shard: 1`): `make_tiles` for tiles 0..N-1 in a
 fresh subprocess per tree and rep (each imports its own tree's code; one untimed warm-up call first so numba's
 cache is loaded), alternating the trees. --against takes a folder holding another checkout, or a git revision
-(checked out with `git worktree` into a temporary folder, removed afterwards); both trees read this tree's fixture. Prints the median CPU seconds per tile of each tree and their ratio,
-and checks that both trees produced the same tiles (points, origin, observed fraction, collision model
-arrays) and reject reasons; exit 1 when they differ.
+(checked out with `git worktree` into a temporary folder, removed afterwards); both trees read this tree's
+fixture. Prints the median CPU seconds per tile of each tree and their ratio, and checks that both trees
+produced the same tiles (points, origin, observed fraction, collision model arrays) and reject reasons; exit 1
+when they differ.
 """
 
 from __future__ import annotations
