@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numba as nb
 import numpy as np
 from scipy import ndimage
 
@@ -75,6 +76,95 @@ def _dilate_ball(grid: np.ndarray, r2: float) -> np.ndarray:
     return out
 
 
+_FAR = 1 << 14  # a squared cell distance beyond every ball of `_yz_sq_dist` (int16; reach <= _MAX_REACH)
+_MAX_REACH = 64  # cells: squared offsets (<= 3 * 64^2) stay below _FAR
+
+
+@nb.njit(cache=True, nogil=True)
+def _yz_sq_dist(grid, reach):  # pragma: no cover - compiled
+    """(nx,ny,nz) int16: min over set cells s = c + (0, dj, dk) with |dj|, |dk| <= reach of dj^2 + dk^2
+    (_FAR where none): the first two passes of a windowed separable squared distance transform."""
+    nx, ny, nz = grid.shape
+    cap = reach + 1
+    g1 = np.empty((nx, ny, nz), np.int16)
+    for i in range(nx):
+        for j in range(ny):
+            d = cap
+            for k in range(nz):  # |dk| to the nearest set cell along z, capped at reach + 1
+                if grid[i, j, k]:
+                    d = 0
+                elif d < cap:
+                    d += 1
+                g1[i, j, k] = d
+            d = cap
+            for k in range(nz - 1, -1, -1):
+                if grid[i, j, k]:
+                    d = 0
+                elif d < cap:
+                    d += 1
+                v = min(d, g1[i, j, k])
+                g1[i, j, k] = v * v if v <= reach else _FAR
+    g2 = np.empty((nx, ny, nz), np.int16)
+    for i in range(nx):
+        for j in range(ny):
+            row = g2[i, j]
+            row[:] = _FAR
+            for dj in range(max(-reach, -j), min(reach, ny - 1 - j) + 1):
+                src = g1[i, j + dj]
+                w = dj * dj
+                for k in range(nz):
+                    v = src[k] + w
+                    if v < row[k]:
+                        row[k] = v
+    return g2
+
+
+@nb.njit(cache=True, nogil=True)
+def _count_clear(shape, g_occ, r_occ, n_occ, g_unk, r_unk, n_unk, pad):  # pragma: no cover - compiled
+    """Number of cells of the inner grid (pad cells off each face) with no set cell of the first grid within
+    squared offset n_occ and none of the second within n_unk: the last pass, over x, of `_yz_sq_dist`'s
+    fields (a field with reach -1 is never read: nothing is within any offset)."""
+    nx, ny, nz = shape
+    count = 0
+    m = nz - 2 * pad
+    near = np.empty(m, np.bool_)
+    for i in range(pad, nx - pad):
+        for j in range(pad, ny - pad):
+            near[:] = False
+            for di in range(max(-r_occ, -i), min(r_occ, nx - 1 - i) + 1):
+                src = g_occ[i + di, j, pad:pad + m]
+                limit = n_occ - di * di
+                for k in range(m):
+                    near[k] |= src[k] <= limit
+            for di in range(max(-r_unk, -i), min(r_unk, nx - 1 - i) + 1):
+                src = g_unk[i + di, j, pad:pad + m]
+                limit = n_unk - di * di
+                for k in range(m):
+                    near[k] |= src[k] <= limit
+            for k in range(m):
+                if not near[k]:
+                    count += 1
+    return count
+
+
+def _ball_clear_count(occ: np.ndarray, r2_occ: float, unk: np.ndarray | None, r2_unk: float, pad: int) -> int:
+    """Number of inner cells (pad off each face) outside `_dilate_ball(occ, r2_occ) | _dilate_ball(unk, r2_unk)`
+    (`unk` None: no second dilation), from exact integer squared offsets instead of box filters: o^2 <= r2 iff
+    o^2 <= floor(r2), and every component of such an offset is within floor(sqrt(r2))."""
+    def field(grid: np.ndarray | None, r2: float) -> tuple[np.ndarray, int, int]:
+        if grid is None or r2 < 0:
+            return np.zeros((1, 1, 1), np.int16), -1, -1  # the empty ball
+        reach = int(np.floor(np.sqrt(r2)))
+        return _yz_sq_dist(np.ascontiguousarray(grid, dtype=np.bool_), reach), reach, int(np.floor(r2))
+
+    if max(r2_occ, r2_unk) > _MAX_REACH**2:  # a radius of many cells: the box filters (the reference)
+        blocked = _dilate_ball(occ, r2_occ) | (_dilate_ball(unk, r2_unk) if unk is not None else False)
+        return int(np.count_nonzero(~blocked[(slice(pad, -pad),) * 3]))
+    g_o, reach_o, n_o = field(occ, r2_occ)
+    g_u, reach_u, n_u = field(unk, r2_unk)
+    return int(_count_clear(occ.shape, g_o, reach_o, n_o, g_u, reach_u, n_u, pad))
+
+
 def free_fraction_bound(points: np.ndarray, size, resolution: float, safety_radius: float,
                         unknown: np.ndarray | None = None) -> float:
     """An upper bound of `CollisionModel.build(...).free.mean()` at a fraction of its cost (no distance
@@ -93,8 +183,9 @@ def free_fraction_bound(points: np.ndarray, size, resolution: float, safety_radi
     res, r = float(resolution), float(safety_radius)
     occ, pad, _, _, _ = _occupancy(points, size, res, r, None)
     reach = (r - res * np.sqrt(3.0) / 2.0 - 1e-6) / res  # points: not grid-aligned, a margin
-    blocked = _dilate_ball(occ, reach * reach if reach >= 0 else -1.0)
+    r2_occ = reach * reach if reach >= 0 else -1.0
     inner = (slice(pad, -pad),) * 3
+    unk, n2 = None, -1
     if unknown is not None and unknown.any():
         n2 = -1
         while True:  # the largest squared offset (cells^2) whose stored distance is surely not > r
@@ -105,8 +196,9 @@ def free_fraction_bound(points: np.ndarray, size, resolution: float, safety_radi
             n2 += 1
         unk = np.zeros_like(occ)
         unk[inner] = np.asarray(unknown, dtype=bool)
-        blocked |= _dilate_ball(unk, float(n2))
-    return float((~blocked[inner]).mean())
+    # the cells outside both dilations (`_dilate_ball`, the reference), counted without building them
+    n_inner = int(np.prod(np.asarray(occ.shape) - 2 * pad))
+    return _ball_clear_count(occ, r2_occ, unk, float(n2), pad) / n_inner
 
 
 @dataclass
@@ -276,17 +368,76 @@ class ScalarLookup:
         return self.values[i * self.strides[0] + j * self.strides[1] + k]
 
 
+@nb.njit(cache=True, nogil=True)
+def _voxel_keys(points, voxel, lo):  # pragma: no cover - compiled
+    """(key of each point's voxel, number of possible keys): floor((p - lo) / voxel) per axis, shifted to start
+    at 0, as a row-major index over the occupied index box."""
+    n = points.shape[0]
+    idx = np.empty((n, 3), np.int64)
+    mn = np.empty(3, np.int64)
+    mx = np.empty(3, np.int64)
+    for i in range(n):
+        for a in range(3):
+            v = np.int64(np.floor((points[i, a] - lo[a]) / voxel))
+            idx[i, a] = v
+            if i == 0 or v < mn[a]:
+                mn[a] = v
+            if i == 0 or v > mx[a]:
+                mx[a] = v
+    d1 = mx[1] - mn[1] + 1
+    d2 = mx[2] - mn[2] + 1
+    key = np.empty(n, np.int64)
+    for i in range(n):
+        key[i] = ((idx[i, 0] - mn[0]) * d1 + (idx[i, 1] - mn[1])) * d2 + (idx[i, 2] - mn[2])
+    return key, float(mx[0] - mn[0] + 1) * float(d1) * float(d2)
+
+
+@nb.njit(cache=True, nogil=True)
+def _voxel_means(points, key, order):  # pragma: no cover - compiled
+    """Mean of the points of each distinct key, in increasing key order, sums accumulated in input order (as
+    np.bincount's). `order` sorts the keys; empty: keys are ranked through a table over 0..max(key)."""
+    n = key.shape[0]
+    group = np.empty(n, np.int64)
+    if order.shape[0] == 0:
+        table = np.zeros(key.max() + 1, np.int64)
+        for i in range(n):
+            table[key[i]] = 1
+        g = 0
+        for v in range(table.shape[0]):
+            if table[v]:
+                table[v] = g
+                g += 1
+        for i in range(n):
+            group[i] = table[key[i]]
+    else:
+        g = -1
+        last = -1
+        for q in range(n):
+            i = order[q]
+            if g < 0 or key[i] != last:
+                g += 1
+                last = key[i]
+            group[i] = g
+        g += 1
+    sums = np.zeros((g, 3))
+    counts = np.zeros(g, np.int64)
+    for i in range(n):
+        c = group[i]
+        counts[c] += 1
+        for a in range(3):
+            sums[c, a] += points[i, a]
+    for c in range(g):
+        for a in range(3):
+            sums[c, a] = sums[c, a] / counts[c]
+    return sums
+
+
 def voxel_downsample(points: np.ndarray, voxel: float, lo: np.ndarray) -> np.ndarray:
     """Mean of the points in each voxel of a grid anchored at lo, ordered by voxel (deterministic)."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     if len(points) == 0 or voxel <= 0:
         return points
-    idx = np.floor((points - lo) / voxel).astype(np.int64)
-    idx -= idx.min(axis=0)
-    dims = idx.max(axis=0) + 1
-    key = (idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2]
-    uniq, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
-    out = np.empty((len(uniq), 3))
-    for a in range(3):
-        out[:, a] = np.bincount(inverse, weights=points[:, a], minlength=len(uniq)) / counts
-    return out
+    # = np.unique of the voxel keys with each voxel's mean by np.bincount, compiled (tests/test_tiles.py checks it)
+    key, n_keys = _voxel_keys(points, float(voxel), np.broadcast_to(np.asarray(lo, np.float64), (3,)).copy())
+    order = np.zeros(0, np.int64) if n_keys <= 16 * len(points) + 1024 else np.argsort(key, kind="stable")
+    return _voxel_means(points, key, order)
