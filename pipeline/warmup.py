@@ -2,9 +2,9 @@
 
     python -m pipeline.warmup        # `make` runs it after installing and whenever pipeline/*.py changes
 
-Runs the stages once (queries at rest and in motion, paths and corridors on a small random tile; labels
-of both orders, the fixed-time QP with and without a warm start and the verifier on box corridors; the
-two parts in two processes, in parallel, since compiling is single-threaded), so every kernel a build
+Runs the stages once (queries at rest and in motion, paths and corridors on a small random tile; observed
+space and the collision model of a small scanned tile; labels of both orders, the fixed-time QP with and without a warm start and the verifier on box corridors; the
+parts in their own processes, in parallel, since compiling is single-threaded), so every kernel a build
 calls is compiled with the argument types a build passes, and prints how many were loaded from the cache and
 how many had to be compiled (tests/test_labels.py checks that a second process compiles nothing). The kernels are `cache=True`: their machine code lands in pipeline/__pycache__ (*.nbi,
 *.nbc), where every later process (a build, each Dask worker) loads it in milliseconds instead of
@@ -22,7 +22,8 @@ from dataclasses import replace
 
 import numpy as np
 
-KERNEL_MODULES = ("minco", "trajopt", "verify", "qp", "paths", "corridors", "polytope", "distance_field")
+KERNEL_MODULES = ("minco", "trajopt", "verify", "qp", "paths", "corridors", "polytope", "distance_field", "collision",
+                  "observed")
 
 
 def kernels() -> dict[str, object]:
@@ -81,6 +82,25 @@ def warm_geometry() -> None:
         raise RuntimeError("pipeline.warmup: no corridor on the warm-up tile")
 
 
+def warm_scanned() -> None:
+    """What a scanned map adds: rays from sensor positions (observed space), one ray end per cell, the
+    free-fraction bound and the collision model with unknown space, tile points voxel-downsampled."""
+    from pipeline.collision import CollisionModel, free_fraction_bound, voxel_downsample
+    from pipeline.config import TileConfig
+    from pipeline.observed import RayOptions, observed_from_rays
+    from pipeline.sources.random_maps import generate_random_map
+
+    tc = TileConfig()
+    size = np.asarray(tc.size)
+    returns = generate_random_map(size, np.random.default_rng(4), {"pillars": [8, 8], "boxes": [2, 2]})
+    positions = np.stack([np.linspace(-5.0, 5.0, 11), np.zeros(11), np.zeros(11)], axis=1)
+    seen = observed_from_rays(returns, positions, size, tc.grid_resolution, RayOptions(max_range=25.0))
+    points = voxel_downsample(returns, tc.voxel, -size / 2).astype(np.float32)
+    for unknown in (None, ~seen):
+        free_fraction_bound(points, size, tc.grid_resolution, tc.safety_radius, unknown)
+        CollisionModel.build(points, size, tc.grid_resolution, tc.safety_radius, unknown=unknown)
+
+
 def warm_labels() -> None:
     """Labels of both orders (rest and non-rest starts, wide and shallow overlaps), the QP with and without a
     warm start, the verifier, on box corridors."""
@@ -111,7 +131,7 @@ def warm_labels() -> None:
         raise RuntimeError("pipeline.warmup: no warm-up corridor was labelled")
 
 
-PARTS = {"geometry": warm_geometry, "labels": warm_labels}
+PARTS = {"geometry": warm_geometry, "scanned": warm_scanned, "labels": warm_labels}
 
 
 def warm() -> tuple[int, int]:

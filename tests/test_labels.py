@@ -177,8 +177,11 @@ def test_rest_to_rest_straight_line_matches_closed_form(n_boxes):
 
 
 _FIRST_BUILD = r"""
+import sys, tempfile
 import numpy as np
 from dataclasses import replace
+sys.path.insert(0, "tests/fixtures")
+import make_fixtures
 from pipeline.collision import CollisionModel
 from pipeline.config import SourceConfig, Workflow
 from pipeline.corridors import cover_path
@@ -202,6 +205,11 @@ for boundary in ("rest", "nonrest"):
         corr = path if isinstance(path, str) else cover_path(wf.corridor, model.obstacles, size, wf.tile.safety_radius, path)
         lab = corr if isinstance(corr, str) else label_corridor(wf.label, corr.hpolys, q.start, q.goal)
         labels += not isinstance(lab, str)
+from pipeline.sources import load_source
+seq = make_fixtures.write_m3ed_sequence(tempfile.mkdtemp())["folder"]
+scan = SourceConfig(kind="m3ed", name="scan", path=seq, n_tiles=1, options={"max_range": 25})
+(scanned,), _ = make_tiles(wf.tile, scan, load_source(scan, "/"), wf.seed, 0, 1)
+assert scanned.observed_fraction < 1.0
 print(labels, *cache_counts())
 """
 
@@ -209,7 +217,8 @@ print(labels, *cache_counts())
 @pytest.mark.e2e
 def test_warm_up_leaves_nothing_to_compile_for_a_first_build():
     """After `python -m pipeline.warmup` (what make runs after installing), a new process running every stage
-    on another tile loads all kernels from numba's cache and compiles none (a cold first build compiled ~30 s)."""
+    on another random tile and the tiles stage on a scanned M3ED-like map loads all kernels from numba's cache
+    and compiles none (a cold first build compiled ~30 s)."""
     import os
     import subprocess
 
