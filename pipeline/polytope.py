@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import numba
 import numpy as np
-from scipy.optimize import linprog
 from scipy.spatial import ConvexHull, HalfspaceIntersection, QhullError
 
 
@@ -53,6 +52,8 @@ def chebyshev_center(h: np.ndarray) -> tuple[np.ndarray, float]:
     The radius is negative when the polytope is empty but the LP is bounded (the "most nearly
     feasible" point); callers compare it with a required margin.
     """
+    from scipy.optimize import linprog  # here, not at the top: importing scipy.optimize costs ~0.3 s of CPU per process
+
     h = np.asarray(h, dtype=np.float64)
     g = np.hstack([h[:, :3], np.ones((len(h), 1))])
     res = linprog(

@@ -1,6 +1,9 @@
 """The shard worker: computes one shard (or relabels a stored one) on a Dask worker and writes its file.
 
 `run_shard` returns a `ShardOutcome`; only the driver touches the manifest (`pipeline.landing`).
+The driver imports this module too (for `run_shard`, which Dask pickles by reference, and the outcome
+records), so it imports no stage module at the top: the stages (numba, scipy) load on a worker's first
+shard (`pipeline.stages`), never in the driver (tests/test_cli.py checks it).
 """
 
 from __future__ import annotations
@@ -13,7 +16,6 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.config import SourceConfig, Workflow
-from pipeline.corridors import guaranteed_clearance
 from pipeline.planning import ShardPlan
 from pipeline.shardwork import (
     Candidate,
@@ -24,7 +26,6 @@ from pipeline.shardwork import (
     reject_order,
 )
 from pipeline.sources import MapCloud, SourceError, load_source
-from pipeline.tiles import map_tile_warnings
 from pipeline.workflow import workflow_from_dict
 from storage.paths import shard_path
 from storage.shard import (
@@ -135,6 +136,8 @@ def _cloud(source: SourceConfig, base_dir: str, content_hash: str) -> MapCloud:
 
 
 def _shard_meta(wf: Workflow, shard_id: str, keys: dict[str, str]) -> ShardMeta:
+    from pipeline.corridors import guaranteed_clearance  # a stage module: loaded on the worker only (see top)
+
     lab = wf.label
     # every label setting is a root attribute of its own name (ShardMeta has a field for each)
     settings = {f.name: getattr(lab, f.name) for f in dataclasses.fields(lab)}
@@ -170,6 +173,8 @@ def run_shard(wf_data: dict[str, Any], plan: ShardPlan, folder: str, until: str 
         else:
             cloud = None
             if spec.source.kind != "random":
+                from pipeline.tiles import map_tile_warnings  # a stage module: loaded on the worker only (see top)
+
                 cloud = _cloud(spec.source, wf.base_dir, plan.source_hash)  # unreadable at plan time: raises SourceError here
                 out.warnings = list(cloud.warnings) + map_tile_warnings(cloud, wf.tile)
             res = compute_shard(wf, spec, cloud, until=until, watch=progress_watcher(wf.queries.per_tile, until))

@@ -101,3 +101,38 @@ def test_importing_the_core_loads_nothing_heavy() -> None:
             "('pipeline', 'storage', 'h5py', 'scipy', 'torch', 'ompl', 'numba', 'dask', 'distributed', 'open3d'))))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT, check=True)
     assert set(out.stdout.split()) == {"pipeline", *CORE}, out.stdout
+
+
+STAGE_LIBRARIES = ("numba", "scipy", "ompl", "osqp", "open3d", "torch")
+
+
+def _loaded_after(code: str) -> set[str]:
+    """Top-level and pipeline modules loaded in a fresh interpreter after running `code`."""
+    code += ("\nimport sys; print(' '.join(sorted(m for m in sys.modules if m.split('.')[0] in "
+             f"{STAGE_LIBRARIES!r} and '.' not in m or m.startswith('pipeline.') or m == 'scipy.optimize')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT, check=True)
+    return set(out.stdout.split())
+
+
+def test_the_build_driver_loads_no_stage_module() -> None:
+    """The driver never runs a stage, it names `run_shard` for Dask (pickled by reference): importing
+    pipeline.worker pulled in every stage (numba, scipy.optimize, ...), ~0.5 s of CPU in every build's driver."""
+    from pipeline.stages import STAGE_TABLE
+
+    stage_modules = {"pipeline." + f.removesuffix(".py").replace("/", ".") for s in STAGE_TABLE for f in s.modules}
+    stage_modules -= {"pipeline.shardwork", "pipeline.rng", "pipeline.sources.__init__"}  # the shard loop, the planner's
+    loaded = _loaded_after("import pipeline.cli, pipeline.driver, pipeline.landing, pipeline.planning, pipeline.progress, "
+                           "pipeline.worker")
+    assert "pipeline.worker" in loaded  # the check sees what was imported
+    assert not loaded & stage_modules, sorted(loaded & stage_modules)
+    assert not loaded & set(STAGE_LIBRARIES), sorted(loaded & set(STAGE_LIBRARIES))
+
+
+def test_the_stages_do_not_load_scipy_optimize() -> None:
+    """scipy.optimize (~0.3 s of CPU to import) serves only the exact LP check `polytope.chebyshev_center`,
+    which the label stage calls rarely: it is imported there, so a worker that never needs it never pays it."""
+    from pipeline.stages import STAGES
+
+    loaded = _loaded_after("from pipeline.stages import STAGE\n" + "".join(f"STAGE[{s!r}].load()\n" for s in STAGES))
+    assert {"pipeline.labels", "pipeline.corridors", "numba", "scipy"} <= loaded  # the stages did load
+    assert "scipy.optimize" not in loaded
