@@ -79,7 +79,12 @@ def dask_client(opts: ClusterOptions):
     from distributed import Client, LocalCluster
     from distributed.security import Security
 
-    dask.config.set({"distributed.worker.daemon": False, "distributed.admin.system-monitor.gil.enabled": False})
+    # Timers of the LocalCluster's scheduler, nanny and worker (the nanny passes this config to its worker) that
+    # cost CPU all through a build and serve only diagnostics: the event-loop health tick every 20 ms in each of
+    # them, and the worker's statistical profiler every 10 ms (the dashboard's profile page): about 25 ms of CPU
+    # per second of build with one worker, more with more. The tick still warns of a loop blocked for 3 s.
+    dask.config.set({"distributed.worker.daemon": False, "distributed.admin.system-monitor.gil.enabled": False,
+                     "distributed.admin.tick.interval": "1s", "distributed.worker.profile.enabled": False})
     if not log.isEnabledFor(logging.DEBUG):  # Dask's INFO chatter (nannies, comms) is not for the user; importing
         # distributed installs its own loggers, so this comes after the import
         for name in ("distributed", "distributed.scheduler", "distributed.nanny", "distributed.core", "distributed.worker",
