@@ -280,7 +280,7 @@ def _build_options(args: argparse.Namespace, until: str = "labels", keep_going: 
     from pipeline.driver import BuildOptions, ClusterOptions
 
     cluster = ClusterOptions(workers=args.workers, scheduler=args.scheduler, tls_ca_file=args.tls_ca_file,
-                             tls_cert=args.tls_cert, tls_key=args.tls_key)
+                             tls_cert=args.tls_cert, tls_key=args.tls_key, dashboard=not args.quiet)
     return BuildOptions(cluster=cluster, until=until, keep_going=keep_going, quiet=args.quiet)
 
 

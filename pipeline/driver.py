@@ -35,6 +35,8 @@ class ClusterOptions:
     tls_ca_file: str | None = None
     tls_cert: str | None = None
     tls_key: str | None = None
+    # the LocalCluster's dashboard (its URL is logged); `--quiet` logs no URL, so it starts none (bokeh: ~0.4 s CPU)
+    dashboard: bool = True
 
 
 @dataclass(frozen=True)
@@ -105,8 +107,8 @@ def dask_client(opts: ClusterOptions):
     # Any local process can reach 127.0.0.1, and a Dask client runs code on the workers: the cluster speaks
     # mutual TLS with a key and CA made for this build only (in memory), so only this build's client connects.
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                           dashboard_address="127.0.0.1:0", silence_logs=logging.CRITICAL,
-                           security=Security.temporary(), protocol="tls://")
+                           dashboard_address="127.0.0.1:0", scheduler_kwargs={"dashboard": opts.dashboard},
+                           silence_logs=logging.CRITICAL, security=Security.temporary(), protocol="tls://")
     return Client(cluster, security=cluster.security), cluster
 
 
@@ -141,7 +143,8 @@ def execute(wf: Workflow, folder: Path, plans: list[ShardPlan], opts: BuildOptio
 
     client, cluster = dask_client(opts.cluster)
     try:
-        log.info("dask dashboard: %s", client.dashboard_link)
+        if cluster is None or opts.cluster.dashboard:
+            log.info("dask dashboard: %s", client.dashboard_link)
         wf_data = workflow_to_dict(wf)
         futures = {client.submit(run_shard, wf_data, p, str(folder), until, key=f"shard-{p.shard_id}-{uuid.uuid4().hex[:8]}"): p
                    for p in todo}
