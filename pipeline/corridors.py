@@ -24,17 +24,19 @@ GCOPTER's convex cover (Wang et al. 2022) with FIRI-style inflation (Wang et al.
    a corridor; one closer than safety_radius - cfg.clearance_slack + SEED_MARGIN to a point is
    rejected ("path_clearance"), so every corridor keeps every obstacle point at least
    safety_radius - cfg.clearance_slack away (0.2 m by default);
-4. prune redundant half-spaces (dual convex hull), insert a bridging polytope (seed: the
-   junction point) where consecutive polytopes overlap with a Chebyshev radius below
-   `cfg.min_overlap`, then drop polytopes that later ones make redundant (GCOPTER's shortCut).
+4. prune redundant half-spaces (clip a box by every face in turn: a face that cuts nothing off
+   is redundant, `polytope.clip_prune`; the same faces as the dual convex hull), insert a
+   bridging polytope (seed: the junction point) where consecutive polytopes overlap with a
+   Chebyshev radius below `cfg.min_overlap`, then drop polytopes that later ones make redundant
+   (GCOPTER's shortCut).
 
 Every guarantee is checked before returning; a failed check is a reject reason, never a wrong
 corridor: seed segments inside with SEED_MARGIN, every cropped obstacle point certified by a
-face of the unpruned set (n.q - b >= s(q) - 1e-6) and the pruned set equal to it (its vertices
-satisfy every unpruned face; points outside the crop are farther than the radius from the local
-box that contains the polytope), unit normals, at most cfg.max_faces faces, consecutive
-overlaps with Chebyshev radius >= cfg.min_overlap, start in the first and goal in the last
-polytope with SEED_MARGIN, at most cfg.max_segments polytopes.
+face of the unpruned set (n.q - b >= s(q) - 1e-6) and the pruned set equal to it (its vertices,
+computed from the pruned faces alone, satisfy every unpruned face; points outside the crop are
+farther than the radius from the local box that contains the polytope), unit normals, at most
+cfg.max_faces faces, consecutive overlaps with Chebyshev radius >= cfg.min_overlap, start in the
+first and goal in the last polytope with SEED_MARGIN, at most cfg.max_segments polytopes.
 """
 
 from __future__ import annotations
@@ -45,7 +47,7 @@ import numba
 import numpy as np
 
 from pipeline.config import CorridorConfig
-from pipeline.polytope import analytic_center, box_hpoly, chebyshev_center_fast, prune
+from pipeline.polytope import CLIP_TOL, _clip_prune, analytic_center, box_hpoly, chebyshev_center_fast
 from pipeline.records import Corridor
 
 SEED_MARGIN = 0.02  # every face keeps this distance from the seed segment, start and goal [m]
@@ -299,14 +301,20 @@ def inflate(
     shift = np.minimum(r, dist - SEED_MARGIN)
     mid = 0.5 * (a + b)
     center, metric = mid, np.eye(3)
+    outer_lo, outer_hi = lo - 1.0, hi + 1.0  # the clipping start box, strictly around the box faces of h
     h = box
-    for it in range(max(iterations, 1)):
+    n_pass = max(iterations, 1)
+    for it in range(n_pass):
         planes, by = _greedy_planes(q, shift, dist, closest, a, b, center, metric, it > 0, box, SEED_MARGIN)
         h = np.vstack([box, planes])
-        pruned = _centred_prune(h, mid)
-        if pruned is None:
+        ac = analytic_center(h, mid)
+        if ac is None:
             return "inflation_failed"
-        ac, h_pruned, verts = pruned
+        # redundant faces out (exact clipping); the vertices, of the pruned set, only for the final check
+        kept, verts, ok = _clip_prune(h, outer_lo, outer_hi, CLIP_TOL, it == n_pass - 1)
+        if not ok:
+            return "inflation_failed"
+        h_pruned = h[kept]
         if it == iterations - 1:
             break
         ac = analytic_center(h_pruned, ac[0])  # the next pass's ellipsoid: the Dikin ellipsoid of the pruned set
@@ -323,18 +331,6 @@ def inflate(
     ):
         return "seed_not_contained"
     return Polytope(h=h_pruned, vertices=verts, center=ac[0])
-
-
-def _centred_prune(h: np.ndarray, x0: np.ndarray):
-    """(analytic centre, pruned faces, vertices) of the polytope h, or None when it has no interior."""
-    ac = analytic_center(h, x0)
-    if ac is None:
-        return None
-    try:
-        h_pruned, verts = prune(h, ac[0])
-    except ValueError:
-        return None
-    return ac, h_pruned, verts
 
 
 def seed_segments(path: np.ndarray, step: float, first: float | None = None) -> list[tuple[np.ndarray, np.ndarray]]:

@@ -5,8 +5,10 @@ Two kinds of tools live here:
   hull, half-space intersection and volume), for checks, tests and benchmarks;
 - small numba kernels for the corridor hot loop, where a scipy call (about 2 ms for one
   `linprog`) would cost more than the whole polytope: a log-barrier Newton solver of the
-  Chebyshev-centre LP and the analytic centre with its Dikin ellipsoid. Their answers are
-  certificates (a feasible point and the slack it actually has), never estimates.
+  Chebyshev-centre LP, the analytic centre with its Dikin ellipsoid, and the removal of
+  redundant faces by clipping a box face by face (`clip_prune`, about 5x faster than the dual
+  hull for corridor-sized polytopes, same faces). Their answers are certificates (a feasible
+  point and the slack it actually has; vertices the caller checks against every face), never estimates.
 """
 
 from __future__ import annotations
@@ -344,3 +346,215 @@ def soft_center(H: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, float]:
     for f in range(F):
         slack = min(slack, H[f, 3] - (H[f, 0] * x[0] + H[f, 1] * x[1] + H[f, 2] * x[2]))
     return x, slack
+
+
+# ---- exact pruning by clipping (corridor hot loop) ----
+
+CLIP_TOL = 1e-10  # a vertex within this of a plane lies on it [m]
+
+
+@numba.njit(cache=True, inline="always")
+def _side(h: np.ndarray, k: int, poly: np.ndarray, f: int, i: int) -> float:
+    """n_k.v - b_k: the signed distance of vertex i of face f's polygon to the plane of row k (unit normal)."""
+    return h[k, 0] * poly[f, i, 0] + h[k, 1] * poly[f, i, 1] + h[k, 2] * poly[f, i, 2] - h[k, 3]
+
+
+@numba.njit(cache=True)
+def _order_polygon(pts: np.ndarray, m: int, n: np.ndarray) -> None:
+    """Sort pts[:m] (the vertices of a convex polygon in the plane with normal n) by angle around their centroid."""
+    c0 = c1 = c2 = 0.0
+    for i in range(m):
+        c0 += pts[i, 0]
+        c1 += pts[i, 1]
+        c2 += pts[i, 2]
+    c0 /= m
+    c1 /= m
+    c2 /= m
+    # an orthonormal basis (u, w) of the plane: u = n x e with e the axis least aligned with n
+    ax = 0
+    if abs(n[1]) < abs(n[ax]):
+        ax = 1
+    if abs(n[2]) < abs(n[ax]):
+        ax = 2
+    e = np.zeros(3)
+    e[ax] = 1.0
+    u0 = n[1] * e[2] - n[2] * e[1]
+    u1 = n[2] * e[0] - n[0] * e[2]
+    u2 = n[0] * e[1] - n[1] * e[0]
+    un = np.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+    u0 /= un
+    u1 /= un
+    u2 /= un
+    w0 = n[1] * u2 - n[2] * u1
+    w1 = n[2] * u0 - n[0] * u2
+    w2 = n[0] * u1 - n[1] * u0
+    ang = np.empty(m)
+    for i in range(m):
+        d0, d1, d2 = pts[i, 0] - c0, pts[i, 1] - c1, pts[i, 2] - c2
+        ang[i] = np.arctan2(d0 * w0 + d1 * w1 + d2 * w2, d0 * u0 + d1 * u1 + d2 * u2)
+    for i in range(1, m):  # insertion sort (a few points)
+        a = ang[i]
+        p0, p1, p2 = pts[i, 0], pts[i, 1], pts[i, 2]
+        j = i - 1
+        while j >= 0 and ang[j] > a:
+            ang[j + 1] = ang[j]
+            pts[j + 1, 0], pts[j + 1, 1], pts[j + 1, 2] = pts[j, 0], pts[j, 1], pts[j, 2]
+            j -= 1
+        ang[j + 1] = a
+        pts[j + 1, 0], pts[j + 1, 1], pts[j + 1, 2] = p0, p1, p2
+
+
+@numba.njit(cache=True)
+def _clip_box(h: np.ndarray, lo: np.ndarray, hi: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray, bool]:
+    """The polytope {x : n.x <= b} (rows of h, unit normals) by clipping the box [lo, hi] by one row after another.
+
+    The polytope is held as its faces, each a convex polygon (vertices in cyclic order). Clipping by
+    row k: if no vertex has n_k.v - b_k > tol, row k is redundant for the current polytope and stays
+    so (clipping only shrinks it); else every polygon is cut (Sutherland-Hodgman: vertices with
+    n_k.v - b_k <= tol stay, each edge from a vertex below -tol to one above tol gets the point where
+    it crosses the plane), and the crossing points with the vertices on the plane (|n_k.v - b_k| <= tol)
+    form row k's own polygon. A crossing point is computed from the edge's inside end towards its
+    outside end, so the two faces sharing an edge produce the same float point. A face whose polygon
+    drops below three vertices is gone.
+
+    Returns (kept: rows of h with a face left, vertices (V, 3) of the result, ok); ok is False when
+    the box itself still bounds the result (h does not bound it inside [lo, hi]) or it is empty.
+    """
+    F = h.shape[0]
+    nf = F + 6  # rows of h, then the six faces of the start box
+    cap = nf + 2  # a face of a polytope with nf faces has at most nf - 1 vertices
+    poly = np.empty((nf, cap, 3))
+    cnt = np.zeros(nf, dtype=np.int64)
+    corner = np.empty((8, 3))
+    for c in range(8):
+        corner[c, 0] = hi[0] if c & 1 else lo[0]
+        corner[c, 1] = hi[1] if c & 2 else lo[1]
+        corner[c, 2] = hi[2] if c & 4 else lo[2]
+    cyc = ((0, 2, 6, 4), (1, 3, 7, 5), (0, 1, 5, 4), (2, 3, 7, 6), (0, 1, 3, 2), (4, 5, 7, 6))
+    for f in range(6):
+        for i in range(4):
+            for x in range(3):
+                poly[F + f, i, x] = corner[cyc[f][i], x]
+        cnt[F + f] = 4
+    tmp = np.empty((cap, 3))
+    sec = np.empty((2 * nf * cap, 3))  # points of the new face (with exact duplicates)
+    normal = np.empty(3)
+    for k in range(F):
+        cut = False
+        for f in range(nf):
+            for i in range(cnt[f]):
+                if _side(h, k, poly, f, i) > tol:
+                    cut = True
+                    break
+            if cut:
+                break
+        if not cut:
+            continue
+        m = 0
+        for f in range(nf):
+            c = cnt[f]
+            if c == 0:
+                continue
+            t_n = 0
+            for i in range(c):
+                j = i + 1 if i + 1 < c else 0
+                di = _side(h, k, poly, f, i)
+                dj = _side(h, k, poly, f, j)
+                if di <= tol:
+                    for x in range(3):
+                        tmp[t_n, x] = poly[f, i, x]
+                    t_n += 1
+                    if di >= -tol:
+                        for x in range(3):
+                            sec[m, x] = poly[f, i, x]
+                        m += 1
+                if (di < -tol and dj > tol) or (di > tol and dj < -tol):
+                    p_in, d_in, p_out, d_out = (i, di, j, dj) if di < 0.0 else (j, dj, i, di)
+                    t = d_in / (d_in - d_out)
+                    for x in range(3):
+                        tmp[t_n, x] = poly[f, p_in, x] + t * (poly[f, p_out, x] - poly[f, p_in, x])
+                        sec[m, x] = tmp[t_n, x]
+                    t_n += 1
+                    m += 1
+            if t_n < 3:
+                cnt[f] = 0
+            else:
+                for i in range(t_n):
+                    for x in range(3):
+                        poly[f, i, x] = tmp[i, x]
+                cnt[f] = t_n
+        # row k's polygon: the distinct section points in angular order
+        u = 0
+        for i in range(m):
+            dup = False
+            for j in range(u):
+                if sec[j, 0] == sec[i, 0] and sec[j, 1] == sec[i, 1] and sec[j, 2] == sec[i, 2]:
+                    dup = True
+                    break
+            if not dup:
+                for x in range(3):
+                    sec[u, x] = sec[i, x]
+                u += 1
+        if u >= 3 and u <= cap:
+            normal[:] = h[k, :3]
+            _order_polygon(sec, u, normal)
+            for i in range(u):
+                for x in range(3):
+                    poly[k, i, x] = sec[i, x]
+            cnt[k] = u
+    kept = np.empty(F, dtype=np.int64)
+    n_kept = 0
+    for k in range(F):
+        if cnt[k] >= 3:
+            kept[n_kept] = k
+            n_kept += 1
+    ok = n_kept >= 4
+    for f in range(F, nf):
+        if cnt[f] > 0:
+            ok = False
+    # the vertices: every polygon vertex once (the copies of a vertex on its faces are equal floats)
+    verts = np.empty((int(cnt.sum()), 3))
+    nv = 0
+    for f in range(nf):
+        for i in range(cnt[f]):
+            dup = False
+            for j in range(nv):
+                if verts[j, 0] == poly[f, i, 0] and verts[j, 1] == poly[f, i, 1] and verts[j, 2] == poly[f, i, 2]:
+                    dup = True
+                    break
+            if not dup:
+                for x in range(3):
+                    verts[nv, x] = poly[f, i, x]
+                nv += 1
+    return kept[:n_kept].copy(), verts[:nv].copy(), ok
+
+
+@numba.njit(cache=True)
+def _clip_prune(h: np.ndarray, lo: np.ndarray, hi: np.ndarray, tol: float, with_vertices: bool) -> tuple[np.ndarray, np.ndarray, bool]:
+    """`clip_prune` in one compiled call: (kept row indices, vertices of the pruned polytope or (0, 3), ok)."""
+    kept, _, ok = _clip_box(h, lo, hi, tol)
+    if not ok or not with_vertices:
+        return kept, np.empty((0, 3)), ok
+    pruned = np.empty((kept.shape[0], 4))
+    for i in range(kept.shape[0]):
+        for x in range(4):
+            pruned[i, x] = h[kept[i], x]
+    _, verts, ok = _clip_box(pruned, lo, hi, tol)
+    return kept, verts, ok
+
+
+def clip_prune(h: np.ndarray, lo: np.ndarray, hi: np.ndarray, tol: float = CLIP_TOL) -> tuple[np.ndarray, np.ndarray]:
+    """Remove redundant half-spaces of a polytope that lies strictly inside the box [lo, hi] (exact up to
+    `tol`, no interior point needed; the same faces as the dual convex hull `prune`, in their order).
+
+    Clips the box by every row in turn (`_clip_box`); the rows that keep a face are the non-redundant
+    ones, in their original order. The vertices are computed again by clipping the box by the kept
+    rows alone, so they are the vertices of the pruned polytope (what a check `pruned == full` needs),
+    not of the full one. Returns (faces, vertices); raises ValueError when the rows do not bound a
+    polytope with interior inside the box.
+    """
+    h = np.ascontiguousarray(h, dtype=np.float64)
+    kept, verts, ok = _clip_prune(h, np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64), tol, True)
+    if not ok:
+        raise ValueError("the rows do not bound a polytope with interior inside the box")
+    return h[kept], verts
