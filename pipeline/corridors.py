@@ -83,24 +83,67 @@ def _crop(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
 
 
 @numba.njit(cache=True)
-def _seed_distance(q: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Distance of each point to the segment [a, b] and the closest segment points."""
-    n = q.shape[0]
-    ab = b - a
-    l2 = ab[0] * ab[0] + ab[1] * ab[1] + ab[2] * ab[2]
-    dist = np.empty(n)
-    closest = np.empty((n, 3))
-    for i in range(n):
+def _local_points(
+    points: np.ndarray, lo: np.ndarray, hi: np.ndarray, c_lo: np.ndarray, c_hi: np.ndarray, r: float,
+    a: np.ndarray, b: np.ndarray, seed_margin: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One pass over the points for an inflation: the points q in the crop box [c_lo, c_hi] (in input order),
+    their distance to the seed [a, b], closest seed points and shifts s = min(r, dist - seed_margin), the
+    indices of the points no face of the box [lo, hi] keeps out (n.q - b >= s), and for the others the box
+    face that does (rows in `box_hpoly` order: +x, -x, +y, -y, +z, -z; -1 for the active ones).
+
+    The box rows are +-unit vectors, so their test n.q - b >= s is exactly x - hi_x >= s (or lo_x - x >= s)
+    in floating point.
+    """
+    n_in = points.shape[0]
+    q = np.empty((n_in, 3))
+    dist = np.empty(n_in)
+    closest = np.empty((n_in, 3))
+    shift = np.empty(n_in)
+    act = np.empty(n_in, dtype=np.int64)
+    by_box = np.empty(n_in, dtype=np.int64)
+    ab0, ab1, ab2 = b[0] - a[0], b[1] - a[1], b[2] - a[2]
+    l2 = ab0 * ab0 + ab1 * ab1 + ab2 * ab2
+    n = 0
+    n_act = 0
+    for i in range(n_in):
+        x, y, z = points[i, 0], points[i, 1], points[i, 2]
+        if not (c_lo[0] <= x <= c_hi[0] and c_lo[1] <= y <= c_hi[1] and c_lo[2] <= z <= c_hi[2]):
+            continue
+        q[n, 0] = x
+        q[n, 1] = y
+        q[n, 2] = z
         t = 0.0
         if l2 > 0.0:
-            t = ((q[i, 0] - a[0]) * ab[0] + (q[i, 1] - a[1]) * ab[1] + (q[i, 2] - a[2]) * ab[2]) / l2
+            t = ((x - a[0]) * ab0 + (y - a[1]) * ab1 + (z - a[2]) * ab2) / l2
             t = min(max(t, 0.0), 1.0)
-        d2 = 0.0
-        for k in range(3):
-            closest[i, k] = a[k] + t * ab[k]
-            d2 += (q[i, k] - closest[i, k]) ** 2
-        dist[i] = np.sqrt(d2)
-    return dist, closest
+        c0, c1, c2 = a[0] + t * ab0, a[1] + t * ab1, a[2] + t * ab2
+        closest[n, 0] = c0
+        closest[n, 1] = c1
+        closest[n, 2] = c2
+        d = np.sqrt(((x - c0) ** 2 + (y - c1) ** 2) + (z - c2) ** 2)
+        dist[n] = d
+        s = min(r, d - seed_margin)
+        shift[n] = s
+        f = -1
+        if x - hi[0] >= s:
+            f = 0
+        elif lo[0] - x >= s:
+            f = 1
+        elif y - hi[1] >= s:
+            f = 2
+        elif lo[1] - y >= s:
+            f = 3
+        elif z - hi[2] >= s:
+            f = 4
+        elif lo[2] - z >= s:
+            f = 5
+        else:
+            act[n_act] = n
+            n_act += 1
+        by_box[n] = f
+        n += 1
+    return q[:n], dist[:n], closest[:n], shift[:n], act[:n_act], by_box[:n]
 
 
 @numba.njit(cache=True, inline="always")
@@ -142,6 +185,8 @@ def _plane_normal(
 @numba.njit(cache=True)
 def _greedy_planes(
     q: np.ndarray,
+    act: np.ndarray,
+    by_box: np.ndarray,
     shift: np.ndarray,
     dist: np.ndarray,
     closest: np.ndarray,
@@ -150,52 +195,43 @@ def _greedy_planes(
     center: np.ndarray,
     metric: np.ndarray,
     use_metric: bool,
-    box: np.ndarray,
+    n_box: int,
     seed_margin: float,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Separating planes for the points q (one inflation pass), nearest first in the chosen metric, and for
     each point the row of [box; planes] that keeps it out (the certificate `_uncertified` checks first).
 
     Plane of point i: normal n_i, offset n_i.q_i - shift_i. A point is done when some plane (or
-    box face) has n.q - b >= shift, i.e. its ball of radius shift lies outside. The points still
-    active are kept compacted in index order (contiguous coordinates, so each sweep is one linear
-    pass), and a normal is computed only for the points that get a plane.
+    box face) has n.q - b >= shift, i.e. its ball of radius shift lies outside. `act` lists the
+    points no box face keeps out (increasing), `by_box` the box row of the others (`_local_points`).
+    The points still active are kept compacted in index order (contiguous coordinates, so each
+    sweep is one linear pass), and a normal is computed only for the points that get a plane.
     """
-    n_pts = q.shape[0]
-    n_box = box.shape[0]
-    by = np.empty(n_pts, dtype=np.int64)
-    # active points (not kept out by a box face), in index order, with their keys
-    idx = np.empty(n_pts, dtype=np.int64)
-    xs = np.empty(n_pts)
-    ys = np.empty(n_pts)
-    zs = np.empty(n_pts)
-    ss = np.empty(n_pts)
-    ks = np.empty(n_pts)
-    n_active = 0
+    n_active = act.shape[0]
+    by = by_box.copy()
+    # active points in index order, with their keys
+    idx = np.empty(n_active, dtype=np.int64)
+    xs = np.empty(n_active)
+    ys = np.empty(n_active)
+    zs = np.empty(n_active)
+    ss = np.empty(n_active)
+    ks = np.empty(n_active)
     best = -1
-    for i in range(n_pts):
-        out = -1
-        for f in range(n_box):
-            if box[f, 0] * q[i, 0] + box[f, 1] * q[i, 1] + box[f, 2] * q[i, 2] - box[f, 3] >= shift[i]:
-                out = f
-                break
-        if out >= 0:
-            by[i] = out
-            continue
+    for j in range(n_active):
+        i = act[j]
         if use_metric:
             v0, v1, v2, w0, w1, w2 = _metric_image(q, i, center, metric)
             key = v0 * w0 + v1 * w1 + v2 * w2
         else:
             key = dist[i]
-        idx[n_active] = i
-        xs[n_active] = q[i, 0]
-        ys[n_active] = q[i, 1]
-        zs[n_active] = q[i, 2]
-        ss[n_active] = shift[i]
-        ks[n_active] = key
+        idx[j] = i
+        xs[j] = q[i, 0]
+        ys[j] = q[i, 1]
+        zs[j] = q[i, 2]
+        ss[j] = shift[i]
+        ks[j] = key
         if best < 0 or key < ks[best]:
-            best = n_active
-        n_active += 1
+            best = j
     planes = np.empty((n_active, 4))
     normal = np.empty(3)
     n_planes = 0
@@ -294,18 +330,19 @@ def inflate(
     if np.any(box[:, :3] @ a - box[:, 3] > -SEED_MARGIN + 1e-12) or np.any(box[:, :3] @ b - box[:, 3] > -SEED_MARGIN + 1e-12):
         return "seed_not_contained"
     r = safety_radius
-    q = _crop(points, lo - r, hi + r)
-    dist, closest = _seed_distance(q, a, b)
+    # the points whose inflated ball can reach the box, their seed distances and shifts, in one pass
+    q, dist, closest, shift, act, by_box = _local_points(points, lo, hi, lo - r, hi + r, r, a, b, SEED_MARGIN)
     if len(q) and dist.min() - SEED_MARGIN < r - clearance_slack:
         return "path_clearance"
-    shift = np.minimum(r, dist - SEED_MARGIN)
     mid = 0.5 * (a + b)
     center, metric = mid, np.eye(3)
     outer_lo, outer_hi = lo - 1.0, hi + 1.0  # the clipping start box, strictly around the box faces of h
     h = box
     n_pass = max(iterations, 1)
     for it in range(n_pass):
-        planes, by = _greedy_planes(q, shift, dist, closest, a, b, center, metric, it > 0, box, SEED_MARGIN)
+        planes, by = _greedy_planes(
+            q, act, by_box, shift, dist, closest, a, b, center, metric, it > 0, len(box), SEED_MARGIN
+        )
         h = np.vstack([box, planes])
         ac = analytic_center(h, mid)
         if ac is None:

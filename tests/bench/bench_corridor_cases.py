@@ -1,0 +1,166 @@
+"""The corridors stage alone on real pipeline inputs: this tree against a git revision, same cases, same run.
+
+    python tests/bench/bench_corridor_cases.py collect WORKFLOW.yaml OUT.pkl [--shards 6]
+        runs tiles, queries and paths of the workflow's first shards (this tree) and stores every
+        (obstacles, path) that reaches the corridors stage, with the corridor config, tile size and radius
+    python tests/bench/bench_corridor_cases.py compare CASES.pkl [CASES.pkl ...] --against REV [--reps 3]
+        checks out REV with `git worktree` (removed afterwards, or kept in --baseline-dir), then for each
+        case file runs `cover_path` over every case in a fresh process per tree, alternating baseline and
+        candidate `--reps` times; prints CPU ms per query (process CPU time of the cover_path loop, numba
+        cache warmed first: robust to other load on a shared machine), medians, their ratio, and whether
+        every output is identical (the same reject reason, or the same polytopes bit for bit). Exit 1 if not.
+
+Case files hold plain arrays and dicts only, so both trees read them with their own code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import pickle
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def collect(args: argparse.Namespace) -> int:
+    sys.path.insert(0, str(REPO))
+    from pipeline import worker
+    from pipeline.rng import stream
+    from pipeline.shardwork import corridor_candidates, plan_shards
+    from pipeline.stages import STAGE
+    from pipeline.tiles import tile_collision_model
+    from pipeline.workflow import load_workflow
+
+    wf = load_workflow(args.workflow)
+    sample_queries, plan_path = (STAGE[s].load() for s in ("queries", "paths"))
+    cases = []
+    for spec in plan_shards(wf)[: args.shards]:
+        cloud = None if spec.source.kind == "random" else worker._cloud(spec.source, wf.base_dir, "collect")
+        res = corridor_candidates(wf, spec, cloud, until="paths")
+        for row, tile in enumerate(res.tiles):
+            model = tile.model if tile.model is not None else tile_collision_model(tile.points, wf.tile)
+            queries, _ = sample_queries(wf.queries, model, wf.label.kappa, wf.label.v_max, wf.label.a_max,
+                                        stream(wf.seed, tile.tile_id, "queries"), row)
+            for q in queries:
+                path = plan_path(wf.path, model, q, stream(wf.seed, tile.tile_id, q.index, "paths"))
+                if not isinstance(path, str):
+                    cases.append((model.obstacles, path))
+    data = {"corridor": dataclasses.asdict(wf.corridor), "size": list(map(float, wf.tile.size)),
+            "safety_radius": float(wf.tile.safety_radius), "cases": cases}
+    with open(args.out, "wb") as f:
+        pickle.dump(data, f)
+    print(f"{len(cases)} cases -> {args.out}")
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    """(child process) cover_path over a case file with the code of --tree; outputs and CPU time to --out."""
+    import time
+
+    import numpy as np
+
+    sys.path.insert(0, args.tree)
+    from pipeline.config import CorridorConfig
+    from pipeline.corridors import cover_path
+
+    with open(args.cases, "rb") as f:
+        data = pickle.load(f)
+    cfg = CorridorConfig(**data["corridor"])
+    size, r = np.asarray(data["size"]), data["safety_radius"]
+    for obstacles, path in data["cases"][:3]:  # numba cache load
+        cover_path(cfg, obstacles, size, r, path)
+    t0 = time.process_time()
+    out = [cover_path(cfg, obstacles, size, r, path) for obstacles, path in data["cases"]]
+    cpu = time.process_time() - t0
+    with open(args.out, "wb") as f:
+        pickle.dump({"cpu": cpu, "out": [c if isinstance(c, str) else [np.asarray(h) for h in c.hpolys] for c in out]}, f)
+    return 0
+
+
+def differences(a: list, b: list) -> list[int]:
+    """Indices of cases whose outputs differ (reason strings, or polytope arrays bit for bit)."""
+    bad = []
+    for i, (x, y) in enumerate(zip(a, b, strict=True)):
+        if isinstance(x, str) or isinstance(y, str):
+            same = x == y
+        else:
+            same = len(x) == len(y) and all(p.shape == q.shape and p.tobytes() == q.tobytes() for p, q in zip(x, y))
+        if not same:
+            bad.append(i)
+    return bad
+
+
+def compare(args: argparse.Namespace) -> int:
+    def git(*cmd: str, cwd: Path = REPO) -> str:
+        return subprocess.run(["git", *cmd], cwd=cwd, check=True, capture_output=True, text=True).stdout.strip()
+
+    rev, head = git("rev-parse", "--short", args.against), git("rev-parse", "--short", "HEAD")
+    dirty = git("status", "--porcelain", "--untracked-files=no")
+    work = Path(tempfile.mkdtemp(prefix="bench-corr-"))
+    keep = args.baseline_dir is not None
+    base = Path(args.baseline_dir).resolve() if keep else work / "baseline"
+    if not (keep and base.exists()):
+        git("worktree", "add", "--detach", str(base), args.against)
+    if git("rev-parse", "--short", "HEAD", cwd=base) != rev:
+        raise SystemExit(f"{base} does not hold {args.against} ({rev})")
+    status = 0
+    try:
+        trees = {"baseline": base, "candidate": REPO}
+        print(f"baseline {args.against} ({rev}) vs candidate {head}{' + uncommitted changes' if dirty else ''}; "
+              f"{args.reps} alternating reps, one process per run, CPU time of the cover_path loop")
+        for cases in args.cases:
+            with open(cases, "rb") as f:
+                n = len(pickle.load(f)["cases"])
+            ms: dict[str, list[float]] = {k: [] for k in trees}
+            outs: dict[str, list] = {}
+            for rep in range(args.reps):
+                for name, tree in trees.items():
+                    dest = work / f"{name}-{rep}.pkl"
+                    subprocess.run([sys.executable, __file__, "run", str(cases), str(dest), "--tree", str(tree)],
+                                   check=True, timeout=3600, cwd=tree)
+                    with open(dest, "rb") as f:
+                        res = pickle.load(f)
+                    ms[name].append(1e3 * res["cpu"] / n)
+                    outs[name] = res["out"]
+            bad = differences(outs["baseline"], outs["candidate"])
+            status |= bool(bad)
+            med = {k: statistics.median(v) for k, v in ms.items()}
+            print(f"== {cases}: {n} cases, {sum(not isinstance(c, str) for c in outs['candidate'])} corridors")
+            for k, v in ms.items():
+                print(f"  {k:<9} CPU ms per query: {' '.join(f'{x:6.2f}' for x in v)}  median {med[k]:6.2f}")
+            print(f"  speed-up baseline / candidate: {med['baseline'] / med['candidate']:.2f}x")
+            print(f"  outputs identical: {'yes, all' if not bad else 'NO'} ({n - len(bad)} of {n}"
+                  + (f"; first differing cases {bad[:10]})" if bad else ")"))
+        return status
+    finally:
+        if not keep:
+            subprocess.run(["git", "worktree", "remove", "--force", str(base)], cwd=REPO, capture_output=True)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    c = sub.add_parser("collect")
+    c.add_argument("workflow")
+    c.add_argument("out")
+    c.add_argument("--shards", type=int, default=6)
+    m = sub.add_parser("compare")
+    m.add_argument("cases", nargs="+")
+    m.add_argument("--against", required=True, help="git revision to compare with (e.g. main)")
+    m.add_argument("--reps", type=int, default=3)
+    m.add_argument("--baseline-dir", default=None, help="keep the baseline worktree here and reuse it (warm numba cache)")
+    r = sub.add_parser("run")
+    r.add_argument("cases")
+    r.add_argument("out")
+    r.add_argument("--tree", required=True)
+    args = ap.parse_args()
+    return {"collect": collect, "compare": compare, "run": run}[args.cmd](args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
