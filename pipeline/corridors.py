@@ -82,68 +82,161 @@ def _crop(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return out
 
 
+CELL_POINTS = 48  # points per cell of the bucket grid, on average over the cropped path box
+
+
+@numba.njit(cache=True, inline="always")
+def _cell_of(x: float, origin: float, side: float, dim: int) -> int:
+    """The grid cell of coordinate x along one axis, clamped to [0, dim - 1] (0 for NaN)."""
+    v = (x - origin) / side
+    if not v >= 0.0:
+        return 0
+    if v >= dim:
+        return dim - 1
+    return int(v)
+
+
+@numba.njit(cache=True)
+def _bucket(points: np.ndarray, cell_points: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+    """The points sorted into a uniform grid (counting sort, input order kept within a cell), so that an
+    inflation reads only the cells its box overlaps: (sorted points, their input indices, cell starts,
+    grid origin, grid dims, cell side). Cell of x: min(int((x - origin) / side), dims - 1) per axis."""
+    n = points.shape[0]
+    origin = np.zeros(3)
+    dims = np.ones(3, dtype=np.int64)
+    side = 1.0
+    if n > 0:
+        lo = np.full(3, np.inf)
+        hi = np.full(3, -np.inf)
+        for i in range(n):
+            for k in range(3):
+                lo[k] = min(lo[k], points[i, k])
+                hi[k] = max(hi[k], points[i, k])
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            lo[:] = 0.0
+            hi[:] = 0.0
+        ext = np.maximum(hi - lo, 1e-3)
+        side = (ext[0] * ext[1] * ext[2] / max(n / cell_points, 1.0)) ** (1.0 / 3.0)
+        side = max(side, 0.05)
+        for k in range(3):
+            dims[k] = min(int(ext[k] / side) + 1, 512)
+        origin[:] = lo
+    n_cells = dims[0] * dims[1] * dims[2]
+    cell = np.empty(n, dtype=np.int64)
+    start = np.zeros(n_cells + 1, dtype=np.int64)
+    for i in range(n):
+        c0 = _cell_of(points[i, 0], origin[0], side, dims[0])
+        c1 = _cell_of(points[i, 1], origin[1], side, dims[1])
+        c2 = _cell_of(points[i, 2], origin[2], side, dims[2])
+        cell[i] = (c0 * dims[1] + c1) * dims[2] + c2
+        start[cell[i] + 1] += 1
+    for c in range(n_cells):
+        start[c + 1] += start[c]
+    fill = start[:-1].copy()
+    sorted_pts = np.empty((n, 3))
+    rank = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        j = fill[cell[i]]
+        fill[cell[i]] += 1
+        sorted_pts[j, 0] = points[i, 0]
+        sorted_pts[j, 1] = points[i, 1]
+        sorted_pts[j, 2] = points[i, 2]
+        rank[j] = i
+    return sorted_pts, rank, start, origin, dims, side
+
+
+@numba.njit(cache=True)
+def _cell_range(lo: float, hi: float, origin: float, side: float, dim: int) -> tuple[int, int]:
+    """The cells along one axis that can hold coordinates in [lo, hi] (`_bucket`'s cell index is monotone)."""
+    if (hi - origin) / side < 0.0:
+        return 0, -1
+    return _cell_of(lo, origin, side, dim), _cell_of(hi, origin, side, dim)
+
+
 @numba.njit(cache=True)
 def _local_points(
-    points: np.ndarray, lo: np.ndarray, hi: np.ndarray, c_lo: np.ndarray, c_hi: np.ndarray, r: float,
+    pts: np.ndarray, rank: np.ndarray, start: np.ndarray, origin: np.ndarray, dims: np.ndarray, side: float,
+    lo: np.ndarray, hi: np.ndarray, c_lo: np.ndarray, c_hi: np.ndarray, r: float,
     a: np.ndarray, b: np.ndarray, seed_margin: float,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """One pass over the points for an inflation: the points q in the crop box [c_lo, c_hi] (in input order),
-    their distance to the seed [a, b], closest seed points and shifts s = min(r, dist - seed_margin), the
-    indices of the points no face of the box [lo, hi] keeps out (n.q - b >= s), and for the others the box
-    face that does (rows in `box_hpoly` order: +x, -x, +y, -y, +z, -z; -1 for the active ones).
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One pass over the grid cells (`_bucket`) the crop box [c_lo, c_hi] overlaps, for an inflation: the
+    points q in the crop box with their input indices (`rank`: the order every tie is broken by), their
+    distance to the seed [a, b], closest seed points and shifts s = min(r, dist - seed_margin), the indices
+    of the points no face of the box [lo, hi] keeps out (n.q - b >= s) grouped by cell (`seg`: where each
+    cell's group starts in `act`), and for the others the box face that does (rows in `box_hpoly` order:
+    +x, -x, +y, -y, +z, -z; -1 for the active ones).
 
     The box rows are +-unit vectors, so their test n.q - b >= s is exactly x - hi_x >= s (or lo_x - x >= s)
     in floating point.
     """
-    n_in = points.shape[0]
+    x0, x1 = _cell_range(c_lo[0], c_hi[0], origin[0], side, dims[0])
+    y0, y1 = _cell_range(c_lo[1], c_hi[1], origin[1], side, dims[1])
+    z0, z1 = _cell_range(c_lo[2], c_hi[2], origin[2], side, dims[2])
+    n_in = 0
+    for cx in range(x0, x1 + 1):
+        for cy in range(y0, y1 + 1):
+            c = (cx * dims[1] + cy) * dims[2]
+            n_in += start[c + z1 + 1] - start[c + z0] if z1 >= z0 else 0
     q = np.empty((n_in, 3))
+    q_rank = np.empty(n_in, dtype=np.int64)
     dist = np.empty(n_in)
     closest = np.empty((n_in, 3))
     shift = np.empty(n_in)
     act = np.empty(n_in, dtype=np.int64)
     by_box = np.empty(n_in, dtype=np.int64)
+    seg = np.empty(n_in + 1, dtype=np.int64)
     ab0, ab1, ab2 = b[0] - a[0], b[1] - a[1], b[2] - a[2]
     l2 = ab0 * ab0 + ab1 * ab1 + ab2 * ab2
     n = 0
     n_act = 0
-    for i in range(n_in):
-        x, y, z = points[i, 0], points[i, 1], points[i, 2]
-        if not (c_lo[0] <= x <= c_hi[0] and c_lo[1] <= y <= c_hi[1] and c_lo[2] <= z <= c_hi[2]):
-            continue
-        q[n, 0] = x
-        q[n, 1] = y
-        q[n, 2] = z
-        t = 0.0
-        if l2 > 0.0:
-            t = ((x - a[0]) * ab0 + (y - a[1]) * ab1 + (z - a[2]) * ab2) / l2
-            t = min(max(t, 0.0), 1.0)
-        c0, c1, c2 = a[0] + t * ab0, a[1] + t * ab1, a[2] + t * ab2
-        closest[n, 0] = c0
-        closest[n, 1] = c1
-        closest[n, 2] = c2
-        d = np.sqrt(((x - c0) ** 2 + (y - c1) ** 2) + (z - c2) ** 2)
-        dist[n] = d
-        s = min(r, d - seed_margin)
-        shift[n] = s
-        f = -1
-        if x - hi[0] >= s:
-            f = 0
-        elif lo[0] - x >= s:
-            f = 1
-        elif y - hi[1] >= s:
-            f = 2
-        elif lo[1] - y >= s:
-            f = 3
-        elif z - hi[2] >= s:
-            f = 4
-        elif lo[2] - z >= s:
-            f = 5
-        else:
-            act[n_act] = n
-            n_act += 1
-        by_box[n] = f
-        n += 1
-    return q[:n], dist[:n], closest[:n], shift[:n], act[:n_act], by_box[:n]
+    n_seg = 0
+    for cx in range(x0, x1 + 1):
+        for cy in range(y0, y1 + 1):
+            for cz in range(z0, z1 + 1):
+                c = (cx * dims[1] + cy) * dims[2] + cz
+                seg[n_seg] = n_act
+                for i in range(start[c], start[c + 1]):
+                    x, y, z = pts[i, 0], pts[i, 1], pts[i, 2]
+                    if not (c_lo[0] <= x <= c_hi[0] and c_lo[1] <= y <= c_hi[1] and c_lo[2] <= z <= c_hi[2]):
+                        continue
+                    q[n, 0] = x
+                    q[n, 1] = y
+                    q[n, 2] = z
+                    q_rank[n] = rank[i]
+                    t = 0.0
+                    if l2 > 0.0:
+                        t = ((x - a[0]) * ab0 + (y - a[1]) * ab1 + (z - a[2]) * ab2) / l2
+                        t = min(max(t, 0.0), 1.0)
+                    s0, s1, s2 = a[0] + t * ab0, a[1] + t * ab1, a[2] + t * ab2
+                    closest[n, 0] = s0
+                    closest[n, 1] = s1
+                    closest[n, 2] = s2
+                    d = np.sqrt(((x - s0) ** 2 + (y - s1) ** 2) + (z - s2) ** 2)
+                    dist[n] = d
+                    s = min(r, d - seed_margin)
+                    shift[n] = s
+                    f = -1
+                    if x - hi[0] >= s:
+                        f = 0
+                    elif lo[0] - x >= s:
+                        f = 1
+                    elif y - hi[1] >= s:
+                        f = 2
+                    elif lo[1] - y >= s:
+                        f = 3
+                    elif z - hi[2] >= s:
+                        f = 4
+                    elif lo[2] - z >= s:
+                        f = 5
+                    else:
+                        act[n_act] = n
+                        n_act += 1
+                    by_box[n] = f
+                    n += 1
+                if n_act > seg[n_seg]:
+                    n_seg += 1
+    seg[n_seg] = n_act
+    return q[:n], q_rank[:n], dist[:n], closest[:n], shift[:n], act[:n_act], seg[: n_seg + 1].copy(), by_box[:n]
 
 
 @numba.njit(cache=True, inline="always")
@@ -185,7 +278,9 @@ def _plane_normal(
 @numba.njit(cache=True)
 def _greedy_planes(
     q: np.ndarray,
+    rank: np.ndarray,
     act: np.ndarray,
+    seg: np.ndarray,
     by_box: np.ndarray,
     shift: np.ndarray,
     dist: np.ndarray,
@@ -202,40 +297,88 @@ def _greedy_planes(
     each point the row of [box; planes] that keeps it out (the certificate `_uncertified` checks first).
 
     Plane of point i: normal n_i, offset n_i.q_i - shift_i. A point is done when some plane (or
-    box face) has n.q - b >= shift, i.e. its ball of radius shift lies outside. `act` lists the
-    points no box face keeps out (increasing), `by_box` the box row of the others (`_local_points`).
-    The points still active are kept compacted in index order (contiguous coordinates, so each
-    sweep is one linear pass), and a normal is computed only for the points that get a plane.
+    box face) has n.q - b >= shift, i.e. its ball of radius shift lies outside. The next plane
+    belongs to the active point of smallest key, ties to the smallest `rank` (input order).
+
+    `act` lists the points no box face keeps out, in groups of one grid cell each (`seg`, from
+    `_local_points`); `by_box` holds the box row of the others. Each group keeps its active points
+    compacted (contiguous coordinates), its bounding box, the range of its shifts and its nearest
+    point. A new plane (unit n, offset o) decides a whole group from its bounding box when
+    min n.x - o over the box exceeds every shift (all kept out) or max n.x - o stays below every
+    shift (none), by more than a margin far above the rounding of n.q - o, so the decision is the
+    one the per-point test would take; only the groups the plane crosses are swept point by point.
     """
     n_active = act.shape[0]
+    n_seg = seg.shape[0] - 1
     by = by_box.copy()
-    # active points in index order, with their keys
     idx = np.empty(n_active, dtype=np.int64)
     xs = np.empty(n_active)
     ys = np.empty(n_active)
     zs = np.empty(n_active)
     ss = np.empty(n_active)
     ks = np.empty(n_active)
-    best = -1
-    for j in range(n_active):
-        i = act[j]
-        if use_metric:
-            v0, v1, v2, w0, w1, w2 = _metric_image(q, i, center, metric)
-            key = v0 * w0 + v1 * w1 + v2 * w2
-        else:
-            key = dist[i]
-        idx[j] = i
-        xs[j] = q[i, 0]
-        ys[j] = q[i, 1]
-        zs[j] = q[i, 2]
-        ss[j] = shift[i]
-        ks[j] = key
-        if best < 0 or key < ks[best]:
-            best = j
+    alive = np.empty(n_seg, dtype=np.int64)
+    near = np.empty(n_seg, dtype=np.int64)  # position of the group's nearest active point
+    bmin = np.empty((n_seg, 3))
+    bmax = np.empty((n_seg, 3))
+    smin = np.empty(n_seg)
+    smax = np.empty(n_seg)
+    scale = 0.0
+    for g in range(n_seg):
+        nb = -1
+        for j in range(seg[g], seg[g + 1]):
+            i = act[j]
+            if use_metric:
+                v0, v1, v2, w0, w1, w2 = _metric_image(q, i, center, metric)
+                key = v0 * w0 + v1 * w1 + v2 * w2
+            else:
+                key = dist[i]
+            x, y, z, s = q[i, 0], q[i, 1], q[i, 2], shift[i]
+            idx[j] = i
+            xs[j] = x
+            ys[j] = y
+            zs[j] = z
+            ss[j] = s
+            ks[j] = key
+            if nb < 0:
+                bmin[g, 0] = bmax[g, 0] = x
+                bmin[g, 1] = bmax[g, 1] = y
+                bmin[g, 2] = bmax[g, 2] = z
+                smin[g] = smax[g] = s
+                nb = j
+            else:
+                bmin[g, 0] = min(bmin[g, 0], x)
+                bmax[g, 0] = max(bmax[g, 0], x)
+                bmin[g, 1] = min(bmin[g, 1], y)
+                bmax[g, 1] = max(bmax[g, 1], y)
+                bmin[g, 2] = min(bmin[g, 2], z)
+                bmax[g, 2] = max(bmax[g, 2], z)
+                smin[g] = min(smin[g], s)
+                smax[g] = max(smax[g], s)
+                if key < ks[nb] or (key == ks[nb] and rank[i] < rank[idx[nb]]):
+                    nb = j
+            scale = max(scale, abs(x) + abs(y) + abs(z) + abs(s))
+        alive[g] = seg[g + 1] - seg[g]
+        near[g] = nb
+    # |float(n.q - o) - (n.q - o)| <= ~1e-15 * scale for unit n and |o| <= scale; the bounds likewise
+    margin = 1e-9 * (1.0 + 2.0 * scale)
     planes = np.empty((n_active, 4))
     normal = np.empty(3)
     n_planes = 0
-    while n_active > 0:
+    while True:
+        gb = -1  # the group holding the nearest active point: smallest key, then smallest rank
+        for g in range(n_seg):
+            if alive[g] > 0:
+                j = near[g]
+                if gb < 0:
+                    gb = g
+                else:
+                    jb = near[gb]
+                    if ks[j] < ks[jb] or (ks[j] == ks[jb] and rank[idx[j]] < rank[idx[jb]]):
+                        gb = g
+        if gb < 0:
+            break
+        best = near[gb]
         i_best = idx[best]
         _plane_normal(q, i_best, shift, dist, closest, a, b, center, metric, use_metric, seed_margin, normal)
         p0, p1, p2 = normal[0], normal[1], normal[2]
@@ -247,25 +390,46 @@ def _greedy_planes(
         row = n_box + n_planes
         by[i_best] = row
         n_planes += 1
-        kept = 0
-        nxt = -1  # the sweep also finds the nearest remaining point (the first of equal keys)
-        for j in range(n_active):
-            if j == best:
+        for g in range(n_seg):
+            if alive[g] == 0:
                 continue
-            if p0 * xs[j] + p1 * ys[j] + p2 * zs[j] - off < ss[j]:
-                idx[kept] = idx[j]
-                xs[kept] = xs[j]
-                ys[kept] = ys[j]
-                zs[kept] = zs[j]
-                ss[kept] = ss[j]
-                ks[kept] = ks[j]
-                if nxt < 0 or ks[kept] < ks[nxt]:
-                    nxt = kept
-                kept += 1
-            else:
-                by[idx[j]] = row
-        n_active = kept
-        best = nxt
+            start = seg[g]
+            if g != gb:
+                lo_v = -off
+                hi_v = -off
+                for k, pk in ((0, p0), (1, p1), (2, p2)):
+                    if pk >= 0.0:
+                        lo_v += pk * bmin[g, k]
+                        hi_v += pk * bmax[g, k]
+                    else:
+                        lo_v += pk * bmax[g, k]
+                        hi_v += pk * bmin[g, k]
+                if lo_v - smax[g] > margin:  # the plane keeps the whole group out
+                    for j in range(start, start + alive[g]):
+                        by[idx[j]] = row
+                    alive[g] = 0
+                    continue
+                if hi_v - smin[g] < -margin:  # it keeps none of the group out
+                    continue
+            kept = start
+            nb = -1
+            for j in range(start, start + alive[g]):
+                if j == best:
+                    continue
+                if p0 * xs[j] + p1 * ys[j] + p2 * zs[j] - off < ss[j]:
+                    idx[kept] = idx[j]
+                    xs[kept] = xs[j]
+                    ys[kept] = ys[j]
+                    zs[kept] = zs[j]
+                    ss[kept] = ss[j]
+                    ks[kept] = ks[j]
+                    if nb < 0 or ks[kept] < ks[nb] or (ks[kept] == ks[nb] and rank[idx[kept]] < rank[idx[nb]]):
+                        nb = kept
+                    kept += 1
+                else:
+                    by[idx[j]] = row
+            alive[g] = kept - start
+            near[g] = nb
     return planes[:n_planes].copy(), by
 
 
@@ -321,9 +485,11 @@ def inflate(
     safety_radius: float,
     clearance_slack: float = CorridorConfig.clearance_slack,
     iterations: int = CorridorConfig.iterations,
+    grid: tuple | None = None,
 ) -> Polytope | str:
     """A polytope inside the box [lo, hi] that contains the seed segment [a, b] and keeps every
-    point's ball of radius min(safety_radius, dist(point, seed) - SEED_MARGIN) outside; or a reason."""
+    point's ball of radius min(safety_radius, dist(point, seed) - SEED_MARGIN) outside; or a reason.
+    `grid`: `_bucket(points)` when the caller inflates many seeds against the same points."""
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
     box = box_hpoly(lo, hi)
@@ -331,7 +497,8 @@ def inflate(
         return "seed_not_contained"
     r = safety_radius
     # the points whose inflated ball can reach the box, their seed distances and shifts, in one pass
-    q, dist, closest, shift, act, by_box = _local_points(points, lo, hi, lo - r, hi + r, r, a, b, SEED_MARGIN)
+    grid = _bucket(np.ascontiguousarray(points, dtype=np.float64), CELL_POINTS) if grid is None else grid
+    q, rank, dist, closest, shift, act, seg, by_box = _local_points(*grid, lo, hi, lo - r, hi + r, r, a, b, SEED_MARGIN)
     if len(q) and dist.min() - SEED_MARGIN < r - clearance_slack:
         return "path_clearance"
     mid = 0.5 * (a + b)
@@ -341,7 +508,7 @@ def inflate(
     n_pass = max(iterations, 1)
     for it in range(n_pass):
         planes, by = _greedy_planes(
-            q, act, by_box, shift, dist, closest, a, b, center, metric, it > 0, len(box), SEED_MARGIN
+            q, rank, act, seg, by_box, shift, dist, closest, a, b, center, metric, it > 0, len(box), SEED_MARGIN
         )
         h = np.vstack([box, planes])
         ac = analytic_center(h, mid)
@@ -444,13 +611,14 @@ def cover_path(
     obstacles = np.asarray(obstacles, dtype=np.float64).reshape(-1, 3)
     reach = cfg.local_box + safety_radius + SEED_MARGIN
     points = _crop(np.ascontiguousarray(obstacles), path.min(axis=0) - reach, path.max(axis=0) + reach)
+    grid = _bucket(points, CELL_POINTS)  # every inflation below reads only the cells its box overlaps
 
     def capped(a: np.ndarray, b: np.ndarray) -> Polytope | str:
         # ellipsoid passes can fan a flat wall into many faces: fall back to the segment pass
         lo, hi = local_box(cfg, size, a, b)
-        poly = inflate(points, a, b, lo, hi, safety_radius, slack, iterations)
+        poly = inflate(points, a, b, lo, hi, safety_radius, slack, iterations, grid)
         if not isinstance(poly, str) and len(poly.h) > cfg.max_faces and iterations > 1:
-            poly = inflate(points, a, b, lo, hi, safety_radius, slack, 1)
+            poly = inflate(points, a, b, lo, hi, safety_radius, slack, 1, grid)
         return poly
 
     def chain(first: float | None) -> list[Polytope] | str:

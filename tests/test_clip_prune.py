@@ -13,7 +13,7 @@ import pytest
 import maps
 from pipeline import polytope as P
 from pipeline.config import CorridorConfig, TileConfig
-from pipeline.corridors import SEED_MARGIN, _greedy_planes, _local_points, local_box
+from pipeline.corridors import CELL_POINTS, SEED_MARGIN, _bucket, _greedy_planes, _local_points, local_box
 
 SIZE = np.array(TileConfig().size)
 RS = TileConfig().safety_radius
@@ -45,17 +45,19 @@ def inflation_polytopes(n: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]
     rng = np.random.default_rng(seed)
     out = []
     points = maps.pillars(rng, 30)
+    grid = _bucket(points, CELL_POINTS)
     cfg = CorridorConfig()
     while len(out) < n:
         a = rng.uniform(-4, 4, 3) * [1, 1, 0.3]
         b = a + rng.normal(size=3) * 0.8
         lo, hi = local_box(cfg, SIZE, a, b)
-        q, dist, closest, shift, act, by_box = _local_points(points, lo, hi, lo - RS, hi + RS, RS, a, b, SEED_MARGIN)
+        q, rank, dist, closest, shift, act, seg, by_box = _local_points(*grid, lo, hi, lo - RS, hi + RS, RS, a, b,
+                                                                          SEED_MARGIN)
         if len(q) == 0 or dist.min() < RS + SEED_MARGIN:
             continue
         box = P.box_hpoly(lo, hi)
-        planes, _ = _greedy_planes(q, act, by_box, shift, dist, closest, a, b, 0.5 * (a + b), np.eye(3), False, 6,
-                                   SEED_MARGIN)
+        planes, _ = _greedy_planes(q, rank, act, seg, by_box, shift, dist, closest, a, b, 0.5 * (a + b), np.eye(3),
+                                   False, 6, SEED_MARGIN)
         out.append((np.vstack([box, planes]), 0.5 * (a + b)))
     return out
 
