@@ -47,7 +47,7 @@ import numba
 import numpy as np
 
 from pipeline.config import CorridorConfig
-from pipeline.polytope import CLIP_TOL, _clip_prune, analytic_center, box_hpoly, chebyshev_center_fast
+from pipeline.polytope import CLIP_TOL, _analytic_center, _clip_prune, chebyshev_center_fast
 from pipeline.records import Corridor
 
 SEED_MARGIN = 0.02  # every face keeps this distance from the seed segment, start and goal [m]
@@ -276,11 +276,59 @@ def _plane_normal(
 
 
 @numba.njit(cache=True)
+def _groups(
+    q: np.ndarray, act: np.ndarray, seg: np.ndarray, shift: np.ndarray, dist: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+           np.ndarray, np.ndarray, float]:
+    """What both greedy passes of an inflation share: the active points' indices, coordinates, shifts and
+    distances in group order (one group per grid cell, `seg`), each group's bounding box and range of shifts,
+    and the margin of a whole-group decision (far above the rounding of n.q - o for unit n, |o| <= scale)."""
+    n_active = act.shape[0]
+    n_seg = seg.shape[0] - 1
+    idx = act.copy()
+    xs = np.empty(n_active)
+    ys = np.empty(n_active)
+    zs = np.empty(n_active)
+    ss = np.empty(n_active)
+    ds = np.empty(n_active)
+    bmin = np.empty((n_seg, 3))
+    bmax = np.empty((n_seg, 3))
+    smin = np.empty(n_seg)
+    smax = np.empty(n_seg)
+    scale = 0.0
+    for g in range(n_seg):
+        for j in range(seg[g], seg[g + 1]):
+            i = act[j]
+            x, y, z, s = q[i, 0], q[i, 1], q[i, 2], shift[i]
+            xs[j] = x
+            ys[j] = y
+            zs[j] = z
+            ss[j] = s
+            ds[j] = dist[i]
+            if j == seg[g]:
+                bmin[g, 0] = bmax[g, 0] = x
+                bmin[g, 1] = bmax[g, 1] = y
+                bmin[g, 2] = bmax[g, 2] = z
+                smin[g] = smax[g] = s
+            else:
+                bmin[g, 0] = min(bmin[g, 0], x)
+                bmax[g, 0] = max(bmax[g, 0], x)
+                bmin[g, 1] = min(bmin[g, 1], y)
+                bmax[g, 1] = max(bmax[g, 1], y)
+                bmin[g, 2] = min(bmin[g, 2], z)
+                bmax[g, 2] = max(bmax[g, 2], z)
+                smin[g] = min(smin[g], s)
+                smax[g] = max(smax[g], s)
+            scale = max(scale, abs(x) + abs(y) + abs(z) + abs(s))
+    return idx, xs, ys, zs, ss, ds, bmin, bmax, smin, smax, 1e-9 * (1.0 + 2.0 * scale)
+
+
+@numba.njit(cache=True)
 def _greedy_planes(
     q: np.ndarray,
     rank: np.ndarray,
-    act: np.ndarray,
     seg: np.ndarray,
+    groups: tuple,
     by_box: np.ndarray,
     shift: np.ndarray,
     dist: np.ndarray,
@@ -300,68 +348,45 @@ def _greedy_planes(
     box face) has n.q - b >= shift, i.e. its ball of radius shift lies outside. The next plane
     belongs to the active point of smallest key, ties to the smallest `rank` (input order).
 
-    `act` lists the points no box face keeps out, in groups of one grid cell each (`seg`, from
-    `_local_points`); `by_box` holds the box row of the others. Each group keeps its active points
+    The points no box face keeps out come in groups of one grid cell each (`seg`, `groups` from
+    `_groups`); `by_box` holds the box row of the others. Each group keeps its active points
     compacted (contiguous coordinates), its bounding box, the range of its shifts and its nearest
     point. A new plane (unit n, offset o) decides a whole group from its bounding box when
     min n.x - o over the box exceeds every shift (all kept out) or max n.x - o stays below every
     shift (none), by more than a margin far above the rounding of n.q - o, so the decision is the
     one the per-point test would take; only the groups the plane crosses are swept point by point.
     """
-    n_active = act.shape[0]
+    idx0, xs0, ys0, zs0, ss0, ds0, bmin, bmax, smin, smax, margin = groups
+    n_active = idx0.shape[0]
     n_seg = seg.shape[0] - 1
     by = by_box.copy()
-    idx = np.empty(n_active, dtype=np.int64)
-    xs = np.empty(n_active)
-    ys = np.empty(n_active)
-    zs = np.empty(n_active)
-    ss = np.empty(n_active)
-    ks = np.empty(n_active)
+    idx = idx0.copy()  # the sweeps compact these in place
+    xs = xs0.copy()
+    ys = ys0.copy()
+    zs = zs0.copy()
+    ss = ss0.copy()
+    if use_metric:
+        ks = np.empty(n_active)
+        m = metric
+        for j in range(n_active):
+            v0 = xs[j] - center[0]
+            v1 = ys[j] - center[1]
+            v2 = zs[j] - center[2]
+            w0 = m[0, 0] * v0 + m[0, 1] * v1 + m[0, 2] * v2
+            w1 = m[1, 0] * v0 + m[1, 1] * v1 + m[1, 2] * v2
+            w2 = m[2, 0] * v0 + m[2, 1] * v1 + m[2, 2] * v2
+            ks[j] = v0 * w0 + v1 * w1 + v2 * w2  # = _metric_image's v.w
+    else:
+        ks = ds0.copy()
     alive = np.empty(n_seg, dtype=np.int64)
     near = np.empty(n_seg, dtype=np.int64)  # position of the group's nearest active point
-    bmin = np.empty((n_seg, 3))
-    bmax = np.empty((n_seg, 3))
-    smin = np.empty(n_seg)
-    smax = np.empty(n_seg)
-    scale = 0.0
     for g in range(n_seg):
-        nb = -1
-        for j in range(seg[g], seg[g + 1]):
-            i = act[j]
-            if use_metric:
-                v0, v1, v2, w0, w1, w2 = _metric_image(q, i, center, metric)
-                key = v0 * w0 + v1 * w1 + v2 * w2
-            else:
-                key = dist[i]
-            x, y, z, s = q[i, 0], q[i, 1], q[i, 2], shift[i]
-            idx[j] = i
-            xs[j] = x
-            ys[j] = y
-            zs[j] = z
-            ss[j] = s
-            ks[j] = key
-            if nb < 0:
-                bmin[g, 0] = bmax[g, 0] = x
-                bmin[g, 1] = bmax[g, 1] = y
-                bmin[g, 2] = bmax[g, 2] = z
-                smin[g] = smax[g] = s
+        nb = seg[g]
+        for j in range(seg[g] + 1, seg[g + 1]):
+            if ks[j] < ks[nb] or (ks[j] == ks[nb] and rank[idx[j]] < rank[idx[nb]]):
                 nb = j
-            else:
-                bmin[g, 0] = min(bmin[g, 0], x)
-                bmax[g, 0] = max(bmax[g, 0], x)
-                bmin[g, 1] = min(bmin[g, 1], y)
-                bmax[g, 1] = max(bmax[g, 1], y)
-                bmin[g, 2] = min(bmin[g, 2], z)
-                bmax[g, 2] = max(bmax[g, 2], z)
-                smin[g] = min(smin[g], s)
-                smax[g] = max(smax[g], s)
-                if key < ks[nb] or (key == ks[nb] and rank[i] < rank[idx[nb]]):
-                    nb = j
-            scale = max(scale, abs(x) + abs(y) + abs(z) + abs(s))
         alive[g] = seg[g + 1] - seg[g]
         near[g] = nb
-    # |float(n.q - o) - (n.q - o)| <= ~1e-15 * scale for unit n and |o| <= scale; the bounds likewise
-    margin = 1e-9 * (1.0 + 2.0 * scale)
     planes = np.empty((n_active, 4))
     normal = np.empty(3)
     n_planes = 0
@@ -457,6 +482,37 @@ def _uncertified(q: np.ndarray, shift: np.ndarray, h: np.ndarray, tol: float, hi
     return bad[:n_bad].copy()
 
 
+@numba.njit(cache=True)
+def _seed_inside(h: np.ndarray, a: np.ndarray, b: np.ndarray, margin: float) -> bool:
+    """Both seed ends satisfy every row with n.x - b <= -margin."""
+    for f in range(h.shape[0]):
+        if h[f, 0] * a[0] + h[f, 1] * a[1] + h[f, 2] * a[2] - h[f, 3] > -margin:
+            return False
+        if h[f, 0] * b[0] + h[f, 1] * b[1] + h[f, 2] * b[2] - h[f, 3] > -margin:
+            return False
+    return True
+
+
+@numba.njit(cache=True)
+def _certify(
+    h: np.ndarray, h_pruned: np.ndarray, verts: np.ndarray, q: np.ndarray, shift: np.ndarray, by: np.ndarray,
+    a: np.ndarray, b: np.ndarray, seed_margin: float, cert_tol: float,
+) -> int:
+    """The final checks of an inflation, independent of how the faces were found: 0 when the vertices of the
+    pruned faces satisfy every face of h (so pruned == full), every point has a face of h with
+    n.q - b >= shift - cert_tol and the seed keeps seed_margin inside the pruned faces; 1 when one of the first
+    two fails ("inflation_failed"), 2 when only the last does ("seed_not_contained")."""
+    if verts.shape[0] == 0:
+        return 1
+    for v in range(verts.shape[0]):
+        for f in range(h.shape[0]):
+            if verts[v, 0] * h[f, 0] + verts[v, 1] * h[f, 1] + verts[v, 2] * h[f, 2] - h[f, 3] > 1e-9:
+                return 1
+    if _uncertified(q, shift, h, cert_tol, by).shape[0] > 0:
+        return 1
+    return 0 if _seed_inside(h_pruned, a, b, seed_margin - 1e-9) else 2
+
+
 def guaranteed_clearance(cfg: CorridorConfig, safety_radius: float) -> float:
     """The distance every accepted corridor keeps from every obstacle point, whatever the path: max(0, r -
     cfg.clearance_slack) (README "Clearances"; shards store it as the root attribute `min_clearance`).
@@ -476,6 +532,72 @@ def local_box(cfg: CorridorConfig, size: np.ndarray, a: np.ndarray, b: np.ndarra
     return lo, hi
 
 
+@numba.njit(cache=True)
+def _inflate_kernel(
+    pts: np.ndarray, rank: np.ndarray, start: np.ndarray, origin: np.ndarray, dims: np.ndarray, side: float,
+    a: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray, r: float, clearance_slack: float, iterations: int,
+) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+    """`inflate` in one compiled call: (verdict, pruned faces, their vertices, analytic centre); verdict 0 is
+    a polytope, else the index + 1 of its reject reason in `_REASONS`."""
+    empty = np.empty((0, 4))
+    box = np.zeros((6, 4))  # box_hpoly(lo, hi)
+    for axis in range(3):
+        box[2 * axis, axis] = 1.0
+        box[2 * axis, 3] = hi[axis]
+        box[2 * axis + 1, axis] = -1.0
+        box[2 * axis + 1, 3] = -lo[axis]
+    if not _seed_inside(box, a, b, SEED_MARGIN - 1e-12):
+        return 2, empty, np.empty((0, 3)), np.zeros(3)
+    # the points whose inflated ball can reach the box, their seed distances and shifts, in one pass
+    q, q_rank, dist, closest, shift, act, seg, by_box = _local_points(
+        pts, rank, start, origin, dims, side, lo, hi, lo - r, hi + r, r, a, b, SEED_MARGIN
+    )
+    if q.shape[0] > 0 and dist.min() - SEED_MARGIN < r - clearance_slack:
+        return 3, empty, np.empty((0, 3)), np.zeros(3)
+    mid = 0.5 * (a + b)
+    center, metric = mid, np.eye(3)
+    outer_lo, outer_hi = lo - 1.0, hi + 1.0  # the clipping start box, strictly around the box faces of h
+    h = box
+    h_pruned = box
+    verts = np.empty((0, 3))
+    ac = mid
+    by = by_box
+    n_pass = max(iterations, 1)
+    groups = _groups(q, act, seg, shift, dist)
+    for it in range(n_pass):
+        planes, by = _greedy_planes(
+            q, q_rank, seg, groups, by_box, shift, dist, closest, a, b, center, metric, it > 0, 6, SEED_MARGIN
+        )
+        h = np.empty((6 + planes.shape[0], 4))
+        h[:6] = box
+        h[6:] = planes
+        ac, _, ok = _analytic_center(np.ascontiguousarray(h[:, :3]), np.ascontiguousarray(h[:, 3]), mid)
+        if not ok:
+            return 1, empty, np.empty((0, 3)), np.zeros(3)
+        # redundant faces out (exact clipping); the vertices, of the pruned set, only for the final check
+        kept, verts, ok = _clip_prune(h, outer_lo, outer_hi, CLIP_TOL, it == n_pass - 1)
+        if not ok:
+            return 1, empty, np.empty((0, 3)), np.zeros(3)
+        h_pruned = np.empty((kept.shape[0], 4))
+        for k in range(kept.shape[0]):
+            h_pruned[k] = h[kept[k]]
+        if it == iterations - 1:
+            break
+        # the next pass's ellipsoid: the Dikin ellipsoid of the pruned set
+        ac, metric, ok = _analytic_center(np.ascontiguousarray(h_pruned[:, :3]), np.ascontiguousarray(h_pruned[:, 3]), ac)
+        if not ok:
+            return 1, empty, np.empty((0, 3)), np.zeros(3)
+        center = ac
+    # the pruned polytope must equal the full one (its vertices satisfy every face), and every
+    # cropped point must be certified by a face of the full set; pruning may drop a certifying
+    # face, but a dropped face is implied by the kept ones, so the ball stays outside
+    verdict = _certify(h, h_pruned, verts, q, shift, by, a, b, SEED_MARGIN, CERT_TOL)
+    return verdict, h_pruned, verts, ac
+
+
+_REASONS = ("inflation_failed", "seed_not_contained", "path_clearance")
+
+
 def inflate(
     points: np.ndarray,
     a: np.ndarray,
@@ -489,52 +611,22 @@ def inflate(
 ) -> Polytope | str:
     """A polytope inside the box [lo, hi] that contains the seed segment [a, b] and keeps every
     point's ball of radius min(safety_radius, dist(point, seed) - SEED_MARGIN) outside; or a reason.
-    `grid`: `_bucket(points)` when the caller inflates many seeds against the same points."""
+    `grid`: `_bucket(points)` when the caller inflates many seeds against the same points.
+
+    Steps (`_inflate_kernel`): the seed inside the box with SEED_MARGIN; the points of the box grown
+    by the radius, with their shifts; no point closer to the seed than allowed ("path_clearance");
+    `iterations` greedy passes (segment metric, then the Dikin ellipsoid of the previous pruned
+    polytope), each pruned; the final checks (`_certify`)."""
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
-    box = box_hpoly(lo, hi)
-    if np.any(box[:, :3] @ a - box[:, 3] > -SEED_MARGIN + 1e-12) or np.any(box[:, :3] @ b - box[:, 3] > -SEED_MARGIN + 1e-12):
-        return "seed_not_contained"
-    r = safety_radius
-    # the points whose inflated ball can reach the box, their seed distances and shifts, in one pass
     grid = _bucket(np.ascontiguousarray(points, dtype=np.float64), CELL_POINTS) if grid is None else grid
-    q, rank, dist, closest, shift, act, seg, by_box = _local_points(*grid, lo, hi, lo - r, hi + r, r, a, b, SEED_MARGIN)
-    if len(q) and dist.min() - SEED_MARGIN < r - clearance_slack:
-        return "path_clearance"
-    mid = 0.5 * (a + b)
-    center, metric = mid, np.eye(3)
-    outer_lo, outer_hi = lo - 1.0, hi + 1.0  # the clipping start box, strictly around the box faces of h
-    h = box
-    n_pass = max(iterations, 1)
-    for it in range(n_pass):
-        planes, by = _greedy_planes(
-            q, rank, act, seg, by_box, shift, dist, closest, a, b, center, metric, it > 0, len(box), SEED_MARGIN
-        )
-        h = np.vstack([box, planes])
-        ac = analytic_center(h, mid)
-        if ac is None:
-            return "inflation_failed"
-        # redundant faces out (exact clipping); the vertices, of the pruned set, only for the final check
-        kept, verts, ok = _clip_prune(h, outer_lo, outer_hi, CLIP_TOL, it == n_pass - 1)
-        if not ok:
-            return "inflation_failed"
-        h_pruned = h[kept]
-        if it == iterations - 1:
-            break
-        ac = analytic_center(h_pruned, ac[0])  # the next pass's ellipsoid: the Dikin ellipsoid of the pruned set
-        if ac is None:
-            return "inflation_failed"
-        center, metric = ac
-    # the pruned polytope must equal the full one (its vertices satisfy every face), and every
-    # cropped point must be certified by a face of the full set; pruning may drop a certifying
-    # face, but a dropped face is implied by the kept ones, so the ball stays outside
-    if np.max(verts @ h[:, :3].T - h[:, 3]) > 1e-9 or len(_uncertified(q, shift, h, CERT_TOL, by)):
-        return "inflation_failed"
-    if np.any(h_pruned[:, :3] @ a - h_pruned[:, 3] > -SEED_MARGIN + 1e-9) or np.any(
-        h_pruned[:, :3] @ b - h_pruned[:, 3] > -SEED_MARGIN + 1e-9
-    ):
-        return "seed_not_contained"
-    return Polytope(h=h_pruned, vertices=verts, center=ac[0])
+    verdict, h, verts, center = _inflate_kernel(
+        *grid, a, b, np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64), float(safety_radius),
+        float(clearance_slack), int(iterations),
+    )
+    if verdict:
+        return _REASONS[verdict - 1]
+    return Polytope(h=h, vertices=verts, center=center)
 
 
 def seed_segments(path: np.ndarray, step: float, first: float | None = None) -> list[tuple[np.ndarray, np.ndarray]]:

@@ -13,7 +13,7 @@ import pytest
 import maps
 from pipeline import polytope as P
 from pipeline.config import CorridorConfig, TileConfig
-from pipeline.corridors import CELL_POINTS, SEED_MARGIN, _bucket, _greedy_planes, _local_points, local_box
+from pipeline.corridors import CELL_POINTS, SEED_MARGIN, _bucket, _greedy_planes, _groups, _local_points, local_box
 
 SIZE = np.array(TileConfig().size)
 RS = TileConfig().safety_radius
@@ -56,7 +56,8 @@ def inflation_polytopes(n: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]
         if len(q) == 0 or dist.min() < RS + SEED_MARGIN:
             continue
         box = P.box_hpoly(lo, hi)
-        planes, _ = _greedy_planes(q, rank, act, seg, by_box, shift, dist, closest, a, b, 0.5 * (a + b), np.eye(3),
+        groups = _groups(q, act, seg, shift, dist)
+        planes, _ = _greedy_planes(q, rank, seg, groups, by_box, shift, dist, closest, a, b, 0.5 * (a + b), np.eye(3),
                                    False, 6, SEED_MARGIN)
         out.append((np.vstack([box, planes]), 0.5 * (a + b)))
     return out

@@ -19,6 +19,7 @@ from pipeline.corridors import (
     SEED_MARGIN,
     _bucket,
     _greedy_planes,
+    _groups,
     _local_points,
     _metric_image,
     _plane_normal,
@@ -169,7 +170,8 @@ def compare(points, a, b, cell_points=CELL_POINTS, passes=2) -> int:
         np.testing.assert_array_equal(points[rank], q)  # ranks are input indices
         np.testing.assert_array_equal(dist[order], dist_old)
         np.testing.assert_array_equal(shift[order], shift_old)
-        planes, by = _greedy_planes(q, rank, act, seg, by_box, shift, dist, closest, a, b, center, metric, it > 0, 6,
+        groups = _groups(q, act, seg, shift, dist)
+        planes, by = _greedy_planes(q, rank, seg, groups, by_box, shift, dist, closest, a, b, center, metric, it > 0, 6,
                                     SEED_MARGIN)
         assert planes.shape == planes_old.shape and planes.tobytes() == planes_old.tobytes()
         h = np.vstack([P.box_hpoly(lo, hi), planes])
