@@ -86,6 +86,17 @@ CELL_POINTS = 48  # points per cell of the bucket grid, on average over the crop
 
 
 @numba.njit(cache=True, inline="always")
+def _seed_point(a: np.ndarray, ab0: float, ab1: float, ab2: float, l2: float, x: float, y: float, z: float
+                ) -> tuple[float, float, float]:
+    """The point of the seed segment [a, a + ab] (l2 = |ab|^2) closest to (x, y, z)."""
+    t = 0.0
+    if l2 > 0.0:
+        t = ((x - a[0]) * ab0 + (y - a[1]) * ab1 + (z - a[2]) * ab2) / l2
+        t = min(max(t, 0.0), 1.0)
+    return a[0] + t * ab0, a[1] + t * ab1, a[2] + t * ab2
+
+
+@numba.njit(cache=True, inline="always")
 def _cell_of(x: float, origin: float, side: float, dim: int) -> int:
     """The grid cell of coordinate x along one axis, clamped to [0, dim - 1] (0 for NaN)."""
     v = (x - origin) / side
@@ -158,13 +169,15 @@ def _local_points(
     pts: np.ndarray, rank: np.ndarray, start: np.ndarray, origin: np.ndarray, dims: np.ndarray, side: float,
     lo: np.ndarray, hi: np.ndarray, c_lo: np.ndarray, c_hi: np.ndarray, r: float,
     a: np.ndarray, b: np.ndarray, seed_margin: float,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, tuple, np.ndarray]:
     """One pass over the grid cells (`_bucket`) the crop box [c_lo, c_hi] overlaps, for an inflation: the
     points q in the crop box with their input indices (`rank`: the order every tie is broken by), their
-    distance to the seed [a, b], closest seed points and shifts s = min(r, dist - seed_margin), the indices
-    of the points no face of the box [lo, hi] keeps out (n.q - b >= s) grouped by cell (`seg`: where each
-    cell's group starts in `act`), and for the others the box face that does (rows in `box_hpoly` order:
-    +x, -x, +y, -y, +z, -z; -1 for the active ones).
+    distance to the seed [a, b] and shifts s = min(r, dist - seed_margin); the points no face of the box
+    [lo, hi] keeps out (n.q - b >= s) in groups of one cell each (`seg`: where each group starts), as what
+    both greedy passes share (`groups`: their indices in q, coordinates, shifts, distances, each group's
+    bounding box and range of shifts, and the margin of a whole-group decision: far above the rounding
+    of n.q - o for unit n and |o| <= scale); and for the others the box face that does (`by_box`, rows in
+    `box_hpoly` order: +x, -x, +y, -y, +z, -z; -1 for the active ones).
 
     The box rows are +-unit vectors, so their test n.q - b >= s is exactly x - hi_x >= s (or lo_x - x >= s)
     in floating point.
@@ -180,11 +193,21 @@ def _local_points(
     q = np.empty((n_in, 3))
     q_rank = np.empty(n_in, dtype=np.int64)
     dist = np.empty(n_in)
-    closest = np.empty((n_in, 3))
     shift = np.empty(n_in)
     act = np.empty(n_in, dtype=np.int64)
     by_box = np.empty(n_in, dtype=np.int64)
     seg = np.empty(n_in + 1, dtype=np.int64)
+    # the active points again, in group order, with each group's bounding box and range of shifts
+    xs = np.empty(n_in)
+    ys = np.empty(n_in)
+    zs = np.empty(n_in)
+    ss = np.empty(n_in)
+    ds = np.empty(n_in)
+    bmin = np.empty((n_in, 3))
+    bmax = np.empty((n_in, 3))
+    smin = np.empty(n_in)
+    smax = np.empty(n_in)
+    scale = 0.0
     ab0, ab1, ab2 = b[0] - a[0], b[1] - a[1], b[2] - a[2]
     l2 = ab0 * ab0 + ab1 * ab1 + ab2 * ab2
     n = 0
@@ -203,14 +226,7 @@ def _local_points(
                     q[n, 1] = y
                     q[n, 2] = z
                     q_rank[n] = rank[i]
-                    t = 0.0
-                    if l2 > 0.0:
-                        t = ((x - a[0]) * ab0 + (y - a[1]) * ab1 + (z - a[2]) * ab2) / l2
-                        t = min(max(t, 0.0), 1.0)
-                    s0, s1, s2 = a[0] + t * ab0, a[1] + t * ab1, a[2] + t * ab2
-                    closest[n, 0] = s0
-                    closest[n, 1] = s1
-                    closest[n, 2] = s2
+                    s0, s1, s2 = _seed_point(a, ab0, ab1, ab2, l2, x, y, z)
                     d = np.sqrt(((x - s0) ** 2 + (y - s1) ** 2) + (z - s2) ** 2)
                     dist[n] = d
                     s = min(r, d - seed_margin)
@@ -229,14 +245,39 @@ def _local_points(
                     elif lo[2] - z >= s:
                         f = 5
                     else:
-                        act[n_act] = n
+                        j = n_act
+                        act[j] = n
+                        xs[j] = x
+                        ys[j] = y
+                        zs[j] = z
+                        ss[j] = s
+                        ds[j] = d
+                        g = n_seg
+                        if j == seg[g]:
+                            bmin[g, 0] = bmax[g, 0] = x
+                            bmin[g, 1] = bmax[g, 1] = y
+                            bmin[g, 2] = bmax[g, 2] = z
+                            smin[g] = smax[g] = s
+                        else:
+                            bmin[g, 0] = min(bmin[g, 0], x)
+                            bmax[g, 0] = max(bmax[g, 0], x)
+                            bmin[g, 1] = min(bmin[g, 1], y)
+                            bmax[g, 1] = max(bmax[g, 1], y)
+                            bmin[g, 2] = min(bmin[g, 2], z)
+                            bmax[g, 2] = max(bmax[g, 2], z)
+                            smin[g] = min(smin[g], s)
+                            smax[g] = max(smax[g], s)
+                        scale = max(scale, abs(x) + abs(y) + abs(z) + abs(s))
                         n_act += 1
                     by_box[n] = f
                     n += 1
                 if n_act > seg[n_seg]:
                     n_seg += 1
     seg[n_seg] = n_act
-    return q[:n], q_rank[:n], dist[:n], closest[:n], shift[:n], act[:n_act], seg[: n_seg + 1].copy(), by_box[:n]
+    seg = seg[: n_seg + 1].copy()
+    groups = (act[:n_act], xs[:n_act], ys[:n_act], zs[:n_act], ss[:n_act], ds[:n_act], bmin[:n_seg].copy(),
+              bmax[:n_seg].copy(), smin[:n_seg].copy(), smax[:n_seg].copy(), 1e-9 * (1.0 + 2.0 * scale))
+    return q[:n], q_rank[:n], dist[:n], shift[:n], seg, groups, by_box[:n]
 
 
 @numba.njit(cache=True, inline="always")
@@ -253,7 +294,7 @@ def _metric_image(q: np.ndarray, i: int, center: np.ndarray, metric: np.ndarray)
 
 @numba.njit(cache=True)
 def _plane_normal(
-    q: np.ndarray, i: int, shift: np.ndarray, dist: np.ndarray, closest: np.ndarray, a: np.ndarray, b: np.ndarray,
+    q: np.ndarray, i: int, shift: np.ndarray, dist: np.ndarray, a: np.ndarray, b: np.ndarray,
     center: np.ndarray, metric: np.ndarray, use_metric: bool, seed_margin: float, out: np.ndarray,
 ) -> None:
     """The normal of point i's plane into `out`: the ellipsoid's tangent direction when its plane keeps the
@@ -271,56 +312,10 @@ def _plane_normal(
                 out[1] = w1
                 out[2] = w2
                 return
+    ab0, ab1, ab2 = b[0] - a[0], b[1] - a[1], b[2] - a[2]
+    c = _seed_point(a, ab0, ab1, ab2, ab0 * ab0 + ab1 * ab1 + ab2 * ab2, q[i, 0], q[i, 1], q[i, 2])
     for k in range(3):
-        out[k] = (q[i, k] - closest[i, k]) / dist[i]
-
-
-@numba.njit(cache=True)
-def _groups(
-    q: np.ndarray, act: np.ndarray, seg: np.ndarray, shift: np.ndarray, dist: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
-           np.ndarray, np.ndarray, float]:
-    """What both greedy passes of an inflation share: the active points' indices, coordinates, shifts and
-    distances in group order (one group per grid cell, `seg`), each group's bounding box and range of shifts,
-    and the margin of a whole-group decision (far above the rounding of n.q - o for unit n, |o| <= scale)."""
-    n_active = act.shape[0]
-    n_seg = seg.shape[0] - 1
-    idx = act.copy()
-    xs = np.empty(n_active)
-    ys = np.empty(n_active)
-    zs = np.empty(n_active)
-    ss = np.empty(n_active)
-    ds = np.empty(n_active)
-    bmin = np.empty((n_seg, 3))
-    bmax = np.empty((n_seg, 3))
-    smin = np.empty(n_seg)
-    smax = np.empty(n_seg)
-    scale = 0.0
-    for g in range(n_seg):
-        for j in range(seg[g], seg[g + 1]):
-            i = act[j]
-            x, y, z, s = q[i, 0], q[i, 1], q[i, 2], shift[i]
-            xs[j] = x
-            ys[j] = y
-            zs[j] = z
-            ss[j] = s
-            ds[j] = dist[i]
-            if j == seg[g]:
-                bmin[g, 0] = bmax[g, 0] = x
-                bmin[g, 1] = bmax[g, 1] = y
-                bmin[g, 2] = bmax[g, 2] = z
-                smin[g] = smax[g] = s
-            else:
-                bmin[g, 0] = min(bmin[g, 0], x)
-                bmax[g, 0] = max(bmax[g, 0], x)
-                bmin[g, 1] = min(bmin[g, 1], y)
-                bmax[g, 1] = max(bmax[g, 1], y)
-                bmin[g, 2] = min(bmin[g, 2], z)
-                bmax[g, 2] = max(bmax[g, 2], z)
-                smin[g] = min(smin[g], s)
-                smax[g] = max(smax[g], s)
-            scale = max(scale, abs(x) + abs(y) + abs(z) + abs(s))
-    return idx, xs, ys, zs, ss, ds, bmin, bmax, smin, smax, 1e-9 * (1.0 + 2.0 * scale)
+        out[k] = (q[i, k] - c[k]) / dist[i]
 
 
 @numba.njit(cache=True)
@@ -332,7 +327,6 @@ def _greedy_planes(
     by_box: np.ndarray,
     shift: np.ndarray,
     dist: np.ndarray,
-    closest: np.ndarray,
     a: np.ndarray,
     b: np.ndarray,
     center: np.ndarray,
@@ -349,7 +343,7 @@ def _greedy_planes(
     belongs to the active point of smallest key, ties to the smallest `rank` (input order).
 
     The points no box face keeps out come in groups of one grid cell each (`seg`, `groups` from
-    `_groups`); `by_box` holds the box row of the others. Each group keeps its active points
+    `_local_points`); `by_box` holds the box row of the others. Each group keeps its active points
     compacted (contiguous coordinates), its bounding box, the range of its shifts and its nearest
     point. A new plane (unit n, offset o) decides a whole group from its bounding box when
     min n.x - o over the box exceeds every shift (all kept out) or max n.x - o stays below every
@@ -405,7 +399,7 @@ def _greedy_planes(
             break
         best = near[gb]
         i_best = idx[best]
-        _plane_normal(q, i_best, shift, dist, closest, a, b, center, metric, use_metric, seed_margin, normal)
+        _plane_normal(q, i_best, shift, dist, a, b, center, metric, use_metric, seed_margin, normal)
         p0, p1, p2 = normal[0], normal[1], normal[2]
         off = p0 * q[i_best, 0] + p1 * q[i_best, 1] + p2 * q[i_best, 2] - shift[i_best]
         planes[n_planes, 0] = p0
@@ -549,7 +543,7 @@ def _inflate_kernel(
     if not _seed_inside(box, a, b, SEED_MARGIN - 1e-12):
         return 2, empty, np.empty((0, 3)), np.zeros(3)
     # the points whose inflated ball can reach the box, their seed distances and shifts, in one pass
-    q, q_rank, dist, closest, shift, act, seg, by_box = _local_points(
+    q, q_rank, dist, shift, seg, groups, by_box = _local_points(
         pts, rank, start, origin, dims, side, lo, hi, lo - r, hi + r, r, a, b, SEED_MARGIN
     )
     if q.shape[0] > 0 and dist.min() - SEED_MARGIN < r - clearance_slack:
@@ -563,10 +557,9 @@ def _inflate_kernel(
     ac = mid
     by = by_box
     n_pass = max(iterations, 1)
-    groups = _groups(q, act, seg, shift, dist)
     for it in range(n_pass):
         planes, by = _greedy_planes(
-            q, q_rank, seg, groups, by_box, shift, dist, closest, a, b, center, metric, it > 0, 6, SEED_MARGIN
+            q, q_rank, seg, groups, by_box, shift, dist, a, b, center, metric, it > 0, 6, SEED_MARGIN
         )
         h = np.empty((6 + planes.shape[0], 4))
         h[:6] = box

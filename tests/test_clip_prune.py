@@ -13,7 +13,7 @@ import pytest
 import maps
 from pipeline import polytope as P
 from pipeline.config import CorridorConfig, TileConfig
-from pipeline.corridors import CELL_POINTS, SEED_MARGIN, _bucket, _greedy_planes, _groups, _local_points, local_box
+from pipeline.corridors import CELL_POINTS, SEED_MARGIN, _bucket, _greedy_planes, _local_points, local_box
 
 SIZE = np.array(TileConfig().size)
 RS = TileConfig().safety_radius
@@ -51,13 +51,12 @@ def inflation_polytopes(n: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]
         a = rng.uniform(-4, 4, 3) * [1, 1, 0.3]
         b = a + rng.normal(size=3) * 0.8
         lo, hi = local_box(cfg, SIZE, a, b)
-        q, rank, dist, closest, shift, act, seg, by_box = _local_points(*grid, lo, hi, lo - RS, hi + RS, RS, a, b,
+        q, rank, dist, shift, seg, groups, by_box = _local_points(*grid, lo, hi, lo - RS, hi + RS, RS, a, b,
                                                                           SEED_MARGIN)
         if len(q) == 0 or dist.min() < RS + SEED_MARGIN:
             continue
         box = P.box_hpoly(lo, hi)
-        groups = _groups(q, act, seg, shift, dist)
-        planes, _ = _greedy_planes(q, rank, seg, groups, by_box, shift, dist, closest, a, b, 0.5 * (a + b), np.eye(3),
+        planes, _ = _greedy_planes(q, rank, seg, groups, by_box, shift, dist, a, b, 0.5 * (a + b), np.eye(3),
                                    False, 6, SEED_MARGIN)
         out.append((np.vstack([box, planes]), 0.5 * (a + b)))
     return out

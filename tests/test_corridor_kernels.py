@@ -19,15 +19,48 @@ from pipeline.corridors import (
     SEED_MARGIN,
     _bucket,
     _greedy_planes,
-    _groups,
     _local_points,
-    _metric_image,
-    _plane_normal,
     local_box,
 )
 
 SIZE = np.array(TileConfig().size)
 RS = TileConfig().safety_radius
+
+
+@numba.njit(cache=True, inline="always")
+def old_metric_image(q: np.ndarray, i: int, center: np.ndarray, metric: np.ndarray) -> tuple[float, float, float, float, float, float]:
+    """v = q_i - center and w = metric @ v, component by component (the ellipsoid's metric at point i)."""
+    v0 = q[i, 0] - center[0]
+    v1 = q[i, 1] - center[1]
+    v2 = q[i, 2] - center[2]
+    w0 = metric[0, 0] * v0 + metric[0, 1] * v1 + metric[0, 2] * v2
+    w1 = metric[1, 0] * v0 + metric[1, 1] * v1 + metric[1, 2] * v2
+    w2 = metric[2, 0] * v0 + metric[2, 1] * v1 + metric[2, 2] * v2
+    return v0, v1, v2, w0, w1, w2
+
+
+@numba.njit(cache=True)
+def old_plane_normal(
+    q: np.ndarray, i: int, shift: np.ndarray, dist: np.ndarray, closest: np.ndarray, a: np.ndarray, b: np.ndarray,
+    center: np.ndarray, metric: np.ndarray, use_metric: bool, seed_margin: float, out: np.ndarray,
+) -> None:
+    """The normal of point i's plane into `out`: the ellipsoid's tangent direction when its plane keeps the
+    seed segment seed_margin inside, else the direction from the closest seed point (always keeps it inside)."""
+    if use_metric:
+        _, _, _, w0, w1, w2 = old_metric_image(q, i, center, metric)
+        wn = np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+        if wn > 0.0:
+            w0 /= wn
+            w1 /= wn
+            w2 /= wn
+            off = w0 * q[i, 0] + w1 * q[i, 1] + w2 * q[i, 2] - shift[i] - seed_margin
+            if w0 * a[0] + w1 * a[1] + w2 * a[2] <= off and w0 * b[0] + w1 * b[1] + w2 * b[2] <= off:
+                out[0] = w0
+                out[1] = w1
+                out[2] = w2
+                return
+    for k in range(3):
+        out[k] = (q[i, k] - closest[i, k]) / dist[i]
 
 
 @numba.njit(cache=True)
@@ -95,7 +128,7 @@ def old_greedy_planes(
             by[i] = out
             continue
         if use_metric:
-            v0, v1, v2, w0, w1, w2 = _metric_image(q, i, center, metric)
+            v0, v1, v2, w0, w1, w2 = old_metric_image(q, i, center, metric)
             key = v0 * w0 + v1 * w1 + v2 * w2
         else:
             key = dist[i]
@@ -113,7 +146,7 @@ def old_greedy_planes(
     n_planes = 0
     while n_active > 0:
         i_best = idx[best]
-        _plane_normal(q, i_best, shift, dist, closest, a, b, center, metric, use_metric, seed_margin, normal)
+        old_plane_normal(q, i_best, shift, dist, closest, a, b, center, metric, use_metric, seed_margin, normal)
         p0, p1, p2 = normal[0], normal[1], normal[2]
         off = p0 * q[i_best, 0] + p1 * q[i_best, 1] + p2 * q[i_best, 2] - shift[i_best]
         planes[n_planes, 0] = p0
@@ -160,7 +193,7 @@ def compare(points, a, b, cell_points=CELL_POINTS, passes=2) -> int:
     """Both paths on one seed, both passes (the ellipsoid of pass 1 from pass 0's polytope); the planes made."""
     lo, hi = local_box(CorridorConfig(), SIZE, a, b)
     grid = _bucket(points, cell_points)
-    q, rank, dist, closest, shift, act, seg, by_box = _local_points(*grid, lo, hi, lo - RS, hi + RS, RS, a, b,
+    q, rank, dist, shift, seg, groups, by_box = _local_points(*grid, lo, hi, lo - RS, hi + RS, RS, a, b,
                                                                       SEED_MARGIN)
     order = np.argsort(rank, kind="stable")
     center, metric, made = 0.5 * (a + b), np.eye(3), 0
@@ -170,8 +203,7 @@ def compare(points, a, b, cell_points=CELL_POINTS, passes=2) -> int:
         np.testing.assert_array_equal(points[rank], q)  # ranks are input indices
         np.testing.assert_array_equal(dist[order], dist_old)
         np.testing.assert_array_equal(shift[order], shift_old)
-        groups = _groups(q, act, seg, shift, dist)
-        planes, by = _greedy_planes(q, rank, seg, groups, by_box, shift, dist, closest, a, b, center, metric, it > 0, 6,
+        planes, by = _greedy_planes(q, rank, seg, groups, by_box, shift, dist, a, b, center, metric, it > 0, 6,
                                     SEED_MARGIN)
         assert planes.shape == planes_old.shape and planes.tobytes() == planes_old.tobytes()
         h = np.vstack([P.box_hpoly(lo, hi), planes])
