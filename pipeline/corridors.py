@@ -63,25 +63,6 @@ class Polytope:
     center: np.ndarray  # (3,) strictly interior (analytic centre)
 
 
-@numba.njit(cache=True)
-def _crop(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """The points inside the box [lo, hi] (one pass, no temporaries)."""
-    keep = np.empty(points.shape[0], dtype=np.int64)
-    n = 0
-    for i in range(points.shape[0]):
-        if (
-            lo[0] <= points[i, 0] <= hi[0]
-            and lo[1] <= points[i, 1] <= hi[1]
-            and lo[2] <= points[i, 2] <= hi[2]
-        ):
-            keep[n] = i
-            n += 1
-    out = np.empty((n, 3))
-    for j in range(n):
-        out[j] = points[keep[j]]
-    return out
-
-
 CELL_POINTS = 48  # points per cell of the bucket grid, on average over the cropped path box
 
 
@@ -108,52 +89,65 @@ def _cell_of(x: float, origin: float, side: float, dim: int) -> int:
 
 
 @numba.njit(cache=True)
-def _bucket(points: np.ndarray, cell_points: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
-    """The points sorted into a uniform grid (counting sort, input order kept within a cell), so that an
-    inflation reads only the cells its box overlaps: (sorted points, their input indices, cell starts,
-    grid origin, grid dims, cell side). Cell of x: min(int((x - origin) / side), dims - 1) per axis."""
-    n = points.shape[0]
+def _bucket(
+    points: np.ndarray, lo: np.ndarray, hi: np.ndarray, cell_points: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+    """The finite points inside the box [lo, hi] sorted into a uniform grid (counting sort, input order kept within a
+    cell), so that an inflation reads only the cells its box overlaps: (sorted points, their indices in
+    `points`, cell starts, grid origin, grid dims, cell side). Cell of x: min(int((x - origin) / side),
+    dims - 1) per axis, about `cell_points` points per cell over the points' bounds."""
+    keep = np.empty(points.shape[0], dtype=np.int64)
+    b_lo = np.full(3, np.inf)
+    b_hi = np.full(3, -np.inf)
+    n = 0
+    for i in range(points.shape[0]):
+        x, y, z = points[i, 0], points[i, 1], points[i, 2]
+        # finite points only (a finite box keeps no other anyway; the grid needs finite bounds)
+        if lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1] and lo[2] <= z <= hi[2] and abs(x) + abs(y) + abs(z) < np.inf:
+            keep[n] = i
+            n += 1
+            b_lo[0] = min(b_lo[0], x)
+            b_hi[0] = max(b_hi[0], x)
+            b_lo[1] = min(b_lo[1], y)
+            b_hi[1] = max(b_hi[1], y)
+            b_lo[2] = min(b_lo[2], z)
+            b_hi[2] = max(b_hi[2], z)
     origin = np.zeros(3)
     dims = np.ones(3, dtype=np.int64)
     side = 1.0
     if n > 0:
-        lo = np.full(3, np.inf)
-        hi = np.full(3, -np.inf)
-        for i in range(n):
-            for k in range(3):
-                lo[k] = min(lo[k], points[i, k])
-                hi[k] = max(hi[k], points[i, k])
-        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
-            lo[:] = 0.0
-            hi[:] = 0.0
-        ext = np.maximum(hi - lo, 1e-3)
-        side = (ext[0] * ext[1] * ext[2] / max(n / cell_points, 1.0)) ** (1.0 / 3.0)
-        side = max(side, 0.05)
+        ext = np.maximum(b_hi - b_lo, 1e-3)
+        side = max((ext[0] * ext[1] * ext[2] / max(n / cell_points, 1.0)) ** (1.0 / 3.0), 0.05)
         for k in range(3):
             dims[k] = min(int(ext[k] / side) + 1, 512)
-        origin[:] = lo
+        origin[:] = b_lo
     n_cells = dims[0] * dims[1] * dims[2]
     cell = np.empty(n, dtype=np.int64)
     start = np.zeros(n_cells + 1, dtype=np.int64)
-    for i in range(n):
+    for j in range(n):
+        i = keep[j]
         c0 = _cell_of(points[i, 0], origin[0], side, dims[0])
         c1 = _cell_of(points[i, 1], origin[1], side, dims[1])
         c2 = _cell_of(points[i, 2], origin[2], side, dims[2])
-        cell[i] = (c0 * dims[1] + c1) * dims[2] + c2
-        start[cell[i] + 1] += 1
+        cell[j] = (c0 * dims[1] + c1) * dims[2] + c2
+        start[cell[j] + 1] += 1
     for c in range(n_cells):
         start[c + 1] += start[c]
     fill = start[:-1].copy()
     sorted_pts = np.empty((n, 3))
     rank = np.empty(n, dtype=np.int64)
-    for i in range(n):
-        j = fill[cell[i]]
-        fill[cell[i]] += 1
-        sorted_pts[j, 0] = points[i, 0]
-        sorted_pts[j, 1] = points[i, 1]
-        sorted_pts[j, 2] = points[i, 2]
-        rank[j] = i
+    for j in range(n):
+        i = keep[j]
+        p = fill[cell[j]]
+        fill[cell[j]] += 1
+        sorted_pts[p, 0] = points[i, 0]
+        sorted_pts[p, 1] = points[i, 1]
+        sorted_pts[p, 2] = points[i, 2]
+        rank[p] = i
     return sorted_pts, rank, start, origin, dims, side
+
+
+_EVERYWHERE = (np.full(3, -np.inf), np.full(3, np.inf))
 
 
 @numba.njit(cache=True)
@@ -604,7 +598,7 @@ def inflate(
 ) -> Polytope | str:
     """A polytope inside the box [lo, hi] that contains the seed segment [a, b] and keeps every
     point's ball of radius min(safety_radius, dist(point, seed) - SEED_MARGIN) outside; or a reason.
-    `grid`: `_bucket(points)` when the caller inflates many seeds against the same points.
+    `grid`: `_bucket(points, ...)` when the caller inflates many seeds against the same points.
 
     Steps (`_inflate_kernel`): the seed inside the box with SEED_MARGIN; the points of the box grown
     by the radius, with their shifts; no point closer to the seed than allowed ("path_clearance");
@@ -612,7 +606,8 @@ def inflate(
     polytope), each pruned; the final checks (`_certify`)."""
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
-    grid = _bucket(np.ascontiguousarray(points, dtype=np.float64), CELL_POINTS) if grid is None else grid
+    if grid is None:
+        grid = _bucket(np.ascontiguousarray(points, dtype=np.float64), *_EVERYWHERE, CELL_POINTS)
     verdict, h, verts, center = _inflate_kernel(
         *grid, a, b, np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64), float(safety_radius),
         float(clearance_slack), int(iterations),
@@ -695,8 +690,9 @@ def cover_path(
     iterations = int(cfg.iterations)
     obstacles = np.asarray(obstacles, dtype=np.float64).reshape(-1, 3)
     reach = cfg.local_box + safety_radius + SEED_MARGIN
-    points = _crop(np.ascontiguousarray(obstacles), path.min(axis=0) - reach, path.max(axis=0) + reach)
-    grid = _bucket(points, CELL_POINTS)  # every inflation below reads only the cells its box overlaps
+    # the obstacle points near the path, bucketed once: every inflation below reads only the cells its box overlaps
+    grid = _bucket(np.ascontiguousarray(obstacles), path.min(axis=0) - reach, path.max(axis=0) + reach, CELL_POINTS)
+    points = grid[0]
 
     def capped(a: np.ndarray, b: np.ndarray) -> Polytope | str:
         # ellipsoid passes can fan a flat wall into many faces: fall back to the segment pass

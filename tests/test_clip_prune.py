@@ -13,7 +13,7 @@ import pytest
 import maps
 from pipeline import polytope as P
 from pipeline.config import CorridorConfig, TileConfig
-from pipeline.corridors import CELL_POINTS, SEED_MARGIN, _bucket, _greedy_planes, _local_points, local_box
+from pipeline.corridors import _EVERYWHERE, CELL_POINTS, SEED_MARGIN, _bucket, _greedy_planes, _local_points, local_box
 
 SIZE = np.array(TileConfig().size)
 RS = TileConfig().safety_radius
@@ -45,7 +45,7 @@ def inflation_polytopes(n: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]
     rng = np.random.default_rng(seed)
     out = []
     points = maps.pillars(rng, 30)
-    grid = _bucket(points, CELL_POINTS)
+    grid = _bucket(points, *_EVERYWHERE, CELL_POINTS)
     cfg = CorridorConfig()
     while len(out) < n:
         a = rng.uniform(-4, 4, 3) * [1, 1, 0.3]

@@ -15,6 +15,7 @@ import maps
 from pipeline import polytope as P
 from pipeline.config import CorridorConfig, TileConfig
 from pipeline.corridors import (
+    _EVERYWHERE,
     CELL_POINTS,
     SEED_MARGIN,
     _bucket,
@@ -192,7 +193,7 @@ def old_path(points, a, b, lo, hi, center, metric, use_metric):
 def compare(points, a, b, cell_points=CELL_POINTS, passes=2) -> int:
     """Both paths on one seed, both passes (the ellipsoid of pass 1 from pass 0's polytope); the planes made."""
     lo, hi = local_box(CorridorConfig(), SIZE, a, b)
-    grid = _bucket(points, cell_points)
+    grid = _bucket(points, *_EVERYWHERE, cell_points)
     q, rank, dist, shift, seg, groups, by_box = _local_points(*grid, lo, hi, lo - RS, hi + RS, RS, a, b,
                                                                       SEED_MARGIN)
     order = np.argsort(rank, kind="stable")
@@ -258,3 +259,20 @@ def test_degenerate_point_sets() -> None:
     flat = np.stack([np.linspace(-3, 3, 200), np.zeros(200), np.full(200, 0.8)], axis=1)
     compare(flat, a, b)  # all points on a line: a flat grid
     compare(np.vstack([flat, [[np.nan, 0.0, 0.0]]]), a, b)  # a NaN point is cropped away as before
+
+
+def test_bucket_crops_like_a_box_test() -> None:
+    rng = np.random.default_rng(2)
+    points = np.vstack([maps.pillars(rng, 20), [[np.nan, 0.0, 0.0], [0.0, np.inf, 0.0]]])
+    lo, hi = np.array([-3.0, -2.0, -1.0]), np.array([2.5, 4.0, 1.5])
+    sorted_pts, rank, start, origin, dims, side = _bucket(points, lo, hi, CELL_POINTS)
+    inside = np.flatnonzero(np.all((points >= lo) & (points <= hi), axis=1))
+    np.testing.assert_array_equal(np.sort(rank), inside)
+    np.testing.assert_array_equal(sorted_pts, points[rank])
+    assert start[-1] == len(inside) and np.all(np.diff(start) >= 0)
+    for c in range(len(start) - 1):  # input order within each cell
+        assert np.all(np.diff(rank[start[c]:start[c + 1]]) > 0)
+    # without a box (inflate called alone): every finite point, and a grid of finite cells
+    sorted_pts, rank, start, origin, dims, side = _bucket(points, *_EVERYWHERE, CELL_POINTS)
+    np.testing.assert_array_equal(np.sort(rank), np.arange(len(points) - 2))
+    assert np.isfinite(side) and np.all(np.isfinite(origin)) and start[-1] == len(points) - 2
