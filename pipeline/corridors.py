@@ -212,6 +212,8 @@ def _local_points(
             for cz in range(z0, z1 + 1):
                 c = (cx * dims[1] + cy) * dims[2] + cz
                 seg[n_seg] = n_act
+                lx = ly = lz = ls = np.inf
+                hx = hy = hz = hs = -np.inf
                 for i in range(start[c], start[c + 1]):
                     x, y, z = pts[i, 0], pts[i, 1], pts[i, 2]
                     if not (c_lo[0] <= x <= c_hi[0] and c_lo[1] <= y <= c_hi[1] and c_lo[2] <= z <= c_hi[2]):
@@ -246,26 +248,18 @@ def _local_points(
                         zs[j] = z
                         ss[j] = s
                         ds[j] = d
-                        g = n_seg
-                        if j == seg[g]:
-                            bmin[g, 0] = bmax[g, 0] = x
-                            bmin[g, 1] = bmax[g, 1] = y
-                            bmin[g, 2] = bmax[g, 2] = z
-                            smin[g] = smax[g] = s
-                        else:
-                            bmin[g, 0] = min(bmin[g, 0], x)
-                            bmax[g, 0] = max(bmax[g, 0], x)
-                            bmin[g, 1] = min(bmin[g, 1], y)
-                            bmax[g, 1] = max(bmax[g, 1], y)
-                            bmin[g, 2] = min(bmin[g, 2], z)
-                            bmax[g, 2] = max(bmax[g, 2], z)
-                            smin[g] = min(smin[g], s)
-                            smax[g] = max(smax[g], s)
+                        lx, hx = min(lx, x), max(hx, x)
+                        ly, hy = min(ly, y), max(hy, y)
+                        lz, hz = min(lz, z), max(hz, z)
+                        ls, hs = min(ls, s), max(hs, s)
                         scale = max(scale, abs(x) + abs(y) + abs(z) + abs(s))
                         n_act += 1
                     by_box[n] = f
                     n += 1
                 if n_act > seg[n_seg]:
+                    bmin[n_seg, 0], bmin[n_seg, 1], bmin[n_seg, 2] = lx, ly, lz
+                    bmax[n_seg, 0], bmax[n_seg, 1], bmax[n_seg, 2] = hx, hy, hz
+                    smin[n_seg], smax[n_seg] = ls, hs
                     n_seg += 1
     seg[n_seg] = n_act
     seg = seg[: n_seg + 1].copy()
