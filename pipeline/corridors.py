@@ -331,22 +331,18 @@ def _greedy_planes(
     belongs to the active point of smallest key, ties to the smallest `rank` (input order).
 
     The points no box face keeps out come in groups of one grid cell each (`seg`, `groups` from
-    `_local_points`); `by_box` holds the box row of the others. Each group keeps its active points
-    compacted (contiguous coordinates), its bounding box, the range of its shifts and its nearest
-    point. A new plane (unit n, offset o) decides a whole group from its bounding box when
-    min n.x - o over the box exceeds every shift (all kept out) or max n.x - o stays below every
-    shift (none), by more than a margin far above the rounding of n.q - o, so the decision is the
-    one the per-point test would take; only the groups the plane crosses are swept point by point.
+    `_local_points`); `by_box` holds the box row of the others. Each group keeps the positions of
+    its active points (compacted in place, in input order), its bounding box, the range of its
+    shifts and its nearest point. A new plane (unit n, offset o) decides a whole group from its
+    bounding box when min n.x - o over the box exceeds every shift (all kept out) or max n.x - o
+    stays below every shift (none), by more than a margin far above the rounding of n.q - o, so the
+    decision is the one the per-point test would take; only the groups the plane crosses are swept
+    point by point.
     """
-    idx0, xs0, ys0, zs0, ss0, ds0, bmin, bmax, smin, smax, margin = groups
-    n_active = idx0.shape[0]
+    idx, xs, ys, zs, ss, ds, bmin, bmax, smin, smax, margin = groups
+    n_active = idx.shape[0]
     n_seg = seg.shape[0] - 1
     by = by_box.copy()
-    idx = idx0.copy()  # the sweeps compact these in place
-    xs = xs0.copy()
-    ys = ys0.copy()
-    zs = zs0.copy()
-    ss = ss0.copy()
     if use_metric:
         ks = np.empty(n_active)
         m = metric
@@ -359,7 +355,9 @@ def _greedy_planes(
             w2 = m[2, 0] * v0 + m[2, 1] * v1 + m[2, 2] * v2
             ks[j] = v0 * w0 + v1 * w1 + v2 * w2  # = _metric_image's v.w
     else:
-        ks = ds0.copy()
+        ks = ds
+    # live[seg[g] : seg[g] + alive[g]]: the positions of group g's active points, increasing (compacted in place)
+    live = np.arange(n_active)
     alive = np.empty(n_seg, dtype=np.int64)
     near = np.empty(n_seg, dtype=np.int64)  # position of the group's nearest active point
     for g in range(n_seg):
@@ -413,7 +411,7 @@ def _greedy_planes(
                         hi_v += pk * bmin[g, k]
                 if lo_v - smax[g] > margin:  # the plane keeps the whole group out
                     for j in range(start, start + alive[g]):
-                        by[idx[j]] = row
+                        by[idx[live[j]]] = row
                     alive[g] = 0
                     continue
                 if hi_v - smin[g] < -margin:  # it keeps none of the group out
@@ -421,20 +419,16 @@ def _greedy_planes(
             kept = start
             nb = -1
             for j in range(start, start + alive[g]):
-                if j == best:
+                p = live[j]
+                if p == best:
                     continue
-                if p0 * xs[j] + p1 * ys[j] + p2 * zs[j] - off < ss[j]:
-                    idx[kept] = idx[j]
-                    xs[kept] = xs[j]
-                    ys[kept] = ys[j]
-                    zs[kept] = zs[j]
-                    ss[kept] = ss[j]
-                    ks[kept] = ks[j]
-                    if nb < 0 or ks[kept] < ks[nb] or (ks[kept] == ks[nb] and rank[idx[kept]] < rank[idx[nb]]):
-                        nb = kept
+                if p0 * xs[p] + p1 * ys[p] + p2 * zs[p] - off < ss[p]:
+                    live[kept] = p
+                    if nb < 0 or ks[p] < ks[nb] or (ks[p] == ks[nb] and rank[idx[p]] < rank[idx[nb]]):
+                        nb = p
                     kept += 1
                 else:
-                    by[idx[j]] = row
+                    by[idx[p]] = row
             alive[g] = kept - start
             near[g] = nb
     return planes[:n_planes].copy(), by
