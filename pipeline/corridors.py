@@ -166,11 +166,11 @@ def _local_points(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, tuple, np.ndarray]:
     """One pass over the grid cells (`_bucket`) the crop box [c_lo, c_hi] overlaps, for an inflation: the
     points q in the crop box with their input indices (`rank`: the order every tie is broken by), their
-    distance to the seed [a, b] and shifts s = min(r, dist - seed_margin); the points no face of the box
-    [lo, hi] keeps out (n.q - b >= s) in groups of one cell each (`seg`: where each group starts), as what
-    both greedy passes share (`groups`: their indices in q, coordinates, shifts, distances, each group's
-    bounding box and range of shifts, and the margin of a whole-group decision: far above the rounding
-    of n.q - o for unit n and |o| <= scale); and for the others the box face that does (`by_box`, rows in
+    distance to the seed [a, b] and shifts s = min(r, dist - seed_margin). The points no face of the box
+    [lo, hi] keeps out (n.q - b >= s) come first, in groups of one cell each (`seg`: where each group
+    starts), with what both greedy passes share (`groups`: each group's bounding box and range of
+    shifts, and the margin of a whole-group decision, far above the rounding of n.q - o for unit n and
+    |o| <= scale); the others follow, with the box face that keeps them out (`by_box`, rows in
     `box_hpoly` order: +x, -x, +y, -y, +z, -z; -1 for the active ones).
 
     The box rows are +-unit vectors, so their test n.q - b >= s is exactly x - hi_x >= s (or lo_x - x >= s)
@@ -184,19 +184,13 @@ def _local_points(
         for cy in range(y0, y1 + 1):
             c = (cx * dims[1] + cy) * dims[2]
             n_in += start[c + z1 + 1] - start[c + z0] if z1 >= z0 else 0
+    # the active points from the front, in group order; the few a box face keeps out from the back
     q = np.empty((n_in, 3))
     q_rank = np.empty(n_in, dtype=np.int64)
     dist = np.empty(n_in)
     shift = np.empty(n_in)
-    act = np.empty(n_in, dtype=np.int64)
-    by_box = np.empty(n_in, dtype=np.int64)
+    by_box = np.full(n_in, -1, dtype=np.int64)
     seg = np.empty(n_in + 1, dtype=np.int64)
-    # the active points again, in group order, with each group's bounding box and range of shifts
-    xs = np.empty(n_in)
-    ys = np.empty(n_in)
-    zs = np.empty(n_in)
-    ss = np.empty(n_in)
-    ds = np.empty(n_in)
     bmin = np.empty((n_in, 3))
     bmax = np.empty((n_in, 3))
     smin = np.empty(n_in)
@@ -204,8 +198,8 @@ def _local_points(
     scale = 0.0
     ab0, ab1, ab2 = b[0] - a[0], b[1] - a[1], b[2] - a[2]
     l2 = ab0 * ab0 + ab1 * ab1 + ab2 * ab2
-    n = 0
     n_act = 0
+    n_out = 0
     n_seg = 0
     for cx in range(x0, x1 + 1):
         for cy in range(y0, y1 + 1):
@@ -218,15 +212,9 @@ def _local_points(
                     x, y, z = pts[i, 0], pts[i, 1], pts[i, 2]
                     if not (c_lo[0] <= x <= c_hi[0] and c_lo[1] <= y <= c_hi[1] and c_lo[2] <= z <= c_hi[2]):
                         continue
-                    q[n, 0] = x
-                    q[n, 1] = y
-                    q[n, 2] = z
-                    q_rank[n] = rank[i]
                     s0, s1, s2 = _seed_point(a, ab0, ab1, ab2, l2, x, y, z)
                     d = np.sqrt(((x - s0) ** 2 + (y - s1) ** 2) + (z - s2) ** 2)
-                    dist[n] = d
                     s = min(r, d - seed_margin)
-                    shift[n] = s
                     f = -1
                     if x - hi[0] >= s:
                         f = 0
@@ -240,31 +228,42 @@ def _local_points(
                         f = 4
                     elif lo[2] - z >= s:
                         f = 5
-                    else:
+                    if f < 0:
                         j = n_act
-                        act[j] = n
-                        xs[j] = x
-                        ys[j] = y
-                        zs[j] = z
-                        ss[j] = s
-                        ds[j] = d
+                        n_act += 1
                         lx, hx = min(lx, x), max(hx, x)
                         ly, hy = min(ly, y), max(hy, y)
                         lz, hz = min(lz, z), max(hz, z)
                         ls, hs = min(ls, s), max(hs, s)
                         scale = max(scale, abs(x) + abs(y) + abs(z) + abs(s))
-                        n_act += 1
-                    by_box[n] = f
-                    n += 1
+                    else:
+                        n_out += 1
+                        j = n_in - n_out
+                        by_box[j] = f
+                    q[j, 0] = x
+                    q[j, 1] = y
+                    q[j, 2] = z
+                    q_rank[j] = rank[i]
+                    dist[j] = d
+                    shift[j] = s
                 if n_act > seg[n_seg]:
                     bmin[n_seg, 0], bmin[n_seg, 1], bmin[n_seg, 2] = lx, ly, lz
                     bmax[n_seg, 0], bmax[n_seg, 1], bmax[n_seg, 2] = hx, hy, hz
                     smin[n_seg], smax[n_seg] = ls, hs
                     n_seg += 1
     seg[n_seg] = n_act
+    for k in range(n_out):  # the kept-out block right after the active points (the destination is never ahead)
+        src, dst = n_in - n_out + k, n_act + k
+        q[dst] = q[src]
+        q_rank[dst] = q_rank[src]
+        dist[dst] = dist[src]
+        shift[dst] = shift[src]
+        by_box[dst] = by_box[src]
+    n = n_act + n_out
+    by_box[:n_act] = -1
     seg = seg[: n_seg + 1].copy()
-    groups = (act[:n_act], xs[:n_act], ys[:n_act], zs[:n_act], ss[:n_act], ds[:n_act], bmin[:n_seg].copy(),
-              bmax[:n_seg].copy(), smin[:n_seg].copy(), smax[:n_seg].copy(), 1e-9 * (1.0 + 2.0 * scale))
+    groups = (bmin[:n_seg].copy(), bmax[:n_seg].copy(), smin[:n_seg].copy(), smax[:n_seg].copy(),
+              1e-9 * (1.0 + 2.0 * scale))
     return q[:n], q_rank[:n], dist[:n], shift[:n], seg, groups, by_box[:n]
 
 
@@ -339,23 +338,18 @@ def _greedy_planes(
     decision is the one the per-point test would take; only the groups the plane crosses are swept
     point by point.
     """
-    idx, xs, ys, zs, ss, ds, bmin, bmax, smin, smax, margin = groups
-    n_active = idx.shape[0]
+    bmin, bmax, smin, smax, margin = groups
+    n_active = seg[-1]  # q[:n_active]: the active points, in group order
     n_seg = seg.shape[0] - 1
     by = by_box.copy()
     if use_metric:
         ks = np.empty(n_active)
         m = metric
         for j in range(n_active):
-            v0 = xs[j] - center[0]
-            v1 = ys[j] - center[1]
-            v2 = zs[j] - center[2]
-            w0 = m[0, 0] * v0 + m[0, 1] * v1 + m[0, 2] * v2
-            w1 = m[1, 0] * v0 + m[1, 1] * v1 + m[1, 2] * v2
-            w2 = m[2, 0] * v0 + m[2, 1] * v1 + m[2, 2] * v2
-            ks[j] = v0 * w0 + v1 * w1 + v2 * w2  # = _metric_image's v.w
+            v0, v1, v2, w0, w1, w2 = _metric_image(q, j, center, m)
+            ks[j] = v0 * w0 + v1 * w1 + v2 * w2
     else:
-        ks = ds
+        ks = dist
     # live[seg[g] : seg[g] + alive[g]]: the positions of group g's active points, increasing (compacted in place)
     live = np.arange(n_active)
     alive = np.empty(n_seg, dtype=np.int64)
@@ -363,7 +357,7 @@ def _greedy_planes(
     for g in range(n_seg):
         nb = seg[g]
         for j in range(seg[g] + 1, seg[g + 1]):
-            if ks[j] < ks[nb] or (ks[j] == ks[nb] and rank[idx[j]] < rank[idx[nb]]):
+            if ks[j] < ks[nb] or (ks[j] == ks[nb] and rank[j] < rank[nb]):
                 nb = j
         alive[g] = seg[g + 1] - seg[g]
         near[g] = nb
@@ -379,12 +373,12 @@ def _greedy_planes(
                     gb = g
                 else:
                     jb = near[gb]
-                    if ks[j] < ks[jb] or (ks[j] == ks[jb] and rank[idx[j]] < rank[idx[jb]]):
+                    if ks[j] < ks[jb] or (ks[j] == ks[jb] and rank[j] < rank[jb]):
                         gb = g
         if gb < 0:
             break
         best = near[gb]
-        i_best = idx[best]
+        i_best = best
         _plane_normal(q, i_best, shift, dist, a, b, center, metric, use_metric, seed_margin, normal)
         p0, p1, p2 = normal[0], normal[1], normal[2]
         off = p0 * q[i_best, 0] + p1 * q[i_best, 1] + p2 * q[i_best, 2] - shift[i_best]
@@ -411,7 +405,7 @@ def _greedy_planes(
                         hi_v += pk * bmin[g, k]
                 if lo_v - smax[g] > margin:  # the plane keeps the whole group out
                     for j in range(start, start + alive[g]):
-                        by[idx[live[j]]] = row
+                        by[live[j]] = row
                     alive[g] = 0
                     continue
                 if hi_v - smin[g] < -margin:  # it keeps none of the group out
@@ -422,13 +416,13 @@ def _greedy_planes(
                 p = live[j]
                 if p == best:
                     continue
-                if p0 * xs[p] + p1 * ys[p] + p2 * zs[p] - off < ss[p]:
+                if p0 * q[p, 0] + p1 * q[p, 1] + p2 * q[p, 2] - off < shift[p]:
                     live[kept] = p
-                    if nb < 0 or ks[p] < ks[nb] or (ks[p] == ks[nb] and rank[idx[p]] < rank[idx[nb]]):
+                    if nb < 0 or ks[p] < ks[nb] or (ks[p] == ks[nb] and rank[p] < rank[nb]):
                         nb = p
                     kept += 1
                 else:
-                    by[idx[p]] = row
+                    by[p] = row
             alive[g] = kept - start
             near[g] = nb
     return planes[:n_planes].copy(), by

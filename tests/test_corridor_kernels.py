@@ -179,7 +179,7 @@ def old_greedy_planes(
     return planes[:n_planes].copy(), by
 
 
-def old_path(points, a, b, lo, hi, center, metric, use_metric):
+def old_path(points, a, b, lo, hi, center, metric, use_metric, RS=RS):
     """What inflate did before: crop in input order, seed distances, shifts, the greedy sweep with the box."""
     c_lo, c_hi = lo - RS, hi + RS
     q = points[np.all((points >= c_lo) & (points <= c_hi), axis=1)]
@@ -190,7 +190,7 @@ def old_path(points, a, b, lo, hi, center, metric, use_metric):
     return q, dist, shift, planes
 
 
-def compare(points, a, b, cell_points=CELL_POINTS, passes=2) -> int:
+def compare(points, a, b, cell_points=CELL_POINTS, passes=2, RS=RS) -> int:
     """Both paths on one seed, both passes (the ellipsoid of pass 1 from pass 0's polytope); the planes made."""
     lo, hi = local_box(CorridorConfig(), SIZE, a, b)
     grid = _bucket(points, *_EVERYWHERE, cell_points)
@@ -199,7 +199,7 @@ def compare(points, a, b, cell_points=CELL_POINTS, passes=2) -> int:
     order = np.argsort(rank, kind="stable")
     center, metric, made = 0.5 * (a + b), np.eye(3), 0
     for it in range(passes):
-        q_old, dist_old, shift_old, planes_old = old_path(points, a, b, lo, hi, center, metric, it > 0)
+        q_old, dist_old, shift_old, planes_old = old_path(points, a, b, lo, hi, center, metric, it > 0, RS)
         np.testing.assert_array_equal(q[order], q_old)
         np.testing.assert_array_equal(points[rank], q)  # ranks are input indices
         np.testing.assert_array_equal(dist[order], dist_old)
@@ -276,3 +276,19 @@ def test_bucket_crops_like_a_box_test() -> None:
     sorted_pts, rank, start, origin, dims, side = _bucket(points, *_EVERYWHERE, CELL_POINTS)
     np.testing.assert_array_equal(np.sort(rank), np.arange(len(points) - 2))
     assert np.isfinite(side) and np.all(np.isfinite(origin)) and start[-1] == len(points) - 2
+
+
+def test_points_a_box_face_keeps_out() -> None:
+    # radius 0.25 and box face x = 4 (seed [0, 1] on the x axis): points at x = 4.25 are in the crop box and
+    # exactly 0.25 outside the face, so the box keeps them out (by_box) and they skip the greedy sweep
+    rng = np.random.default_rng(4)
+    a, b = np.zeros(3), np.array([1.0, 0.0, 0.0])
+    lo, hi = local_box(CorridorConfig(), SIZE, a, b)
+    assert hi[0] == 4.0
+    face = np.column_stack([np.full(50, 4.25), rng.uniform(-2, 2, 50), rng.uniform(-2, 2, 50)])
+    points = np.vstack([maps.pillars(rng, 20), face])
+    points = points[rng.permutation(len(points))]
+    grid = _bucket(points, *_EVERYWHERE, CELL_POINTS)
+    *_, by_box = _local_points(*grid, lo, hi, lo - 0.25, hi + 0.25, 0.25, a, b, SEED_MARGIN)
+    assert np.sum(by_box == 0) >= 50
+    assert compare(points, a, b, RS=0.25) > 0
