@@ -1,5 +1,8 @@
 """The corridors stage alone on real pipeline inputs: this tree against a git revision, same cases, same run.
 
+    python tests/bench/bench_corridor_cases.py
+        (what `make bench` runs) collects a small default random set (2 tiles x 20 queries) into a temporary
+        folder and compares against `main` once
     python tests/bench/bench_corridor_cases.py collect WORKFLOW.yaml OUT.pkl [--shards 6]
         runs tiles, queries and paths of the workflow's first shards (this tree) and stores every
         (obstacles, path) that reaches the corridors stage, with the corridor config, tile size and radius
@@ -18,6 +21,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import pickle
+import shutil
 import statistics
 import subprocess
 import sys
@@ -140,11 +144,36 @@ def compare(args: argparse.Namespace) -> int:
     finally:
         if not keep:
             subprocess.run(["git", "worktree", "remove", "--force", str(base)], cwd=REPO, capture_output=True)
+        shutil.rmtree(work, ignore_errors=True)
+
+
+DEFAULT_WORKFLOW = """name: bench-corridors
+seed: 5
+sources:
+  - kind: random
+    name: sim
+    n_tiles: 2
+queries:
+  per_tile: 20
+shards:
+  tiles_per_shard: 1
+"""
+
+
+def default(args: argparse.Namespace) -> int:
+    work = Path(tempfile.mkdtemp(prefix="bench-corr-cases-"))
+    (work / "random.yaml").write_text(DEFAULT_WORKFLOW)
+    cases = work / "random.pkl"
+    try:
+        collect(argparse.Namespace(workflow=str(work / "random.yaml"), out=str(cases), shards=2))
+        return compare(argparse.Namespace(cases=[str(cases)], against="main", reps=1, baseline_dir=None))
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    sub = ap.add_subparsers(dest="cmd", required=True)
+    sub = ap.add_subparsers(dest="cmd")
     c = sub.add_parser("collect")
     c.add_argument("workflow")
     c.add_argument("out")
@@ -159,7 +188,7 @@ def main() -> int:
     r.add_argument("out")
     r.add_argument("--tree", required=True)
     args = ap.parse_args()
-    return {"collect": collect, "compare": compare, "run": run}[args.cmd](args)
+    return {"collect": collect, "compare": compare, "run": run, None: default}[args.cmd](args)
 
 
 if __name__ == "__main__":
