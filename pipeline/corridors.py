@@ -508,7 +508,7 @@ def _inflate_kernel(
     a: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray, r: float, clearance_slack: float, iterations: int,
 ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
     """`inflate` in one compiled call: (verdict, pruned faces, their vertices, analytic centre); verdict 0 is
-    a polytope, else the index + 1 of its reject reason in `_REASONS`."""
+    a polytope, 1 "inflation_failed", 2 "seed_not_contained", 3 "path_clearance"."""
     empty = np.empty((0, 4))
     box = np.zeros((6, 4))  # box_hpoly(lo, hi)
     for axis in range(3):
@@ -564,9 +564,6 @@ def _inflate_kernel(
     return verdict, h_pruned, verts, ac
 
 
-_REASONS = ("inflation_failed", "seed_not_contained", "path_clearance")
-
-
 def inflate(
     points: np.ndarray,
     a: np.ndarray,
@@ -594,8 +591,12 @@ def inflate(
         *grid, a, b, np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64), float(safety_radius),
         float(clearance_slack), int(iterations),
     )
-    if verdict:
-        return _REASONS[verdict - 1]
+    if verdict == 1:
+        return "inflation_failed"
+    if verdict == 2:
+        return "seed_not_contained"
+    if verdict == 3:
+        return "path_clearance"
     return Polytope(h=h, vertices=verts, center=center)
 
 
