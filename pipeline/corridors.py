@@ -24,17 +24,19 @@ GCOPTER's convex cover (Wang et al. 2022) with FIRI-style inflation (Wang et al.
    a corridor; one closer than safety_radius - cfg.clearance_slack + SEED_MARGIN to a point is
    rejected ("path_clearance"), so every corridor keeps every obstacle point at least
    safety_radius - cfg.clearance_slack away (0.2 m by default);
-4. prune redundant half-spaces (dual convex hull), insert a bridging polytope (seed: the
-   junction point) where consecutive polytopes overlap with a Chebyshev radius below
-   `cfg.min_overlap`, then drop polytopes that later ones make redundant (GCOPTER's shortCut).
+4. prune redundant half-spaces (clip a box by every face in turn: a face that cuts nothing off
+   is redundant, `polytope.clip_prune`; the same faces as the dual convex hull), insert a
+   bridging polytope (seed: the junction point) where consecutive polytopes overlap with a
+   Chebyshev radius below `cfg.min_overlap`, then drop polytopes that later ones make redundant
+   (GCOPTER's shortCut).
 
 Every guarantee is checked before returning; a failed check is a reject reason, never a wrong
 corridor: seed segments inside with SEED_MARGIN, every cropped obstacle point certified by a
-face of the unpruned set (n.q - b >= s(q) - 1e-6) and the pruned set equal to it (its vertices
-satisfy every unpruned face; points outside the crop are farther than the radius from the local
-box that contains the polytope), unit normals, at most cfg.max_faces faces, consecutive
-overlaps with Chebyshev radius >= cfg.min_overlap, start in the first and goal in the last
-polytope with SEED_MARGIN, at most cfg.max_segments polytopes.
+face of the unpruned set (n.q - b >= s(q) - 1e-6) and the pruned set equal to it (its vertices,
+computed from the pruned faces alone, satisfy every unpruned face; points outside the crop are
+farther than the radius from the local box that contains the polytope), unit normals, at most
+cfg.max_faces faces, consecutive overlaps with Chebyshev radius >= cfg.min_overlap, start in the
+first and goal in the last polytope with SEED_MARGIN, at most cfg.max_segments polytopes.
 """
 
 from __future__ import annotations
@@ -45,7 +47,7 @@ import numba
 import numpy as np
 
 from pipeline.config import CorridorConfig
-from pipeline.polytope import analytic_center, box_hpoly, chebyshev_center_fast, prune
+from pipeline.polytope import CLIP_TOL, _analytic_center, _clip_prune, chebyshev_center_fast
 from pipeline.records import Corridor
 
 SEED_MARGIN = 0.02  # every face keeps this distance from the seed segment, start and goal [m]
@@ -61,44 +63,208 @@ class Polytope:
     center: np.ndarray  # (3,) strictly interior (analytic centre)
 
 
+CELL_POINTS = 48  # points per cell of the bucket grid, on average over the cropped path box
+
+
+@numba.njit(cache=True, inline="always")
+def _seed_point(a: np.ndarray, ab0: float, ab1: float, ab2: float, l2: float, x: float, y: float, z: float
+                ) -> tuple[float, float, float]:
+    """The point of the seed segment [a, a + ab] (l2 = |ab|^2) closest to (x, y, z)."""
+    t = 0.0
+    if l2 > 0.0:
+        t = ((x - a[0]) * ab0 + (y - a[1]) * ab1 + (z - a[2]) * ab2) / l2
+        t = min(max(t, 0.0), 1.0)
+    return a[0] + t * ab0, a[1] + t * ab1, a[2] + t * ab2
+
+
+@numba.njit(cache=True, inline="always")
+def _cell_of(x: float, origin: float, side: float, dim: int) -> int:
+    """The grid cell of coordinate x along one axis, clamped to [0, dim - 1] (0 for NaN)."""
+    v = (x - origin) / side
+    if not v >= 0.0:
+        return 0
+    if v >= dim:
+        return dim - 1
+    return int(v)
+
+
 @numba.njit(cache=True)
-def _crop(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """The points inside the box [lo, hi] (one pass, no temporaries)."""
+def _bucket(
+    points: np.ndarray, lo: np.ndarray, hi: np.ndarray, cell_points: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+    """The finite points inside the box [lo, hi] sorted into a uniform grid (counting sort, input order kept within a
+    cell), so that an inflation reads only the cells its box overlaps: (sorted points, their indices in
+    `points`, cell starts, grid origin, grid dims, cell side). Cell of x: min(int((x - origin) / side),
+    dims - 1) per axis, about `cell_points` points per cell over the points' bounds."""
     keep = np.empty(points.shape[0], dtype=np.int64)
+    b_lo = np.full(3, np.inf)
+    b_hi = np.full(3, -np.inf)
     n = 0
     for i in range(points.shape[0]):
-        if (
-            lo[0] <= points[i, 0] <= hi[0]
-            and lo[1] <= points[i, 1] <= hi[1]
-            and lo[2] <= points[i, 2] <= hi[2]
-        ):
+        x, y, z = points[i, 0], points[i, 1], points[i, 2]
+        # finite points only (a finite box keeps no other anyway; the grid needs finite bounds)
+        if lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1] and lo[2] <= z <= hi[2] and abs(x) + abs(y) + abs(z) < np.inf:
             keep[n] = i
             n += 1
-    out = np.empty((n, 3))
+            b_lo[0] = min(b_lo[0], x)
+            b_hi[0] = max(b_hi[0], x)
+            b_lo[1] = min(b_lo[1], y)
+            b_hi[1] = max(b_hi[1], y)
+            b_lo[2] = min(b_lo[2], z)
+            b_hi[2] = max(b_hi[2], z)
+    origin = np.zeros(3)
+    dims = np.ones(3, dtype=np.int64)
+    side = 1.0
+    if n > 0:
+        ext = np.maximum(b_hi - b_lo, 1e-3)
+        side = max((ext[0] * ext[1] * ext[2] / max(n / cell_points, 1.0)) ** (1.0 / 3.0), 0.05)
+        for k in range(3):
+            dims[k] = min(int(ext[k] / side) + 1, 512)
+        origin[:] = b_lo
+    n_cells = dims[0] * dims[1] * dims[2]
+    cell = np.empty(n, dtype=np.int64)
+    start = np.zeros(n_cells + 1, dtype=np.int64)
     for j in range(n):
-        out[j] = points[keep[j]]
-    return out
+        i = keep[j]
+        c0 = _cell_of(points[i, 0], origin[0], side, dims[0])
+        c1 = _cell_of(points[i, 1], origin[1], side, dims[1])
+        c2 = _cell_of(points[i, 2], origin[2], side, dims[2])
+        cell[j] = (c0 * dims[1] + c1) * dims[2] + c2
+        start[cell[j] + 1] += 1
+    for c in range(n_cells):
+        start[c + 1] += start[c]
+    fill = start[:-1].copy()
+    sorted_pts = np.empty((n, 3))
+    rank = np.empty(n, dtype=np.int64)
+    for j in range(n):
+        i = keep[j]
+        p = fill[cell[j]]
+        fill[cell[j]] += 1
+        sorted_pts[p, 0] = points[i, 0]
+        sorted_pts[p, 1] = points[i, 1]
+        sorted_pts[p, 2] = points[i, 2]
+        rank[p] = i
+    return sorted_pts, rank, start, origin, dims, side
+
+
+_EVERYWHERE = (np.full(3, -np.inf), np.full(3, np.inf))
 
 
 @numba.njit(cache=True)
-def _seed_distance(q: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Distance of each point to the segment [a, b] and the closest segment points."""
-    n = q.shape[0]
-    ab = b - a
-    l2 = ab[0] * ab[0] + ab[1] * ab[1] + ab[2] * ab[2]
-    dist = np.empty(n)
-    closest = np.empty((n, 3))
-    for i in range(n):
-        t = 0.0
-        if l2 > 0.0:
-            t = ((q[i, 0] - a[0]) * ab[0] + (q[i, 1] - a[1]) * ab[1] + (q[i, 2] - a[2]) * ab[2]) / l2
-            t = min(max(t, 0.0), 1.0)
-        d2 = 0.0
-        for k in range(3):
-            closest[i, k] = a[k] + t * ab[k]
-            d2 += (q[i, k] - closest[i, k]) ** 2
-        dist[i] = np.sqrt(d2)
-    return dist, closest
+def _cell_range(lo: float, hi: float, origin: float, side: float, dim: int) -> tuple[int, int]:
+    """The cells along one axis that can hold coordinates in [lo, hi] (`_bucket`'s cell index is monotone)."""
+    if (hi - origin) / side < 0.0:
+        return 0, -1
+    return _cell_of(lo, origin, side, dim), _cell_of(hi, origin, side, dim)
+
+
+@numba.njit(cache=True)
+def _local_points(
+    pts: np.ndarray, rank: np.ndarray, start: np.ndarray, origin: np.ndarray, dims: np.ndarray, side: float,
+    lo: np.ndarray, hi: np.ndarray, c_lo: np.ndarray, c_hi: np.ndarray, r: float,
+    a: np.ndarray, b: np.ndarray, seed_margin: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, tuple, np.ndarray]:
+    """One pass over the grid cells (`_bucket`) the crop box [c_lo, c_hi] overlaps, for an inflation: the
+    points q in the crop box with their input indices (`rank`: the order every tie is broken by), their
+    distance to the seed [a, b] and shifts s = min(r, dist - seed_margin). The points no face of the box
+    [lo, hi] keeps out (n.q - b >= s) come first, in groups of one cell each (`seg`: where each group
+    starts), with what both greedy passes share (`groups`: each group's bounding box and range of
+    shifts, and the margin of a whole-group decision, far above the rounding of n.q - o for unit n and
+    |o| <= scale); the others follow, with the box face that keeps them out (`by_box`, rows in
+    `box_hpoly` order: +x, -x, +y, -y, +z, -z; -1 for the active ones).
+
+    The box rows are +-unit vectors, so their test n.q - b >= s is exactly x - hi_x >= s (or lo_x - x >= s)
+    in floating point.
+    """
+    x0, x1 = _cell_range(c_lo[0], c_hi[0], origin[0], side, dims[0])
+    y0, y1 = _cell_range(c_lo[1], c_hi[1], origin[1], side, dims[1])
+    z0, z1 = _cell_range(c_lo[2], c_hi[2], origin[2], side, dims[2])
+    n_in = 0
+    for cx in range(x0, x1 + 1):
+        for cy in range(y0, y1 + 1):
+            c = (cx * dims[1] + cy) * dims[2]
+            n_in += start[c + z1 + 1] - start[c + z0] if z1 >= z0 else 0
+    # the active points from the front, in group order; the few a box face keeps out from the back
+    q = np.empty((n_in, 3))
+    q_rank = np.empty(n_in, dtype=np.int64)
+    dist = np.empty(n_in)
+    shift = np.empty(n_in)
+    by_box = np.full(n_in, -1, dtype=np.int64)
+    seg = np.empty(n_in + 1, dtype=np.int64)
+    bmin = np.empty((n_in, 3))
+    bmax = np.empty((n_in, 3))
+    smin = np.empty(n_in)
+    smax = np.empty(n_in)
+    scale = 0.0
+    ab0, ab1, ab2 = b[0] - a[0], b[1] - a[1], b[2] - a[2]
+    l2 = ab0 * ab0 + ab1 * ab1 + ab2 * ab2
+    n_act = 0
+    n_out = 0
+    n_seg = 0
+    for cx in range(x0, x1 + 1):
+        for cy in range(y0, y1 + 1):
+            for cz in range(z0, z1 + 1):
+                c = (cx * dims[1] + cy) * dims[2] + cz
+                seg[n_seg] = n_act
+                lx = ly = lz = ls = np.inf
+                hx = hy = hz = hs = -np.inf
+                for i in range(start[c], start[c + 1]):
+                    x, y, z = pts[i, 0], pts[i, 1], pts[i, 2]
+                    if not (c_lo[0] <= x <= c_hi[0] and c_lo[1] <= y <= c_hi[1] and c_lo[2] <= z <= c_hi[2]):
+                        continue
+                    s0, s1, s2 = _seed_point(a, ab0, ab1, ab2, l2, x, y, z)
+                    d = np.sqrt(((x - s0) ** 2 + (y - s1) ** 2) + (z - s2) ** 2)
+                    s = min(r, d - seed_margin)
+                    f = -1
+                    if x - hi[0] >= s:
+                        f = 0
+                    elif lo[0] - x >= s:
+                        f = 1
+                    elif y - hi[1] >= s:
+                        f = 2
+                    elif lo[1] - y >= s:
+                        f = 3
+                    elif z - hi[2] >= s:
+                        f = 4
+                    elif lo[2] - z >= s:
+                        f = 5
+                    if f < 0:
+                        j = n_act
+                        n_act += 1
+                        lx, hx = min(lx, x), max(hx, x)
+                        ly, hy = min(ly, y), max(hy, y)
+                        lz, hz = min(lz, z), max(hz, z)
+                        ls, hs = min(ls, s), max(hs, s)
+                        scale = max(scale, abs(x) + abs(y) + abs(z) + abs(s))
+                    else:
+                        n_out += 1
+                        j = n_in - n_out
+                        by_box[j] = f
+                    q[j, 0] = x
+                    q[j, 1] = y
+                    q[j, 2] = z
+                    q_rank[j] = rank[i]
+                    dist[j] = d
+                    shift[j] = s
+                if n_act > seg[n_seg]:
+                    bmin[n_seg, 0], bmin[n_seg, 1], bmin[n_seg, 2] = lx, ly, lz
+                    bmax[n_seg, 0], bmax[n_seg, 1], bmax[n_seg, 2] = hx, hy, hz
+                    smin[n_seg], smax[n_seg] = ls, hs
+                    n_seg += 1
+    seg[n_seg] = n_act
+    for k in range(n_out):  # the kept-out block right after the active points (the destination is never ahead)
+        src, dst = n_in - n_out + k, n_act + k
+        q[dst] = q[src]
+        q_rank[dst] = q_rank[src]
+        dist[dst] = dist[src]
+        shift[dst] = shift[src]
+        by_box[dst] = by_box[src]
+    n = n_act + n_out
+    by_box[:n_act] = -1
+    seg = seg[: n_seg + 1].copy()
+    groups = (bmin[:n_seg].copy(), bmax[:n_seg].copy(), smin[:n_seg].copy(), smax[:n_seg].copy(),
+              1e-9 * (1.0 + 2.0 * scale))
+    return q[:n], q_rank[:n], dist[:n], shift[:n], seg, groups, by_box[:n]
 
 
 @numba.njit(cache=True, inline="always")
@@ -115,7 +281,7 @@ def _metric_image(q: np.ndarray, i: int, center: np.ndarray, metric: np.ndarray)
 
 @numba.njit(cache=True)
 def _plane_normal(
-    q: np.ndarray, i: int, shift: np.ndarray, dist: np.ndarray, closest: np.ndarray, a: np.ndarray, b: np.ndarray,
+    q: np.ndarray, i: int, shift: np.ndarray, dist: np.ndarray, a: np.ndarray, b: np.ndarray,
     center: np.ndarray, metric: np.ndarray, use_metric: bool, seed_margin: float, out: np.ndarray,
 ) -> None:
     """The normal of point i's plane into `out`: the ellipsoid's tangent direction when its plane keeps the
@@ -133,73 +299,87 @@ def _plane_normal(
                 out[1] = w1
                 out[2] = w2
                 return
+    ab0, ab1, ab2 = b[0] - a[0], b[1] - a[1], b[2] - a[2]
+    c = _seed_point(a, ab0, ab1, ab2, ab0 * ab0 + ab1 * ab1 + ab2 * ab2, q[i, 0], q[i, 1], q[i, 2])
     for k in range(3):
-        out[k] = (q[i, k] - closest[i, k]) / dist[i]
+        out[k] = (q[i, k] - c[k]) / dist[i]
 
 
 @numba.njit(cache=True)
 def _greedy_planes(
     q: np.ndarray,
+    rank: np.ndarray,
+    seg: np.ndarray,
+    groups: tuple,
+    by_box: np.ndarray,
     shift: np.ndarray,
     dist: np.ndarray,
-    closest: np.ndarray,
     a: np.ndarray,
     b: np.ndarray,
     center: np.ndarray,
     metric: np.ndarray,
     use_metric: bool,
-    box: np.ndarray,
+    n_box: int,
     seed_margin: float,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Separating planes for the points q (one inflation pass), nearest first in the chosen metric, and for
     each point the row of [box; planes] that keeps it out (the certificate `_uncertified` checks first).
 
     Plane of point i: normal n_i, offset n_i.q_i - shift_i. A point is done when some plane (or
-    box face) has n.q - b >= shift, i.e. its ball of radius shift lies outside. The points still
-    active are kept compacted in index order (contiguous coordinates, so each sweep is one linear
-    pass), and a normal is computed only for the points that get a plane.
+    box face) has n.q - b >= shift, i.e. its ball of radius shift lies outside. The next plane
+    belongs to the active point of smallest key, ties to the smallest `rank` (input order).
+
+    The points no box face keeps out come in groups of one grid cell each (`seg`, `groups` from
+    `_local_points`); `by_box` holds the box row of the others. Each group keeps the positions of
+    its active points (compacted in place, in input order), its bounding box, the range of its
+    shifts and its nearest point. A new plane (unit n, offset o) decides a whole group from its
+    bounding box when min n.x - o over the box exceeds every shift (all kept out) or max n.x - o
+    stays below every shift (none), by more than a margin far above the rounding of n.q - o, so the
+    decision is the one the per-point test would take; only the groups the plane crosses are swept
+    point by point.
     """
-    n_pts = q.shape[0]
-    n_box = box.shape[0]
-    by = np.empty(n_pts, dtype=np.int64)
-    # active points (not kept out by a box face), in index order, with their keys
-    idx = np.empty(n_pts, dtype=np.int64)
-    xs = np.empty(n_pts)
-    ys = np.empty(n_pts)
-    zs = np.empty(n_pts)
-    ss = np.empty(n_pts)
-    ks = np.empty(n_pts)
-    n_active = 0
-    best = -1
-    for i in range(n_pts):
-        out = -1
-        for f in range(n_box):
-            if box[f, 0] * q[i, 0] + box[f, 1] * q[i, 1] + box[f, 2] * q[i, 2] - box[f, 3] >= shift[i]:
-                out = f
-                break
-        if out >= 0:
-            by[i] = out
-            continue
-        if use_metric:
-            v0, v1, v2, w0, w1, w2 = _metric_image(q, i, center, metric)
-            key = v0 * w0 + v1 * w1 + v2 * w2
-        else:
-            key = dist[i]
-        idx[n_active] = i
-        xs[n_active] = q[i, 0]
-        ys[n_active] = q[i, 1]
-        zs[n_active] = q[i, 2]
-        ss[n_active] = shift[i]
-        ks[n_active] = key
-        if best < 0 or key < ks[best]:
-            best = n_active
-        n_active += 1
+    bmin, bmax, smin, smax, margin = groups
+    n_active = seg[-1]  # q[:n_active]: the active points, in group order
+    n_seg = seg.shape[0] - 1
+    by = by_box.copy()
+    if use_metric:
+        ks = np.empty(n_active)
+        m = metric
+        for j in range(n_active):
+            v0, v1, v2, w0, w1, w2 = _metric_image(q, j, center, m)
+            ks[j] = v0 * w0 + v1 * w1 + v2 * w2
+    else:
+        ks = dist
+    # live[seg[g] : seg[g] + alive[g]]: the positions of group g's active points, increasing (compacted in place)
+    live = np.arange(n_active)
+    alive = np.empty(n_seg, dtype=np.int64)
+    near = np.empty(n_seg, dtype=np.int64)  # position of the group's nearest active point
+    for g in range(n_seg):
+        nb = seg[g]
+        for j in range(seg[g] + 1, seg[g + 1]):
+            if ks[j] < ks[nb] or (ks[j] == ks[nb] and rank[j] < rank[nb]):
+                nb = j
+        alive[g] = seg[g + 1] - seg[g]
+        near[g] = nb
     planes = np.empty((n_active, 4))
     normal = np.empty(3)
     n_planes = 0
-    while n_active > 0:
-        i_best = idx[best]
-        _plane_normal(q, i_best, shift, dist, closest, a, b, center, metric, use_metric, seed_margin, normal)
+    while True:
+        gb = -1  # the group holding the nearest active point: smallest key, then smallest rank
+        for g in range(n_seg):
+            if alive[g] > 0:
+                j = near[g]
+                if gb < 0:
+                    gb = g
+                else:
+                    jb = near[gb]
+                    if ks[j] < ks[jb] or (ks[j] == ks[jb] and rank[j] < rank[jb]):
+                        gb = g
+        if gb < 0:
+            break
+        best = near[gb]
+        i_best = best
+        _plane_normal(q, i_best, shift, dist, a, b, center, metric, use_metric, seed_margin, normal)
         p0, p1, p2 = normal[0], normal[1], normal[2]
         off = p0 * q[i_best, 0] + p1 * q[i_best, 1] + p2 * q[i_best, 2] - shift[i_best]
         planes[n_planes, 0] = p0
@@ -209,25 +389,42 @@ def _greedy_planes(
         row = n_box + n_planes
         by[i_best] = row
         n_planes += 1
-        kept = 0
-        nxt = -1  # the sweep also finds the nearest remaining point (the first of equal keys)
-        for j in range(n_active):
-            if j == best:
+        for g in range(n_seg):
+            if alive[g] == 0:
                 continue
-            if p0 * xs[j] + p1 * ys[j] + p2 * zs[j] - off < ss[j]:
-                idx[kept] = idx[j]
-                xs[kept] = xs[j]
-                ys[kept] = ys[j]
-                zs[kept] = zs[j]
-                ss[kept] = ss[j]
-                ks[kept] = ks[j]
-                if nxt < 0 or ks[kept] < ks[nxt]:
-                    nxt = kept
-                kept += 1
-            else:
-                by[idx[j]] = row
-        n_active = kept
-        best = nxt
+            start = seg[g]
+            if g != gb:
+                lo_v = -off
+                hi_v = -off
+                for k, pk in ((0, p0), (1, p1), (2, p2)):
+                    if pk >= 0.0:
+                        lo_v += pk * bmin[g, k]
+                        hi_v += pk * bmax[g, k]
+                    else:
+                        lo_v += pk * bmax[g, k]
+                        hi_v += pk * bmin[g, k]
+                if lo_v - smax[g] > margin:  # the plane keeps the whole group out
+                    for j in range(start, start + alive[g]):
+                        by[live[j]] = row
+                    alive[g] = 0
+                    continue
+                if hi_v - smin[g] < -margin:  # it keeps none of the group out
+                    continue
+            kept = start
+            nb = -1
+            for j in range(start, start + alive[g]):
+                p = live[j]
+                if p == best:
+                    continue
+                if p0 * q[p, 0] + p1 * q[p, 1] + p2 * q[p, 2] - off < shift[p]:
+                    live[kept] = p
+                    if nb < 0 or ks[p] < ks[nb] or (ks[p] == ks[nb] and rank[p] < rank[nb]):
+                        nb = p
+                    kept += 1
+                else:
+                    by[p] = row
+            alive[g] = kept - start
+            near[g] = nb
     return planes[:n_planes].copy(), by
 
 
@@ -255,6 +452,37 @@ def _uncertified(q: np.ndarray, shift: np.ndarray, h: np.ndarray, tol: float, hi
     return bad[:n_bad].copy()
 
 
+@numba.njit(cache=True)
+def _seed_inside(h: np.ndarray, a: np.ndarray, b: np.ndarray, margin: float) -> bool:
+    """Both seed ends satisfy every row with n.x - b <= -margin."""
+    for f in range(h.shape[0]):
+        if h[f, 0] * a[0] + h[f, 1] * a[1] + h[f, 2] * a[2] - h[f, 3] > -margin:
+            return False
+        if h[f, 0] * b[0] + h[f, 1] * b[1] + h[f, 2] * b[2] - h[f, 3] > -margin:
+            return False
+    return True
+
+
+@numba.njit(cache=True)
+def _certify(
+    h: np.ndarray, h_pruned: np.ndarray, verts: np.ndarray, q: np.ndarray, shift: np.ndarray, by: np.ndarray,
+    a: np.ndarray, b: np.ndarray, seed_margin: float, cert_tol: float,
+) -> int:
+    """The final checks of an inflation, independent of how the faces were found: 0 when the vertices of the
+    pruned faces satisfy every face of h (so pruned == full), every point has a face of h with
+    n.q - b >= shift - cert_tol and the seed keeps seed_margin inside the pruned faces; 1 when one of the first
+    two fails ("inflation_failed"), 2 when only the last does ("seed_not_contained")."""
+    if verts.shape[0] == 0:
+        return 1
+    for v in range(verts.shape[0]):
+        for f in range(h.shape[0]):
+            if verts[v, 0] * h[f, 0] + verts[v, 1] * h[f, 1] + verts[v, 2] * h[f, 2] - h[f, 3] > 1e-9:
+                return 1
+    if _uncertified(q, shift, h, cert_tol, by).shape[0] > 0:
+        return 1
+    return 0 if _seed_inside(h_pruned, a, b, seed_margin - 1e-9) else 2
+
+
 def guaranteed_clearance(cfg: CorridorConfig, safety_radius: float) -> float:
     """The distance every accepted corridor keeps from every obstacle point, whatever the path: max(0, r -
     cfg.clearance_slack) (README "Clearances"; shards store it as the root attribute `min_clearance`).
@@ -274,6 +502,68 @@ def local_box(cfg: CorridorConfig, size: np.ndarray, a: np.ndarray, b: np.ndarra
     return lo, hi
 
 
+@numba.njit(cache=True)
+def _inflate_kernel(
+    pts: np.ndarray, rank: np.ndarray, start: np.ndarray, origin: np.ndarray, dims: np.ndarray, side: float,
+    a: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray, r: float, clearance_slack: float, iterations: int,
+) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+    """`inflate` in one compiled call: (verdict, pruned faces, their vertices, analytic centre); verdict 0 is
+    a polytope, 1 "inflation_failed", 2 "seed_not_contained", 3 "path_clearance"."""
+    empty = np.empty((0, 4))
+    box = np.zeros((6, 4))  # box_hpoly(lo, hi)
+    for axis in range(3):
+        box[2 * axis, axis] = 1.0
+        box[2 * axis, 3] = hi[axis]
+        box[2 * axis + 1, axis] = -1.0
+        box[2 * axis + 1, 3] = -lo[axis]
+    if not _seed_inside(box, a, b, SEED_MARGIN - 1e-12):
+        return 2, empty, np.empty((0, 3)), np.zeros(3)
+    # the points whose inflated ball can reach the box, their seed distances and shifts, in one pass
+    q, q_rank, dist, shift, seg, groups, by_box = _local_points(
+        pts, rank, start, origin, dims, side, lo, hi, lo - r, hi + r, r, a, b, SEED_MARGIN
+    )
+    if q.shape[0] > 0 and dist.min() - SEED_MARGIN < r - clearance_slack:
+        return 3, empty, np.empty((0, 3)), np.zeros(3)
+    mid = 0.5 * (a + b)
+    center, metric = mid, np.eye(3)
+    outer_lo, outer_hi = lo - 1.0, hi + 1.0  # the clipping start box, strictly around the box faces of h
+    h = box
+    h_pruned = box
+    verts = np.empty((0, 3))
+    ac = mid
+    by = by_box
+    n_pass = max(iterations, 1)
+    for it in range(n_pass):
+        planes, by = _greedy_planes(
+            q, q_rank, seg, groups, by_box, shift, dist, a, b, center, metric, it > 0, 6, SEED_MARGIN
+        )
+        h = np.empty((6 + planes.shape[0], 4))
+        h[:6] = box
+        h[6:] = planes
+        ac, _, ok = _analytic_center(np.ascontiguousarray(h[:, :3]), np.ascontiguousarray(h[:, 3]), mid)
+        if not ok:
+            return 1, empty, np.empty((0, 3)), np.zeros(3)
+        # redundant faces out (exact clipping); the vertices, of the pruned set, only for the final check
+        kept, verts, ok = _clip_prune(h, outer_lo, outer_hi, CLIP_TOL, it == n_pass - 1)
+        if not ok:
+            return 1, empty, np.empty((0, 3)), np.zeros(3)
+        h_pruned = np.empty((kept.shape[0], 4))
+        for k in range(kept.shape[0]):
+            h_pruned[k] = h[kept[k]]
+        if it == iterations - 1:
+            break
+        # the next pass's ellipsoid: the Dikin ellipsoid of the pruned set
+        ac, metric, ok = _analytic_center(np.ascontiguousarray(h_pruned[:, :3]), np.ascontiguousarray(h_pruned[:, 3]), ac)
+        if not ok:
+            return 1, empty, np.empty((0, 3)), np.zeros(3)
+        center = ac
+    # the pruned polytope must equal the full one (its vertices satisfy every face), and every
+    # cropped point must be certified by a face of the full set; pruning may drop a certifying
+    # face, but a dropped face is implied by the kept ones, so the ball stays outside
+    verdict = _certify(h, h_pruned, verts, q, shift, by, a, b, SEED_MARGIN, CERT_TOL)
+    return verdict, h_pruned, verts, ac
+
+
 def inflate(
     points: np.ndarray,
     a: np.ndarray,
@@ -283,58 +573,31 @@ def inflate(
     safety_radius: float,
     clearance_slack: float = CorridorConfig.clearance_slack,
     iterations: int = CorridorConfig.iterations,
+    grid: tuple | None = None,
 ) -> Polytope | str:
     """A polytope inside the box [lo, hi] that contains the seed segment [a, b] and keeps every
-    point's ball of radius min(safety_radius, dist(point, seed) - SEED_MARGIN) outside; or a reason."""
+    point's ball of radius min(safety_radius, dist(point, seed) - SEED_MARGIN) outside; or a reason.
+    `grid`: `_bucket(points, ...)` when the caller inflates many seeds against the same points.
+
+    Steps (`_inflate_kernel`): the seed inside the box with SEED_MARGIN; the points of the box grown
+    by the radius, with their shifts; no point closer to the seed than allowed ("path_clearance");
+    `iterations` greedy passes (segment metric, then the Dikin ellipsoid of the previous pruned
+    polytope), each pruned; the final checks (`_certify`)."""
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
-    box = box_hpoly(lo, hi)
-    if np.any(box[:, :3] @ a - box[:, 3] > -SEED_MARGIN + 1e-12) or np.any(box[:, :3] @ b - box[:, 3] > -SEED_MARGIN + 1e-12):
-        return "seed_not_contained"
-    r = safety_radius
-    q = _crop(points, lo - r, hi + r)
-    dist, closest = _seed_distance(q, a, b)
-    if len(q) and dist.min() - SEED_MARGIN < r - clearance_slack:
-        return "path_clearance"
-    shift = np.minimum(r, dist - SEED_MARGIN)
-    mid = 0.5 * (a + b)
-    center, metric = mid, np.eye(3)
-    h = box
-    for it in range(max(iterations, 1)):
-        planes, by = _greedy_planes(q, shift, dist, closest, a, b, center, metric, it > 0, box, SEED_MARGIN)
-        h = np.vstack([box, planes])
-        pruned = _centred_prune(h, mid)
-        if pruned is None:
-            return "inflation_failed"
-        ac, h_pruned, verts = pruned
-        if it == iterations - 1:
-            break
-        ac = analytic_center(h_pruned, ac[0])  # the next pass's ellipsoid: the Dikin ellipsoid of the pruned set
-        if ac is None:
-            return "inflation_failed"
-        center, metric = ac
-    # the pruned polytope must equal the full one (its vertices satisfy every face), and every
-    # cropped point must be certified by a face of the full set; pruning may drop a certifying
-    # face, but a dropped face is implied by the kept ones, so the ball stays outside
-    if np.max(verts @ h[:, :3].T - h[:, 3]) > 1e-9 or len(_uncertified(q, shift, h, CERT_TOL, by)):
+    if grid is None:
+        grid = _bucket(np.ascontiguousarray(points, dtype=np.float64), *_EVERYWHERE, CELL_POINTS)
+    verdict, h, verts, center = _inflate_kernel(
+        *grid, a, b, np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64), float(safety_radius),
+        float(clearance_slack), int(iterations),
+    )
+    if verdict == 1:
         return "inflation_failed"
-    if np.any(h_pruned[:, :3] @ a - h_pruned[:, 3] > -SEED_MARGIN + 1e-9) or np.any(
-        h_pruned[:, :3] @ b - h_pruned[:, 3] > -SEED_MARGIN + 1e-9
-    ):
+    if verdict == 2:
         return "seed_not_contained"
-    return Polytope(h=h_pruned, vertices=verts, center=ac[0])
-
-
-def _centred_prune(h: np.ndarray, x0: np.ndarray):
-    """(analytic centre, pruned faces, vertices) of the polytope h, or None when it has no interior."""
-    ac = analytic_center(h, x0)
-    if ac is None:
-        return None
-    try:
-        h_pruned, verts = prune(h, ac[0])
-    except ValueError:
-        return None
-    return ac, h_pruned, verts
+    if verdict == 3:
+        return "path_clearance"
+    return Polytope(h=h, vertices=verts, center=center)
 
 
 def seed_segments(path: np.ndarray, step: float, first: float | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -410,14 +673,16 @@ def cover_path(
     iterations = int(cfg.iterations)
     obstacles = np.asarray(obstacles, dtype=np.float64).reshape(-1, 3)
     reach = cfg.local_box + safety_radius + SEED_MARGIN
-    points = _crop(np.ascontiguousarray(obstacles), path.min(axis=0) - reach, path.max(axis=0) + reach)
+    # the obstacle points near the path, bucketed once: every inflation below reads only the cells its box overlaps
+    grid = _bucket(np.ascontiguousarray(obstacles), path.min(axis=0) - reach, path.max(axis=0) + reach, CELL_POINTS)
+    points = grid[0]
 
     def capped(a: np.ndarray, b: np.ndarray) -> Polytope | str:
         # ellipsoid passes can fan a flat wall into many faces: fall back to the segment pass
         lo, hi = local_box(cfg, size, a, b)
-        poly = inflate(points, a, b, lo, hi, safety_radius, slack, iterations)
+        poly = inflate(points, a, b, lo, hi, safety_radius, slack, iterations, grid)
         if not isinstance(poly, str) and len(poly.h) > cfg.max_faces and iterations > 1:
-            poly = inflate(points, a, b, lo, hi, safety_radius, slack, 1)
+            poly = inflate(points, a, b, lo, hi, safety_radius, slack, 1, grid)
         return poly
 
     def chain(first: float | None) -> list[Polytope] | str:
