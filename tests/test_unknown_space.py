@@ -2,8 +2,8 @@
 
 Data: tiles of the M3ED-like forest sequence (a simulated LiDAR flight through trunks and bushes, with poses:
 its trunks leave occlusion shadows of unknown space). Every check is independent of the code it checks:
-exact point-to-polytope distances, and an exact separating-axis test between each polytope and each
-(grown) unknown cell, no sampling.
+exact point-to-polytope distances, an exact separating-axis test between each polytope and each grown
+unknown cell, and a separating plane certifying each near cell's distance; no sampling.
 
 What holds (pipeline/collision.py): the centres of the unknown cells next to observed space are obstacle
 points, so every polytope keeps them min_clearance away; the unknown cell nearest to any observed point is
@@ -88,24 +88,29 @@ def unknown_cells_met(h: np.ndarray, unknown: np.ndarray, tol: float, verts: np.
     return cells
 
 
-def cell_distance(h: np.ndarray, cell: np.ndarray, origin: np.ndarray) -> float:
-    """Euclidean distance between the polytope {n.x <= b} and a grid cell's cube: min |x - y|^2 over x in the
-    polytope and y in the cube, a QP solved by OSQP to 1e-10 and polished."""
+def cell_distance(h: np.ndarray, verts: np.ndarray, cell: np.ndarray, origin: np.ndarray) -> float:
+    """A lower bound of the Euclidean distance between the polytope (faces h, vertices verts) and a grid cell's
+    cube, tight at the optimum: the direction w from the nearest pair of points (a QP, min |x - y|^2 over x in
+    the polytope and y in the cube, by OSQP) separates them by min_cube w.y - max_polytope w.x, which is exact
+    arithmetic on the cube's corners and the polytope's vertices whatever the solver's accuracy."""
     lo = origin + cell * RES
     n = len(h)
     q2 = sparse.csc_matrix(np.block([[np.eye(3), -np.eye(3)], [-np.eye(3), np.eye(3)]]) * 2.0)
     a = sparse.csc_matrix(np.block([[h[:, :3], np.zeros((n, 3))], [np.zeros((3, 3)), np.eye(3)]]))
     solver = osqp.OSQP()
     solver.setup(q2, np.zeros(6), a, np.concatenate([np.full(n, -np.inf), lo]), np.concatenate([h[:, 3], lo + RES]),
-                 eps_abs=1e-10, eps_rel=1e-10, max_iter=200000, polish=True, verbose=False)
-    z = solver.solve().x
-    return float(np.linalg.norm(z[:3] - z[3:]))
+                 eps_abs=1e-9, eps_rel=1e-9, max_iter=20000, polishing=True, verbose=False)
+    z = solver.solve(raise_error=False).x
+    w = z[3:] - z[:3]
+    w /= np.linalg.norm(w)
+    corners = lo + RES * np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+    return float((corners @ w).min() - (verts @ w).max())
 
 
 def test_forest_corridors_keep_map_points_and_a_margin_from_unknown_space(forest) -> None:
     """Every accepted polytope keeps every map point min_clearance away (exact distance) and every unknown
     cell min_clearance - res*sqrt(3)/2 away (the cells near it by a separating-axis test on cubes grown by
-    min_clearance, then the exact polytope-to-cube distance). The check can fail: corridors of the map points
+    min_clearance, then a separating plane that certifies the distance). The check can fail: corridors of the map points
     alone do enter unknown cells."""
     margin = M - CERT_TOL - RES * np.sqrt(3.0) / 2.0
     n_poly = n_near = 0
@@ -123,7 +128,7 @@ def test_forest_corridors_keep_map_points_and_a_margin_from_unknown_space(forest
                 origin = -np.asarray(unknown.shape) * RES / 2.0
                 for cell in unknown_cells_met(h, unknown, -M, verts):
                     n_near += 1
-                    assert cell_distance(h, cell, origin) >= margin - 1e-6, "a corridor polytope nears unknown space"
+                    assert cell_distance(h, verts, cell, origin) >= margin - 1e-9, "a corridor polytope nears unknown space"
         assert any(len(unknown_cells_met(h, unknown, 1e-9)) for c in t["bare"] for h in c.hpolys), \
             "the check should catch the corridors of the map points alone"
     assert n_poly >= 10 and n_near > 0
