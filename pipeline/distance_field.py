@@ -5,10 +5,10 @@
   envelope of the parabolas (q - p)^2 + f(p). All values are integers held exactly in float64, so
   sqrt(squared_edt(occ)) equals scipy's `distance_transform_edt(~occ)` bit for bit.
 - `nearest_point_distances`: the exact distance from given cell centres to the nearest of a point set,
-  within an upper bound, by visiting the cells around each centre nearest first and stopping once no
-  unvisited cell can hold a nearer point (every point lies within res*sqrt(3)/2 of its cell's centre).
-  The sum (dx^2 + dy^2) + dz^2, the strict bound test on squares and the final sqrt are those of scipy's
-  cKDTree query, so the distances equal it bit for bit (tests/test_collision.py).
+  within an upper bound: the centres are taken by blocks of _BLOCK^3 cells, and each block is compared
+  by brute force with the points of the cells any of its centres could reach within the bound. The sum
+  (dx^2 + dy^2) + dz^2, the strict bound test on squares and the final sqrt are those of scipy's cKDTree
+  query, so the distances equal it bit for bit (tests/test_distance_field.py).
 """
 
 from __future__ import annotations
@@ -102,6 +102,8 @@ _BLOCK = 4  # cells per axis of the blocks of centres that share one candidate l
 @numba.njit(cache=True)
 def _nearest(points: np.ndarray, cells: np.ndarray, origin: np.ndarray, res: float, shape: np.ndarray, pad: int,
              centres: np.ndarray, bound: float) -> np.ndarray:
+    """`nearest_point_distances` on bucketed points: `cells` (P,3) each point's cell in the padded grid of
+    `shape` (-1: outside it), `centres` (S,3) cell indices of the unpadded grid."""
     nb = _BLOCK
     bx, by, bz = (shape[0] + nb - 1) // nb, (shape[1] + nb - 1) // nb, (shape[2] + nb - 1) // nb
     n_blocks = bx * by * bz
