@@ -291,6 +291,8 @@ def nearest_positions(ends: np.ndarray, positions: np.ndarray, k: int, max_range
         return np.zeros((0, k), np.int64)
     gap = np.maximum(np.maximum(ends.min(axis=0) - positions, positions - ends.max(axis=0)), 0.0)
     keep = np.nonzero(np.sqrt((gap * gap).sum(axis=1)) <= max_range * (1 + 1e-6) + 1e-9)[0]
+    if len(keep) == 0:  # no position within range of any end (a small max_range, a sensor far above)
+        return np.full((len(ends), k), -1, np.int64)
     if len(keep) > MAX_BRUTE_POSITIONS:
         return from_tree(ends)
     which, unsure = _nearest_within(ends, positions[keep], k, max_range * max_range, NEAREST_TIE)

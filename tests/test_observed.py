@@ -283,6 +283,27 @@ def test_nearest_positions_are_the_k_d_trees_sets_with_ties_and_many_positions()
             got = obs.nearest_positions(ends, pos, k, max_range)
             assert np.array_equal(np.sort(got, axis=1), want), (n_pos, k, max_range)
 
+
+def test_a_tile_no_sensor_position_reaches_is_observed_only_where_it_holds_returns():
+    """No position within max_range of any return (a small max_range, a sensor far above the tile): no ray,
+    the observed grid is the cells holding returns (the tiles stage then rejects the tile), never an error."""
+    rng = np.random.default_rng(4)
+    size = np.array([4.0, 4.0, 2.0])
+    returns = rng.uniform(-size / 2, size / 2, size=(300, 3))
+    positions = np.array([[100.0, 0.0, 0.0], [101.0, 0.0, 0.0]])
+    assert np.array_equal(obs.nearest_positions(returns, positions, 2, 25.0), np.full((300, 2), -1))
+    seen = obs.observed_from_rays(returns, positions, size, 0.1, obs.RayOptions(max_range=25.0))
+    np.testing.assert_array_equal(seen, _cells_of(returns, size))
+
+
+def _cells_of(points: np.ndarray, size: np.ndarray) -> np.ndarray:
+    shape = obs.grid_shape(size, 0.1)
+    idx, ok = obs.cell_indices(points, -shape * 0.1 / 2.0, 0.1, shape)
+    out = np.zeros(tuple(shape), dtype=bool)
+    out[tuple(idx[ok].T)] = True
+    return out
+
+
 def test_compiled_tile_kernels_equal_their_references_on_occluded_scans(sequence, cloud):
     """Ray casting, the nearest sensor positions, voxel means and the free-fraction bound are compiled
     rewrites of numpy/scipy code (and of the first traversal); on attempts of scanned forest tiles (occluded
