@@ -44,8 +44,11 @@ bench: $(STAMP)
 	@for b in tests/bench/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
 
 # numba's on-disk cache of the stages' kernels (pipeline/__pycache__), made after installing and again
-# whenever a pipeline module changes, so no build or Dask worker spends its first ~30 s compiling.
+# whenever a pipeline module changes, so no build or Dask worker spends its first ~30 s compiling. It is
+# made anew: numba checks an entry against its own file only, so a kernel calling into a changed module
+# (corridors -> polytope, qp -> minco) would keep the old callee's code.
 $(WARM): $(STAMP) $(wildcard pipeline/*.py)
+	rm -f pipeline/__pycache__/*.nbi pipeline/__pycache__/*.nbc
 	$(BIN)/python -m pipeline.warmup
 	@touch $(WARM)
 

@@ -437,7 +437,8 @@ def voxel_downsample(points: np.ndarray, voxel: float, lo: np.ndarray) -> np.nda
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     if len(points) == 0 or voxel <= 0:
         return points
-    # = np.unique of the voxel keys with each voxel's mean by np.bincount, compiled (tests/test_tiles.py checks it)
+    # = np.unique of the voxel keys with each voxel's mean by np.bincount, compiled (tests/test_observed.py compares
+    # them on scanned tiles)
     key, n_keys = _voxel_keys(points, float(voxel), np.broadcast_to(np.asarray(lo, np.float64), (3,)).copy())
     order = np.zeros(0, np.int64) if n_keys <= 16 * len(points) + 1024 else np.argsort(key, kind="stable")
     return _voxel_means(points, key, order)

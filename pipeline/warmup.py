@@ -3,15 +3,18 @@
     python -m pipeline.warmup        # `make` runs it after installing and whenever pipeline/*.py changes
 
 Runs the stages once (queries at rest and in motion, paths and corridors on a small random tile; observed
-space and the collision model of a small scanned tile; labels of both orders, the fixed-time QP with and without a warm start and the verifier on box corridors; the
-parts in their own processes, in parallel, since compiling is single-threaded), so every kernel a build
-calls is compiled with the argument types a build passes, and prints how many were loaded from the cache and
-how many had to be compiled (tests/test_labels.py checks that a second process compiles nothing). The kernels are `cache=True`: their machine code lands in pipeline/__pycache__ (*.nbi,
-*.nbc), where every later process (a build, each Dask worker) loads it in milliseconds instead of
-compiling for ~30 s. numba keys each entry by the source file's stamp and by the CPU name and
+space and the collision model of a small scanned tile; labels of both orders, the fixed-time QP with and
+without a warm start and the verifier on box corridors; the parts in their own processes, in parallel,
+since compiling is single-threaded), so every kernel a build calls is compiled with the argument types a
+build passes, and prints how many were loaded from the cache and how many had to be compiled
+(tests/test_labels.py checks that a second process compiles nothing). The kernels are `cache=True`: their
+machine code lands in pipeline/__pycache__ (*.nbi, *.nbc), where every later process (a build, each Dask
+worker) loads it in milliseconds instead of compiling for ~30 s. numba keys each entry by its own source file's stamp and by the CPU name and
 features it was compiled for; an entry made for another CPU is not used (that CPU compiles and
-caches its own), so a cache is never wrong, only possibly cold. The Docker image bakes a cache for
-NUMBA_CPU_NAME=generic, which is valid on every x86-64 host.
+caches its own). An entry is not checked against the modules its kernel calls into (corridors ->
+polytope, qp -> minco): after editing one, the cache must be made anew, which `make` does (it
+deletes the cache before warming whenever a pipeline module changed). The Docker image bakes a
+cache for NUMBA_CPU_NAME=generic, which is valid on every x86-64 host.
 """
 
 from __future__ import annotations

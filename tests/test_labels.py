@@ -206,9 +206,10 @@ for boundary in ("rest", "nonrest"):
         lab = corr if isinstance(corr, str) else label_corridor(wf.label, corr.hpolys, q.start, q.goal)
         labels += not isinstance(lab, str)
 from pipeline.sources import load_source
-seq = make_fixtures.write_m3ed_sequence(tempfile.mkdtemp())["folder"]
-scan = SourceConfig(kind="m3ed", name="scan", path=seq, n_tiles=1, options={"max_range": 25})
-(scanned,), _ = make_tiles(wf.tile, scan, load_source(scan, "/"), wf.seed, 0, 1)
+with tempfile.TemporaryDirectory() as root:
+    seq = make_fixtures.write_m3ed_sequence(root)["folder"]
+    scan = SourceConfig(kind="m3ed", name="scan", path=seq, n_tiles=1, options={"max_range": 25})
+    (scanned,), _ = make_tiles(wf.tile, scan, load_source(scan, "/"), wf.seed, 0, 1)
 assert scanned.observed_fraction < 1.0
 print(labels, *cache_counts())
 """
