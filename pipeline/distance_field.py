@@ -55,6 +55,17 @@ def _envelope(f: np.ndarray, n: int, out: np.ndarray, v: np.ndarray, z: np.ndarr
         out[q] = (q - p) * (q - p) + f[p]
 
 
+@numba.njit(cache=True, inline="always")
+def _envelope_line(g: np.ndarray, f: np.ndarray, line: np.ndarray, v: np.ndarray, z: np.ndarray) -> None:
+    """One line of the grid (a strided view) replaced by its lower envelope (`_envelope`), through the buffer f."""
+    n = g.shape[0]
+    for q in range(n):
+        f[q] = g[q]
+    _envelope(f, n, line, v, z)
+    for q in range(n):
+        g[q] = line[q]
+
+
 @numba.njit(cache=True)
 def squared_edt(occupied: np.ndarray) -> np.ndarray:
     """(nx, ny, nz) float64: squared distance in cells^2 from each cell centre to the nearest occupied one
@@ -81,18 +92,10 @@ def squared_edt(occupied: np.ndarray) -> np.ndarray:
     v, z = np.empty(m, dtype=np.int64), np.empty(m + 1)
     for i in range(nx):  # along y
         for k in range(nz):
-            for j in range(ny):
-                f[j] = g[i, j, k]
-            _envelope(f, ny, line, v, z)
-            for j in range(ny):
-                g[i, j, k] = line[j]
+            _envelope_line(g[i, :, k], f, line, v, z)
     for j in range(ny):  # along x
         for k in range(nz):
-            for i in range(nx):
-                f[i] = g[i, j, k]
-            _envelope(f, nx, line, v, z)
-            for i in range(nx):
-                g[i, j, k] = line[i]
+            _envelope_line(g[:, j, k], f, line, v, z)
     return g
 
 
