@@ -35,10 +35,20 @@ test-fast: $(STAMP) $(WARM)
 	$(PYTEST) -m "not e2e"
 
 # ruff (rules and per-file exceptions in pyproject.toml), mypy on the core and kernels, import-linter's layers.
-lint: $(STAMP)
+# mypy and import-linter read packages from folders, and the installed `allocgen` maps allocgen.pipeline and
+# allocgen.storage onto the top-level pipeline/ and storage/ (pyproject's package-dir): build/lint/allocgen is
+# that package as a folder of links, so both see the modules under the names they are imported by.
+LINT_VIEW := build/lint
+lint: $(STAMP) $(LINT_VIEW)/allocgen
 	$(BIN)/ruff check .
 	$(BIN)/mypy
-	$(BIN)/lint-imports
+	cd $(LINT_VIEW) && $(CURDIR)/$(BIN)/lint-imports --config $(CURDIR)/pyproject.toml
+
+$(LINT_VIEW)/allocgen:
+	mkdir -p $(LINT_VIEW)/allocgen
+	ln -sfn ../../../allocgen/__init__.py $(LINT_VIEW)/allocgen/__init__.py
+	ln -sfn ../../../pipeline $(LINT_VIEW)/allocgen/pipeline
+	ln -sfn ../../../storage $(LINT_VIEW)/allocgen/storage
 
 bench: $(STAMP)
 	@for b in tests/bench/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
@@ -49,7 +59,7 @@ bench: $(STAMP)
 # (corridors -> polytope, qp -> minco) would keep the old callee's code.
 $(WARM): $(STAMP) $(wildcard pipeline/*.py)
 	rm -f pipeline/__pycache__/*.nbi pipeline/__pycache__/*.nbc
-	$(BIN)/python -m pipeline.warmup
+	$(BIN)/python -m allocgen.pipeline.warmup
 	@touch $(WARM)
 
 # The venv is complete only once pip is in it; a failed `venv` (no ensurepip) leaves nothing behind.

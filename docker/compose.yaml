@@ -19,8 +19,8 @@ services:
       - sh
       - -c
       - >-
-        { [ -f data/fixtures/falcon_forest_fixture_global.pcd ] || python tests/fixtures/make_fixtures.py data/fixtures; }
-        && allocgen build "$${WORKFLOW:-workflows/demo.yaml}" --scheduler tcp://scheduler:8786 --out "data/$${DATASET:-demo}"
+        { [ -f data/fixtures/falcon_forest_fixture/falcon_forest_fixture.pcd ] || python tests/fixtures/make_fixtures.py data/fixtures; }
+        && allocgen build "$${WORKFLOW:-workflows/demo.yaml}" --scheduler tcp://scheduler:8786 --insecure --out "data/$${DATASET:-demo}"
     environment: ["WORKFLOW", "DATASET"]
     depends_on: [scheduler, worker]
     volumes: ["../data:/opt/allocgen/data"]

@@ -1,4 +1,4 @@
-"""The `allocgen` command line: build, plan, regen, validate, info, report, show.
+"""The `allocgen` command line: build, plan, regen, validate, info, report, show, evaluate.
 
 This module owns argparse, the messages and the exit codes (defined here only): 0 ok; 1 the data has
 problems or the work failed; 2 usage or input errors, a folder that is not a dataset included. The driver
@@ -11,7 +11,6 @@ import argparse
 import importlib.util
 import json
 import logging
-import os
 import signal
 import sys
 import threading
@@ -23,19 +22,20 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from pipeline import __version__
-from pipeline.config import Workflow
-from pipeline.stages import STAGES
-from pipeline.workflow import ConfigError, UsageError, load_workflow
-from storage.atomic import fault_group
-from storage.manifest import MANIFEST_NAME, Manifest
-from storage.paths import ManifestError, shard_path
-from storage.shard import SCHEMA_VERSION
-from storage.validate import validate_dataset
+from allocgen import __version__
+from allocgen.pipeline.config import Workflow
+from allocgen.pipeline.stages import STAGES
+from allocgen.pipeline.workflow import ConfigError, UsageError, load_workflow
+from allocgen.storage.atomic import atomic_path, fault_group, remove_stale_temps
+from allocgen.storage.manifest import MANIFEST_NAME, Manifest
+from allocgen.storage.objectstore import ObjectStoreError, is_url
+from allocgen.storage.paths import ManifestError, safe_file_stem, shard_path
+from allocgen.storage.shard import SCHEMA_VERSION
+from allocgen.storage.validate import clip, validate_dataset
 
 if TYPE_CHECKING:
-    from pipeline.driver import BuildOptions, BuildResult
-    from pipeline.planning import PlanOverview
+    from allocgen.pipeline.driver import BuildOptions, BuildResult
+    from allocgen.pipeline.planning import PlanOverview
 
 EXIT_OK, EXIT_PROBLEMS, EXIT_USAGE = 0, 1, 2
 EPILOG = """\
@@ -75,12 +75,19 @@ def _positive(text: str) -> int:
     return value
 
 
+def _verify_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--verify", action="store_true",
+                   help="read every stored shard's sha256 (default: only those whose size or mtime changed)")
+
+
 def _cluster_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=_positive, default=None, help="LocalCluster worker processes (default: cores)")
     p.add_argument("--scheduler", help="address of an existing Dask scheduler, e.g. tcp://host:8786 or tls://host:8786")
     p.add_argument("--tls-ca-file", help="CA certificate that signed the scheduler's (TLS to a remote scheduler)")
     p.add_argument("--tls-cert", help="this client's certificate (PEM)")
     p.add_argument("--tls-key", help="this client's private key (PEM)")
+    p.add_argument("--insecure", action="store_true",
+                   help="allow a --scheduler without TLS (tcp://): anyone who can reach it runs code as the workers' user")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -94,11 +101,13 @@ def build_parser() -> argparse.ArgumentParser:
     _cluster_options(p)
     p.add_argument("--until", choices=STAGES, help="stop after this stage")
     p.add_argument("--keep-going", action="store_true", help="build the other shards when one fails")
+    _verify_option(p)
     _common(p)
 
     p = sub.add_parser("plan", help="show what a build would do, without computing")
     _workflow_options(p)
     p.add_argument("--check", action="store_true", help="exit 1 when anything would change")
+    _verify_option(p)
     _common(p)
 
     p = sub.add_parser("regen", help="rebuild named shards from the workflow recorded in the dataset")
@@ -129,13 +138,39 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of --sample random (default 0)")
     p.add_argument("--out", help="PNG file (default: SHARD_ID-ROW.png)")
     _common(p)
+
+    p = sub.add_parser("evaluate", help="score a time allocation as the paper's Table II: fixed-time QP + verification")
+    p.add_argument("dataset", help="dataset folder")
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--predictions", metavar="FILE", help="NPZ or HDF5 file with keys (SHARD_ID:ROW) and times (N, M_max)")
+    which.add_argument("--baseline", choices=EVAL_BASELINES, help="score a shipped baseline instead")
+    p.add_argument("--split", choices=EVAL_SPLITS, default="test", help="samples scored (default test; split_by_tile's default)")
+    p.add_argument("--protocol", choices=("random", "paper"), default="random", help="split protocol (default random)")
+    p.add_argument("--json", metavar="OUT", help="also write every number to this JSON file (not inside the dataset)")
+    p.add_argument("--qp-solver", choices=("daqp", "osqp"), default="daqp",
+                   help="engine of the fixed-time QP: daqp (default, active set) or osqp (as the labeler); same optimum")
+    _common(p)
     return parser
+
+
+EVAL_BASELINES = ("reference", "distance", "trapezoid", "mean")  # pipeline.evaluate.BASELINES (not imported: numba)
+EVAL_SPLITS = ("train", "val", "test", "all")
 
 
 def _configure_logging(args: argparse.Namespace) -> None:
     level = logging.DEBUG if args.debug else logging.WARNING if args.quiet else logging.INFO
     # force: each in-process call (tests) logs to the sys.stderr of that call, not a stream closed since
     logging.basicConfig(level=level, stream=sys.stderr, format="%(levelname).1s %(message)s", force=True)
+
+
+def _snapshot(text: str):
+    """For a bucket URL (s3://bucket/prefix): one generation of it laid out in the local cache (storage.cache),
+    whose `name()` turns the local view's path back into the URL in messages; None for a local folder."""
+    if not is_url(text):
+        return None
+    from allocgen.storage.cache import snapshot
+
+    return snapshot(text)
 
 
 def _dataset_dir(text: str) -> Path:
@@ -150,15 +185,17 @@ def _dataset_dir(text: str) -> Path:
 
 
 def _cmd_validate(args: argparse.Namespace) -> int:
-    folder = _dataset_dir(args.dataset)
-    problems = validate_dataset(folder)
+    snap = _snapshot(args.dataset)
+    folder = snap.folder if snap else _dataset_dir(args.dataset)
+    named, shown = (snap.name, snap.url) if snap else (str, folder)
+    problems = validate_dataset(folder) + (snap.problems if snap else [])
     for line in problems:
-        print(line)
+        print(named(line))
     if problems:
-        print(f"{folder}: {len(problems)} problem(s)", file=sys.stderr)
+        print(f"{shown}: {len(problems)} problem(s)", file=sys.stderr)
         return EXIT_PROBLEMS
     manifest = Manifest.load(folder)
-    print(f"{folder}: ok: {len(manifest.shards)} shard(s), {manifest.n_samples} sample(s)")
+    print(f"{shown}: ok: {len(manifest.shards)} shard(s), {manifest.n_samples} sample(s)")
     return EXIT_OK
 
 
@@ -168,6 +205,15 @@ def _size(n: float) -> str:
             return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
         n /= 1000
     return f"{n:.1f} GB"
+
+
+VALUE_LIMIT, LINE_LIMIT = 200, 2000  # characters of one echoed value and of one printed line
+
+
+def _v(value: object) -> str:
+    """A value from a manifest or workflow as printed: one line, at most VALUE_LIMIT characters (with its
+    length when clipped); a string of the file can be megabytes long."""
+    return clip(value if isinstance(value, str) else json.dumps(value, default=str), VALUE_LIMIT)
 
 
 def _counts(values: list[str]) -> str:
@@ -189,14 +235,15 @@ def info_lines(folder: Path) -> tuple[list[str], list[str]]:
         except OSError:
             missing += 1
     n_rejects = sum(int(e.get("n_rejects", 0)) for e in manifest.shards)
-    lines = [f"dataset      {folder}  (name {manifest.name}, schema {manifest.schema_version}, created {manifest.created})",
+    lines = [f"dataset      {folder}  (name {_v(manifest.name)}, schema {_v(manifest.schema_version)}, "
+             f"created {_v(manifest.created)})",
              f"shards       {len(manifest.shards)}, {manifest.n_samples} samples, {n_rejects} rejects, {_size(on_disk)} on disk"]
     if missing:
         problems.append(f"{missing} listed shard file(s) missing: run `allocgen validate {folder}`")
     # the reader is imported here, not at the top: storage.dataset imports torch when it is installed (seconds),
     # which no other command needs (storage/__init__.py defers it the same way)
-    from storage.dataset import ShardDataset
-    from storage.splits import PROTOCOLS, SPLIT_NAMES, split_by_tile
+    from allocgen.storage.dataset import ShardDataset
+    from allocgen.storage.splits import PROTOCOLS, SPLIT_NAMES, split_by_tile
 
     try:
         ds = ShardDataset(folder)
@@ -205,7 +252,7 @@ def info_lines(folder: Path) -> tuple[list[str], list[str]]:
         ds = None
     if ds is not None:
         envs = np.array(ds.tile_environments, dtype=object)
-        lines.append(f"environments {_counts(list(envs[ds.sample_tiles()]))} (samples); {_counts(list(envs))} (tiles)")
+        lines.append(f"environments {_v(_counts(list(envs[ds.sample_tiles()])))} (samples); {_v(_counts(list(envs)))} (tiles)")
         for protocol in PROTOCOLS:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # a small dataset warns of sparse environments: the counts say it
@@ -218,74 +265,101 @@ def info_lines(folder: Path) -> tuple[list[str], list[str]]:
                              for name, part in zip(SPLIT_NAMES, parts))
             lines.append(f"split {protocol:<7}{text}")
     if wf:
-        lines.append(f"settings     seed {wf.get('seed')}, {len(wf.get('sources', []))} source(s): "
-                     + ", ".join(f"{s.get('name')} ({s.get('kind')}, {s.get('n_tiles')} tiles)" for s in wf.get("sources", [])))
+        lines.append(f"settings     seed {_v(wf.get('seed'))}, {len(wf.get('sources', []))} source(s): "
+                     + ", ".join(f"{_v(s.get('name'))} ({_v(s.get('kind'))}, {_v(s.get('n_tiles'))} tiles)"
+                                 for s in wf.get("sources", []) if isinstance(s, dict)))
         for section in ("tile", "queries", "path", "corridor", "label", "shards"):
             values = wf.get(section)
             if isinstance(values, dict):
-                lines.append(f"  {section:<10} " + ", ".join(f"{k}={json.dumps(v)}" for k, v in values.items()))
+                lines.append(f"  {section:<10} " + ", ".join(f"{_v(k)}={_v(v)}" for k, v in values.items()))
+    lines += source_info_lines(manifest.shards)
     stages = [s for e in manifest.shards for s in e.get("keys", {})]
     if stages:
         distinct = {st: len({e.get("keys", {}).get(st) for e in manifest.shards}) for st in dict.fromkeys(stages)}
         stale = sum(1 for e in manifest.shards if e.get("stale"))
-        lines.append("stage keys   " + ", ".join(f"{st} {n} distinct" for st, n in distinct.items())
+        lines.append("stage keys   " + ", ".join(f"{_v(st)} {n} distinct" for st, n in distinct.items())
                      + (f"; {stale} shard(s) marked stale (an unfinished build)" if stale else ""))
     if manifest.failed:
         lines.append(f"failed       {len(manifest.failed)} shard(s) or source(s):")
         groups: dict[tuple[str, str], int] = Counter((f.get("source", ""), f.get("error", "")) for f in manifest.failed)
-        lines += [f"  source {src} ({n}): {err}" for (src, err), n in groups.items()]
+        lines += [f"  source {_v(src)} ({n}): {_v(err)}" for (src, err), n in groups.items()]  # the manifest's words
     else:
         lines.append("failed       none")
-    return lines, problems
+    return [clip(line, LINE_LIMIT) for line in lines], problems
+
+
+def source_info_lines(entries: list[dict]) -> list[str]:
+    """Per source (first shard that recorded it): how observed space was decided, and its load warnings."""
+    seen: dict[str, dict] = {}
+    for e in entries:
+        info = e.get("source_info")
+        for src in e.get("sources", []) if isinstance(info, dict) else []:
+            seen.setdefault(str(src), info)
+    out = []
+    for src, info in seen.items():
+        out.append(f"source       {_v(src)}: observed space {_v(str(info.get('observed_model', '?')))}")
+        out += [f"  WARNING source {_v(src)}: {_v(str(w))}" for w in list(info.get("warnings") or [])[:20]]
+    return out
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
-    folder = _dataset_dir(args.dataset)
+    snap = _snapshot(args.dataset)
+    folder = snap.folder if snap else _dataset_dir(args.dataset)
+    named = snap.name if snap else str
     lines, problems = info_lines(folder)
     for line in lines:
-        print(line)
+        print(named(line))
     for line in problems:
-        print(f"allocgen info: {folder}: {line}", file=sys.stderr)
+        print(named(clip(f"allocgen info: {folder}: {line}", LINE_LIMIT)), file=sys.stderr)
     if args.shards:
         manifest = Manifest.load(folder)
         for e in manifest.shards:
-            keys = " ".join(f"{k}={v[:8]}" for k, v in e.get("keys", {}).items())
-            print(f"  {e['id']:<28} {e.get('n_samples', 0):>6} samples {_size(int(e.get('bytes', 0))):>9}  {keys}")
+            keys = " ".join(f"{_v(k)}={_v(v)[:8]}" for k, v in e.get("keys", {}).items())
+            print(clip(f"  {_v(e['id']):<28} {e.get('n_samples', 0):>6} samples {_size(int(e.get('bytes', 0))):>9}  {keys}",
+                       LINE_LIMIT))
     return EXIT_PROBLEMS if problems else EXIT_OK
 
 
-# modules of the `build` extra (pyproject.toml); without them build/plan/regen/report/show cannot run
-BUILD_MODULES = {"yaml", "scipy", "dask", "distributed", "ompl", "open3d", "osqp", "numba", "trimesh", "rosbags",
-                 "matplotlib", "psutil", "bokeh"}
+# modules of each extra (pyproject.toml) that a command imports: build/plan/regen/evaluate need the build stack;
+# report and show only what they import (measured: sys.modules after each), the `report` extra
+EXTRA_MODULES = {
+    "build": {"yaml", "scipy", "dask", "distributed", "ompl", "open3d", "osqp", "daqp", "numba", "trimesh", "rosbags",
+              "matplotlib", "psutil", "bokeh"},
+    "report": {"matplotlib", "numba", "scipy"},
+}
 
 
-def _needs_build_extra(command: str) -> None:
-    """Check the build extra is installed before `command` imports it (else a usage error saying what to
-    install: a training install has only the reader's dependencies)."""
-    missing = sorted(m for m in BUILD_MODULES if importlib.util.find_spec(m) is None)
+def _needs_extra(command: str, extra: str) -> None:
+    """Check the extra `command` needs is installed before it is imported (else a usage error naming the
+    smallest extra to install: a training install has only the reader's dependencies)."""
+    missing = sorted(m for m in EXTRA_MODULES[extra] if importlib.util.find_spec(m) is None)
     if missing:
-        raise UsageError(f"{command} needs the build dependencies, missing: {', '.join(missing)}; "
-                         "install them with: pip install 'allocgen[build]' (or run `make`, which installs requirements.lock)")
+        raise UsageError(f"{command} needs the {extra} dependencies, missing: {', '.join(missing)}; "
+                         f"install them with: pip install 'allocgen[{extra}]' (or run `make`, which installs requirements.lock)")
 
 
 # The commands below import the driver, planning and report modules inside the function, deliberately:
 # they need the build extra (yaml, dask, ompl, matplotlib, ...), which a base install (validate and the
-# reader only) does not have; `_needs_build_extra` says so in one line first.
+# reader only) does not have; `_needs_extra` says so in one line first.
 
-def _dataset_folder(args: argparse.Namespace, wf: Workflow) -> Path:
-    return Path(args.out) if args.out else Path("data") / wf.name
+def _dataset_folder(args: argparse.Namespace, wf: Workflow) -> Path | str:
+    if args.out and is_url(args.out):
+        return args.out  # a bucket prefix (s3://bucket/prefix): pipeline.remote
+    return Path(args.out) if args.out else Path("data") / safe_file_stem(wf.name, "workflow name")
 
 
 def _build_options(args: argparse.Namespace, until: str = "labels", keep_going: bool = False) -> BuildOptions:
-    from pipeline.driver import BuildOptions, ClusterOptions
+    from allocgen.pipeline.driver import BuildOptions, ClusterOptions
 
     cluster = ClusterOptions(workers=args.workers, scheduler=args.scheduler, tls_ca_file=args.tls_ca_file,
-                             tls_cert=args.tls_cert, tls_key=args.tls_key, dashboard=not args.quiet)
-    return BuildOptions(cluster=cluster, until=until, keep_going=keep_going, quiet=args.quiet)
+                             tls_cert=args.tls_cert, tls_key=args.tls_key, insecure=args.insecure,
+                             dashboard=not args.quiet)
+    return BuildOptions(cluster=cluster, until=until, keep_going=keep_going, quiet=args.quiet,
+                        verify=getattr(args, "verify", False))
 
 
 def _print_build(result: BuildResult) -> None:
-    from pipeline.progress import no_samples_lines, summary_lines
+    from allocgen.pipeline.progress import no_samples_lines, summary_lines
 
     computed = sum(result.planned.get(a, 0) for a in ("build", "relabel", "rewrite"))
     if result.until == "labels" and computed == 0:  # nothing to compute: say so, not "built 0 samples"
@@ -302,8 +376,8 @@ def _print_build(result: BuildResult) -> None:
 
 
 def _cmd_build(args: argparse.Namespace) -> int:
-    _needs_build_extra("build")
-    from pipeline import driver
+    _needs_extra("build", "build")
+    from allocgen.pipeline import driver
 
     wf = load_workflow(args.workflow, args.overrides)
     result = driver.build(wf, _dataset_folder(args, wf), _build_options(args, args.until or "labels", args.keep_going))
@@ -312,10 +386,10 @@ def _cmd_build(args: argparse.Namespace) -> int:
 
 
 def _cmd_regen(args: argparse.Namespace) -> int:
-    _needs_build_extra("regen")
-    from pipeline import driver
+    _needs_extra("regen", "build")
+    from allocgen.pipeline import driver
 
-    result = driver.regen(Path(args.dataset), args.shard, _build_options(args))
+    result = driver.regen(args.dataset if is_url(args.dataset) else Path(args.dataset), args.shard, _build_options(args))
     _print_build(result)
     return EXIT_PROBLEMS if result.summary.failed else EXIT_OK
 
@@ -324,17 +398,28 @@ LIST_LIMIT = 12  # shards of one action and reason listed one per line; more are
 
 
 def _cmd_plan(args: argparse.Namespace) -> int:
-    _needs_build_extra("plan")
-    from pipeline.landing import dataset_folder_state
-    from pipeline.planning import overview, plan_build
+    _needs_extra("plan", "build")
+    from allocgen.pipeline.landing import dataset_folder_state
+    from allocgen.pipeline.planning import overview, plan_build
 
     wf = load_workflow(args.workflow, args.overrides)
     folder = _dataset_folder(args, wf)
-    dataset_folder_state(folder)  # a folder that build would refuse: the same one-line error, exit 2
-    plans = plan_build(wf, folder)
-    view = overview(wf, folder, plans)
+    if isinstance(folder, str):  # a bucket prefix: its manifest read into a local mirror, named by its URL
+        from allocgen.pipeline.remote import RemoteDataset
+
+        target = RemoteDataset(folder)
+        target.store.check_bucket()
+        target.state()  # a prefix that build would refuse: the same one-line error, exit 2
+        plans = plan_build(wf, target, verify=args.verify)
+        view = overview(wf, target.mirror, plans)
+        named = lambda line: line.replace(str(target.mirror), target.url)  # noqa: E731
+    else:
+        dataset_folder_state(folder)  # a folder that build would refuse: the same one-line error, exit 2
+        plans = plan_build(wf, folder, verify=args.verify)
+        view = overview(wf, folder, plans)
+        named = str
     for line in plan_lines(view):
-        print(line)
+        print(named(line))
     if args.check and view.unreadable:
         print(f"allocgen plan: {len(view.unreadable)} source(s) cannot be read", file=sys.stderr)
     return EXIT_PROBLEMS if args.check and (view.changes or view.unreadable) else EXIT_OK
@@ -348,28 +433,32 @@ def plan_lines(view: PlanOverview) -> list[str]:
     lines = [f"plan against {manifest}" if view.has_manifest else f"plan against {view.folder} (no dataset there yet)"]
     if view.changed_settings:
         lines.append(f"settings changed since {view.folder} was built:")
-        lines += [f"  {c}" for c in view.changed_settings]
+        lines += [f"  {_v(c)}" for c in view.changed_settings]
     for (action, reason), ids in view.groups.items():
         if len(ids) <= LIST_LIMIT:
-            lines += [f"{i:<28} {words[action]:<11} {reason}".rstrip() for i in ids]
+            lines += [f"{_v(i):<28} {words[action]:<11} {_v(reason)}".rstrip() for i in ids]
         else:
-            lines.append(f"{len(ids)} shards ({ids[0]} .. {ids[-1]})".ljust(28) + f" {words[action]:<11} {reason}".rstrip())
+            lines.append(f"{len(ids)} shards ({_v(ids[0])} .. {_v(ids[-1])})".ljust(28)
+                         + f" {words[action]:<11} {_v(reason)}".rstrip())
     if view.unreadable:
         n = sum(k for _, k in view.unreadable.values())
         lines.append(f"{len(view.unreadable)} source(s) cannot be read ({n} shards would fail):")
-        lines += [f"  source {name} ({k} shards): {error}" for name, (error, k) in view.unreadable.items()]
+        # an error is our own sentence around the value it names (already clipped): its advice is at the end
+        lines += [f"  source {_v(name)} ({k} shards): {clip(str(error), LINE_LIMIT)}"
+                  for name, (error, k) in view.unreadable.items()]
     counts = ", ".join(f"{words[a]} {view.counts[a]}" for a in words if view.counts[a])
     failing = sum(k for _, k in view.unreadable.values())
     lines.append(f"summary: {counts or 'no shards'}" + (f" ({failing} of them from unreadable sources)" if failing else "")
                  + ("" if view.changes else f"; {view.folder} is up to date"))
-    return lines
+    return [clip(line, LINE_LIMIT) for line in lines]
 
 
 def _listing(arg: str):
-    from storage.summary import NotADataset, open_dataset
+    from allocgen.storage.summary import NotADataset, open_dataset
 
+    snap = _snapshot(arg)
     try:
-        return open_dataset(arg)
+        return open_dataset(snap.folder if snap else arg)
     except NotADataset as e:
         raise UsageError(str(e)) from None
 
@@ -389,9 +478,11 @@ def _check_report_folder(out: Path, dataset: Path) -> None:
 def _cmd_report(args: argparse.Namespace) -> int:
     """`allocgen report DIR [--out FOLDER]`: write FOLDER/index.html (default DIR/report), print its path.
     Exit 0 even for a dataset that fails validation (the page says so at the top)."""
-    _needs_build_extra("report")
-    from pipeline import report
+    _needs_extra("report", "report")
+    from allocgen.pipeline import report
 
+    if is_url(args.dataset) and not args.out:
+        raise UsageError(f"{args.dataset}: a dataset in a bucket needs --out FOLDER (a local folder) for its report")
     listing = _listing(args.dataset)
     out = Path(args.out) if args.out else listing.folder / "report"
     _check_report_folder(out, listing.folder)
@@ -405,8 +496,8 @@ def _cmd_report(args: argparse.Namespace) -> int:
 def _cmd_show(args: argparse.Namespace) -> int:
     """`allocgen show DIR [--sample SHARD_ID:ROW | N | random] [--seed S] [--out FILE.png]`: draw one sample,
     print the PNG path. Exit 1 when the shard's file is missing or unsafe or the dataset has no samples."""
-    _needs_build_extra("show")
-    from pipeline import figures, report
+    _needs_extra("show", "report")
+    from allocgen.pipeline import figures, report
 
     listing = _listing(args.dataset)
     out_arg = Path(args.out) if args.out else None
@@ -420,14 +511,50 @@ def _cmd_show(args: argparse.Namespace) -> int:
     except report.DataProblem as e:
         print(f"allocgen show: {e}", file=sys.stderr)
         return EXIT_PROBLEMS
-    out = out_arg or Path(f"{ref.id}-{row}.png")
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}.png")
-    try:
+    out = out_arg or Path(f"{safe_file_stem(ref.id)}-{row}.png")
+    remove_stale_temps(out.parent, keep_live=True)  # a killed show's temporary, never a running one's
+    with atomic_path(out) as tmp:  # in out's folder's .allocgen-tmp/, removed again when empty
         figures.sample_view(tmp, view)
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
     print(f"sample view: {out}  ({ref.id}:{row})")
+    return EXIT_OK
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    """`allocgen evaluate DIR --predictions FILE | --baseline NAME [--split S] [--protocol P] [--json OUT]`: print
+    the Table II layout of the score. Exit 2 for a bad predictions file (one line naming the key), 1 for a
+    dataset the reader refuses. Writes nothing but --json, which may not lie inside the dataset folder."""
+    _needs_extra("evaluate", "build")
+    from allocgen.pipeline import evaluate
+    from allocgen.storage.atomic import atomic_write_text
+    from allocgen.storage.dataset import ShardReadError
+    from allocgen.storage.predictions import PredictionsError
+
+    folder = _dataset_dir(args.dataset)
+    out = Path(args.json) if args.json else None
+    if out is not None:
+        where, data = out.resolve(), folder.resolve()
+        if where == data or data in where.parents:
+            raise UsageError(f"--json {out}: inside the dataset folder {folder} (evaluate writes nothing there)")
+        if not where.parent.is_dir():
+            raise UsageError(f"--json {out}: folder {out.parent} does not exist")
+        if out.is_dir():
+            raise UsageError(f"--json {out}: is a folder")
+    try:
+        if args.predictions:
+            rep = evaluate.score_file(folder, args.predictions, args.split, args.protocol, solver=args.qp_solver)
+        else:
+            rep = evaluate.score_baseline(folder, args.baseline, args.split, args.protocol, solver=args.qp_solver)
+    except PredictionsError as e:
+        raise UsageError(str(e)) from None
+    except ShardReadError as e:
+        print(f"allocgen evaluate: {e}", file=sys.stderr)
+        return EXIT_PROBLEMS
+    except evaluate.EmptySplit as e:
+        raise UsageError(str(e)) from None
+    print(rep.table())
+    if out is not None:
+        atomic_write_text(out, json.dumps(rep.to_json(), indent=1) + "\n")
+        print(f"json: {out}")
     return EXIT_OK
 
 
@@ -439,6 +566,7 @@ COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
     "info": _cmd_info,
     "report": _cmd_report,
     "show": _cmd_show,
+    "evaluate": _cmd_evaluate,
 }
 
 
@@ -470,13 +598,18 @@ def _run(args: argparse.Namespace) -> int:
     except ConfigError as exc:  # UsageError included
         if args.debug:
             raise
-        print(f"allocgen {args.command}: {exc}", file=sys.stderr)
+        print(clip(f"allocgen {args.command}: {exc}", LINE_LIMIT), file=sys.stderr)
         return EXIT_USAGE
     except ManifestError as exc:  # a dataset's manifest that cannot be used (unsafe paths included): data, exit 1
         if args.debug:
             raise
-        print(f"allocgen {args.command}: {exc}", file=sys.stderr)
+        print(clip(f"allocgen {args.command}: {exc}", LINE_LIMIT), file=sys.stderr)
         return EXIT_PROBLEMS
+    except ObjectStoreError as exc:  # a bucket: no such bucket / credentials refused (2), a lost commit race (1)
+        if args.debug:
+            raise
+        print(clip(f"allocgen {args.command}: {exc}", LINE_LIMIT), file=sys.stderr)
+        return EXIT_USAGE if exc.usage else EXIT_PROBLEMS
     except Terminated:
         print(f"allocgen {args.command}: terminated", file=sys.stderr)
         return 128 + signal.SIGTERM
@@ -487,7 +620,8 @@ def _run(args: argparse.Namespace) -> int:
         if args.debug:
             raise
         first = str(exc).splitlines()[0] if str(exc) else ""
-        print(f"allocgen {args.command}: {type(exc).__name__}: {first} (rerun with --debug for the traceback)", file=sys.stderr)
+        print(clip(f"allocgen {args.command}: {type(exc).__name__}: {first}", LINE_LIMIT)
+              + " (rerun with --debug for the traceback)", file=sys.stderr)
         return EXIT_PROBLEMS
 
 

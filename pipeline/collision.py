@@ -19,7 +19,7 @@ import numba as nb
 import numpy as np
 from scipy import ndimage
 
-from pipeline.distance_field import nearest_point_distances, squared_edt
+from allocgen.pipeline.distance_field import nearest_point_distances, squared_edt
 
 
 def _occupancy(points: np.ndarray, size: np.ndarray, res: float, safety_radius: float, unknown: np.ndarray | None

@@ -19,7 +19,9 @@ class SourceConfig:
 
     kind: str
     name: str
-    path: str | None = None  # file or folder (pcd, mesh: file; rosbag: bag; m3ed: sequence folder), relative to the workflow file
+    # file or folder (pcd, mesh: file; rosbag: bag; m3ed: sequence folder), relative to the workflow file; a pcd source
+    # may name several files (a tuple) or a glob ("survey/*.laz"), read as one map
+    path: str | tuple[str, ...] | None = None
     environment: str | None = None  # sim, forest, urban, indoor, other; inferred when None
     n_tiles: int = 10  # tiles drawn from this source
     options: dict[str, Any] = field(default_factory=dict)

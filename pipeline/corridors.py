@@ -46,9 +46,9 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from pipeline.config import CorridorConfig
-from pipeline.polytope import CLIP_TOL, _analytic_center, _clip_prune, chebyshev_center_fast
-from pipeline.records import Corridor
+from allocgen.pipeline.config import CorridorConfig
+from allocgen.pipeline.polytope import CLIP_TOL, analytic_center_kernel, chebyshev_center_fast, clip_prune_kernel
+from allocgen.pipeline.records import Corridor
 
 SEED_MARGIN = 0.02  # every face keeps this distance from the seed segment, start and goal [m]
 CERT_TOL = 1e-6  # tolerance of the obstacle certificate n.q - b >= s(q) [m]
@@ -540,11 +540,11 @@ def _inflate_kernel(
         h = np.empty((6 + planes.shape[0], 4))
         h[:6] = box
         h[6:] = planes
-        ac, _, ok = _analytic_center(np.ascontiguousarray(h[:, :3]), np.ascontiguousarray(h[:, 3]), mid)
+        ac, _, ok = analytic_center_kernel(np.ascontiguousarray(h[:, :3]), np.ascontiguousarray(h[:, 3]), mid)
         if not ok:
             return 1, empty, np.empty((0, 3)), np.zeros(3)
         # redundant faces out (exact clipping); the vertices, of the pruned set, only for the final check
-        kept, verts, ok = _clip_prune(h, outer_lo, outer_hi, CLIP_TOL, it == n_pass - 1)
+        kept, verts, ok = clip_prune_kernel(h, outer_lo, outer_hi, CLIP_TOL, it == n_pass - 1)
         if not ok:
             return 1, empty, np.empty((0, 3)), np.zeros(3)
         h_pruned = np.empty((kept.shape[0], 4))
@@ -553,7 +553,7 @@ def _inflate_kernel(
         if it == iterations - 1:
             break
         # the next pass's ellipsoid: the Dikin ellipsoid of the pruned set
-        ac, metric, ok = _analytic_center(np.ascontiguousarray(h_pruned[:, :3]), np.ascontiguousarray(h_pruned[:, 3]), ac)
+        ac, metric, ok = analytic_center_kernel(np.ascontiguousarray(h_pruned[:, :3]), np.ascontiguousarray(h_pruned[:, 3]), ac)
         if not ok:
             return 1, empty, np.empty((0, 3)), np.zeros(3)
         center = ac
@@ -697,33 +697,35 @@ def cover_path(
                     bridge = capped(a, a)
                     if isinstance(bridge, str):
                         return bridge
-                    if (
-                        chebyshev_center_fast(np.vstack([prev.h, bridge.h]), a)[1] < cfg.min_overlap
-                        or chebyshev_center_fast(np.vstack([bridge.h, poly.h]), a)[1] < cfg.min_overlap
-                    ):
-                        return "no_overlap"
+                    r = min(chebyshev_center_fast(np.vstack([prev.h, bridge.h]), a)[1],
+                            chebyshev_center_fast(np.vstack([bridge.h, poly.h]), a)[1])
+                    if r < cfg.min_overlap:
+                        return (f"no_overlap: a bridged junction's intersection has Chebyshev radius {max(r, 0.0):.3f} m "
+                                f"< corridor.min_overlap {cfg.min_overlap:g}")
                     polys.append(bridge)
             polys.append(poly)
         return short_cut(polys, cfg.min_overlap)
 
     # a junction at a narrow spot can leave no overlap of radius min_overlap: shift all junctions by step/2
     polys = chain(None)
-    if isinstance(polys, str) and polys == "no_overlap":
+    if isinstance(polys, str) and polys.startswith("no_overlap"):
         polys = chain(0.5 * cfg.step)
     if isinstance(polys, str):
         return polys
 
     # final checks, independent of how the chain was built
     if len(polys) > cfg.max_segments:
-        return "too_many_segments"
+        return f"too_many_segments: {len(polys)} polytopes > corridor.max_segments {cfg.max_segments}"
     for p in polys:
         if len(p.h) > cfg.max_faces:
-            return "too_many_faces"
+            return f"too_many_faces: {len(p.h)} faces > corridor.max_faces {cfg.max_faces}"
         if not np.allclose(np.linalg.norm(p.h[:, :3], axis=1), 1.0, atol=1e-9):
             return "inflation_failed"
     for p, q in zip(polys[:-1], polys[1:]):
-        if chebyshev_center_fast(np.vstack([p.h, q.h]), 0.5 * (p.center + q.center))[1] < cfg.min_overlap:
-            return "no_overlap"
+        r = chebyshev_center_fast(np.vstack([p.h, q.h]), 0.5 * (p.center + q.center))[1]
+        if r < cfg.min_overlap:
+            return (f"no_overlap: consecutive polytopes' intersection has Chebyshev radius {max(r, 0.0):.3f} m "
+                    f"< corridor.min_overlap {cfg.min_overlap:g}")
     margin = SEED_MARGIN - 1e-9
     if np.any(polys[0].h[:, :3] @ path[0] - polys[0].h[:, 3] > -margin):
         return "start_not_contained"

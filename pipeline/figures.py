@@ -16,7 +16,7 @@ from matplotlib.patches import Patch  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection  # noqa: E402
 
-from pipeline.stages import STAGE_COLORS, STAGES  # noqa: E402 - colours: the stage table
+from allocgen.pipeline.stages import STAGE_COLORS, STAGES  # noqa: E402 - colours: the stage table
 
 DPI = 100
 SPLIT_COLORS = ("#4c72b0", "#55a868", "#c44e52", "#8172b3", "#937860")

@@ -14,8 +14,8 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
-from pipeline.config import SourceConfig, Workflow
-from pipeline.stages import STAGE, STAGE_TABLE, STAGES
+from allocgen.pipeline.config import SourceConfig, Workflow
+from allocgen.pipeline.stages import STAGE, STAGE_TABLE, STAGES
 
 LAYOUT = "layout"  # the shard_keys entry of the storage-only settings
 
@@ -46,9 +46,14 @@ def _jsonable(obj: Any) -> Any:
     raise TypeError(f"cannot hash {type(obj).__name__}")
 
 
+NOT_IN_KEYS = ("max_bytes",)  # source options that never change a tile
+
+
 def source_identity(source: SourceConfig) -> dict[str, Any]:
-    """What of a source entry defines its tiles (the path itself does not: its content hash does)."""
-    return {"kind": source.kind, "name": source.name, "environment": source.environment, "options": source.options}
+    """What of a source entry defines its tiles (the path itself does not: its content hash does; nor does the
+    read limit `max_bytes`, which changes what is refused, never what is built)."""
+    options = {k: v for k, v in source.options.items() if k not in NOT_IN_KEYS}
+    return {"kind": source.kind, "name": source.name, "environment": source.environment, "options": options}
 
 
 def stage_keys(wf: Workflow, source: SourceConfig, source_hash: str, tile_indices: tuple[int, ...]) -> dict[str, str]:

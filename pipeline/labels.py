@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.config import LabelConfig
-from pipeline.minco import control_energy, solve_coeffs, to_record_layout
-from pipeline.polytope import chebyshev_center, soft_center
-from pipeline.qp import QPProblem, fixed_time_qp
-from pipeline.records import Label
-from pipeline.trajopt import Problem, Status, lbfgs_params, make_problem, optimize
-from pipeline.verify import verify_trajectory
+from allocgen.pipeline.config import LabelConfig
+from allocgen.pipeline.minco import control_energy, solve_coeffs, to_record_layout
+from allocgen.pipeline.polytope import chebyshev_center, soft_center
+from allocgen.pipeline.qp import QPProblem, fixed_time_qp
+from allocgen.pipeline.records import Label
+from allocgen.pipeline.trajopt import Problem, Status, lbfgs_params, make_problem, optimize
+from allocgen.pipeline.verify import verify_trajectory
 
 # corridor tightening while optimizing [m]: keeps the penalty samples inside, so the trajectory between them
 # stays within the verification's 1 mm; faces bind in most corridors, and 1 cm cost up to 2.4 % of the objective

@@ -11,14 +11,14 @@ import uuid
 from pathlib import Path
 from typing import Self
 
-from pipeline.config import Workflow
-from pipeline.planning import ShardPlan
-from pipeline.shardwork import plan_shards
-from pipeline.worker import ShardOutcome
-from pipeline.workflow import ConfigError, workflow_to_dict
-from storage.atomic import fault_point, is_temp, remove_stale_temps
-from storage.manifest import Manifest, read_manifest_json
-from storage.paths import ManifestError, shard_path
+from allocgen.pipeline.config import Workflow
+from allocgen.pipeline.planning import ShardPlan
+from allocgen.pipeline.shardwork import plan_shards
+from allocgen.pipeline.worker import ShardOutcome
+from allocgen.pipeline.workflow import ConfigError, workflow_to_dict
+from allocgen.storage.atomic import fault_point, remove_stale_temps
+from allocgen.storage.manifest import Manifest, read_manifest_json
+from allocgen.storage.paths import ManifestError, safe_shard_path, shard_path, staged_exists, unlink_staged
 
 
 class FolderLock:
@@ -79,7 +79,9 @@ class ManifestKeeper:
         self.manifest.save(self.folder)
 
     def _delete(self, rel: str) -> None:
-        shard_path(self.folder, rel).unlink(missing_ok=True)
+        """Delete a staged file through an open handle of DIR/shards (storage.paths.unlink_staged): whatever is
+        renamed or swapped for a symlink meanwhile, nothing outside DIR/shards is ever deleted."""
+        unlink_staged(self.folder, rel)
         fault_point("unlink:done")
 
     def _listed(self, rel: str) -> bool:
@@ -88,7 +90,8 @@ class ManifestKeeper:
     def recover(self) -> None:
         """Delete what a killed build was creating or deleting (staged, unlisted) and its temporary files.
         They stay staged in the saved manifest until the next save (which the caller makes)."""
-        remove_stale_temps(self.folder / "shards")
+        remove_stale_temps(self.folder / "shards", nofollow=True)  # the lock is ours: no writer of this folder runs
+        remove_stale_temps(self.folder, keep_live=True)  # manifest temporaries (a report's of a live pid stay)
         for rel in self.manifest.staging:
             if not self._listed(rel):
                 self._delete(rel)
@@ -113,15 +116,29 @@ class ManifestKeeper:
         """Stage a file that no longer has an entry (the caller saves, then deletes it); False if still listed."""
         if not rel or self._listed(rel):
             return False
+        if safe_shard_path(self.folder, rel, flat=True)[0] is None:
+            return False  # a listed file in a sub-folder of shards/ was not written by a build: left alone
         self.manifest.staging = sorted(set(self.manifest.staging) | {rel})
         return True
 
     def land(self, outcome: ShardOutcome) -> None:
         """List a finished shard; the file it replaces is staged in the same save, then deleted."""
+        old = self.manifest.shard(outcome.shard_id)
+        seconds = dict(outcome.seconds)
+        if old is not None and outcome.action in ("relabel", "rewrite") and isinstance(old.get("seconds"), dict):
+            # the stages it did not run keep the times of the build that ran them (relabel runs labels only,
+            # rewrite none), so the report's time per stage stays true
+            ran = ("labels",) if outcome.action == "relabel" else ()
+            seconds = {s: (seconds.get(s, 0.0) if s in ran else old["seconds"].get(s, 0.0)) for s in seconds}
         entry = {"id": outcome.shard_id, "path": outcome.path, "n_samples": outcome.n_samples, "n_rejects": outcome.n_rejects,
                  "sha256": outcome.sha256, "bytes": outcome.bytes, "keys": outcome.keys, "tiles": outcome.tiles,
-                 "sources": [outcome.source], "rejects": dict(outcome.rejects), "seconds": outcome.seconds}
-        old = self.manifest.shard(entry["id"])
+                 "sources": [outcome.source], "rejects": dict(outcome.rejects), "seconds": seconds}
+        local = shard_path(self.folder, outcome.path)
+        if local.exists():  # plan compares it (and the size) before the checksum; a bucket's shard has no local file
+            entry["mtime_ns"] = local.stat().st_mtime_ns
+        info = outcome.source_info if outcome.source_info is not None else (old or {}).get("source_info")
+        if info is not None:  # a relabel or rewrite loads no map: the entry keeps what the build recorded
+            entry["source_info"] = info
         self.manifest.upsert_shard(entry)
         self.manifest.shards.sort(key=lambda e: self.order.get(e["id"], len(self.order)))  # workflow order, not finish order
         self._unstage(entry["path"])
@@ -148,9 +165,9 @@ class ManifestKeeper:
         nothing can still write them (`delete_unfinished`), else they stay staged for the next build."""
         if delete_unfinished:
             for rel in self.manifest.staging:
-                if not self._listed(rel) and os.path.lexists(shard_path(self.folder, rel)):
+                if not self._listed(rel) and staged_exists(self.folder, rel):
                     self._delete(rel)
-        keep = [rel for rel in self.manifest.staging if not self._listed(rel) and shard_path(self.folder, rel).exists()]
+        keep = [rel for rel in self.manifest.staging if not self._listed(rel) and staged_exists(self.folder, rel)]
         if keep != self.manifest.staging:
             self.manifest.staging = keep
             self.save()
@@ -171,8 +188,9 @@ def _remove_stale_new_folders(folder: Path) -> None:
             pass
         except PermissionError:
             continue
+        remove_stale_temps(p)  # its build is gone
         inside = list(p.iterdir())
-        if all(q.is_file() and not q.is_symlink() and (q.name == "manifest.json" or is_temp(q)) for q in inside):
+        if all(q.is_file() and not q.is_symlink() and q.name == "manifest.json" for q in inside):
             for q in inside:
                 q.unlink()
             p.rmdir()

@@ -17,10 +17,10 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-_NJIT = dict(cache=True, nogil=True, fastmath=False, error_model="numpy")
+NJIT_OPTIONS = dict(cache=True, nogil=True, fastmath=False, error_model="numpy")
 
 
-@nb.njit(**_NJIT)
+@nb.njit(**NJIT_OPTIONS)
 def falling(p: int, j: int) -> float:
     """p! / (p-j)! (the factor of the j-th derivative of t^p); 0 when j > p."""
     if j > p:
@@ -31,7 +31,7 @@ def falling(p: int, j: int) -> float:
     return r
 
 
-@nb.njit(**_NJIT)
+@nb.njit(**NJIT_OPTIONS)
 def dpow(p: int, j: int, t: float) -> float:
     """d^j/dt^j t^p at t: the one derivative basis of the optimizer and the QP (0 when j > p)."""
     if p >= j:
@@ -39,7 +39,7 @@ def dpow(p: int, j: int, t: float) -> float:
     return 0.0
 
 
-@nb.njit(**_NJIT)
+@nb.njit(**NJIT_OPTIONS)
 def build_system(start: np.ndarray, goal: np.ndarray, q: np.ndarray, T: np.ndarray, kappa: int):
     """Band storage of the matrix A(T) and the right side b(q) (N x 3), N = 2 kappa M.
 
@@ -89,7 +89,7 @@ def build_system(start: np.ndarray, goal: np.ndarray, q: np.ndarray, T: np.ndarr
     return A, b
 
 
-@nb.njit(**_NJIT)
+@nb.njit(**NJIT_OPTIONS)
 def band_lu(A: np.ndarray, bw: int) -> None:
     """In-place LU factorization without pivoting of a band matrix (storage of `build_system`, bandwidths bw).
 
@@ -112,7 +112,7 @@ def band_lu(A: np.ndarray, bw: int) -> None:
                         A[i, j - i + bw] -= lik * v
 
 
-@nb.njit(**_NJIT)
+@nb.njit(**NJIT_OPTIONS)
 def band_solve(LU: np.ndarray, bw: int, b: np.ndarray) -> None:
     """Solve A x = b in place (b is N x 3) from band_lu factors."""
     N = LU.shape[0]
@@ -135,7 +135,7 @@ def band_solve(LU: np.ndarray, bw: int, b: np.ndarray) -> None:
                     b[i, a] -= u * b[j, a]
 
 
-@nb.njit(**_NJIT)
+@nb.njit(**NJIT_OPTIONS)
 def band_solve_adj(LU: np.ndarray, bw: int, b: np.ndarray) -> None:
     """Solve A^T x = b in place from band_lu factors (A^T = U^T L^T)."""
     N = LU.shape[0]
@@ -158,7 +158,7 @@ def band_solve_adj(LU: np.ndarray, bw: int, b: np.ndarray) -> None:
                     b[i, a] -= l * b[j, a]
 
 
-@nb.njit(**_NJIT)
+@nb.njit(**NJIT_OPTIONS)
 def energy_and_partials(c: np.ndarray, T: np.ndarray, kappa: int, gc: np.ndarray, gT: np.ndarray) -> float:
     """Energy sum_i integral ||p_i^(kappa)||^2; adds dE/dc (explicit) into gc and dE/dT_i at fixed c into gT."""
     s = kappa
@@ -187,7 +187,7 @@ def energy_and_partials(c: np.ndarray, T: np.ndarray, kappa: int, gc: np.ndarray
     return E
 
 
-@nb.njit(**_NJIT)
+@nb.njit(**NJIT_OPTIONS)
 def deriv_at(c: np.ndarray, base: int, D: int, t: float, j: int, a: int) -> float:
     """j-th derivative at t of one axis of the piece whose coefficients start at row `base`."""
     v = 0.0
@@ -196,7 +196,7 @@ def deriv_at(c: np.ndarray, base: int, D: int, t: float, j: int, a: int) -> floa
     return v
 
 
-@nb.njit(**_NJIT)
+@nb.njit(**NJIT_OPTIONS)
 def propagate(
     LU: np.ndarray, c: np.ndarray, T: np.ndarray, kappa: int, gc: np.ndarray, gq: np.ndarray, gT: np.ndarray
 ) -> None:
@@ -232,7 +232,7 @@ def propagate(
     gT[M - 1] -= acc
 
 
-@nb.njit(**_NJIT)
+@nb.njit(**NJIT_OPTIONS)
 def solve_coeffs(start: np.ndarray, goal: np.ndarray, q: np.ndarray, T: np.ndarray, kappa: int):
     """(LU factors, coefficients (N x 3)) of the minimum-control polynomial."""
     A, b = build_system(start, goal, q, T, kappa)
@@ -241,7 +241,7 @@ def solve_coeffs(start: np.ndarray, goal: np.ndarray, q: np.ndarray, T: np.ndarr
     return A, b
 
 
-@nb.njit(**_NJIT)
+@nb.njit(**NJIT_OPTIONS)
 def energy_grad_kernel(start: np.ndarray, goal: np.ndarray, q: np.ndarray, T: np.ndarray, kappa: int):
     """Energy of the MINCO polynomial and its total gradients w.r.t. q (M-1 x 3) and T (M,)."""
     LU, c = solve_coeffs(start, goal, q, T, kappa)

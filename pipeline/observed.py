@@ -19,9 +19,23 @@ sensor position to a return crosses it (OctoMap-style free-space carving, a 3D D
   Occluders outside the box are not seen by the occlusion test; that errs towards observed only for
   rays whose pose is outside the box.
 
+Once per map (`build_observation_grid`, what the tiles stage uses with poses): the same rule on the whole map,
+on the lattice of `resolution`-cells anchored at the map frame's 0, stored in sparse BLOCK^3-cell blocks
+(`ObservationGrid`); a tile's grid is a slice of it, its origin snapped to the lattice (`snap_origin`). Every
+return voxel (the cell mean of the map's returns) shoots its rays, each traced over its whole length against
+every cell holding a return. So the slice equals the per-tile result above (`observed_from_rays` on the
+returns within RAY_WINDOW) wherever that window has every ray that reaches it and every occluder of those
+rays lies in the box (tests/test_observation_grid.py); elsewhere they differ, by construction, in two ways:
+a ray to a return beyond RAY_WINDOW marks the cells it crosses in the slice only, and a ray blocked by a
+return outside the box marks its cells in the per-tile result only. Both keep "observed" meaning "crossed by
+an unblocked ray or holding a return". Float rounding differs between the two frames (map vs tile); a ray
+grazing a cell edge within ~1e-12 m could step differently (none seen on the fixtures).
+
 Without poses (a plain PCD/PLY/XYZ), the fallback rule from the returns alone: the xy columns
 (COLUMN_CELL metres) that hold returns, dilated by one column, are observed from the column's lowest
-return up to the scanned envelope, the highest return within ENVELOPE_RADIUS metres. Space outside the
+return up to the scanned envelope, the highest return within ENVELOPE_RADIUS metres (a disk: the columns
+whose centres lie within ENVELOPE_RADIUS of the column's centre, so a return counts up to half a column
+diagonal beyond it, 5.35 m; never the square window's 7.4 m corners). Space outside the
 scanned footprint (beside a room, beyond a sweep's reach) and above everything scanned is unknown.
 """
 
@@ -34,7 +48,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from pipeline.collision import voxel_downsample
+from allocgen.pipeline.collision import voxel_downsample
 
 END_TOLERANCE = 0.5  # [m] a ray may graze cells holding returns this close to its end (surfaces at shallow incidence)
 RAY_WINDOW = 3.0  # [m] returns this far outside the tile box still shoot rays through it
@@ -327,6 +341,13 @@ def observed_from_rays(returns: np.ndarray, positions: np.ndarray, size: np.ndar
 
 
 
+def envelope_disk(ccell: float) -> np.ndarray:
+    """Footprint of the envelope's neighbourhood: the columns whose centres are within ENVELOPE_RADIUS."""
+    r = int(np.floor(ENVELOPE_RADIUS / ccell + 1e-9))
+    d = np.arange(-r, r + 1) * ccell
+    return (d[:, None] ** 2 + d[None, :] ** 2) <= ENVELOPE_RADIUS ** 2 + 1e-9
+
+
 def observed_from_returns(returns: np.ndarray, size: np.ndarray, resolution: float) -> np.ndarray:
     """(nx,ny,nz) bool observed cells by the no-pose fallback rule (module docstring)."""
     size = np.asarray(size, float)
@@ -353,8 +374,8 @@ def observed_from_returns(returns: np.ndarray, size: np.ndarray, resolution: flo
     # dilate the footprint by one column; a filled-in column starts at its neighbours' lowest return
     foot = ndimage.binary_dilation(has, structure=np.ones((3, 3), bool))
     zmin_f = np.where(has, zmin, ndimage.minimum_filter(np.where(has, zmin, np.inf), size=3, mode="constant", cval=np.inf))
-    r = int(np.ceil(ENVELOPE_RADIUS / ccell))
-    top = ndimage.maximum_filter(np.where(has, zmax, -np.inf), size=2 * r + 1, mode="constant", cval=-np.inf)
+    top = ndimage.maximum_filter(np.where(has, zmax, -np.inf), footprint=envelope_disk(ccell), mode="constant",
+                                 cval=-np.inf)
     # column of each fine cell, and the z of each fine cell centre
     ci = np.minimum((np.arange(shape[0]) + 0.5) * resolution // ccell, cshape[0] - 1).astype(int)
     cj = np.minimum((np.arange(shape[1]) + 0.5) * resolution // ccell, cshape[1] - 1).astype(int)
@@ -366,3 +387,275 @@ def observed_from_returns(returns: np.ndarray, size: np.ndarray, resolution: flo
     idx, ok = cell_indices(returns, lo, resolution, shape)
     obs[tuple(idx[ok].T)] = True
     return obs
+
+
+# ---- observed space once per map ------------------------------------------------------------------------------
+BLOCK = 16  # cells per block edge of the per-map grid: a block is 16^3 cells, 64 words of 64 bits
+_WORDS = BLOCK**3 // 64
+MAX_TABLE_BLOCKS = 1 << 28  # blocks of a stored grid's table (1 GiB of int32), a claim beyond this is refused
+SLAB_CELLS = 256  # x-width [cells] of the slabs the map's returns are turned into rays in (bounds the temporaries)
+
+
+@dataclass
+class ObservationGrid:
+    """Observed cells of a whole map on the lattice of `resolution`-cells anchored at the map frame's 0
+    (cell (i,j,k) = [i,i+1) x [j,j+1) x [k,k+1) times `resolution`), stored sparsely: a dense table of
+    BLOCK^3-cell blocks over the map's box, each observed block one row of 64 uint64 words (bit
+    (li*BLOCK + lj)*BLOCK + lk). Unstored blocks and everything outside the box are unknown."""
+
+    resolution: float
+    base: np.ndarray  # (3,) int64: global cell index of the first cell of block (0,0,0)
+    table: np.ndarray  # (nbx,nby,nbz) int32: row of each block in `bits`, -1: nothing observed in it
+    bits: np.ndarray  # (S, 64) uint64
+
+    def window(self, corner: np.ndarray, shape) -> np.ndarray:
+        """(shape) bool observed cells of the box of `shape` cells whose first cell has global index `corner`."""
+        out = np.zeros(tuple(int(s) for s in shape), np.bool_)
+        _window(self.table, self.bits, np.asarray(corner, np.int64) - self.base, out)
+        return out
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.table.nbytes + self.bits.nbytes)
+
+    ARRAYS = {"resolution": "<f8", "base": "<i8", "dims": "<i8", "blocks": "<i4", "bits": "<u8"}  # stored form
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The stored form (`ARRAYS`): the table as the block coordinates of each row of `bits`."""
+        rows = self.table.ravel()
+        order = np.nonzero(rows >= 0)[0]
+        blocks = np.zeros((len(self.bits), 3), np.int32)
+        blocks[rows[order]] = np.stack(np.unravel_index(order, self.table.shape), axis=1)
+        return {"resolution": np.array([self.resolution]), "base": self.base.astype(np.int64),
+                "dims": np.array(self.table.shape, np.int64), "blocks": blocks, "bits": self.bits}
+
+    @classmethod
+    def from_arrays(cls, a: dict[str, np.ndarray]) -> ObservationGrid:
+        """The grid of `to_arrays`' arrays; ValueError when they do not describe one (sizes are claims)."""
+        res, base, dims, blocks, bits = a["resolution"], a["base"], a["dims"], a["blocks"], a["bits"]
+        if res.shape != (1,) or not np.isfinite(res[0]) or res[0] <= 0 or base.shape != (3,) or dims.shape != (3,):
+            raise ValueError("bad resolution, base or dims")
+        if np.any(dims < 1) or float(np.prod(dims.astype(np.float64))) > MAX_TABLE_BLOCKS:
+            raise ValueError(f"block table {dims.tolist()} out of bounds")
+        if blocks.ndim != 2 or blocks.shape[1] != 3 or bits.shape != (len(blocks), _WORDS):
+            raise ValueError("blocks and bits disagree")
+        if len(blocks) and (np.any(blocks < 0) or np.any(blocks >= dims)):
+            raise ValueError("a block lies outside the table")
+        table = np.full(tuple(int(v) for v in dims), -1, np.int32)
+        table[tuple(blocks.T)] = np.arange(len(blocks), dtype=np.int32)
+        if len(blocks) and not np.array_equal(table[tuple(blocks.T)], np.arange(len(blocks))):
+            raise ValueError("a block is stored twice")
+        return cls(float(res[0]), base.astype(np.int64), table, np.ascontiguousarray(bits, np.uint64))
+
+
+@nb.njit(cache=True, nogil=True)
+def _window(table, bits, c0, out):  # pragma: no cover - compiled
+    nbx, nby, nbz = table.shape
+    nx, ny, nz = out.shape
+    for i in range(nx):
+        gi = c0[0] + i
+        if gi < 0 or gi >= nbx * BLOCK:
+            continue
+        for j in range(ny):
+            gj = c0[1] + j
+            if gj < 0 or gj >= nby * BLOCK:
+                continue
+            for k in range(nz):
+                gk = c0[2] + k
+                if gk < 0 or gk >= nbz * BLOCK:
+                    continue
+                s = table[gi // BLOCK, gj // BLOCK, gk // BLOCK]
+                if s < 0:
+                    continue
+                b = ((gi % BLOCK) * BLOCK + gj % BLOCK) * BLOCK + gk % BLOCK
+                if (bits[s, b >> 6] >> np.uint64(b & 63)) & np.uint64(1):
+                    out[i, j, k] = True
+
+
+@nb.njit(cache=True, nogil=True)
+def _mark_points(points, res, base, table, occ, n_slots, p0):  # pragma: no cover - compiled
+    """Set the occupied bit of the cell of points[p0:], allocating block rows; returns (next point, rows used):
+    next point < len(points) when the rows ran out (the caller grows them and calls again)."""
+    cap = occ.shape[0]
+    for p in range(p0, points.shape[0]):
+        gi = np.int64(np.floor(np.float64(points[p, 0]) / res)) - base[0]
+        gj = np.int64(np.floor(np.float64(points[p, 1]) / res)) - base[1]
+        gk = np.int64(np.floor(np.float64(points[p, 2]) / res)) - base[2]
+        bi, bj, bk = gi // BLOCK, gj // BLOCK, gk // BLOCK
+        s = table[bi, bj, bk]
+        if s < 0:
+            if n_slots >= cap:
+                return p, n_slots
+            s = n_slots
+            table[bi, bj, bk] = s
+            n_slots += 1
+        b = ((gi % BLOCK) * BLOCK + gj % BLOCK) * BLOCK + gk % BLOCK
+        occ[s, b >> 6] |= np.uint64(1) << np.uint64(b & 63)
+    return points.shape[0], n_slots
+
+
+@nb.njit(cache=True, nogil=True)
+def _cast_map(origins, ends, res, lo, table, occ, seen, n_slots, end_tol, buf, r0):  # pragma: no cover - compiled
+    """`_cast` on the whole map: every ray from t = 0 to its end, blocked by any cell holding a return entered
+    before END_TOLERANCE of its end; the cells of unblocked rays are set in `seen` (rows allocated on demand).
+    Returns (next ray, rows used, unblocked rays): next ray < len(origins) when the rows ran out."""
+    nbx, nby, nbz = table.shape
+    nx, ny, nz = nbx * BLOCK, nby * BLOCK, nbz * BLOCK
+    cap = occ.shape[0]
+    lo0, lo1, lo2 = lo[0], lo[1], lo[2]
+    hi0 = lo0 + nx * res
+    hi1 = lo1 + ny * res
+    hi2 = lo2 + nz * res
+    nbuf = buf.shape[0] // 3
+    n_valid = 0
+    for r in range(r0, origins.shape[0]):
+        o0, o1, o2 = origins[r, 0], origins[r, 1], origins[r, 2]
+        d0, d1, d2 = ends[r, 0] - o0, ends[r, 1] - o1, ends[r, 2] - o2
+        length = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        if length <= 0.0:
+            continue
+        t0, t1 = _clip(o0, d0, lo0, hi0, 0.0, 1.0)
+        t0, t1 = _clip(o1, d1, lo1, hi1, t0, t1)
+        t0, t1 = _clip(o2, d2, lo2, hi2, t0, t1)
+        if t0 > t1:
+            continue
+        tm = (t0 + t1) * 0.5 if t1 - t0 < 1e-12 else t0
+        i, si, tmax0, td0 = _start(o0, d0, tm, lo0, res, nx)
+        j, sj, tmax1, td1 = _start(o1, d1, tm, lo1, res, ny)
+        k, sk, tmax2, td2 = _start(o2, d2, tm, lo2, res, nz)
+        t_ok = 1.0 - end_tol / length
+        n = 0
+        t_enter = t0
+        blocked = False
+        while True:
+            s = table[i // BLOCK, j // BLOCK, k // BLOCK]
+            if s >= 0 and t_enter < t_ok:
+                b = ((i % BLOCK) * BLOCK + j % BLOCK) * BLOCK + k % BLOCK
+                if (occ[s, b >> 6] >> np.uint64(b & 63)) & np.uint64(1):
+                    blocked = True
+                    break
+            buf[3 * n] = i
+            buf[3 * n + 1] = j
+            buf[3 * n + 2] = k
+            n += 1
+            a = (2 if tmax2 < tmax1 else 1) if tmax1 < tmax0 else (2 if tmax2 < tmax0 else 0)
+            if a == 0:
+                if tmax0 > t1 or n >= nbuf:
+                    break
+                t_enter = tmax0
+                i += si
+                if i < 0 or i >= nx:
+                    break
+                tmax0 += td0
+            elif a == 1:
+                if tmax1 > t1 or n >= nbuf:
+                    break
+                t_enter = tmax1
+                j += sj
+                if j < 0 or j >= ny:
+                    break
+                tmax1 += td1
+            else:
+                if tmax2 > t1 or n >= nbuf:
+                    break
+                t_enter = tmax2
+                k += sk
+                if k < 0 or k >= nz:
+                    break
+                tmax2 += td2
+        if blocked:
+            continue
+        for m in range(n):
+            ci, cj, ck = buf[3 * m], buf[3 * m + 1], buf[3 * m + 2]
+            s = table[ci // BLOCK, cj // BLOCK, ck // BLOCK]
+            if s < 0:
+                if n_slots >= cap:
+                    return r, n_slots, n_valid  # this ray again, with more rows (marking twice changes nothing)
+                s = n_slots
+                table[ci // BLOCK, cj // BLOCK, ck // BLOCK] = s
+                n_slots += 1
+            b = ((ci % BLOCK) * BLOCK + cj % BLOCK) * BLOCK + ck % BLOCK
+            seen[s, b >> 6] |= np.uint64(1) << np.uint64(b & 63)
+        n_valid += 1
+    return origins.shape[0], n_slots, n_valid
+
+
+def _grown(a: np.ndarray) -> np.ndarray:
+    out = np.zeros((max(2 * a.shape[0], 64), _WORDS), np.uint64)
+    out[: a.shape[0]] = a
+    return out
+
+
+def build_observation_grid(points: np.ndarray, positions: np.ndarray, resolution: float, opts: RayOptions,
+                           slabs=None) -> ObservationGrid:
+    """The observed cells of a whole map (module docstring, "Once per map"): points (P,3) are the map's
+    returns (re-centred map frame), positions (T,3) its thinned sensor positions in the same frame.
+    `slabs(i0, i1)`, when given, returns the points whose cell x index is in [i0, i1) in the map's stored order
+    (a CropIndex's window), else they are selected from `points`."""
+    res = float(resolution)
+    pts = np.asarray(points).reshape(-1, 3)
+    positions = np.ascontiguousarray(positions, np.float64).reshape(-1, 3)
+    both_lo = pts.min(axis=0).astype(np.float64) if len(pts) else np.zeros(3)
+    both_hi = pts.max(axis=0).astype(np.float64) if len(pts) else np.zeros(3)
+    if len(positions):
+        both_lo, both_hi = np.minimum(both_lo, positions.min(axis=0)), np.maximum(both_hi, positions.max(axis=0))
+    c_lo = np.floor(both_lo / res).astype(np.int64) - 1
+    c_hi = np.floor(both_hi / res).astype(np.int64) + 1
+    base = (c_lo // BLOCK) * BLOCK
+    nblocks = (c_hi - base) // BLOCK + 1
+    table = np.full(tuple(int(v) for v in nblocks), -1, np.int32)
+    occ = np.zeros((max(64, len(pts) // 256), _WORDS), np.uint64)
+    n_slots, p = 0, 0
+    while True:
+        p, n_slots = _mark_points(pts, res, base, table, occ, n_slots, p)
+        if p >= len(pts):
+            break
+        occ = _grown(occ)
+    seen = np.zeros_like(occ)
+    if len(pts) and len(positions):
+        lo = base.astype(np.float64) * res
+        k = max(1, min(opts.rays_per_return, len(positions)))
+        tree = cKDTree(positions) if len(positions) > MAX_BRUTE_POSITIONS else None
+        buf = np.empty(3 * (int(sum(table.shape)) * BLOCK + 8), np.int64)
+        i_lo, i_hi = int(np.floor(both_lo[0] / res)), int(np.floor(both_hi[0] / res)) + 1
+        for i0 in range(i_lo, i_hi, SLAB_CELLS):
+            i1 = i0 + SLAB_CELLS
+            slab = slabs(i0, i1) if slabs is not None else pts
+            slab = np.asarray(slab, np.float64).reshape(-1, 3)
+            ix = np.floor(slab[:, 0] / res)
+            slab = slab[(ix >= i0) & (ix < i1)]
+            if len(slab) == 0:
+                continue
+            ends = voxel_downsample(slab, res, np.zeros(3))
+            which = nearest_positions(ends, positions, k, opts.max_range, tree)
+            ray_origin, ray_end = _rays(ends, positions, which)
+            r = 0
+            while r < len(ray_origin):
+                if seen.shape[0] < occ.shape[0]:
+                    seen = _grown_to(seen, occ.shape[0])
+                r, n_slots, _ = _cast_map(ray_origin, ray_end, res, lo, table, occ, seen, n_slots, END_TOLERANCE, buf, r)
+                if r < len(ray_origin):
+                    occ, seen = _grown(occ), _grown(seen)
+    if seen.shape[0] < occ.shape[0]:
+        seen = _grown_to(seen, occ.shape[0])
+    bits = occ[:n_slots] | seen[:n_slots]
+    return ObservationGrid(res, base, table, np.ascontiguousarray(bits))
+
+
+def _grown_to(a: np.ndarray, rows: int) -> np.ndarray:
+    out = np.zeros((rows, _WORDS), np.uint64)
+    out[: a.shape[0]] = a
+    return out
+
+
+def tile_corner(origin: np.ndarray, size: np.ndarray, resolution: float) -> np.ndarray:
+    """(3,) int64 global cell index of the first cell of the tile grid centred at `origin` (map frame), for an
+    origin on the lattice (`snap_origin`)."""
+    lo = -grid_shape(size, resolution) * resolution / 2.0
+    return np.round((np.asarray(origin, np.float64) + lo) / resolution).astype(np.int64)
+
+
+def snap_origin(origin: np.ndarray, size: np.ndarray, resolution: float) -> np.ndarray:
+    """The tile origin nearest to `origin` whose grid's cells are cells of the map's lattice (anchored at 0)."""
+    lo = -grid_shape(size, resolution) * resolution / 2.0
+    return tile_corner(origin, size, resolution) * resolution - lo

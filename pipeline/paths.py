@@ -15,10 +15,10 @@ import weakref
 import numba as nb
 import numpy as np
 
-from pipeline.collision import CollisionModel
-from pipeline.config import PathConfig
-from pipeline.records import Query
-from pipeline.rng import seed32
+from allocgen.pipeline.collision import CollisionModel
+from allocgen.pipeline.config import PathConfig
+from allocgen.pipeline.records import Query
+from allocgen.pipeline.rng import seed32
 
 _PLANNERS = ("InformedRRTstar", "RRTstar")
 _OMPL_LOCK = threading.Lock()
@@ -374,6 +374,6 @@ def _solve_locked(cfg, model, start, goal, seed, step, counter, custom_motion, o
     counter.iterations = iterations
     counter.first_solution = first
     if not pdef.hasExactSolution():
-        return "no_path"
+        return f"no_path: no exact solution in {min(iterations, budget)} planner iterations (path.max_iterations {budget})"
     sol = pdef.getSolutionPath()
     return np.array([[sol.getState(i)[a] for a in range(3)] for i in range(sol.getStateCount())], dtype=float)

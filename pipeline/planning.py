@@ -11,16 +11,17 @@ import json
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
-from pipeline.config import Workflow
-from pipeline.keys import plan_change, shard_keys
-from pipeline.shardwork import ShardSpec, plan_shards
-from pipeline.sources import source_content_hash
-from pipeline.workflow import workflow_to_dict
-from storage.atomic import sha256_file
-from storage.manifest import Manifest
-from storage.paths import shard_path
+from allocgen.pipeline.config import Workflow
+from allocgen.pipeline.keys import plan_change, shard_keys
+from allocgen.pipeline.shardwork import ShardSpec, plan_shards
+from allocgen.pipeline.sources import SourceError, precheck_source, source_content_hash
+from allocgen.pipeline.workflow import workflow_to_dict
+from allocgen.storage.atomic import sha256_file
+from allocgen.storage.manifest import Manifest
+from allocgen.storage.paths import shard_path
+from allocgen.storage.validate import shard_open_problem
 
 ACTIONS = ("up_to_date", "build", "relabel", "rewrite", "remove")
 UNREADABLE = "source unreadable"
@@ -40,17 +41,54 @@ class ShardPlan:
     source_hash: str = ""  # content hash of the source file(s) at plan time
     dest: str | None = None  # where the worker writes the new file, relative to the dataset folder
     source_error: str | None = None  # why the source cannot be read (action build, reason "source unreadable")
+    old_sha256: str = ""  # the listed file's checksum (a worker fetching it from a bucket checks it)
 
 
-def _intact(path: Path, sha256: str | None) -> bool:
+def _intact(path: Path, sha256: str | None, rel: str) -> bool:
+    """The stored file is what the manifest lists (sha256) and passes the checked open a relabel or rewrite reads it
+    through (a FIFO, links or virtual data are damage: the shard is rebuilt from its source, never read)."""
     try:
-        return bool(sha256) and sha256_file(path) == sha256
+        return bool(sha256) and sha256_file(path) == sha256 and shard_open_problem(path, rel) is None
     except OSError:
         return False
 
 
-def plan_build(wf: Workflow, folder: Path) -> list[ShardPlan]:
-    """Compare every shard the workflow asks for with the manifest, without computing anything."""
+DAMAGED = "stored file damaged"
+
+
+def stored_damage(path: Path, entry: dict[str, Any], verify: bool = False) -> str | None:
+    """Why the stored file no longer matches its manifest entry (None if it does). Cheap first: its size, then
+    its mtime against the one recorded when it landed; the sha256 is read only when the mtime differs (or is not
+    recorded) or with `verify`, so an untouched dataset plans without reading its shards."""
+    try:
+        st = path.stat()
+    except OSError as exc:
+        return f"{DAMAGED} (cannot stat it: {exc.strerror})"
+    if "bytes" in entry and st.st_size != entry["bytes"]:
+        return f"{DAMAGED} (its size differs from the manifest's: {st.st_size} != {entry['bytes']} bytes)"
+    if (verify or st.st_mtime_ns != entry.get("mtime_ns")) and not _intact(path, entry.get("sha256"), entry["path"]):
+        return f"{DAMAGED} (its sha256 differs from the manifest's, or it is not a sound shard)"
+    return None
+
+
+class DatasetTarget(Protocol):
+    """A dataset that is not a local folder (pipeline.remote.RemoteDataset): its manifest in a local mirror folder
+    and its shard objects asked about by key."""
+
+    mirror: Path
+
+    def exists(self, rel: str) -> bool: ...
+
+    def intact(self, rel: str, sha256: str | None, size: int | None) -> bool: ...
+
+
+def plan_build(wf: Workflow, folder: Path | DatasetTarget, verify: bool = False) -> list[ShardPlan]:
+    """Compare every shard the workflow asks for with the manifest, without computing anything (a stored file
+    that changed since it landed is rebuilt: `stored_damage`; `verify` reads every checksum)."""
+    target = None if isinstance(folder, Path) else folder
+    if target is not None:
+        folder = target.mirror
+    assert isinstance(folder, Path)
     manifest = Manifest.load(folder) if (folder / "manifest.json").exists() else Manifest(name=wf.name)
     listed = {s["id"]: s for s in manifest.shards}
     failed = {f.get("source") for f in manifest.failed}
@@ -61,6 +99,10 @@ def plan_build(wf: Workflow, folder: Path) -> list[ShardPlan]:
         if src.name not in hashes:
             try:
                 hashes[src.name] = source_content_hash(src, wf.base_dir)
+                # refusals that need no cluster: a map smaller than the tile, known from its files' bounds
+                refusal = precheck_source(src, wf.base_dir, (wf.tile.size[0], wf.tile.size[1]))
+                if refusal is not None:
+                    hashes[src.name] = SourceError(refusal)
             except Exception as exc:  # noqa: BLE001 - a missing source is planned as a failure, not a crash
                 hashes[src.name] = exc
         h = hashes[src.name]
@@ -73,14 +115,21 @@ def plan_build(wf: Workflow, folder: Path) -> list[ShardPlan]:
             why = "its source failed before" if src.name in failed else "missing"
             plans.append(ShardPlan(spec.shard_id, "build", why, spec, keys, source_hash=h))
             continue
-        if not shard_path(folder, old["path"]).exists():
+        if not (target.exists(old["path"]) if target else shard_path(folder, old["path"]).exists()):
             plans.append(ShardPlan(spec.shard_id, "build", "listed file missing", spec, keys, source_hash=h))
             continue
         action, why = plan_change(old.get("keys", {}), keys)
-        if action in ("relabel", "rewrite") and not _intact(shard_path(folder, old["path"]), old.get("sha256")):
-            # relabel and rewrite copy the stored file's data: a damaged file is rebuilt, never laundered
-            action, why = "build", "stored file damaged (its sha256 differs from the manifest's)"
-        plans.append(ShardPlan(spec.shard_id, action, why, spec, keys, old_path=old["path"], source_hash=h))
+        # relabel and rewrite copy the stored file's data: a damaged file is rebuilt, never laundered (always
+        # checked by its sha256); an up-to-date one is checked cheaply unless `verify`
+        if target is not None:
+            damage = None if action not in ("relabel", "rewrite") or target.intact(
+                old["path"], old.get("sha256"), old.get("bytes")) else f"{DAMAGED} (its sha256 differs from the manifest's)"
+        else:
+            damage = stored_damage(shard_path(folder, old["path"]), old, verify=verify or action in ("relabel", "rewrite"))
+        if damage is not None and action != "build":
+            action, why = "build", damage
+        plans.append(ShardPlan(spec.shard_id, action, why, spec, keys, old_path=old["path"], source_hash=h,
+                               old_sha256=str(old.get("sha256", ""))))
     wanted = {p.shard_id for p in plans}
     for shard_id, entry in listed.items():
         if shard_id not in wanted:

@@ -181,7 +181,7 @@ def chebyshev_center_fast(h: np.ndarray, x0: np.ndarray | None = None, gap: floa
 
 
 @numba.njit(cache=True)
-def _analytic_center(a: np.ndarray, b: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+def analytic_center_kernel(a: np.ndarray, b: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
     """argmin -sum log(b - a x) by damped Newton from the strictly feasible x0; also the Hessian
     sum a a^T / s^2 there, whose ellipsoid (x-c)^T H (x-c) <= 1 (Dikin) is inscribed in the polytope."""
     m = a.shape[0]
@@ -225,7 +225,7 @@ def _analytic_center(a: np.ndarray, b: np.ndarray, x0: np.ndarray) -> tuple[np.n
 def analytic_center(h: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     """Analytic centre c and Dikin matrix H ((x-c)^T H (x-c) <= 1 is inside the polytope); None if x0 is not strictly inside."""
     h = np.ascontiguousarray(h, dtype=np.float64)
-    c, hess, ok = _analytic_center(h[:, :3].copy(), h[:, 3].copy(), np.asarray(x0, dtype=np.float64))
+    c, hess, ok = analytic_center_kernel(h[:, :3].copy(), h[:, 3].copy(), np.asarray(x0, dtype=np.float64))
     return (c, hess) if ok else None
 
 
@@ -531,7 +531,8 @@ def _clip_box(h: np.ndarray, lo: np.ndarray, hi: np.ndarray, tol: float) -> tupl
 
 
 @numba.njit(cache=True)
-def _clip_prune(h: np.ndarray, lo: np.ndarray, hi: np.ndarray, tol: float, with_vertices: bool) -> tuple[np.ndarray, np.ndarray, bool]:
+def clip_prune_kernel(h: np.ndarray, lo: np.ndarray, hi: np.ndarray, tol: float,
+                      with_vertices: bool) -> tuple[np.ndarray, np.ndarray, bool]:
     """`clip_prune` in one compiled call: (kept row indices, vertices of the pruned polytope or (0, 3), ok)."""
     kept, _, ok = _clip_box(h, lo, hi, tol)
     if not ok or not with_vertices:
@@ -555,7 +556,7 @@ def clip_prune(h: np.ndarray, lo: np.ndarray, hi: np.ndarray, tol: float = CLIP_
     polytope with interior inside the box.
     """
     h = np.ascontiguousarray(h, dtype=np.float64)
-    kept, verts, ok = _clip_prune(h, np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64), tol, True)
+    kept, verts, ok = clip_prune_kernel(h, np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64), tol, True)
     if not ok:
         raise ValueError("the rows do not bound a polytope with interior inside the box")
     return h[kept], verts

@@ -6,13 +6,14 @@ import sys
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
 
-from pipeline.planning import ShardPlan
-from pipeline.stages import STAGES
-from pipeline.worker import ShardOutcome, ShardProgress
+from allocgen.pipeline.planning import ShardPlan
+from allocgen.pipeline.stages import STAGES
+from allocgen.pipeline.worker import ShardOutcome, ShardProgress
 
 
 @dataclass
@@ -22,6 +23,13 @@ class SourceTally:
     samples: int = 0
     rejects: Counter = field(default_factory=Counter)
     examples: dict[str, str] = field(default_factory=dict)
+    example_shard: dict[str, str] = field(default_factory=dict)  # code -> the shard its example is from (the first by id)
+
+    def add_examples(self, shard_id: str, examples: dict[str, str]) -> None:
+        """Keep, per code, the example of the first shard by id: the same whatever order shards finish in."""
+        for key, detail in examples.items():
+            if key not in self.examples or shard_id < self.example_shard[key]:
+                self.examples[key], self.example_shard[key] = detail, shard_id
 
 
 @dataclass
@@ -36,6 +44,7 @@ class BuildSummary:
     failed: list[ShardOutcome] = field(default_factory=list)
     warnings: dict[str, dict[str, None]] = field(default_factory=dict)  # source -> warnings, once each, in order
     by_source: dict[str, SourceTally] = field(default_factory=dict)
+    examples: SourceTally = field(default_factory=SourceTally)  # one example per code over all sources
 
     def add(self, outcome: ShardOutcome) -> bool:
         """Count one shard's outcome; True if it is the first failure of its source with this error."""
@@ -53,7 +62,8 @@ class BuildSummary:
         self.environments.update(outcome.environments)
         per.samples += outcome.n_samples
         per.rejects.update(outcome.rejects)
-        per.examples.update(outcome.reject_examples)
+        per.add_examples(outcome.shard_id, outcome.reject_examples)
+        self.examples.add_examples(outcome.shard_id, outcome.reject_examples)
         return False
 
 
@@ -76,7 +86,7 @@ class Progress:
     rate, ETA and rejects so far."""
 
     def __init__(self, tasks: dict[str, ShardPlan], per_tile: int, until: str, stream: TextIO | None = None,
-                 quiet: bool = False):
+                 quiet: bool = False, clock: Callable[[], float] = time.monotonic):
         self.stream = stream or sys.stderr  # looked up per build: a default bound at import outlives a replaced stderr
         self.quiet, self.until, self.tty = quiet, until, self.stream.isatty()
         # the Dask key of each shard's task -> the queries it will try
@@ -87,8 +97,10 @@ class Progress:
         self.running: dict[str, ShardProgress] = {}  # task key -> latest progress of a shard still running
         self.finished: set[str] = set()  # a shard's last event may arrive after its outcome: it is not running
         self.lock = threading.Lock()  # events arrive on the Dask client's thread, outcomes on the main thread
-        self.t0 = time.monotonic()
+        self.clock = clock
+        self.t0 = clock()
         self.last = 0.0
+        self.first: tuple[float, int] | None = None  # (time, queries) of the first work reported: the ETA's origin
 
     def on_event(self, event: tuple[float, dict]) -> None:
         """A running shard's progress event (Dask `subscribe_topic` handler); other builds' shards are ignored."""
@@ -115,7 +127,7 @@ class Progress:
             self._show(final=self.done == self.total)
 
     def _show(self, final: bool) -> None:
-        now = time.monotonic()
+        now = self.clock()
         if self.quiet or not (final or now - self.last >= (0.5 if self.tty else 10.0)):
             return
         self.last = now
@@ -125,15 +137,32 @@ class Progress:
         elapsed = now - self.t0
         rate = (samples if self.until == "labels" else queries) / elapsed if elapsed > 0 else 0.0
         unit = "samples/s" if self.until == "labels" else "queries/s"
-        eta = elapsed / queries * (self.total_queries - queries) if queries else float("nan")
+        if self.first is None and queries:
+            self.first = (now, queries)
+        eta = eta_seconds(now, queries, self.total_queries, self.first)
         rej = " ".join(f"{s}={rejects[s]}" for s in STAGES if rejects[s])
         line = (f"shards {self.done}/{self.total}  queries {queries}/{self.total_queries}  samples {samples}  "
-                f"{rate:.1f} {unit}  ETA {'?' if eta != eta else f'{eta:.0f}s'}  rejects: {rej or 'none'}")
+                f"{rate:.1f} {unit}  ETA {'?' if eta is None else f'{eta:.0f}s'}  rejects: {rej or 'none'}")
         if self.tty:
             self.stream.write("\r" + line.ljust(110) + ("\n" if final else ""))
         else:
             self.stream.write(line + "\n")
         self.stream.flush()
+
+
+ETA_MIN_FRACTION = 0.05  # of the queries done since the first report, before an ETA is shown
+ETA_MIN_SECONDS = 5.0  # of work measured since the first report
+
+
+def eta_seconds(now: float, queries: int, total: int, first: tuple[float, int] | None) -> float | None:
+    """Seconds left at the rate measured since the first reported work (the cluster's start-up and the first
+    query's compile/load are not work to extrapolate), or None until enough is done to estimate it."""
+    if first is None or queries >= total:
+        return 0.0 if queries >= total else None
+    t1, q1 = first
+    if now - t1 < ETA_MIN_SECONDS or queries - q1 < max(1, ETA_MIN_FRACTION * total):
+        return None
+    return (now - t1) / (queries - q1) * (total - queries)
 
 
 def summary_lines(summary: BuildSummary, folder: Path, seconds: float, until: str) -> list[str]:
@@ -148,7 +177,8 @@ def summary_lines(summary: BuildSummary, folder: Path, seconds: float, until: st
     if summary.rejects:
         lines.append("  rejects by stage and reason:")
         for key, n in sorted(summary.rejects.items()):
-            lines.append(f"    {key:<40} {n}")
+            example = summary.examples.examples.get(key)
+            lines.append(f"    {key:<40} {n}" + (f"  (e.g. {example[:200]})" if example else ""))
     if summary.environments:
         lines.append("  tiles by environment: " + ", ".join(f"{k}={v}" for k, v in sorted(summary.environments.items())))
     for source, warnings in summary.warnings.items():

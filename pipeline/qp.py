@@ -22,7 +22,8 @@ Formulation (exact reformulations of the same problem, chosen for conditioning):
   budget from where it stopped. Its C solver is set up directly from the arrays (`_osqp_setup`), with the data
   and settings osqp.OSQP.setup would pass, without that interface's scipy.sparse round trips.
 - Code: `formulate` (rows and energy on the joint states), `solve` (constraint generation around OSQP),
-  `recover` (physical coefficients, effort, the direct check); `fixed_time_qp` runs the three.
+  `recover` (physical coefficients, effort, the direct check); `fixed_time_qp` runs the three. `solve_active_set`
+  finds the same optimum with DAQP's dual active-set method on every row (the benchmark's scorer: many small problems).
 
 Feasible means the solver succeeded and the solution passes a direct check of every constraint at the samples
 (continuity and boundary included) on its unscaled coefficients within tolerance ("solved inaccurate" counts
@@ -39,7 +40,7 @@ import numba as nb
 import numpy as np
 import osqp
 
-from pipeline.minco import _NJIT, falling
+from allocgen.pipeline.minco import NJIT_OPTIONS, falling
 
 CHECK_TOL = 1e-3  # absolute for positions [m], relative for limits and equalities
 MARGIN_INIT = 0.05  # rows with slack below this (m, or fraction of the limit) start in OSQP's row set
@@ -101,7 +102,7 @@ def _hermite(s: int, n_res: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np
     return Hinv, W, U, Qhat
 
 
-@nb.njit(**_NJIT)
+@nb.njit(**NJIT_OPTIONS)
 def _upper_inv(R: np.ndarray) -> np.ndarray:
     """Inverse of an upper-triangular matrix by back substitution (small n; avoids threaded LAPACK calls)."""
     n = R.shape[0]
@@ -121,7 +122,7 @@ def _joint_states(coeffs: np.ndarray, dt: np.ndarray, s: int) -> np.ndarray:
     return _joint_states_kernel(np.ascontiguousarray(coeffs, dtype=np.float64), np.ascontiguousarray(dt), s)
 
 
-@nb.njit(**_NJIT)
+@nb.njit(**NJIT_OPTIONS)
 def _joint_states_kernel(coeffs: np.ndarray, dt: np.ndarray, s: int) -> np.ndarray:
     M = dt.shape[0]
     out = np.empty((M - 1, 3, s))
@@ -253,7 +254,7 @@ def _dense_to_csc(A: np.ndarray) -> _CSC:
     return _CSC(A.shape, len(data), data, indices.astype(_ITYPE), indptr.astype(_ITYPE))
 
 
-@nb.njit(**_NJIT)
+@nb.njit(**NJIT_OPTIONS)
 def _dense_to_csc_kernel(A: np.ndarray):
     m, n = A.shape
     nnz = 0
@@ -368,6 +369,67 @@ def solve(fm: Formulation, warm: np.ndarray | None, settings: OSQPSettings) -> S
     return Solution(x, status, iters, n_rows)
 
 
+# DAQP's exit flags (daqp.solve) as the statuses OSQP uses for the same outcome, so reasons read alike
+_DAQP_STATUS = {1: "solved", 2: "solved", -1: "primal infeasible", -2: "daqp cycling", -3: "dual infeasible",
+                -4: "maximum iterations reached", -5: "daqp nonconvex", -6: "daqp overdetermined initial active set"}
+
+
+def solve_active_set(fm: Formulation, iter_limit: int = 10000) -> Solution | QPResult:
+    """The optimum of the same problem as `solve`, by DAQP's dual active-set method (exact on its active set, no
+    ADMM tail), inside the same constraint generation: the rows the unconstrained optimum violates or nearly
+    touches first, then every row a round's solution violates (or comes within MARGIN_ADD of), until none does;
+    an infeasible subset means an infeasible problem. A QPResult when it fails. For many small problems (the
+    benchmark's scorer): the demo's corridors solve several times faster than through OSQP, with the same
+    feasibility and effort to 2e-7."""
+    import daqp  # here: only the scorer uses it
+
+    s = fm.pb.kappa
+    nv, na = fm.nv, len(fm.lo)
+    if nv == 0:
+        return Solution(np.zeros(0), "solved", 0, 0)
+    Q, R = np.linalg.qr(fm.G)
+    Rinv = _upper_inv(np.ascontiguousarray(R))
+    if not np.all(np.isfinite(Rinv)):
+        return QPResult(False, float("nan"), "singular_energy", None, rows_total=na)
+    x0 = -Rinv @ (Q.T @ fm.g0)
+    s0 = fm.slack(x0)
+    free = ~fm.const_rows
+    if np.all(s0[free] >= -1e-9):  # the unconstrained optimum satisfies every row (to roundoff)
+        return Solution(x0, "solved", 0, 0)
+    act = (s0 < MARGIN_INIT) & free
+    big = 1e30  # DAQP's "no bound"
+    x, iters, n_rows = x0, 0, 0
+    sigma = 0.0
+    for _round in range(MAX_ROUNDS):
+        idx = np.nonzero(act)[0]
+        Az = _rows_times(fm.blk, fm.piece, idx, Rinv, s)
+        nrm = np.linalg.norm(Az, axis=1)
+        off = _rows_times(fm.blk, fm.piece, idx, np.ascontiguousarray(x0[:, None]), s)[:, 0]
+        lo = (fm.lo[idx] - off) / nrm
+        hi = (fm.hi[idx] - off) / nrm
+        if sigma == 0.0:
+            # z = sigma w with sigma the farthest row z = 0 violates (a lower bound on |z*|), so the solution is of
+            # order 1 in w and DAQP's absolute tolerances stay small against it: long durations make |z*| tiny
+            dist = np.concatenate([lo[lo > 0], -hi[hi < 0]])
+            sigma = float(dist.max()) if len(dist) and np.isfinite(dist.max()) and dist.max() > 0 else 1.0
+        lo = np.maximum(lo / sigma, -big)
+        hi = np.minimum(hi / sigma, big)
+        w, _, flag, info = daqp.solve(np.eye(nv), np.zeros(nv), np.ascontiguousarray(Az / nrm[:, None]), hi, lo,
+                                      iter_limit=int(iter_limit))
+        z = sigma * np.asarray(w, dtype=np.float64)
+        iters += int(info.get("iterations", 0)) if isinstance(info, dict) else 0
+        n_rows = len(idx)
+        status = _DAQP_STATUS.get(int(flag), f"daqp exit {int(flag)}")
+        if status != "solved" or not np.all(np.isfinite(z)):
+            return QPResult(False, float("nan"), status, None, iters, n_rows, na)
+        x = Rinv @ z + x0
+        new = (~act) & free & (fm.slack(x) < MARGIN_ADD)
+        if not new.any():
+            return Solution(x, "solved", iters, n_rows)
+        act |= new
+    return Solution(x, "max_rounds", iters, n_rows)
+
+
 def recover(fm: Formulation, sol: Solution) -> QPResult:
     """Physical coefficients and effort of a solution on the joint states, accepted by the direct check."""
     pb = fm.pb
@@ -391,15 +453,19 @@ def recover(fm: Formulation, sol: Solution) -> QPResult:
                     len(fm.lo))
 
 
-def fixed_time_qp(pb: QPProblem, warm: np.ndarray | None = None, settings: OSQPSettings = OSQPSettings()) -> QPResult:
+def fixed_time_qp(pb: QPProblem, warm: np.ndarray | None = None, settings: OSQPSettings = OSQPSettings(),
+                  solver: str = "osqp") -> QPResult:
     """Solve Problem 2 at durations pb.dt; `warm` (M,3,2kappa) coefficients start the solver (e.g. the label).
 
-    A warm start of the wrong shape or with non-finite values is ignored.
+    A warm start of the wrong shape or with non-finite values is ignored. `solver`: "osqp" (constraint generation
+    around OSQP, what the labels use) or "daqp" (`solve_active_set`; `warm` unused, settings.max_iter its limit).
     """
     fm = formulate(pb)
     if isinstance(fm, QPResult):
         return fm
-    sol = solve(fm, warm, settings)
+    if solver not in ("osqp", "daqp"):
+        raise ValueError(f"fixed_time_qp: solver {solver!r}: expected osqp or daqp")
+    sol = solve(fm, warm, settings) if solver == "osqp" else solve_active_set(fm, settings.max_iter)
     if isinstance(sol, QPResult):
         return sol
     return recover(fm, sol)
@@ -420,7 +486,7 @@ def _post_check(hpolys, start, goal, dt, coeffs, kappa, lims, n_res) -> bool:
                                    int(kappa), np.asarray(lims, dtype=np.float64), int(n_res), CHECK_TOL))
 
 
-@nb.njit(**_NJIT)
+@nb.njit(**NJIT_OPTIONS)
 def _deriv(coeffs: np.ndarray, i: int, a: int, j: int, t: float) -> float:
     """Derivative j at time t of axis a of piece i (ascending physical coefficients), by Horner.
 
@@ -434,7 +500,7 @@ def _deriv(coeffs: np.ndarray, i: int, a: int, j: int, t: float) -> float:
     return v
 
 
-@nb.njit(**_NJIT)
+@nb.njit(**NJIT_OPTIONS)
 def _post_check_kernel(H, hoff, dt, coeffs, start, goal, kappa, lims, n_res, tol) -> bool:
     M = dt.shape[0]
     for a in range(3):
@@ -465,7 +531,7 @@ def _post_check_kernel(H, hoff, dt, coeffs, start, goal, kappa, lims, n_res, tol
     return True
 
 
-@nb.njit(**_NJIT)
+@nb.njit(**NJIT_OPTIONS)
 def _assemble(H, hoff, dt, start, goal, s, n_res, lims, S, W, U):
     """The rows of Problem 2 on the interior joint states x (see fixed_time_qp).
 
@@ -572,7 +638,7 @@ def _assemble(H, hoff, dt, start, goal, s, n_res, lims, S, W, U):
     return G, g0, blk, piece, lo, hi, const_rows
 
 
-@nb.njit(**_NJIT)
+@nb.njit(**NJIT_OPTIONS)
 def _row_dot(blk, piece, q, X, col, s, M):
     """Row q of A times column `col` of X (nv, ncol)."""
     i = piece[q]
@@ -586,7 +652,7 @@ def _row_dot(blk, piece, q, X, col, s, M):
     return v
 
 
-@nb.njit(**_NJIT)
+@nb.njit(**NJIT_OPTIONS)
 def _slack(blk, piece, x, lo, hi, s):
     """min(A x - lo, hi - A x) per row."""
     M = (x.shape[0] // (3 * s)) + 1
@@ -598,7 +664,7 @@ def _slack(blk, piece, x, lo, hi, s):
     return out
 
 
-@nb.njit(**_NJIT)
+@nb.njit(**NJIT_OPTIONS)
 def _rows_times(blk, piece, idx, X, s):
     """A[idx] @ X."""
     M = (X.shape[0] // (3 * s)) + 1

@@ -14,9 +14,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from pipeline.collision import CollisionModel
-from pipeline.config import QueryConfig
-from pipeline.records import Query, Reject
+from allocgen.pipeline.collision import CollisionModel
+from allocgen.pipeline.config import QueryConfig
+from allocgen.pipeline.records import Query, Reject
 
 _BOUNDARIES = ("rest", "nonrest")
 
@@ -110,17 +110,24 @@ def sample_queries(
         pairs = rng.uniform(lo, hi, size=(n_try, 2, 3))
         s, g = pairs[:, 0], pairs[:, 1]
         ok = np.linalg.norm(g - s, axis=1) >= min_distance
+        n_far = int(ok.sum())
         ok &= model.points_free(s) & model.points_free(g)
         cs = _component_of(model, labels, s)
         cg = _component_of(model, labels, g)
         ok &= (cs > 0) & (cs == cg)
+        n_grid, best = int(ok.sum()), None
         if tree is not None and ok.any():  # exact clearance of the grid-valid candidates
             idx = np.nonzero(ok)[0]
             ds = tree.query(s[idx], k=1, distance_upper_bound=model.safety_radius * (1 + 1e-9) + 1e-9)[0]
             dg = tree.query(g[idx], k=1, distance_upper_bound=model.safety_radius * (1 + 1e-9) + 1e-9)[0]
             ok[idx] = (ds > model.safety_radius) & (dg > model.safety_radius)
+            best = float(np.minimum(ds, dg).max())
         if not ok.any():
-            rejects.append(Reject(tile, index, "queries", "no_free_pair"))
+            detail = (f"{n_try} draws, {n_far} >= min_distance {min_distance:.3g} m apart, {n_grid} with both ends "
+                      "free and connected")
+            if best is not None:
+                detail += f", best clearance {best:.2f} m < safety_radius {model.safety_radius:g}"
+            rejects.append(Reject(tile, index, "queries", f"no_free_pair: {detail}"))
             continue
         k = int(np.argmax(ok))
         start = np.zeros((3, kappa))

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import html
 import json
-import os
 import shutil
 from collections import Counter
 from pathlib import Path
@@ -18,15 +17,19 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.stages import STAGES
-from pipeline.workflow import UsageError
-from storage.schema import jsonable
-from storage.summary import (
+from allocgen.pipeline.stages import STAGES
+from allocgen.pipeline.workflow import UsageError
+from allocgen.storage.atomic import remove_stale_temps, temp_folder
+from allocgen.storage.files import DirHandle
+from allocgen.storage.paths import read_consistently, safe_file_stem
+from allocgen.storage.schema import jsonable
+from allocgen.storage.summary import (
     DatasetListing,
     RowOutOfRange,
     ShardNumbers,
     ShardRef,
     ShardUnreadable,
+    open_dataset,
     read_sample,
     read_shard_numbers,
     split_environments,
@@ -128,7 +131,7 @@ def polytope_mesh(h: np.ndarray, box: np.ndarray | None = None,
     if interior is not None and np.min(h[:, 3] - h[:, :3] @ interior) > 1e-6:
         centre = np.asarray(interior, np.float64)
     else:
-        from pipeline.polytope import chebyshev_center
+        from allocgen.pipeline.polytope import chebyshev_center
 
         centre, radius = chebyshev_center(h)
         if not np.isfinite(radius) or radius <= 1e-6:
@@ -209,6 +212,19 @@ def _gallery_picks(env: np.ndarray, n_seg: np.ndarray, ttime: np.ndarray, length
     return out
 
 
+def source_infos(entries: list[dict]) -> dict[str, dict[str, Any]]:
+    """Per source, what its first shard entry recorded about loading it (observed-space model, warnings)."""
+    out: dict[str, dict[str, Any]] = {}
+    for entry in entries:
+        info = entry.get("source_info") if isinstance(entry, dict) else None
+        if not isinstance(info, dict):
+            continue
+        for src in entry.get("sources", []):
+            out.setdefault(str(src), {"observed_model": str(info.get("observed_model", ""))[:400],
+                                      "warnings": [str(w)[:400] for w in list(info.get("warnings") or [])[:20]]})
+    return out
+
+
 def _why_empty(listing: DatasetListing, parts: list[tuple[ShardRef, ShardNumbers]]) -> dict[str, list[str]]:
     """Per source, why it gave no samples: the build's failure records and the rejects of its shards."""
     why: dict[str, list[str]] = {}
@@ -236,7 +252,7 @@ def _why_empty(listing: DatasetListing, parts: list[tuple[ShardRef, ShardNumbers
 
 def gather(listing: DatasetListing) -> tuple[dict[str, Any], dict[str, Any]]:
     """report.json's numbers for a dataset, and what the figures need (per-sample arrays, gallery picks)."""
-    from storage.validate import validate_dataset
+    from allocgen.storage.validate import validate_dataset
 
     folder = listing.folder
     problems = validate_dataset(folder)
@@ -385,6 +401,7 @@ def gather(listing: DatasetListing) -> tuple[dict[str, Any], dict[str, Any]]:
             "n_rejected_queries": n_query_rejects,
             "n_tried_queries": tried_queries,
             "failed_sources": jsonable(failed),
+            "sources": source_infos(entries),
             "why_empty": _why_empty(listing, parts) if n_manifest == 0 else {},
         },
         "validation": {"valid": not problems, "n_problems": len(problems), "problems": problems[:MAX_PROBLEM_LINES],
@@ -479,6 +496,11 @@ def render_html(rep: dict[str, Any]) -> str:
         out.append("<div class='bad'><b>Failed sources (recorded by the build):</b><ul>"
                    + "".join(f"<li><code>{e(src)}</code>: {e(err)}" + (f" ({n} shards)" if n > 1 else "") + "</li>"
                              for (src, err), n in sorted(failed.items())) + "</ul></div>")
+    if d.get("sources"):
+        out.append("<h2>Sources</h2><ul>" + "".join(
+            f"<li><code>{e(src)}</code>: observed space {e(str(info.get('observed_model', '?')))}"
+            + "".join(f"<br><b>WARNING</b> {e(str(w))}" for w in info.get("warnings", [])) + "</li>"
+            for src, info in d["sources"].items()) + "</ul>")
     qp = rep["qp_feasible"]
     rate = f"{qp['rate']:.1%}" if qp["rate"] is not None else "n/a"
     r = rep["path_length_vs_total_time"]["pearson_r"]
@@ -569,7 +591,7 @@ def render_html(rep: dict[str, Any]) -> str:
 
 def _gallery(folder: Path, picks: dict[str, list[tuple[ShardRef, int]]]) -> dict[str, list[dict[str, Any]]]:
     """Draw the gallery's thumbnails into folder/gallery (the scene of `show`, small); the page's entries."""
-    from pipeline import figures
+    from allocgen.pipeline import figures
 
     out: dict[str, list[dict[str, Any]]] = {}
     if not picks:
@@ -578,7 +600,7 @@ def _gallery(folder: Path, picks: dict[str, list[tuple[ShardRef, int]]]) -> dict
     for env, items in picks.items():
         for ref, row in items:
             view = prepare_view(read_sample(ref, row, max_points=GALLERY_POINTS), f"{ref.id}:{row}")
-            name = f"gallery/{ref.id}-{row}.png"
+            name = f"gallery/{safe_file_stem(ref.id)}-{row}.png"
             w, h = figures.sample_thumbnail(folder / name, view)
             caption = (f"{ref.id}:{row}, M={len(view['ref_times'])}, T={view['total_time']:.2f} s, "
                        f"qp_feasible={view['qp_feasible']}")
@@ -588,16 +610,27 @@ def _gallery(folder: Path, picks: dict[str, list[tuple[ShardRef, int]]]) -> dict
 
 
 def write_report(listing: DatasetListing, out: Path) -> dict[str, Any]:
-    """Gather, draw and write index.html + report.json + figures into `out` (replaced as a whole)."""
-    from pipeline import figures
+    """Gather, draw and write index.html + report.json + figures into `out` (replaced as a whole), from one
+    generation of the folder: a build replacing shards meanwhile (a relabel deletes the old files once the
+    manifest stops listing them) makes a report that failed or found listed files missing or invalid be made
+    again from the new manifest (storage.paths.read_consistently, as validate and the reader do)."""
+    folder = listing.folder
+
+    def ok(rep: dict[str, Any]) -> bool:
+        return rep["validation"]["valid"] and not rep["validation"]["unreadable_shards"]
+
+    return read_consistently(folder, lambda: _write_report(open_dataset(folder), out), ok)
+
+
+def _write_report(listing: DatasetListing, out: Path) -> dict[str, Any]:
+    from allocgen.pipeline import figures
 
     rep, arrays = gather(listing)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
-    try:
+    remove_stale_temps(out.parent, keep_live=True)  # what killed reports (or builds) left, never a live one's
+    with DirHandle.open(out.parent) as parent, temp_folder(parent, out.name) as (tmpdir, name):
+        tmp = tmpdir.path(name)
         splits = rep["samples_by_environment_split"]
         if not splits:  # no split available: one bar per environment
             splits = {k: {"all": n} for k, n in rep["samples_by_environment"].items()}
@@ -610,13 +643,13 @@ def write_report(listing: DatasetListing, out: Path) -> dict[str, Any]:
         rep["gallery"] = _gallery(tmp, arrays["gallery"])
         (tmp / "report.json").write_text(json.dumps(jsonable(rep), indent=1) + "\n", encoding="utf-8")
         (tmp / "index.html").write_text(render_html(rep), encoding="utf-8")
-        old = out.parent / f".{out.name}.old-{os.getpid()}"
-        if out.exists():
-            os.replace(out, old)
-        os.replace(tmp, out)
-        shutil.rmtree(old, ignore_errors=True)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        if parent.lstat(out.name) is not None:  # the earlier report moves into the temporary folder, then goes
+            old = f"{name}.old"
+            parent.rename(out.name, tmpdir, old)
+            tmpdir.rename(name, parent, out.name)
+            shutil.rmtree(old, dir_fd=tmpdir.fd, ignore_errors=True)
+        else:
+            tmpdir.rename(name, parent, out.name)
     return rep
 
 

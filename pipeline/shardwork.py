@@ -17,10 +17,10 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from pipeline.config import SourceConfig, Workflow
-from pipeline.records import Corridor, Query, Reject, Sample, Tile
-from pipeline.rng import stream
-from pipeline.stages import ERROR_PREFIX, STAGE, STAGES, stages_through
+from allocgen.pipeline.config import SourceConfig, Workflow
+from allocgen.pipeline.records import Corridor, Query, Reject, Sample, Tile
+from allocgen.pipeline.rng import stream
+from allocgen.pipeline.stages import ERROR_PREFIX, STAGE, STAGES, stages_through
 
 log = logging.getLogger("allocgen.shardwork")
 
@@ -97,7 +97,7 @@ def guarded(stage_call, *args):
 
 def corridor_candidates(wf: Workflow, spec: ShardSpec, cloud, until: str = "corridors", watch: Watcher = None) -> ShardResult:
     """Stages tiles .. corridors (or fewer, with `until`) for one shard."""
-    from pipeline.tiles import (
+    from allocgen.pipeline.tiles import (
         tile_collision_model,  # the stage modules load on first use (pipeline.stages)
     )
 

@@ -5,11 +5,16 @@ Tile i of a source is a pure function of (tile config, source, map, seed, i):
 - Crop centres. Candidate centres for a source are drawn in sequence from
   `stream(seed, source.name, "centres")`: a map cell (xy grid of quarter-tile cells holding
   points) uniformly, then a point uniformly inside it, so centres cover the map's footprint
-  rather than the empty corners of its bounding box. A candidate closer than a quarter tile to an
-  earlier accepted centre is re-drawn (up to 64 draws, then the farthest draw is taken: a map
-  smaller than n_tiles separated tiles still yields its tiles). Tile i's first attempt uses the
-  i-th accepted centre; its retries draw from `stream(seed, source.name, i, "tiles")`, away from
-  the first centres of the tiles before it (so tile i never depends on how many tiles follow).
+  rather than the empty corners of its bounding box. Tile i's first attempt uses the i-th first
+  centre; its retries (`stream(seed, source.name, i, "tiles")`) stay within `retry_radius` of it.
+  Separation `sep` (a quarter tile; half a tile along a trajectory) holds between every two
+  ACCEPTED tiles, whichever attempt each was accepted at: a first centre is drawn at least
+  sep + retry_radius from every earlier first centre, and a retry at least sep + retry_radius from
+  them too, so a tile at p_i and an earlier one at p_j (within retry_radius of c_j) are
+  |p_i - p_j| >= |p_i - c_j| - retry_radius >= sep apart. A draw that cannot be separated (up to 64
+  draws, then the farthest is taken: a map smaller than n_tiles separated tiles still yields its
+  tiles) is the one case where two tiles may be closer. Tile i depends only on the tiles before it,
+  never on how many follow.
 - Floor. The box's z range starts at the `floor_percentile` of the point heights in its xy
   window minus `floor_margin`, so the tile holds the flyable layer above the local ground.
 - Checks (each failed attempt is retried at another position, up to TileConfig.max_attempts):
@@ -32,8 +37,9 @@ Tile i of a source is a pure function of (tile config, source, map, seed, i):
   jitter of +-TRAJECTORY_JITTER, with the separation raised to half a tile, so tiles sit where the map
   is observed and a quadrotor flies, and neighbouring tiles share at most about half their area.
 - Observed space (`pipeline.observed`): scanned sources (pcd, rosbag, m3ed) get each attempt's
-  observed grid, from ray casting when the map has sensor positions, else from the returns' fallback
-  rule. An attempt observing less than `tile.min_observed` of its grid is
+  observed grid: with sensor positions a slice of the map's observation grid (cast once per map,
+  `observation_grid`; the crop origin is snapped to its lattice, by less than half a cell per axis),
+  else the returns' fallback rule. An attempt observing less than `tile.min_observed` of its grid is
   "too_little_observed_space: ..." (with both numbers). With `tile.unknown: occupied` (default) the
   unobserved cells are obstacles of the collision model; with `free` they are only measured.
   Every tile records its observed fraction (1 for random and mesh maps).
@@ -55,18 +61,19 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
-from pipeline import observed as obs
-from pipeline.collision import CollisionModel, free_fraction_bound, voxel_downsample
-from pipeline.config import SourceConfig, TileConfig
-from pipeline.records import Reject, Tile
-from pipeline.rng import stream
-from pipeline.sources import MapCloud, infer_environment
-from pipeline.sources.random_maps import generate_random_map
+from allocgen.pipeline import observed as obs
+from allocgen.pipeline.collision import CollisionModel, free_fraction_bound, voxel_downsample
+from allocgen.pipeline.config import SourceConfig, TileConfig
+from allocgen.pipeline.records import Reject, Tile
+from allocgen.pipeline.rng import stream
+from allocgen.pipeline.sources import MapCloud, infer_environment
+from allocgen.pipeline.sources.random_maps import generate_random_map
 
 STAGE = "tiles"
 CENTRE_DRAWS = 64  # draws per centre before the separation rule gives way
 MIN_CELL_POINTS = 10  # a map cell with fewer points does not count as map footprint
 TRAJECTORY_JITTER = 1.0  # [m] xy jitter of a trajectory-drawn centre around its sensor position
+RETRY_RADIUS = 1.0  # a tile's retries stay within this many separations of its first centre
 SCANNED_KINDS = ("pcd", "rosbag", "m3ed")
 
 
@@ -130,15 +137,28 @@ def observed_reason(fraction: float, tile_cfg: TileConfig) -> str | None:
 def tile_observed(index: CropIndex, origin: np.ndarray, tile_cfg: TileConfig, source: SourceConfig) -> np.ndarray:
     """(nx,ny,nz) bool observed grid of the tile box centred at `origin` (map frame)."""
     size = np.asarray(tile_cfg.size, dtype=float)
-    w = obs.RAY_WINDOW
-    cx, cy, cz = (float(v) for v in origin)
-    near = index.window(cx - size[0] / 2 - w, cx + size[0] / 2 + w, cy - size[1] / 2 - w, cy + size[1] / 2 + w)
-    near = near.astype(np.float64) - origin
     if index.positions is None:
+        cx, cy, w = float(origin[0]), float(origin[1]), obs.RAY_WINDOW
+        near = index.window(cx - size[0] / 2 - w, cx + size[0] / 2 + w, cy - size[1] / 2 - w, cy + size[1] / 2 + w)
+        near = near.astype(np.float64) - origin
         inside = near[np.all(np.abs(near) <= size / 2, axis=1)]
         return obs.observed_from_returns(inside, size, tile_cfg.grid_resolution)
-    near = near[np.abs(near[:, 2]) <= size[2] / 2 + w]
-    return obs.observed_from_rays(near, index.positions - origin, size, tile_cfg.grid_resolution, index.ray_options)
+    # with poses: a slice of the map's observation grid (the origin is on its lattice, `crop`)
+    res = tile_cfg.grid_resolution
+    return observation_grid(index, res).window(obs.tile_corner(origin, size, res), obs.grid_shape(size, res))
+
+
+def observation_grid(index: CropIndex, resolution: float) -> obs.ObservationGrid:
+    """The map's observation grid (`pipeline.observed.build_observation_grid`): attached by the worker from its
+    cache, else built here once per map and resolution."""
+    if index.observation is None or index.observation.resolution != resolution:
+        y0, y1 = index.lo[1] - 1.0, index.lo[1] + (index.shape[1] + 1) * index.cell
+
+        def slab(i0: int, i1: int) -> np.ndarray:  # the points of cell x indices [i0, i1), in the index's order
+            return index.window((i0 - 1) * resolution, (i1 + 1) * resolution, y0, y1)
+
+        index.observation = obs.build_observation_grid(index.points, index.positions, resolution, index.ray_options, slab)
+    return index.observation
 
 
 def reason_code(reason: str) -> str:
@@ -185,7 +205,8 @@ def map_size_reason(cloud: MapCloud, tile_cfg: TileConfig) -> str | None:
     """Refusal of a map smaller than the tile in x or y (a crop would be mostly unmapped space), else None."""
     ext, size = map_extent(cloud), np.asarray(tile_cfg.size, dtype=float)
     if np.any(ext[:2] < size[:2]):
-        return f"map_smaller_than_tile: map extent {_fmt3(ext)} m < tile {_fmt3(size)} m in x or y"
+        return (f"map_smaller_than_tile: map extent {_fmt3(ext)} m < tile {_fmt3(size)} m in x or y "
+                "(set tile.size smaller, or give a larger map)")
     return None
 
 
@@ -214,11 +235,37 @@ class CropIndex:
     centres: dict = field(default_factory=dict)  # (seed, n) -> (n,2) accepted centres, memo
     positions: np.ndarray | None = None  # (T,3) thinned sensor positions (map frame), or None
     ray_options: obs.RayOptions = field(default_factory=obs.RayOptions)
+    observation: obs.ObservationGrid | None = None  # the map's observed cells (with positions), `observation_grid`
 
     @property
     def separation(self) -> float:
-        """Least distance between first-attempt centres: a quarter tile side, half along a trajectory."""
+        """Least distance between two accepted tiles' centres: a quarter tile side, half along a trajectory."""
         return self.cell * (2.0 if self.positions is not None else 1.0)
+
+    @property
+    def retry_radius(self) -> float:
+        """How far a tile's retries may move from its first centre (the first centres keep this much more apart)."""
+        return self.separation * RETRY_RADIUS
+
+    def draw_near(self, rng: np.random.Generator, k: int, centre: np.ndarray, radius: float) -> np.ndarray:
+        """Up to k candidate xy centres within `radius` of `centre`, on the map's footprint (a cell holding points)
+        or, with sensor positions, at a position within the radius plus jitter; none: `centre` itself."""
+        if self.positions is not None:
+            near = self.positions[np.sum((self.positions[:, :2] - centre) ** 2, axis=1) <= radius * radius, :2]
+            if len(near) == 0:
+                return centre[None, :].copy()
+            cand = near[rng.integers(0, len(near), k)] + rng.uniform(-TRAJECTORY_JITTER, TRAJECTORY_JITTER, size=(k, 2))
+        else:
+            r = radius * np.sqrt(rng.uniform(size=k))
+            a = rng.uniform(0, 2 * np.pi, k)
+            cand = centre + np.stack([r * np.cos(a), r * np.sin(a)], axis=1)
+            ij = np.floor((cand - self.lo) / self.cell).astype(np.int64)
+            inside = np.all((ij >= 0) & (ij < np.array(self.shape)), axis=1)
+            ok = np.zeros(k, bool)
+            ok[inside] = np.isin(ij[inside, 0] * self.shape[1] + ij[inside, 1], self.occupied)
+            cand = cand[ok]
+        cand = cand[np.sum((cand - centre) ** 2, axis=1) <= radius * radius]
+        return cand if len(cand) else centre[None, :].copy()
 
     @classmethod
     def build(cls, points: np.ndarray, cell: float) -> CropIndex:
@@ -287,7 +334,7 @@ def _farthest_ok(cands: np.ndarray, others: np.ndarray, sep: float) -> np.ndarra
 
 def primary_centres(index: CropIndex, source: SourceConfig, tile_cfg: TileConfig, seed: int, n: int) -> np.ndarray:
     """(n,2) first-attempt xy centres of tiles 0..n-1 of a source, drawn in sequence."""
-    sep = index.separation
+    sep = index.separation + index.retry_radius  # room for the retries of both tiles (module docstring)
     key = (seed, source.name, n, sep)
     if key not in index.centres:
         rng = stream(seed, source.name, "centres")
@@ -302,12 +349,19 @@ def crop(index: CropIndex, centre_xy: np.ndarray, tile_cfg: TileConfig, options:
     """Tile-frame float64 points (before downsampling) and origin of the box at centre_xy, floor on the ground."""
     sx, sy, sz = (float(s) for s in tile_cfg.size)
     cx, cy = float(centre_xy[0]), float(centre_xy[1])
+    size, res = np.asarray(tile_cfg.size, dtype=float), tile_cfg.grid_resolution
+    lattice = index.positions is not None  # the grid is a slice of the map's observation grid: on its lattice
+    if lattice:
+        cx, cy = (float(v) for v in obs.snap_origin(np.array([cx, cy, 0.0]), size, res)[:2])
     col = index.window(cx - sx / 2, cx + sx / 2, cy - sy / 2, cy + sy / 2)
     if len(col) == 0:
         return np.zeros((0, 3)), np.array([cx, cy, 0.0])
     floor = float(np.percentile(col[:, 2], float(options.get("floor_percentile", 2.0))))
     floor -= float(options.get("floor_margin", 0.1))
     origin = np.array([cx, cy, floor + sz / 2])
+    if lattice:
+        origin[2] = obs.snap_origin(origin, size, res)[2]
+        floor = origin[2] - sz / 2
     col = col[(col[:, 2] >= floor) & (col[:, 2] <= floor + sz)]
     return col.astype(np.float64) - origin, origin
 
@@ -345,7 +399,7 @@ def make_tiles(
         index = crop_index(cloud, tile_cfg, source.options)
         n_primary = max(source.n_tiles, first_index + count)
         centres = primary_centres(index, source, tile_cfg, seed, n_primary) if len(index.occupied) else None
-        sep = index.separation
+        sep = index.separation + index.retry_radius
         scanned = cloud.scanned and source.kind in SCANNED_KINDS
     offset = np.zeros(3) if is_random else np.asarray(cloud.offset, dtype=np.float64)
     for i in range(first_index, first_index + count):
@@ -362,7 +416,8 @@ def make_tiles(
                 if attempt == 0:
                     centre = centres[i]
                 else:
-                    centre = _farthest_ok(index.draw(rng, CENTRE_DRAWS), centres[:i], sep)
+                    near = index.draw_near(rng, CENTRE_DRAWS, centres[i], index.retry_radius)
+                    centre = _farthest_ok(near, centres[:i], sep)
                 pts, origin = crop(index, centre, tile_cfg, source.options)
             pts = pts[np.all(np.abs(pts) <= half, axis=1)]
             pts = np.clip(voxel_downsample(pts, tile_cfg.voxel, lo), -half, half).astype(np.float32)  # as stored

@@ -22,8 +22,8 @@ from typing import NamedTuple
 import numba as nb
 import numpy as np
 
-from pipeline.minco import (
-    _NJIT,
+from allocgen.pipeline.minco import (
+    NJIT_OPTIONS,
     band_lu,
     band_solve,
     build_system,
@@ -88,7 +88,7 @@ def lbfgs_params(max_iterations: int, tolerance: float, mem_size: int = 16) -> L
     return LbfgsParams(int(max_iterations), float(tolerance), float(tolerance), int(mem_size))
 
 
-@nb.njit(**_NJIT)
+@nb.njit(**NJIT_OPTIONS)
 def tau_to_T(tau: float) -> float:
     """GCOPTER's smooth bijection R -> (0, inf)."""
     if tau > 0.0:
@@ -97,7 +97,7 @@ def tau_to_T(tau: float) -> float:
     return 1.0 / den
 
 
-@nb.njit(**_NJIT)
+@nb.njit(**NJIT_OPTIONS)
 def dT_dtau(tau: float) -> float:
     if tau > 0.0:
         return tau + 1.0
@@ -105,14 +105,14 @@ def dT_dtau(tau: float) -> float:
     return (1.0 - tau) / (den * den)
 
 
-@nb.njit(**_NJIT)
+@nb.njit(**NJIT_OPTIONS)
 def T_to_tau(T: float) -> float:
     if T > 1.0:
         return np.sqrt(2.0 * T - 1.0) - 1.0
     return 1.0 - np.sqrt(2.0 / T - 1.0)
 
 
-@nb.njit(**_NJIT)
+@nb.njit(**NJIT_OPTIONS)
 def smoothed_l1(x: float, mu: float):
     """GCOPTER's smoothed exact penalty for x > 0: cubic-quartic blend below mu, x - mu/2 above. (value, slope)."""
     if x < mu:
@@ -121,7 +121,7 @@ def smoothed_l1(x: float, mu: float):
     return x - 0.5 * mu, 1.0
 
 
-@nb.njit(**_NJIT)
+@nb.njit(**NJIT_OPTIONS)
 def penalty(c: np.ndarray, T: np.ndarray, pb: Problem, gc: np.ndarray, gT: np.ndarray) -> float:
     """Smoothed-L1 penalty of sampled violations; adds its partials w.r.t. c and T (explicit) into gc, gT.
 
@@ -206,7 +206,7 @@ def penalty(c: np.ndarray, T: np.ndarray, pb: Problem, gc: np.ndarray, gT: np.nd
     return P
 
 
-@nb.njit(**_NJIT)
+@nb.njit(**NJIT_OPTIONS)
 def objective(x: np.ndarray, pb: Problem, g: np.ndarray, parts: np.ndarray) -> float:
     """J(x) with its gradient written into g; parts = [energy, w_t*sum T, penalty]."""
     kappa = pb.kappa
@@ -242,7 +242,7 @@ def objective(x: np.ndarray, pb: Problem, g: np.ndarray, parts: np.ndarray) -> f
     return E + w_t * Tsum + P
 
 
-@nb.njit(**_NJIT)
+@nb.njit(**NJIT_OPTIONS)
 def lbfgs(x: np.ndarray, pb: Problem, par: LbfgsParams):
     """Minimize `objective` from x (modified in place). Returns (f, status code of `Status`, iterations, evaluations).
 

@@ -21,7 +21,7 @@ import numba as nb
 import numpy as np
 from numpy.polynomial import polynomial as npoly
 
-from pipeline.minco import _NJIT
+from allocgen.pipeline.minco import NJIT_OPTIONS
 
 DERIV_CODES = {1: "verify_velocity", 2: "verify_acceleration", 3: "verify_jerk"}
 # codes of the compiled kernel, by its return value
@@ -143,7 +143,7 @@ def verify_trajectory_numpy(
     return None
 
 
-@nb.njit(**_NJIT)
+@nb.njit(**NJIT_OPTIONS)
 def _horner(p: np.ndarray, n: int, u: float) -> float:
     v = 0.0
     for k in range(n - 1, -1, -1):
@@ -151,7 +151,7 @@ def _horner(p: np.ndarray, n: int, u: float) -> float:
     return v
 
 
-@nb.njit(**_NJIT)
+@nb.njit(**NJIT_OPTIONS)
 def _exceeds(p: np.ndarray, n: int, bound: float, n_dense: int) -> bool:
     """True when the polynomial p[:n] (ascending, on u in [0, 1]) exceeds `bound` somewhere in [0, 1]."""
     L2 = 0.0  # max |p''| on [0, 1] <= sum k (k-1) |p_k|
@@ -194,7 +194,7 @@ def _exceeds(p: np.ndarray, n: int, bound: float, n_dense: int) -> bool:
     return False
 
 
-@nb.njit(**_NJIT)
+@nb.njit(**NJIT_OPTIONS)
 def _state_close(coeffs: np.ndarray, i: int, t: float, kappa: int, ref: np.ndarray, tol: float) -> bool:
     """Derivatives 0..kappa-1 of piece i at time t within tol * max(1, |ref|) of ref (3, kappa)."""
     s = _piece_state(coeffs, i, t, kappa)
@@ -205,7 +205,7 @@ def _state_close(coeffs: np.ndarray, i: int, t: float, kappa: int, ref: np.ndarr
     return True
 
 
-@nb.njit(**_NJIT)
+@nb.njit(**NJIT_OPTIONS)
 def _piece_state(coeffs: np.ndarray, i: int, t: float, kappa: int) -> np.ndarray:
     D = coeffs.shape[2]
     out = np.empty((3, kappa))
@@ -221,7 +221,7 @@ def _piece_state(coeffs: np.ndarray, i: int, t: float, kappa: int) -> np.ndarray
     return out
 
 
-@nb.njit(**_NJIT)
+@nb.njit(**NJIT_OPTIONS)
 def verify_kernel(
     H: np.ndarray, hoff: np.ndarray, T: np.ndarray, coeffs: np.ndarray, start: np.ndarray, goal: np.ndarray,
     kappa: int, lims: np.ndarray, tol: float, n_dense: int,

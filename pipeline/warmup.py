@@ -37,7 +37,7 @@ def kernels() -> dict[str, object]:
 
     out = {}
     for name in KERNEL_MODULES:
-        mod = importlib.import_module(f"pipeline.{name}")
+        mod = importlib.import_module(f"allocgen.pipeline.{name}")
         for attr, obj in vars(mod).items():
             if isinstance(obj, CPUDispatcher) and obj.py_func.__module__ == mod.__name__:
                 out[f"{name}.{attr}"] = obj
@@ -62,12 +62,12 @@ def _box(lo, hi) -> np.ndarray:
 
 def warm_geometry() -> None:
     """Queries (at rest and in motion), paths and corridors on a small random tile."""
-    from pipeline.collision import CollisionModel
-    from pipeline.config import CorridorConfig, PathConfig, QueryConfig, TileConfig
-    from pipeline.corridors import cover_path
-    from pipeline.paths import plan_path
-    from pipeline.queries import sample_queries
-    from pipeline.sources.random_maps import generate_random_map
+    from allocgen.pipeline.collision import CollisionModel
+    from allocgen.pipeline.config import CorridorConfig, PathConfig, QueryConfig, TileConfig
+    from allocgen.pipeline.corridors import cover_path
+    from allocgen.pipeline.paths import plan_path
+    from allocgen.pipeline.queries import sample_queries
+    from allocgen.pipeline.sources.random_maps import generate_random_map
 
     tc = TileConfig()
     size = np.asarray(tc.size)
@@ -86,18 +86,20 @@ def warm_geometry() -> None:
 
 
 def warm_scanned() -> None:
-    """What a scanned map adds: rays from sensor positions (observed space), one ray end per cell, the
+    """What a scanned map adds: rays from sensor positions (the map's observation grid and a tile's slice of it;
+    the per-tile caster `observed_from_rays`, which no stage calls any more, is not compiled), one ray end per cell, the
     free-fraction bound and the collision model with unknown space, tile points voxel-downsampled."""
-    from pipeline.collision import CollisionModel, free_fraction_bound, voxel_downsample
-    from pipeline.config import TileConfig
-    from pipeline.observed import RayOptions, observed_from_rays
-    from pipeline.sources.random_maps import generate_random_map
+    from allocgen.pipeline.collision import CollisionModel, free_fraction_bound, voxel_downsample
+    from allocgen.pipeline.config import TileConfig
+    from allocgen.pipeline.observed import RayOptions, build_observation_grid, grid_shape, tile_corner
+    from allocgen.pipeline.sources.random_maps import generate_random_map
 
     tc = TileConfig()
     size = np.asarray(tc.size)
     returns = generate_random_map(size, np.random.default_rng(4), {"pillars": [8, 8], "boxes": [2, 2]})
     positions = np.stack([np.linspace(-5.0, 5.0, 11), np.zeros(11), np.zeros(11)], axis=1)
-    seen = observed_from_rays(returns, positions, size, tc.grid_resolution, RayOptions(max_range=25.0))
+    grid = build_observation_grid(returns.astype(np.float32), positions, tc.grid_resolution, RayOptions(max_range=25.0))
+    seen = grid.window(tile_corner(np.zeros(3), size, tc.grid_resolution), grid_shape(size, tc.grid_resolution))
     points = voxel_downsample(returns, tc.voxel, -size / 2).astype(np.float32)
     for unknown in (None, ~seen):
         free_fraction_bound(points, size, tc.grid_resolution, tc.safety_radius, unknown)
@@ -107,10 +109,10 @@ def warm_scanned() -> None:
 def warm_labels() -> None:
     """Labels of both orders (rest and non-rest starts, wide and shallow overlaps), the QP with and without a
     warm start, the verifier, on box corridors."""
-    from pipeline.config import LabelConfig
-    from pipeline.labels import label_corridor
-    from pipeline.qp import QPProblem, fixed_time_qp
-    from pipeline.verify import verify_trajectory
+    from allocgen.pipeline.config import LabelConfig
+    from allocgen.pipeline.labels import label_corridor
+    from allocgen.pipeline.qp import QPProblem, fixed_time_qp
+    from allocgen.pipeline.verify import verify_trajectory
 
     corridors = [[_box([-5, -1, -1], [1, 1, 1]), _box([-1, -1, -1], [1, 6, 1])],
                  [_box([0, -1, -1], [3.0, 1, 1]), _box([2.98, -1, -1], [6, 1, 1]), _box([5, -1, -1], [8, 1, 1])]]
@@ -158,7 +160,7 @@ def main() -> int:
         PARTS[args.part]()
         print(*cache_counts())
         return 0
-    procs = [subprocess.Popen([sys.executable, "-m", "pipeline.warmup", "--part", name], stdout=subprocess.PIPE,
+    procs = [subprocess.Popen([sys.executable, "-m", "allocgen.pipeline.warmup", "--part", name], stdout=subprocess.PIPE,
                               text=True, env=os.environ.copy()) for name in PARTS]
     hits = misses = 0
     failed = False

@@ -11,6 +11,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import difflib
+import glob
 import math
 import os
 import re
@@ -26,7 +27,7 @@ try:  # PyYAML is in the build extra: a base install reads and validates shards 
 except ImportError:  # pragma: no cover - exercised by tests/test_packaging.py's base environment
     yaml = None  # type: ignore[assignment]
 
-from pipeline.config import (
+from allocgen.pipeline.config import (
     CorridorConfig,
     LabelConfig,
     PathConfig,
@@ -36,7 +37,9 @@ from pipeline.config import (
     TileConfig,
     Workflow,
 )
-from storage.schema import load_schema
+from allocgen.storage.files import FileRefused, read_limited
+from allocgen.storage.objectstore import is_url
+from allocgen.storage.schema import load_schema
 
 SECTIONS: dict[str, type] = {
     "tile": TileConfig,
@@ -272,7 +275,11 @@ SOURCE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")  # as `sources[].name`
 def _derived_name(entry: dict[str, Any], label: str, lines: dict[tuple, int | str], i: int) -> str:
     """The name of a source without `name:`: its file's stem (or its kind), folded to the characters shard ids
     allow ("wald ü (2).pcd" -> "wald_u_2"); a stem with nothing usable left is refused, naming the source."""
-    stem = Path(entry["path"]).stem if entry.get("path") else entry["kind"]
+    first = entry.get("path")
+    first = first[0] if isinstance(first, list) and first else first
+    stem = Path(first).stem if first else entry["kind"]
+    if first and glob.has_magic(stem):  # a glob ("survey/*.laz"): its stem without wildcards, else its folder's name
+        stem = re.sub(r"[*?\[\]]", "", stem).strip("_.- ") or Path(first).parent.name or entry["kind"]
     kept = "".join(c if c.isascii() and (c.isalnum() or c in "_.-") else "" if unicodedata.combining(c) else "_"
                    for c in unicodedata.normalize("NFKD", stem))  # accents dropped, anything else an underscore
     name = re.sub(r"_+", "_", kept).strip("_.-")
@@ -281,6 +288,25 @@ def _derived_name(entry: dict[str, Any], label: str, lines: dict[tuple, int | st
         raise ConfigError(f"{_where(label, lines, path)}: sources.{i}: cannot derive a source name from {stem!r}; "
                           f"set sources.{i}.name (letters, digits, _ . -)")
     return name
+
+
+def _resolved_path(path: str | list[str] | None, base_dir: str) -> str | tuple[str, ...] | None:
+    """A source's path (or each of its paths) made absolute against the workflow's folder; a URL (s3://bucket/key:
+    workers read it from the bucket) is kept as written."""
+    if not path:
+        return None
+    if isinstance(path, (list, tuple)):
+        return tuple(_resolved_path(p, base_dir) for p in path)  # type: ignore[misc]
+    return path if is_url(path) else os.path.normpath(os.path.join(base_dir, path))
+
+
+def _resolved_options(entry: dict[str, Any], base_dir: str) -> dict[str, Any]:
+    """A source's options, with a pcd source's `poses` file made absolute like its path (a regen from the
+    manifest resolves nothing against the workflow's folder)."""
+    options = dict(entry.get("options") or {})
+    if entry.get("kind") == "pcd" and isinstance(options.get("poses"), str):
+        options["poses"] = os.path.normpath(os.path.join(base_dir, options["poses"]))
+    return options
 
 
 def _sources(raw: list[dict[str, Any]], label: str, lines: dict[tuple, int | str], base_dir: str) -> tuple[SourceConfig, ...]:
@@ -297,10 +323,10 @@ def _sources(raw: list[dict[str, Any]], label: str, lines: dict[tuple, int | str
                 kind=entry["kind"],
                 name=name,
                 # Relative paths are relative to the workflow file; stored resolved so workers anywhere agree.
-                path=os.path.normpath(os.path.join(base_dir, entry["path"])) if entry.get("path") else None,
+                path=_resolved_path(entry.get("path"), base_dir),
                 environment=entry.get("environment"),
                 n_tiles=entry.get("n_tiles", SourceConfig.n_tiles),
-                options=dict(entry.get("options") or {}),
+                options=_resolved_options(entry, base_dir),
             )
         )
     return tuple(out)
@@ -322,14 +348,19 @@ def workflow_from_dict(data: Any, label: str = "<workflow>", lines: dict[tuple, 
     return Workflow(name=data["name"], seed=int(data["seed"]), sources=_sources(data["sources"], label, lines, base_dir), base_dir=base_dir, **sections)
 
 
+MAX_WORKFLOW_BYTES = 16 << 20
+
+
 def load_workflow(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Workflow:
     """Read, override (`--set`), validate and build a workflow file."""
     path = Path(path)
     label = str(path)
-    try:
-        text = path.read_text(encoding="utf-8")
+    try:  # a regular file of bounded size: /dev/zero or a FIFO is refused at once, never read
+        text = read_limited(path, MAX_WORKFLOW_BYTES, "a workflow is a few kB of YAML").decode("utf-8")
     except FileNotFoundError:
         raise ConfigError(f"{label}: no such workflow file") from None
+    except FileRefused as exc:
+        raise ConfigError(f"{label}: cannot read workflow: {exc.why}") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{label}: cannot read workflow: {exc}") from None
     data, lines = _parse_yaml(text, label)
@@ -350,7 +381,8 @@ def workflow_to_dict(wf: Workflow) -> dict[str, Any]:
     """The resolved workflow as JSON-able data (stored in the manifest, reloadable by workflow_from_dict)."""
     out: dict[str, Any] = {"name": wf.name, "seed": wf.seed, "sources": []}
     for src in wf.sources:
-        out["sources"].append({k: v for k, v in dataclasses.asdict(src).items() if v is not None})
+        out["sources"].append({k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(src).items()
+                               if v is not None})
     for key in SECTIONS:
         section = dataclasses.asdict(getattr(wf, key))
         out[key] = {k: list(v) if isinstance(v, tuple) else v for k, v in section.items()}

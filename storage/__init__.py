@@ -1,12 +1,12 @@
 """Everything that touches disk: sharded HDF5 (shard), the manifest, validation and the PyTorch reader.
 
-`storage.ShardDataset` and `storage.collate_batch` (storage.dataset) are imported on first use: that module imports
+`allocgen.storage.ShardDataset` and `collate_batch` (storage.dataset) are imported on first use: that module imports
 torch when it is installed (about 2 s), which `allocgen validate` and the build never need. Both work without torch
 (batches are then numpy arrays).
 """
 
-from storage.manifest import Manifest, shard_entry
-from storage.shard import (
+from allocgen.storage.manifest import Manifest, shard_entry
+from allocgen.storage.shard import (
     SCHEMA_VERSION,
     ShardInfo,
     ShardMeta,
@@ -16,8 +16,8 @@ from storage.shard import (
     write_shard,
     write_shard_arrays,
 )
-from storage.splits import split_by_tile, tile_boxes, tile_groups
-from storage.validate import validate_dataset, validate_shard
+from allocgen.storage.splits import split_by_tile, tile_boxes, tile_groups
+from allocgen.storage.validate import validate_dataset, validate_shard
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -40,7 +40,7 @@ __all__ = [
 
 def __getattr__(name: str):
     if name in ("ShardDataset", "collate_batch"):
-        from storage import dataset  # deliberately lazy: torch (module docstring)
+        from allocgen.storage import dataset  # deliberately lazy: torch (module docstring)
 
         return getattr(dataset, name)
-    raise AttributeError(f"module 'storage' has no attribute {name!r}")
+    raise AttributeError(f"module 'allocgen.storage' has no attribute {name!r}")

@@ -13,19 +13,19 @@ Usage (batched reads, the fast path: one read per dataset per shard for a whole 
 
 File handles are opened lazily in each process on first access and reopened when os.getpid()
 changes (DataLoader workers after fork); they are never pickled. Uncompressed contiguous datasets
-(compression "none") are read through a read-only memory map of the file, compressed ones through
-h5py fancy indexing (sorted unique rows). At most `max_open_shards` shards are open per process
-(LRU); a batch reads the open ones first, and a reopened uncompressed shard is one open + mmap.
+(compression "none") are read with pread at their offsets in the file (not a memory map: a shard
+truncated while mapped kills the process with SIGBUS; a short read is a ShardReadError), compressed ones
+through h5py fancy indexing (sorted unique rows). At most `max_open_shards` shards are open per process
+(LRU); a batch reads the open ones first, and a reopened uncompressed shard is one open.
 """
 
 from __future__ import annotations
 
 import contextlib
 import copy
-import mmap
+import math
 import os
 import resource
-import stat
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -44,19 +44,20 @@ except ImportError:  # pragma: no cover - exercised by tests/test_packaging.py's
     Dataset = object  # type: ignore[assignment,misc]
     default_collate = None  # type: ignore[assignment]
 
-from storage.atomic import sha256_file
-from storage.paths import read_consistently, safe_shard_path, shards_dir_problem
-from storage.schema import load_schema
-from storage.validate import (
+from allocgen.storage.atomic import sha256_file
+from allocgen.storage.objectstore import ObjectStoreError, is_url, local_path
+from allocgen.storage.paths import read_consistently, safe_shard_path, shards_dir_problem
+from allocgen.storage.schema import load_schema
+from allocgen.storage.validate import (
     ProblemReport,
     all_finite,
     check_layout,
-    check_structure,
     clip,
     describe_shard,
     entry_attr_problems,
     layout_signature,
     load_manifest_json,
+    open_checked,
     shared_attrs,
 )
 
@@ -75,6 +76,11 @@ RDCC_BYTES = 16 << 20  # HDF5 chunk cache per dataset (compressed shards)
 MAX_OPEN_SHARDS = "auto"
 AUTO_OPEN = (16, 4096)
 AUTO_RESERVE = 128
+# Below this soft RLIMIT_NOFILE a DataLoader worker shares its batches' tensors through named shared memory
+# (torch's "file_system" strategy) instead of passing a file descriptor per tensor: a batch is ~15 tensors,
+# a few batches in flight per worker, and running out of descriptors (EMFILE) there crashes or hangs the
+# loader (`ulimit -n 64` with 2 workers did).
+FD_SHARING_MIN = 1024
 VERIFY = (None, "sha256")
 
 
@@ -85,12 +91,12 @@ class ShardReadError(ValueError):
 class _ShardReader:
     """Row access to the /samples datasets of one shard, opened in the current process.
 
-    Contiguous uncompressed datasets are read through a read-only memory map of the file, the rest
-    through the HDF5 file; each is opened on first need, and `settle` closes the one a shard does not
-    need, so an open shard holds one file descriptor. `layout` (name -> (offset, dtype, shape), or None
-    for "use HDF5") outlives the reader, so reopening an uncompressed shard after eviction is one open
-    and one mmap. `stamp` (size, inode, mtime) is the file's at dataset open: a file replaced since is
-    refused.
+    Contiguous uncompressed datasets are read with pread from a plain descriptor of the file (never mapped:
+    a file truncated under a map raises SIGBUS; a short read here is a ShardReadError), the rest through
+    the HDF5 file; each is opened on first need, and `settle` closes the one a shard does not need, so an
+    open shard holds one file descriptor. `layout` (name -> (offset, dtype, shape), or None for "use
+    HDF5") outlives the reader, so reopening an uncompressed shard after eviction is one open. `stamp`
+    (size, inode, mtime) is the file's at dataset open: a file replaced since is refused.
     """
 
     def __init__(self, path: Path, stamp: tuple[int, int, int] | None, layout: dict[str, Any],
@@ -99,7 +105,7 @@ class _ShardReader:
         self._stamp = stamp
         self._populate = populate
         self._file: h5py.File | None = None
-        self._map: mmap.mmap | None = None
+        self._fd: int | None = None
         self._arrays: dict[str, Any] = {}
         self._layout = layout
         self._check(os.stat(path))
@@ -114,61 +120,106 @@ class _ShardReader:
             self._file = h5py.File(self.path, "r", rdcc_nbytes=RDCC_BYTES, rdcc_nslots=10007)
         return self._file
 
-    def _mapped(self) -> mmap.mmap:
-        if self._map is None:
-            fd = os.open(self.path, os.O_RDONLY)
+    def _descriptor(self) -> int:
+        if self._fd is None:
+            fd = os.open(self.path, os.O_RDONLY | os.O_NONBLOCK)  # a FIFO swapped in must not block (refused below)
             try:
                 self._check(os.fstat(fd))
-                # MAP_POPULATE (first open in a process): map the whole (immutable) shard at once instead
-                # of faulting per page; a reopen after eviction faults in only the pages it reads
-                flags = mmap.MAP_SHARED | (getattr(mmap, "MAP_POPULATE", 0) if self._populate else 0)
-                self._map = mmap.mmap(fd, 0, flags=flags, prot=mmap.PROT_READ)
-            finally:
-                os.close(fd)  # the map keeps its own descriptor
-        return self._map
+                if self._populate:  # first open in a process: read ahead the whole (immutable) shard
+                    os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_WILLNEED)
+            except BaseException:
+                os.close(fd)
+                raise
+            self._fd = fd
+        return self._fd
+
+    def _pread_into(self, out: np.ndarray, offset: int) -> None:
+        """Fill `out` (C-contiguous) with the file's bytes at `offset`; a short read is a ShardReadError."""
+        fd = self._fd if self._fd is not None else self._descriptor()
+        done = os.preadv(fd, [out], offset)  # almost always all of it: the rest is the rare path
+        if done == out.nbytes:
+            return
+        view = memoryview(out).cast("B")
+        while done < len(view):
+            n = os.preadv(fd, [view[done:]], offset + done)
+            if n == 0:
+                size = os.fstat(fd).st_size
+                raise ShardReadError(f"{self.path}: truncated: {len(view)} bytes wanted at offset {offset}, "
+                                     f"the file has {size} (changed while the dataset was open)")
+            done += n
+
+    def _pread_rows(self, lay: tuple[int, np.dtype, tuple[int, ...]], rows: np.ndarray) -> np.ndarray:
+        """Rows (sorted ascending, may repeat) of a contiguous dataset: one read of their span when they are
+        dense in it, else one read per run of consecutive rows (a plain loop: a batch has a few rows per shard,
+        where numpy's per-call overhead would cost more than the reads)."""
+        offset, dtype, shape = lay
+        tail = tuple(shape[1:])
+        row_bytes = dtype.itemsize * math.prod(tail)  # not np.prod: its call costs more than a read here
+        rl = rows.tolist()
+        n = len(rl)
+        if n == 0:
+            return np.empty((0,) + tail, dtype)
+        if rl[0] < 0 or rl[-1] >= shape[0]:
+            raise ShardReadError(f"{self.path}: row {rl[-1]} outside 0..{shape[0] - 1}")
+        lo, hi = rl[0], rl[-1] + 1
+        if hi - lo <= 4 * n:
+            block = np.empty((hi - lo,) + tail, dtype)
+            self._pread_into(block, offset + lo * row_bytes)
+            return block[rows - lo]
+        out = np.empty((n,) + tail, dtype)
+        i = 0
+        while i < n:
+            j = i + 1
+            while j < n and rl[j] == rl[j - 1] + 1:
+                j += 1
+            self._pread_into(out[i:j], offset + rl[i] * row_bytes)
+            while j < n and rl[j] == rl[j - 1]:  # a repeated row
+                out[j] = out[j - 1]
+                j += 1
+            i = j
+        return out
 
     def settle(self, names: Sequence[str]) -> None:
-        """Keep open only what reading `names` needs (the map, the HDF5 file, or both)."""
+        """Keep open only what reading `names` needs (the plain descriptor, the HDF5 file, or both)."""
         lays = [self._layout.get(n, "unknown") for n in names]
         for n, lay in zip(names, lays):
             if lay == "unknown":
                 self.array(n)
         lays = [self._layout[n] for n in names]
         if all(lay is not None for lay in lays) and self._file is not None:
-            self._arrays = {k: v for k, v in self._arrays.items() if isinstance(v, np.ndarray)}
+            self._arrays = {}  # only h5py datasets are kept there
             self._close_file()
-        elif all(lay is None for lay in lays) and self._map is not None:
-            self._arrays = {k: v for k, v in self._arrays.items() if not isinstance(v, np.ndarray)}
-            self._close_map()
+        elif all(lay is None for lay in lays) and self._fd is not None:
+            self._close_fd()
 
     def array(self, name: str) -> Any:
-        """A numpy view (memory map) for contiguous uncompressed data, else the h5py dataset."""
+        """The layout (offset, dtype, shape) of a contiguous uncompressed dataset, else the h5py dataset."""
         a = self._arrays.get(name)
         if a is None:
             if name not in self._layout:
                 ds = self.file["samples"][name]
                 offset = ds.id.get_offset() if ds.chunks is None and ds.dtype.kind in "biuf" else None
-                mappable = offset is not None and ds.size > 0
-                self._layout[name] = (offset, ds.dtype, ds.shape) if mappable else None
-            lay = self._layout[name]
-            if lay is not None:
-                offset, dtype, shape = lay
-                a = np.frombuffer(self._mapped(), dtype=dtype, count=int(np.prod(shape)), offset=offset).reshape(shape)
-            else:
-                a = self.file["samples"][name]
-            self._arrays[name] = a
+                readable = offset is not None and ds.size > 0
+                self._layout[name] = (offset, ds.dtype, ds.shape) if readable else None
+            a = self._layout[name]
+            if a is None:
+                a = self._arrays[name] = self.file["samples"][name]
         return a
 
     def read(self, name: str) -> np.ndarray:
         """A whole /samples dataset, in memory."""
         a = self.array(name)
-        return np.array(a) if isinstance(a, np.ndarray) else a[()]
+        if isinstance(a, tuple):
+            out = np.empty(a[2], a[1])
+            self._pread_into(out, a[0])
+            return out
+        return a[()]
 
     def take(self, name: str, rows: np.ndarray) -> np.ndarray:
         """Rows (sorted ascending, may repeat) of a /samples dataset."""
         a = self.array(name)
-        if isinstance(a, np.ndarray):
-            return a[rows]
+        if isinstance(a, tuple):
+            return self._pread_rows(a, rows)
         uniq, inv = np.unique(rows, return_inverse=True)
         lo, hi = int(uniq[0]), int(uniq[-1]) + 1
         block = a[lo:hi][uniq - lo] if hi - lo <= 4 * len(uniq) else a[uniq]
@@ -182,18 +233,16 @@ class _ShardReader:
                 pass
             self._file = None
 
-    def _close_map(self) -> None:
-        if self._map is not None:
-            try:
-                self._map.close()
-            except BufferError:  # views still alive: the map closes when they go
-                pass
-            self._map = None
+    def _close_fd(self) -> None:
+        if self._fd is not None:
+            with contextlib.suppress(OSError):
+                os.close(self._fd)
+            self._fd = None
 
     def close(self) -> None:
         self._arrays.clear()
         self._close_file()
-        self._close_map()
+        self._close_fd()
 
 
 def _tensor(a: np.ndarray) -> Any:
@@ -263,7 +312,20 @@ class ShardDataset(Dataset):
     under an ordinary open-file limit.
     """
 
-    def __init__(self, root: str | Path, *args: Any, **kwargs: Any) -> None:
+    def __init__(self, root: str | Path, *args: Any, storage_options: dict[str, Any] | None = None,
+                 cache_dir: str | Path | None = None, cache_bytes: int | None = None, **kwargs: Any) -> None:
+        # A bucket URL (s3://bucket/prefix): one manifest generation and its shards, each downloaded once into the
+        # bounded content-addressed cache and checked against its sha256 (storage.cache), then read as a folder.
+        self.url: str | None = None
+        if is_url(root):
+            from allocgen.storage.cache import ObjectCache, snapshot
+
+            try:
+                snap = snapshot(str(root), storage_options, ObjectCache(cache_dir, cache_bytes), verify=True, list_foreign=False)
+            except ObjectStoreError as exc:
+                raise ShardReadError(str(exc)) from None
+            self.url, root = snap.url, snap.folder
+        root = local_path(root)
         # One generation of the folder: a build replacing shards meanwhile makes a listed file vanish only
         # after the manifest changed, and then the manifest is read again (storage.paths.read_consistently).
         read_consistently(Path(root), lambda: self._open(root, *args, **kwargs))
@@ -366,6 +428,7 @@ class ShardDataset(Dataset):
         if self._pid != pid:  # new process (fork): never use the parent's handles
             self._readers, self._pid, self._layouts = OrderedDict(), pid, {}
             self._max_open = _resolve_max_open(self.max_open_shards)
+            _share_by_name_under_low_fd_limit()
         r = self._readers.get(s)
         if r is not None:
             self._readers.move_to_end(s)
@@ -509,6 +572,16 @@ class ShardDataset(Dataset):
         }
 
 
+def _share_by_name_under_low_fd_limit() -> None:
+    """In a DataLoader worker under a soft open-file limit below FD_SHARING_MIN: torch's "file_system" sharing
+    strategy for what this worker sends (see FD_SHARING_MIN); the main process's strategy is left alone."""
+    if torch is None or torch.utils.data.get_worker_info() is None:
+        return
+    soft = resource.getrlimit(resource.RLIMIT_NOFILE)[0]
+    if soft != resource.RLIM_INFINITY and soft < FD_SHARING_MIN:
+        torch.multiprocessing.set_sharing_strategy("file_system")
+
+
 def _resolve_max_open(value: int | str | None) -> int | None:
     """max_open_shards for this process: "auto" from its open-file limit (soft RLIMIT_NOFILE)."""
     if value != "auto":
@@ -547,29 +620,24 @@ def _open_header(p: Path, rel: str, e: dict[str, Any], verify: str | None, signa
 
     The JSON Schema runs once per layout_signature (added to `signatures`); the caller compares every
     shard's shared attributes with the first shard's, so the values the schema checks are covered."""
-    try:
-        st = os.stat(p)
-    except FileNotFoundError:
-        raise ShardReadError(f"{rel}: listed in manifest but missing") from None
-    except OSError as exc:
-        raise ShardReadError(f"{rel}: cannot read shard: {exc}") from None
-    if not stat.S_ISREG(st.st_mode):
-        raise ShardReadError(f"{rel}: not a regular file")
-    if isinstance(e.get("bytes"), int) and st.st_size != e["bytes"]:
-        raise ShardReadError(f"{rel}: {st.st_size} bytes, manifest says {e['bytes']} (changed since it was listed)")
+    rep = ProblemReport(rel)
+    datasets: dict[str, Any] = {}
+    opened = open_checked(p, rep, e.get("bytes"), datasets)  # storage.validate's one checked open of a shard
+    if opened is None:
+        lines = rep.finish()
+        more = f" (and {len(lines) - 1} more; see `allocgen validate`)" if len(lines) > 1 else ""
+        raise ShardReadError(clip(lines[0]) + more)
+    f, st = opened
     if verify == "sha256":
-        got = sha256_file(p)
+        try:
+            got = sha256_file(p)
+        except OSError as exc:
+            f.close()
+            raise ShardReadError(clip(f"{rel}: cannot read shard: {exc}")) from None
         if got != e["sha256"]:
+            f.close()
             raise ShardReadError(f"{rel}: checksum mismatch: file sha256 {got}, manifest {e['sha256']}")
-    try:
-        f = h5py.File(p, "r")
-    except OSError as exc:
-        raise ShardReadError(clip(f"{rel}: cannot read shard: {exc}")) from None
     with f, _naming(rel):
-        rep = ProblemReport(rel)
-        datasets: dict[str, Any] = {}
-        for kind, line in check_structure(f, st.st_size, datasets):
-            rep.add(line, kind)
         if not rep.lines:
             desc = describe_shard(f, datasets)
             attrs = desc["attributes"]
@@ -634,4 +702,4 @@ def _check_small(fields: dict[str, np.ndarray], M_max: int, F_max: int) -> None:
         raise ShardReadError(f"/samples/total_time row {bad[0]}: {fields['total_time'][bad[0]]}, sum of ref_times {s[bad[0]]:.6g}")
 
 
-from storage.splits import split_by_tile  # noqa: E402,F401 - kept importable from here (moved to storage.splits)
+from allocgen.storage.splits import split_by_tile  # noqa: E402,F401 - kept importable from here (moved to storage.splits)

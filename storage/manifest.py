@@ -8,9 +8,16 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from storage.atomic import atomic_write_text
-from storage.paths import ManifestError, check_manifest_paths
-from storage.shard import SCHEMA_VERSION, ShardInfo
+from allocgen.storage.atomic import atomic_write_text
+from allocgen.storage.files import read_limited
+from allocgen.storage.paths import (
+    MAX_MANIFEST_BYTES,
+    ManifestError,
+    check_manifest_ids,
+    check_manifest_paths,
+    safe_file_stem,
+)
+from allocgen.storage.shard import SCHEMA_VERSION, ShardInfo
 
 MANIFEST_NAME = "manifest.json"
 
@@ -30,7 +37,7 @@ def shard_entry(
     """A manifest shard entry for a shard written as shards/<shard_id>.h5 (or `path`)."""
     return {
         "id": shard_id,
-        "path": path or f"shards/{shard_id}.h5",
+        "path": path or f"shards/{safe_file_stem(shard_id)}.h5",
         "n_samples": int(info.n_samples),
         "n_rejects": int(info.n_rejects),
         "sha256": info.sha256,
@@ -45,7 +52,7 @@ def read_manifest_json(folder: Path) -> dict[str, Any]:
     """folder/manifest.json as a JSON object: FileNotFoundError if absent, ManifestError (one line) if unreadable."""
     where = Path(folder) / MANIFEST_NAME
     try:
-        text = where.read_bytes().decode("utf-8")
+        text = read_limited(where, MAX_MANIFEST_BYTES).decode("utf-8")
         d = json.loads(text)
     except FileNotFoundError:
         raise
@@ -90,6 +97,7 @@ class Manifest:
         for i, e in enumerate(d.get("shards", [])):
             if not isinstance(e.get("id"), str):
                 raise ManifestError(f"{where}: shards/{i}/id: missing or not a string")
+        check_manifest_ids(folder, d)
         check_manifest_paths(folder, d)
         if not isinstance(d.get("workflow", {}), dict):
             raise ManifestError(f"{where}: workflow: not a JSON object")

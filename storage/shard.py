@@ -20,10 +20,10 @@ from typing import Any
 import h5py
 import numpy as np
 
-from pipeline.records import Corridor, Label, Query, Reject, Sample, Tile
-from storage.atomic import atomic_path, sha256_file
-from storage.schema import conventions, dataset_docs
-from storage.validate import validate_shard
+from allocgen.pipeline.records import Corridor, Label, Query, Reject, Sample, Tile
+from allocgen.storage.atomic import atomic_path, sha256_file
+from allocgen.storage.schema import conventions, dataset_docs
+from allocgen.storage.validate import open_shard, validate_shard
 
 SCHEMA_VERSION = "1.0"
 DEFAULT_COMPRESSION = "none"
@@ -61,6 +61,14 @@ class ShardMeta:
     tolerance: float = 1e-8
     # the obstacle clearance every corridor of the shard keeps (pipeline.corridors.guaranteed_clearance); 0: not stated
     min_clearance: float = 0.0
+    # what the shard is and what made it ("": not stated, shards written before these existed)
+    description: str = ""  # one line
+    generator: str = ""  # "allocgen"
+    generator_version: str = ""  # allocgen.__version__
+    source_file: str = ""  # file (or M3ED sequence folder) name of the source map; "" for generated maps
+    source_checksum: str = ""  # its sha256 (M3ED: over the map's and poses' names and sha256s)
+    settings: str = ""  # JSON: seed and the tile, queries, path, corridor and label settings that shaped it
+    source_settings: str = ""  # JSON: the source's own settings (kind, path, n_tiles, environment, options)
 
     @classmethod
     def from_attrs(cls, attrs: dict[str, Any]) -> ShardMeta:
@@ -256,7 +264,7 @@ def write_shard_arrays(
     """
     path = Path(path)
     n_samples = int(len(arrays["samples"]["tile"]))
-    with atomic_path(path) as tmp:
+    with atomic_path(path, nofollow_parent=True) as tmp:  # never into a folder swapped for a symlink
         with h5py.File(tmp, "w") as f:
             attrs = meta.attributes()
             attrs["schema_version"] = SCHEMA_VERSION
@@ -340,9 +348,10 @@ def read_shard(path: Path) -> dict[str, Any]:
     """All of a shard in memory: {"attrs": {...}, "tiles": {...}, "samples": {...}, "rejects": {...}}.
 
     Strings come back as object arrays of str. The result can be written again with write_shard_arrays.
+    ShardOpenError (one line) for a file the checked open refuses (links, virtual data, a FIFO, absurd sizes).
     """
     out: dict[str, Any] = {}
-    with h5py.File(path, "r") as f:
+    with open_shard(Path(path), Path(path).name) as f:  # the one checked open (storage.validate)
         out["attrs"] = {k: _read_attr(v) for k, v in f.attrs.items()}
         for g in GROUPS:
             out[g] = {}

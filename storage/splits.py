@@ -12,6 +12,10 @@ Protocols: "random" (default): every environment split by `fractions` (default 0
 samples). "paper": the AllocNet paper's evaluation — train and validate on sim + forest (`fractions`
 of those, default 0.9/0.1), test on every urban and indoor tile (environments never seen in training).
 
+An environment with fewer overlap groups than positive splits (one flight's tiles chain into one group) has
+its largest group cut along the flight (`split_along_flight`): contiguous stretches along the tiles' principal
+axis, the largest split in the middle, with the tiles that would share map points with another stretch left out.
+
 A split with a positive fraction that would get no sample is refused (ValueError) unless
 `allow_empty=True` (then a warning); an environment with fewer groups than splits is warned about.
 """
@@ -24,13 +28,13 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-import h5py
 import numpy as np
 
-from storage.manifest import Manifest
+from allocgen.storage.manifest import Manifest
+from allocgen.storage.validate import open_shard
 
 if TYPE_CHECKING:
-    from storage.dataset import ShardDataset
+    from allocgen.storage.dataset import ShardDataset
 
 PROTOCOLS = ("random", "paper")
 PAPER_TRAIN = ("sim", "forest")
@@ -52,7 +56,7 @@ def tile_boxes(dataset: ShardDataset) -> TileBoxes:
     """The boxes of every tile of `dataset` (all shards, filtered tiles included), read from /tiles."""
     sources, origins, sizes = [], [], []
     for p in dataset.paths:
-        with h5py.File(p, "r") as f:
+        with open_shard(p, str(p), layout=False) as f:  # checked again: the file may have been replaced since
             t = f["tiles"]
             n = len(t["tile_id"])
             sources += [str(x) for x in t["source"].asstr()[()]]
@@ -101,6 +105,59 @@ def tile_groups(boxes: TileBoxes) -> np.ndarray:
     return np.unique(roots, return_inverse=True)[1].astype(np.int64) if T else roots
 
 
+def _overlap(boxes: TileBoxes, a: int, rows: np.ndarray) -> np.ndarray:
+    """Which of the tiles `rows` share map points with tile `a` (same source, boxes overlapping in volume)."""
+    reach = (boxes.size[a] + boxes.size[rows]) / 2
+    same = boxes.source[rows] == boxes.source[a]
+    return same & np.all(np.abs(boxes.origin[rows] - boxes.origin[a]) < reach - 1e-9, axis=1)
+
+
+def split_along_flight(boxes: TileBoxes, rows: np.ndarray, weight: np.ndarray, fr: np.ndarray) -> list[np.ndarray] | None:
+    """Cut one overlap group (tiles `rows`, sample counts `weight`) into one contiguous stretch per positive
+    fraction, along the flight (the tiles' origins on their principal xy axis), the largest split in the middle
+    and the others towards the ends; tiles that share map points with another stretch are left out (in no
+    split), dropped from the larger split's side. None when some positive split would get no tile."""
+    pos = [k for k in np.argsort(-fr, kind="stable") if fr[k] > 0]
+    if len(rows) < len(pos):
+        return None
+    order = pos[1::2][::-1] + pos[:1] + pos[2::2]  # e.g. val | train | test
+    xy = boxes.origin[rows, :2] - boxes.origin[rows, :2].mean(axis=0)
+    axis = np.linalg.svd(xy, full_matrices=False)[2][0] if len(rows) > 1 else np.array([1.0, 0.0])
+    along = rows[np.argsort(xy @ axis, kind="stable")]
+    w = weight[np.searchsorted(rows, along)] if len(rows) else weight
+    cum = np.cumsum(w) / max(w.sum(), 1)
+    bounds = np.cumsum(fr[order]) / fr[order].sum()
+    stretch = np.zeros(len(along), np.int64)
+    start = 0
+    for j in range(len(order) - 1):  # stretch j ends where its share of the samples is reached, >= 1 tile each
+        end = int(np.searchsorted(cum, bounds[j] - 1e-12)) + 1
+        end = min(max(end, start + 1), len(along) - (len(order) - 1 - j))
+        stretch[start:end] = j
+        start = end
+    stretch[start:] = len(order) - 1
+    keep = np.ones(len(along), bool)
+    share = fr[order]
+    while True:  # drop, until no two stretches share a point, the larger split's tile of an overlapping pair
+        clash = None
+        for i in np.flatnonzero(keep):
+            other = keep & (stretch != stretch[i])
+            hit = np.flatnonzero(other & _overlap(boxes, int(along[i]), along))
+            if len(hit):
+                clash = (i, int(hit[0]))
+                break
+        if clash is None:
+            break
+        i, k = clash
+        keep[i if (share[stretch[i]], stretch[i]) >= (share[stretch[k]], stretch[k]) else k] = False
+    parts = [along[keep & (stretch == j)] for j in range(len(order))]
+    if any(len(p) == 0 for p in parts):
+        return None
+    out = [np.zeros(0, np.int64) for _ in fr]
+    for j, k in enumerate(order):
+        out[k] = parts[j]
+    return out
+
+
 def _deal(groups: list[int], weight: dict[int, int], fr: np.ndarray, rng: np.random.Generator) -> list[list[int]]:
     """Deal groups (shuffled by rng) to len(fr) splits: each to the split furthest below its target share
     of the weight; while there are only as many groups left as empty positive splits, those get them."""
@@ -136,7 +193,9 @@ def split_by_tile(dataset: ShardDataset, fractions: Sequence[float] | None = Non
                          f"{'+'.join(PAPER_TRAIN)}; the test split is every {'/'.join(PAPER_TEST)} tile")
     tiles = dataset.sample_tiles()
     env = np.array(dataset.tile_environments, dtype=object)
-    group = tile_groups(tile_boxes(dataset))
+    boxes = tile_boxes(dataset)
+    group = tile_groups(boxes)
+    cut_split = np.full(len(group), -2, np.int64)  # per tile: its split when its group was cut along the flight
     n_out = len(fr) + (1 if protocol == "paper" else 0)
     names = list(SPLIT_NAMES[:n_out]) if n_out <= 3 else [f"split {k}" for k in range(n_out)]
     split_of_group = np.full(int(group.max()) + 1 if len(group) else 0, -1, np.int64)
@@ -154,9 +213,23 @@ def split_by_tile(dataset: ShardDataset, fractions: Sequence[float] | None = Non
         if protocol == "paper" and e not in PAPER_TRAIN:
             continue  # "other": in no split of the paper's protocol
         rng = np.random.default_rng([seed, zlib.crc32(e.encode())])
+        stretches = None
+        if len(gs) < int(np.count_nonzero(fr > 0)):
+            # fewer overlap groups than splits (one flight's tiles chain into one group): the largest group is
+            # cut along its flight into stretches that share no map point, one per split
+            big = max(gs, key=lambda g: (int(weight_all[g]), -gs.index(g)))
+            rows = np.unique(tiles[(group[tiles] == big) & (env[tiles] == e)])
+            stretches = split_along_flight(boxes, rows, np.bincount(tiles, minlength=len(group))[rows], fr)
+        if stretches is not None:
+            gs = [g for g in gs if g != big]
+            for k, part in enumerate(stretches):
+                cut_split[part] = k
+            split_of_group[big] = -1
         dealt = _deal(gs, {g: int(weight_all[g]) for g in gs}, fr, rng)
         for k, part in enumerate(dealt):
             split_of_group[part] = k
+        if stretches is not None:
+            dealt = [d + list(part) for d, part in zip(dealt, stretches)]
         missing = [names[k] for k in range(len(fr)) if fr[k] > 0 and not dealt[k]]
         if missing:
             sparse.append(f"{e} ({len(gs)} group(s); not in {', '.join(missing)})")
@@ -164,6 +237,8 @@ def split_by_tile(dataset: ShardDataset, fractions: Sequence[float] | None = Non
         warnings.warn("split_by_tile: too few groups of overlapping tiles to put every environment in every split: "
                       + "; ".join(sparse), stacklevel=2)
     which = split_of_group[group[tiles]] if len(tiles) else np.zeros(0, np.int64)
+    if len(tiles):  # tiles of a cut group: their stretch's split, or none (-1: between stretches)
+        which = np.where(split_of_group[group[tiles]] == -1, np.maximum(cut_split[tiles], -1), which)
     g = dataset.global_indices
     out = [dataset.subset(g[which == k]) for k in range(n_out)]
     wanted = list(fr > 0) + ([True] if protocol == "paper" else [])

@@ -2,9 +2,9 @@
 small per-sample numbers of one shard, and everything one sample's picture needs.
 
 Every byte is read here (manifest through `storage.manifest`, shard paths through `storage.paths`' gate,
-HDF5 read-only), so the report layer computes and draws without knowing the file layout. Only the small
-per-sample fields are read for the numbers, so a paper-scale dataset never needs its polytopes in memory;
-the polytopes of a few rows are read on request (`corridor_rows`).
+shards through `storage.validate.open_shard`, the one checked open), so the report layer computes and draws
+without knowing the file layout. Only the small per-sample fields are read for the numbers, so a paper-scale
+dataset never needs its polytopes in memory; the polytopes of a few rows are read on request (`corridor_rows`).
 """
 
 from __future__ import annotations
@@ -19,8 +19,9 @@ from typing import Any
 import h5py
 import numpy as np
 
-from storage.manifest import Manifest, read_manifest_json
-from storage.paths import UnsafePath, safe_shard_path
+from allocgen.storage.manifest import Manifest, read_manifest_json
+from allocgen.storage.paths import UnsafePath, safe_shard_path
+from allocgen.storage.validate import ShardOpenError, open_shard
 
 SAMPLE_FIELDS = ("tile", "n_segments", "n_faces", "ref_times", "total_time", "control_effort", "objective",
                  "qp_feasible")
@@ -148,12 +149,21 @@ def _strings(f: h5py.File, name: str) -> list[str]:
     return [str(x) for x in f[name].asstr()[()]] if name in f else []
 
 
+def _open(ref: ShardRef) -> h5py.File:
+    """The listed shard through storage.validate's checked open (no links, virtual or external data, FIFOs, sizes
+    or root attributes the file cannot back, the manifest's byte count); ShardUnreadable (one line) if refused."""
+    if ref.path is None:
+        raise ShardUnreadable(f"{ref.rel}: {ref.problem}")
+    try:
+        return open_shard(ref.path, ref.rel, ref.entry.get("bytes"))
+    except ShardOpenError as e:
+        raise ShardUnreadable(str(e)) from None
+
+
 def read_shard_numbers(ref: ShardRef, corridor_rows: Sequence[int] = ()) -> ShardNumbers:
     """The numbers of one listed shard, plus the polytopes of `corridor_rows`; ShardUnreadable if refused.
     HDF5 errors of a damaged file propagate (the caller lists the shard as not read)."""
-    if ref.path is None:
-        raise ShardUnreadable(f"{ref.rel}: {ref.problem}")
-    with h5py.File(ref.path, "r") as f:
+    with _open(ref) as f:
         s = f["samples"]
         samples = {k: s[k][()] for k in SAMPLE_FIELDS}
         samples["path_length"] = _path_lengths(s["path_offsets"][()], s["path_points"][()])
@@ -186,9 +196,7 @@ def read_sample(ref: ShardRef, row: int, max_points: int | None = None) -> dict[
     """Everything a picture of one sample needs, in float64 and the tile frame: start/goal states, path,
     used polytopes, coefficients and times, the tile's points (a fixed subsample of `max_points`), the
     limits and the tile's id and environment. ShardUnreadable / RowOutOfRange (with the shard's size)."""
-    if ref.path is None:
-        raise ShardUnreadable(f"{ref.rel}: {ref.problem}")
-    with h5py.File(ref.path, "r") as f:
+    with _open(ref) as f:
         s = f["samples"]
         n = int(s["tile"].shape[0])
         if not 0 <= row < n:
@@ -222,8 +230,8 @@ def split_environments(folder: Path) -> tuple[list[np.ndarray], np.ndarray]:
     """The default split of storage.splits.split_by_tile (0.8/0.1/0.1, seed 0; a split that would be empty on
     a small dataset stays empty): per split, the global tile number of each sample; and each tile's environment.
     Errors of a dataset the reader refuses propagate."""
-    from storage.dataset import ShardDataset
-    from storage.splits import split_by_tile
+    from allocgen.storage.dataset import ShardDataset
+    from allocgen.storage.splits import split_by_tile
 
     ds = ShardDataset(folder)
     with warnings.catch_warnings():

@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import stat
 from pathlib import Path
 from typing import Any
 
@@ -17,10 +16,11 @@ import h5py
 import jsonschema
 import numpy as np
 
-from pipeline.stages import STAGES
-from storage.atomic import is_temp, sha256_file
-from storage.paths import manifest_bytes, manifest_path_problems, safe_shard_path
-from storage.schema import jsonable, load_schema
+from allocgen.pipeline.stages import STAGES
+from allocgen.storage.atomic import is_temp, sha256_file
+from allocgen.storage.files import FileRefused, fd_path, open_regular, read_limited
+from allocgen.storage.paths import MAX_MANIFEST_BYTES, manifest_bytes, manifest_path_problems, safe_shard_path
+from allocgen.storage.schema import jsonable, load_schema
 
 BLOCK_ROWS = 4096  # samples checked per block (bounds memory on big shards)
 MAX_PER_KIND = 5  # lines reported per kind of problem per shard; the rest is summarised
@@ -32,7 +32,10 @@ MAX_OBJECTS = 4096  # groups + datasets per shard (a shard has about 30)
 # real shard is about 4x. Bounds the work of reading a shard to a multiple of its size on disk.
 MAX_EXPANSION = 1100
 ALLOWED_FILTERS = {1: "deflate", 2: "shuffle", 3: "fletcher32", 32000: "lzf"}  # what the writer uses
-PER_SHARD_ATTRS = ("shard_id", "n_samples", "keys")  # root attributes that differ between shards of one build
+# root attributes that differ between shards of one build (or, the provenance ones, between a shard rebuilt
+# later and the others: a newer allocgen, a shard of before they existed)
+PER_SHARD_ATTRS = ("shard_id", "n_samples", "keys", "description", "generator", "generator_version", "source_file",
+                   "source_checksum", "settings", "source_settings")
 TOL_UNIT = 1e-3  # | |n| - 1 |
 TOL_INSIDE = 1e-3  # n.x - b for start/goal [m]
 ATTR_SYMBOLS = {"N": "n_samples", "M_max": "M_max", "F_max": "F_max", "kappa": "kappa"}
@@ -45,6 +48,7 @@ class ProblemReport:
         self.name = name
         self.lines: list[str] = []
         self.counts: dict[str, int] = {}
+        self.structure_failed = False  # set by open_checked
 
     def add(self, msg: str, kind: str | None = None) -> None:
         kind = clip(kind or msg)
@@ -459,42 +463,119 @@ def _check_invariants(f: h5py.File, rep: ProblemReport) -> dict[str, Any]:
             for r in np.flatnonzero(viol > TOL_INSIDE):
                 rep.add(f"/samples/{label} row {lo + r}: position outside the {which} polytope (by {viol[r]:.4g} m)",
                         f"{label} outside {which} polytope")
-    return {"tile_ids": tile_ids}
+    return {"tile_ids": tile_ids, "n_rejects": int(rejects["tile"].shape[0])}
+
+
+MAX_SHARD_BYTES = 1 << 40  # 1 TiB: a shard is one unit of work (MBs); anything larger is not one
+
+
+class ShardOpenError(ValueError):
+    """A shard the checked open refuses (not a regular file, links, virtual or external data, sizes the file cannot
+    hold, a layout the schema refuses); the message is one line naming the shard."""
+
+
+def open_checked(path: Path, rep: ProblemReport, expect_bytes: Any = None,
+                 datasets: dict[str, Any] | None = None) -> tuple[h5py.File, os.stat_result] | None:
+    """The one checked open of a shard: a regular file (a FIFO would block, a device never end) of at most
+    MAX_SHARD_BYTES and of `expect_bytes` (the manifest's size) if given, opened without blocking, then as HDF5
+    through that same descriptor (/proc/self/fd: no second lookup of the path), its structure checked from
+    metadata (check_structure: no soft or external links, virtual datasets, external storage or declared sizes the
+    file cannot hold) before anything is read. Problems go to `rep` (`rep.structure_failed` when the structure
+    check found them); None when there are any. `datasets` receives check_structure's description of each."""
+    try:
+        fd = open_regular(path, MAX_SHARD_BYTES)
+    except FileRefused as e:
+        rep.add(e.why)
+        return None
+    except FileNotFoundError:
+        rep.add("listed in manifest but missing")
+        return None
+    except OSError as e:
+        rep.add(f"cannot read: {e.strerror or e}")
+        return None
+    try:
+        st = os.fstat(fd)
+        if isinstance(expect_bytes, int) and not isinstance(expect_bytes, bool) and st.st_size != expect_bytes:
+            rep.add(f"{st.st_size} bytes, manifest says {expect_bytes} (changed since it was listed)")
+            return None
+        try:
+            f = h5py.File(fd_path(fd, path), "r")
+        except Exception as e:  # noqa: BLE001 - any failure to open is a damaged file
+            rep.add(clip(f"cannot open: {type(e).__name__}: {e}"))
+            return None
+    finally:
+        os.close(fd)  # HDF5 holds its own descriptor of the same file
+    try:
+        structure = check_structure(f, st.st_size, datasets)
+    except Exception as e:  # noqa: BLE001 - damaged metadata
+        structure = [("metadata", f"cannot read metadata: {type(e).__name__}: {e}")]
+    for kind, line in structure:
+        rep.add(line, kind)
+    if structure:
+        rep.structure_failed = True
+        f.close()
+        return None
+    return f, st
+
+
+def open_shard(path: Path, name: str, expect_bytes: Any = None, layout: bool = True) -> h5py.File:
+    """A shard opened read-only through `open_checked`, with its layout checked against the schema (`layout`:
+    dataset shapes agree with M_max, F_max, n_samples, so no root attribute claims more than the file holds), for
+    every reader that is not `validate` (report, show, relabel, rewrite). ShardOpenError (one line) if refused."""
+    rep = ProblemReport(name)
+    datasets: dict[str, Any] = {}
+    opened = open_checked(Path(path), rep, expect_bytes, datasets)
+    if opened is not None and layout:
+        f = opened[0]
+        try:
+            desc = describe_shard(f, datasets)
+            for k, v in desc["attributes"].items():
+                if not all_finite(v):
+                    rep.add(f"attribute {k}: {v} not finite", "attribute not finite")
+            check_layout(desc, rep)
+        except Exception as e:  # noqa: BLE001 - a damaged attribute
+            rep.add(f"cannot read: {type(e).__name__}: {e}")
+        if rep.lines:
+            f.close()
+    if rep.lines or opened is None:
+        lines = rep.finish()
+        more = f" (and {len(lines) - 1} more; see `allocgen validate`)" if len(lines) > 1 else ""
+        raise ShardOpenError(clip(lines[0]) + more)
+    return opened[0]
+
+
+def shard_open_problem(path: Path, name: str, expect_bytes: Any = None) -> str | None:
+    """Why the checked open (`open_shard`) refuses the shard at `path`, or None if it opens."""
+    try:
+        open_shard(path, name, expect_bytes).close()
+    except ShardOpenError as e:
+        return str(e)
+    return None
 
 
 def _validate_shard(path: Path, expect_sha256: str | None, name: str) -> tuple[list[str], dict[str, Any]]:
     rep = ProblemReport(name)
     info: dict[str, Any] = {}
-    try:
-        st = os.stat(path)
-    except OSError as e:
-        rep.add(f"cannot read: {e}")
-        return rep.finish(), info
-    if not stat.S_ISREG(st.st_mode):
-        rep.add("not a regular file")  # a FIFO or device would block the reader
-        return rep.finish(), info
     if expect_sha256 is not None:
         try:
             got = sha256_file(path)
             if got != expect_sha256:
                 rep.add(f"checksum mismatch: file sha256 {got}, manifest {expect_sha256}")
+        except FileRefused as e:
+            rep.add(e.why)
+            return rep.finish(), info
         except OSError as e:
             rep.add(f"cannot read: {e}")
             return rep.finish(), info
-    try:
-        f = h5py.File(path, "r")
-    except Exception as e:  # noqa: BLE001 - any failure to open is a damaged file
-        rep.add(f"cannot open: {type(e).__name__}: {e}")
+    datasets: dict[str, Any] = {}
+    opened = open_checked(path, rep, datasets=datasets)
+    if opened is None:
+        if rep.structure_failed:
+            rep.add("not read further (structure problems above)")
         return rep.finish(), info
+    f, _ = opened
     try:
         with f:
-            datasets: dict[str, Any] = {}
-            structure = check_structure(f, st.st_size, datasets)
-            for kind, line in structure:
-                rep.add(line, kind)
-            if structure:
-                rep.add("not read further (structure problems above)")
-                return rep.finish(), info
             desc = describe_shard(f, datasets)
             info["attrs"] = desc["attributes"]
             for k, v in desc["attributes"].items():
@@ -611,8 +692,7 @@ def _check_entry(folder: Path, k: int, e: dict[str, Any], st: _DatasetState) -> 
     if "tile_ids" not in info:  # invariants were not checked: the file is already reported
         return lines
     if "n_rejects" in e:
-        with h5py.File(p, "r") as f:
-            R = f["rejects/tile"].shape[0]
+        R = info["n_rejects"]
         if e["n_rejects"] != R:
             lines.append(f"{rel}: {R} rejects stored, manifest says {e['n_rejects']}")
     if isinstance(e.get("tiles"), list) and sorted(map(str, e["tiles"])) != sorted(info["tile_ids"]):
@@ -632,9 +712,11 @@ def load_manifest_json(folder: Path, path_patterns: bool = True) -> tuple[Any, l
     """
     path = Path(folder) / "manifest.json"
     try:
-        raw = path.read_bytes()
+        raw = read_limited(path, MAX_MANIFEST_BYTES)
     except FileNotFoundError:
         return None, ["manifest.json: missing"]
+    except FileRefused as e:
+        return None, [clip(f"manifest.json: {e.why}")]
     except OSError as e:
         return None, [clip(f"manifest.json: cannot read: {e}")]
     if raw.startswith(b"\xef\xbb\xbf"):

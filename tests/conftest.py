@@ -14,11 +14,16 @@ pytest-xdist processes, whose figures this does not collect).
 
 from __future__ import annotations
 
+import os
 import resource
+import tempfile
 import time
 
 import pytest
 
+# the workers' cache (observation grids, pipeline.worker.cache_root) of every build a test runs: a fresh private
+# folder, never the user's ~/.cache
+os.environ.setdefault("ALLOCGEN_CACHE", tempfile.mkdtemp(prefix="allocgen-test-cache-"))
 _cpu: dict[str, float] = {}
 _tier: dict[str, tuple[str, float, float]] = {}  # nodeid: (tier, wall seconds, CPU seconds)
 
@@ -58,3 +63,25 @@ def pytest_terminal_summary(terminalreporter, exitstatus: int, config: pytest.Co
         rows = [(w, c) for t, w, c in _tier.values() if t == tier]
         terminalreporter.write_line(f"tier {tier}: {len(rows)} tests, {sum(w for w, _ in rows):.1f} s wall, "
                                     f"{sum(c for _, c in rows):.1f} s CPU")
+
+
+@pytest.fixture(scope="session")
+def s3_server(tmp_path_factory: pytest.TempPathFactory):
+    """A real S3 server (SeaweedFS, tests/s3server.py) on free 127.0.0.1 ports, with a bucket, for the whole
+    session (started on first use, ~5-10 s), always stopped at the end: SIGTERM, SIGKILL after a bound, waited for."""
+    from s3server import start_seaweedfs
+
+    server = start_seaweedfs(tmp_path_factory.mktemp("seaweedfs"))
+    try:
+        yield server
+    finally:
+        server.stop()
+
+
+@pytest.fixture
+def s3_env(s3_server, monkeypatch: pytest.MonkeyPatch):
+    """The S3 server's endpoint and credentials in the environment (AWS_ENDPOINT_URL, AWS_ACCESS_KEY_ID, ...),
+    as the standard AWS chain reads them; yields the server."""
+    for key, value in s3_server.env.items():
+        monkeypatch.setenv(key, value)
+    yield s3_server

@@ -15,7 +15,7 @@ from typing import Any, NamedTuple
 import h5py
 import numpy as np
 
-from pipeline.cli import main as cli_main
+from allocgen.pipeline.cli import main as cli_main
 
 
 class CliResult(NamedTuple):

@@ -12,9 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.records import Corridor, Label, Query, Reject, Sample, Tile
-from storage.manifest import Manifest, shard_entry
-from storage.shard import ShardMeta, write_shard_arrays
+from allocgen.pipeline.records import Corridor, Label, Query, Reject, Sample, Tile
+from allocgen.storage.manifest import Manifest, shard_entry
+from allocgen.storage.shard import ShardMeta, write_shard_arrays
 
 ENVIRONMENTS = ("sim", "forest", "urban", "indoor", "other")
 W_T = 17.5

@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 
 import make_bad_inputs as bad
+from allocgen.pipeline.cli import main as cli_main
+from allocgen.pipeline.config import SourceConfig
+from allocgen.pipeline.sources import SourceError, load_source
+from allocgen.storage.manifest import Manifest
+from allocgen.storage.validate import validate_dataset
 from helpers import one_line_error
-from pipeline.cli import main as cli_main
-from pipeline.config import SourceConfig
-from pipeline.sources import SourceError, load_source
-from storage.manifest import Manifest
-from storage.validate import validate_dataset
 
 
 def _build(wf: Path, out: Path, capfd: pytest.CaptureFixture[str]) -> tuple[int, str, str]:

@@ -11,9 +11,9 @@ import h5py
 import numpy as np
 import pytest
 
+from allocgen.pipeline.cli import main
 from helpers import assert_same_samples, samples_by_shard
 from make_fixtures import write_m3ed_like_pcd
-from pipeline.cli import main
 
 pytestmark = pytest.mark.e2e
 
@@ -88,11 +88,13 @@ def test_label_change_relabels_without_replanning(workspace, reference, capsys):
     assert f"settings changed since {work} was built:\n  label.w_t: 17.5 -> 5.0\n" in out, out
     assert out.splitlines()[-1] == "summary: relabel 3"
     before = samples_by_shard(work)
+    built = {e["id"]: e["seconds"] for e in json.loads((work / "manifest.json").read_text())["shards"]}
     assert build(workspace, "relabel", "--set", "label.w_t=5", "--workers", "1") == 0
     after = samples_by_shard(work)
     manifest = json.loads((work / "manifest.json").read_text())
-    for entry in manifest["shards"]:
-        assert entry["seconds"]["paths"] == 0 and entry["seconds"]["corridors"] == 0 and entry["seconds"]["labels"] > 0
+    for entry in manifest["shards"]:  # only labels ran: the other stages keep the times of the build that ran them
+        assert entry["seconds"]["paths"] == built[entry["id"]]["paths"] > 0 and entry["seconds"]["labels"] > 0
+        assert entry["seconds"]["corridors"] == built[entry["id"]]["corridors"]
     for shard in before:
         # Same corridors, new labels: a smaller time weight gives longer (not shorter) trajectories.
         n = min(len(before[shard]["tile"]), len(after[shard]["tile"]))
@@ -196,7 +198,7 @@ def test_remote_scheduler_gives_the_same_samples(workspace, reference):
             deadline = time.monotonic() + 60
             while not client.scheduler_info()["workers"] and time.monotonic() < deadline:
                 time.sleep(0.2)
-        assert build(workspace, "remote", "--scheduler", addr) == 0
+        assert build(workspace, "remote", "--scheduler", addr, "--insecure") == 0
         assert_same_samples(samples_by_shard(reference), samples_by_shard(workspace / "remote"))
     finally:
         for p in reversed(procs):

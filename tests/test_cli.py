@@ -12,8 +12,8 @@ from pathlib import Path
 import h5py
 import pytest
 
-from pipeline.cli import EXIT_OK, EXIT_PROBLEMS, EXIT_USAGE, main
-from storage.manifest import Manifest
+from allocgen.pipeline.cli import EXIT_OK, EXIT_PROBLEMS, EXIT_USAGE, main
+from allocgen.storage.manifest import Manifest
 from synthetic import make_dataset
 
 REPO = Path(__file__).resolve().parent.parent
@@ -40,7 +40,11 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_version(capsys) -> None:
     with pytest.raises(SystemExit) as exc:
         main(["--version"])
-    version = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["version"]
+    from importlib.metadata import version as installed_version
+
+    version = installed_version("allocgen")  # pyproject's version is allocgen.__version__ (dynamic)
+    assert tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["dynamic"]["version"] == {
+        "attr": "allocgen.__version__"}
     assert exc.value.code == 0 and capsys.readouterr().out == f"allocgen {version} (dataset schema 1.0)\n"
 
 

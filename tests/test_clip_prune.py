@@ -11,9 +11,17 @@ import numpy as np
 import pytest
 
 import maps
-from pipeline import polytope as P
-from pipeline.config import CorridorConfig, TileConfig
-from pipeline.corridors import _EVERYWHERE, CELL_POINTS, SEED_MARGIN, _bucket, _greedy_planes, _local_points, local_box
+from allocgen.pipeline import polytope as P
+from allocgen.pipeline.config import CorridorConfig, TileConfig
+from allocgen.pipeline.corridors import (
+    _EVERYWHERE,
+    CELL_POINTS,
+    SEED_MARGIN,
+    _bucket,
+    _greedy_planes,
+    _local_points,
+    local_box,
+)
 
 SIZE = np.array(TileConfig().size)
 RS = TileConfig().safety_radius

@@ -11,13 +11,13 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.cli import _build_options, build_parser
+from allocgen.pipeline.cli import _build_options, build_parser
 
 ROOT = Path(__file__).resolve().parent.parent
 
 CLUSTER = """\
 import json, sys
-from pipeline.driver import ClusterOptions, dask_client
+from allocgen.pipeline.driver import ClusterOptions, dask_client
 
 client, cluster = dask_client(ClusterOptions(workers=1, dashboard=False))
 try:

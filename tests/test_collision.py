@@ -7,7 +7,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 import maps
-from pipeline.collision import CollisionModel
+from allocgen.pipeline.collision import CollisionModel
 
 RES = 0.1
 R = 0.3
@@ -120,7 +120,7 @@ def test_free_fraction_bound_is_an_upper_bound_and_tight_enough_to_reject():
     distance field: on clutter, on unknown space (blobs and a box-shaped hole of observed space) and at
     other radii / resolutions the bound is never below the exact free fraction, and it is within a few
     per cent of it, so crowded or mostly unobserved tiles are refused at a fraction of the cost."""
-    from pipeline.collision import _ball_boxes, free_fraction_bound
+    from allocgen.pipeline.collision import _ball_boxes, free_fraction_bound
 
     # the boxes cover exactly the ball's offsets
     for radius in (0.0, 1.0, 2.134, 2.99999, 3.0, 4.5):

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 import maps
-from pipeline import polytope as P
-from pipeline.config import CorridorConfig, TileConfig
-from pipeline.corridors import (
+from allocgen.pipeline import polytope as P
+from allocgen.pipeline.config import CorridorConfig, TileConfig
+from allocgen.pipeline.corridors import (
     _EVERYWHERE,
     CELL_POINTS,
     SEED_MARGIN,

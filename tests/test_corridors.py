@@ -14,14 +14,14 @@ from scipy.optimize import minimize
 from scipy.spatial import cKDTree
 
 import maps
-from pipeline import polytope as P
-from pipeline.collision import CollisionModel
-from pipeline.config import CorridorConfig, PathConfig, QueryConfig, TileConfig
-from pipeline.corridors import SEED_MARGIN, cover_path, inflate, local_box, seed_segments
-from pipeline.paths import plan_path
-from pipeline.queries import sample_queries
-from pipeline.records import Corridor
-from pipeline.rng import stream
+from allocgen.pipeline import polytope as P
+from allocgen.pipeline.collision import CollisionModel
+from allocgen.pipeline.config import CorridorConfig, PathConfig, QueryConfig, TileConfig
+from allocgen.pipeline.corridors import SEED_MARGIN, cover_path, inflate, local_box, seed_segments
+from allocgen.pipeline.paths import plan_path
+from allocgen.pipeline.queries import sample_queries
+from allocgen.pipeline.records import Corridor
+from allocgen.pipeline.rng import stream
 
 SIZE = np.array(TileConfig().size)
 RS = TileConfig().safety_radius
@@ -211,7 +211,7 @@ def test_guarantees_on_rrt_paths_over_seeds_and_densities(density: int) -> None:
             if not isinstance(corr, str):
                 check_corridor(CFG, corr, points, path)
             else:
-                assert corr in {"too_many_segments", "too_many_faces", "no_overlap", "path_clearance"}
+                assert corr.split(":")[0] in {"too_many_segments", "too_many_faces", "no_overlap", "path_clearance"}
     assert outcomes.count("ok") >= len(outcomes) // 2, outcomes
 
 
@@ -253,12 +253,13 @@ def test_door_narrower_than_the_overlap_margin_is_rejected() -> None:
     path = door_path()
     assert cKDTree(points).query(densify(path))[0].min() > RS
     corr = cover_path(CFG, points, SIZE, RS, path)
-    assert corr in {"no_overlap", "path_clearance"}
+    assert corr.split(":")[0] in {"no_overlap", "path_clearance"}
 
 
 def test_too_many_segments_and_bad_paths() -> None:
     points = maps.wall_with_door(door_width=1.2)
-    assert cover_path(replace(CFG, max_segments=1), points, SIZE, RS, door_path()) == "too_many_segments"
+    assert cover_path(replace(CFG, max_segments=1), points, SIZE, RS, door_path()).startswith(
+        "too_many_segments: ")
     # a path through the wall itself
     through = np.array([[-3.0, 3.0, 0.0], [3.0, 3.0, 0.0]])
     assert cover_path(CFG, points, SIZE, RS, through) == "path_clearance"
@@ -270,7 +271,7 @@ def test_too_many_faces_is_a_reject() -> None:
     points = maps.forest(stream(2, "forest"), 0.15)
     _, paths = rrt_cases(points, 2, 2)
     corr = cover_path(replace(CFG, max_faces=6, max_segments=10), points, SIZE, RS, paths[0])
-    assert corr == "too_many_faces"
+    assert corr.startswith("too_many_faces: ")
 
 
 def test_empty_tile_and_determinism() -> None:
@@ -324,7 +325,7 @@ def test_corridor_clearance_as_documented_on_pipeline_paths() -> None:
     for path in paths:
         corr = cover_path(CFG, points, SIZE, RS, path)
         if isinstance(corr, str):
-            assert corr in {"path_clearance", "no_overlap", "too_many_segments", "too_many_faces"}, corr
+            assert corr.split(":")[0] in {"path_clearance", "no_overlap", "too_many_segments", "too_many_faces"}, corr
             continue
         checked += 1
         dpath = np.full(len(points), np.inf)  # exact point-to-polyline distances
@@ -356,10 +357,10 @@ def test_shards_state_the_clearance_their_corridors_keep(tmp_path) -> None:
 
     import h5py
 
-    from pipeline.corridors import guaranteed_clearance
-    from pipeline.planning import plan_build
-    from pipeline.worker import run_shard
-    from pipeline.workflow import load_workflow, workflow_to_dict
+    from allocgen.pipeline.corridors import guaranteed_clearance
+    from allocgen.pipeline.planning import plan_build
+    from allocgen.pipeline.worker import run_shard
+    from allocgen.pipeline.workflow import load_workflow, workflow_to_dict
 
     sys.path.insert(0, str(Path(__file__).resolve().parent / "fixtures"))
     from make_fixtures import write_m3ed_like_pcd

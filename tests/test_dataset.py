@@ -15,10 +15,10 @@ import pytest
 import torch
 from torch.utils.data import BatchSampler, DataLoader, RandomSampler
 
-from storage.atomic import sha256_file
-from storage.dataset import SampleBatch, ShardDataset, collate_batch, split_by_tile
-from storage.manifest import Manifest
-from storage.shard import STR_DTYPE, read_shard
+from allocgen.storage.atomic import sha256_file
+from allocgen.storage.dataset import SampleBatch, ShardDataset, collate_batch, split_by_tile
+from allocgen.storage.manifest import Manifest
+from allocgen.storage.shard import STR_DTYPE, read_shard
 from synthetic import make_dataset
 
 REPO = Path(__file__).resolve().parent.parent
@@ -248,7 +248,7 @@ import resource, sys
 resource.setrlimit(resource.RLIMIT_NOFILE, (256, 256))
 import numpy as np, torch
 from torch.utils.data import DataLoader
-from storage.dataset import ShardDataset, collate_batch
+from allocgen.storage.dataset import ShardDataset, collate_batch
 ds = ShardDataset(sys.argv[1])
 assert ds.max_open == 64, ds.max_open  # "auto" under this limit
 seen = torch.cat([b["index"] for b in DataLoader(ds, batch_size=64, shuffle=True, num_workers=2,

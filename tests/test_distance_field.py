@@ -8,8 +8,8 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 import maps
-from pipeline.collision import CollisionModel, _occupancy, _shell_band
-from pipeline.distance_field import nearest_point_distances, squared_edt
+from allocgen.pipeline.collision import CollisionModel, _occupancy, _shell_band
+from allocgen.pipeline.distance_field import nearest_point_distances, squared_edt
 
 
 @pytest.mark.parametrize("shape, density", [((1, 1, 1), 1.0), ((1, 7, 1), 0.2), ((9, 1, 13), 0.1), ((30, 20, 15), 0.002),

@@ -32,11 +32,11 @@ import numpy as np
 import psutil
 import pytest
 
+from allocgen.pipeline.landing import FolderLock
+from allocgen.storage.manifest import Manifest
+from allocgen.storage.shard import sha256_file
+from allocgen.storage.validate import validate_dataset
 from helpers import assert_same_samples, cli, samples_by_shard
-from pipeline.landing import FolderLock
-from storage.manifest import Manifest
-from storage.shard import sha256_file
-from storage.validate import validate_dataset
 from synthetic import make_dataset
 
 REPO = Path(__file__).resolve().parent.parent
@@ -64,7 +64,7 @@ RELABEL = ["--set", "label.w_t=25"]
 # ----------------------------------------------------------------------------- helpers
 
 def _build_cmd(wf: Path, out: Path, workers: int = 1) -> list[str]:
-    return [PY, "-m", "pipeline.cli", "build", str(wf), "--out", str(out), "--workers", str(workers)]
+    return [PY, "-m", "allocgen.pipeline.cli", "build", str(wf), "--out", str(out), "--workers", str(workers)]
 
 
 def _run(cmd: list[str], timeout: float = 180, **kw) -> subprocess.CompletedProcess:
@@ -349,11 +349,11 @@ def test_stale_lock_of_a_killed_build_is_taken_over(tmp_path: Path) -> None:
     folder = tmp_path / "stale"
     folder.mkdir()  # builds lock a dataset folder that exists (ensure_dataset_folder makes it first)
     holder = subprocess.Popen(
-        [PY, "-c", "import sys, time; from pathlib import Path; from pipeline.landing import FolderLock\n"
+        [PY, "-c", "import sys, time; from pathlib import Path; from allocgen.pipeline.landing import FolderLock\n"
          "with FolderLock(Path(sys.argv[1])):\n    print('locked', flush=True); time.sleep(120)", str(folder)],
         cwd=REPO, stdout=subprocess.PIPE, text=True)
     assert holder.stdout.readline().strip() == "locked"
-    from pipeline.workflow import ConfigError
+    from allocgen.pipeline.workflow import ConfigError
 
     with pytest.raises(ConfigError, match=f"in use by another build \\(pid {holder.pid}\\)"), FolderLock(folder):
         pass
@@ -624,7 +624,7 @@ def small_ds(tmp_path: Path) -> Path:
 
 
 def _read_all(folder: Path) -> None:
-    from storage.dataset import ShardDataset
+    from allocgen.storage.dataset import ShardDataset
 
     ds = ShardDataset(folder)
     try:
@@ -650,7 +650,7 @@ def _segments_out_of_range(folder: Path) -> None:
 
 def _gzip_chunk(folder: Path) -> None:
     """The shard rewritten gzip-compressed (checksum recorded), then 64 bytes of one hpolys chunk damaged."""
-    from storage.shard import ShardMeta, read_shard, write_shard_arrays
+    from allocgen.storage.shard import ShardMeta, read_shard, write_shard_arrays
 
     p = folder / DAMAGED
     data = read_shard(p)
@@ -685,7 +685,7 @@ def test_reader_names_the_damaged_shard(small_ds: Path, kind: str) -> None:
 
 def test_reader_reads_clean_data(small_ds: Path) -> None:
     """The control for the damage cases above: an undamaged dataset reads without error and without NaN."""
-    from storage.dataset import ShardDataset
+    from allocgen.storage.dataset import ShardDataset
 
     ds = ShardDataset(small_ds)
     b = ds.get_batch(np.arange(len(ds)))
@@ -696,7 +696,7 @@ def test_reader_reads_clean_data(small_ds: Path) -> None:
                                          ("/etc/s0001.h5", "absolute path"),
                                          ("other/s0001.h5", "not under shards/")])
 def test_reader_refuses_manifest_paths_outside_the_folder(small_ds: Path, path: str, phrase: str) -> None:
-    from storage.dataset import ShardDataset
+    from allocgen.storage.dataset import ShardDataset
 
     outside = small_ds.parent / "outside"
     outside.mkdir()
@@ -709,7 +709,7 @@ def test_reader_refuses_manifest_paths_outside_the_folder(small_ds: Path, path: 
 
 
 def test_reader_refuses_symlink_out_of_the_folder(small_ds: Path) -> None:
-    from storage.dataset import ShardDataset
+    from allocgen.storage.dataset import ShardDataset
 
     _symlink(small_ds)
     with pytest.raises(ValueError, match="escapes the dataset folder"):
@@ -791,7 +791,7 @@ def test_build_on_a_tls_scheduler(small: dict, tmp_path: Path) -> None:
                                    "--no-dashboard", *tls], cwd=tmp_path, env=env, stdout=subprocess.DEVNULL,
                                   stderr=open(tmp_path / "worker.log", "w"))  # noqa: SIM115 (the worker writes it until killed)
         out = tmp_path / "tls-ds"
-        r = _run([PY, "-m", "pipeline.cli", "build", str(wf), "--out", str(out), "--scheduler", address, *tls])
+        r = _run([PY, "-m", "allocgen.pipeline.cli", "build", str(wf), "--out", str(out), "--scheduler", address, *tls])
         assert r.returncode == 0, r.stderr + (tmp_path / "worker.log").read_text()[-3000:]
         assert _validate(out)[0] == 0
         assert_same_samples(samples_by_shard(out), reference["samples"])
@@ -905,7 +905,7 @@ def test_kill_at_every_write_point_of_a_fresh_build(small: dict, tmp_path: Path)
 def test_validate_and_reader_during_a_relabel_see_one_generation(wf: Path, reference: dict, tmp_path: Path) -> None:
     """`validate` and the reader, looping while two real relabels replace and delete every shard of a 4-shard
     dataset, never report a problem (they used to report "listed in manifest but missing" in 4 of 13 runs)."""
-    from storage.dataset import ShardDataset, ShardReadError
+    from allocgen.storage.dataset import ShardDataset, ShardReadError
 
     out = tmp_path / "live"
     shutil.copytree(reference["folder"], out)
@@ -926,6 +926,31 @@ def test_validate_and_reader_during_a_relabel_see_one_generation(wf: Path, refer
     assert n_checks >= 5 and len(generations) >= 3, (n_checks, len(generations))
     print(f"{n_checks} validations and reader opens during two relabels ({refused} refused as unfinished), "
           f"{len(generations)} manifest generations seen")
+
+
+@pytest.mark.e2e
+def test_report_during_a_relabel_reads_one_generation(wf: Path, reference: dict, tmp_path: Path) -> None:
+    """`allocgen report`, looping while two real relabels replace and delete every shard, always reports the
+    whole valid dataset (it failed with FileNotFoundError, or listed shards as unreadable: its listing named
+    shards a relabel had deleted since; now it is made again from the new manifest, like validate and the
+    reader)."""
+    out = tmp_path / "live"
+    shutil.copytree(reference["folder"], out)
+    n_reports, generations = 0, set()
+    for w_t in ("27", "31"):
+        proc = subprocess.Popen(_build_cmd(wf, out) + ["--set", f"label.w_t={w_t}", "--quiet"], cwd=REPO,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        while proc.poll() is None:
+            generations.add((out / "manifest.json").read_bytes())
+            r = cli("report", out, "--out", tmp_path / "rep")
+            assert r.rc == 0 and "report:" in r.out and "FAILS" not in r.out, r.out + r.err
+            v = json.loads((tmp_path / "rep" / "report.json").read_text())["validation"]
+            assert v["unreadable_shards"] == [], v
+            n_reports += 1
+        assert proc.wait() == 0, proc.stderr.read()
+    generations.add((out / "manifest.json").read_bytes())
+    assert n_reports >= 2 and len(generations) >= 3, (n_reports, len(generations))
+    print(f"{n_reports} reports during two relabels, {len(generations)} manifest generations seen")
 
 
 # ----------------------------------------------------------------------------- SIGTERM
@@ -968,7 +993,7 @@ def test_local_cluster_refuses_clients_without_its_credentials() -> None:
     and the dashboard answers; a client without them (TCP, TLS with no or other credentials) is refused."""
     import urllib.request
 
-    from pipeline.driver import ClusterOptions, dask_client
+    from allocgen.pipeline.driver import ClusterOptions, dask_client
 
     client, cluster = dask_client(ClusterOptions(workers=1))
     try:

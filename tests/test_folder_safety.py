@@ -126,7 +126,7 @@ def test_crafted_manifest_touches_nothing_outside(built: Path, tmp_path: Path, c
 
 @pytest.mark.parametrize("craft", sorted(CRAFTS))
 def test_reader_and_report_refuse_crafted_manifests(built: Path, tmp_path: Path, craft: str) -> None:
-    from storage.dataset import ShardDataset
+    from allocgen.storage.dataset import ShardDataset
 
     root = tmp_path / "around"
     root.mkdir()

@@ -5,10 +5,10 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
-from pipeline.config import SourceConfig
-from pipeline.keys import LAYOUT, plan_change, shard_keys, stage_keys
-from pipeline.stages import STAGE_TABLE, STAGES
-from pipeline.workflow import workflow_from_dict
+from allocgen.pipeline.config import SourceConfig
+from allocgen.pipeline.keys import LAYOUT, plan_change, shard_keys, stage_keys
+from allocgen.pipeline.stages import STAGE_TABLE, STAGES
+from allocgen.pipeline.workflow import workflow_from_dict
 
 WF = workflow_from_dict({"name": "k", "seed": 1, "sources": [{"kind": "random", "name": "sim", "n_tiles": 8}]})
 SRC = WF.sources[0]
@@ -47,7 +47,8 @@ def test_every_stage_module_is_hashed_into_a_stage_key():
     pipeline = Path(__file__).resolve().parent.parent / "pipeline"
     listed = {name for stage in STAGE_TABLE for name in stage.modules}
     driver_side = {"__init__.py", "cli.py", "planning.py", "worker.py", "landing.py", "driver.py", "progress.py",
-                   "config.py", "keys.py", "workflow.py", "records.py", "stages.py", "report.py", "figures.py", "warmup.py"}
+                   "config.py", "keys.py", "workflow.py", "records.py", "stages.py", "report.py", "figures.py", "warmup.py",
+                   "evaluate.py", "remote.py"}
     modules = {p.relative_to(pipeline).as_posix() for p in pipeline.rglob("*.py")}
     assert modules - driver_side == listed
 

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 import corridor_cases as cc
-from pipeline import labels as L
-from pipeline.config import LabelConfig
-from pipeline.minco import control_energy, minco_coeffs
-from pipeline.records import Label
-from pipeline.trajopt import lbfgs_params, optimize
-from pipeline.verify import verify_trajectory
+from allocgen.pipeline import labels as L
+from allocgen.pipeline.config import LabelConfig
+from allocgen.pipeline.minco import control_energy, minco_coeffs
+from allocgen.pipeline.records import Label
+from allocgen.pipeline.trajopt import lbfgs_params, optimize
+from allocgen.pipeline.verify import verify_trajectory
 
 CFG = LabelConfig()
 SNAP = replace(LabelConfig(), order="snap")
@@ -182,15 +182,15 @@ import numpy as np
 from dataclasses import replace
 sys.path.insert(0, "tests/fixtures")
 import make_fixtures
-from pipeline.collision import CollisionModel
-from pipeline.config import SourceConfig, Workflow
-from pipeline.corridors import cover_path
-from pipeline.labels import label_corridor
-from pipeline.paths import plan_path
-from pipeline.queries import sample_queries
-from pipeline.rng import stream
-from pipeline.tiles import make_tiles
-from pipeline.warmup import cache_counts
+from allocgen.pipeline.collision import CollisionModel
+from allocgen.pipeline.config import SourceConfig, Workflow
+from allocgen.pipeline.corridors import cover_path
+from allocgen.pipeline.labels import label_corridor
+from allocgen.pipeline.paths import plan_path
+from allocgen.pipeline.queries import sample_queries
+from allocgen.pipeline.rng import stream
+from allocgen.pipeline.tiles import make_tiles
+from allocgen.pipeline.warmup import cache_counts
 src = SourceConfig(kind="random", name="cold", n_tiles=1)
 wf = Workflow(name="cold", seed=99, sources=(src,))
 size = np.asarray(wf.tile.size)
@@ -205,7 +205,7 @@ for boundary in ("rest", "nonrest"):
         corr = path if isinstance(path, str) else cover_path(wf.corridor, model.obstacles, size, wf.tile.safety_radius, path)
         lab = corr if isinstance(corr, str) else label_corridor(wf.label, corr.hpolys, q.start, q.goal)
         labels += not isinstance(lab, str)
-from pipeline.sources import load_source
+from allocgen.pipeline.sources import load_source
 with tempfile.TemporaryDirectory() as root:
     seq = make_fixtures.write_m3ed_sequence(root)["folder"]
     scan = SourceConfig(kind="m3ed", name="scan", path=seq, n_tiles=1, options={"max_range": 25})
@@ -225,7 +225,7 @@ def test_warm_up_leaves_nothing_to_compile_for_a_first_build():
 
     repo = Path(__file__).resolve().parents[1]
     env = {**os.environ, "PYTHONPATH": str(repo)}
-    subprocess.run([sys.executable, "-m", "pipeline.warmup"], cwd=repo, env=env, check=True, capture_output=True)
+    subprocess.run([sys.executable, "-m", "allocgen.pipeline.warmup"], cwd=repo, env=env, check=True, capture_output=True)
     out = subprocess.run([sys.executable, "-c", _FIRST_BUILD], cwd=repo, env=env, check=True, capture_output=True,
                          text=True).stdout.split()
     labels, hits, misses = map(int, out[-3:])
@@ -235,13 +235,13 @@ def test_warm_up_leaves_nothing_to_compile_for_a_first_build():
 
 def _cluttered_corridors(n_queries: int = 10):
     """Corridors of one cluttered random tile, made by the pipeline's own stages (faces bind in most of them)."""
-    from pipeline.collision import CollisionModel
-    from pipeline.config import SourceConfig, Workflow
-    from pipeline.corridors import cover_path
-    from pipeline.paths import plan_path
-    from pipeline.queries import sample_queries
-    from pipeline.rng import stream
-    from pipeline.tiles import make_tiles
+    from allocgen.pipeline.collision import CollisionModel
+    from allocgen.pipeline.config import SourceConfig, Workflow
+    from allocgen.pipeline.corridors import cover_path
+    from allocgen.pipeline.paths import plan_path
+    from allocgen.pipeline.queries import sample_queries
+    from allocgen.pipeline.rng import stream
+    from allocgen.pipeline.tiles import make_tiles
 
     src = SourceConfig(kind="random", name="clutter", n_tiles=1,
                        options={"pillars": [10, 20], "boxes": [4, 10], "walls": [1, 3], "bars": [2, 6]})
@@ -284,7 +284,7 @@ def test_compiled_verifier_agrees_with_the_numpy_reference_near_the_bounds():
     """The compiled verifier decides on each polynomial's true maximum: on labels whose corridor faces and limits are
     moved across the trajectory by small random amounts (so maxima fall between grid points and right at the bounds),
     it returns exactly what the numpy reference (dense grid plus real roots of the derivative) returns, for any grid."""
-    from pipeline.verify import verify_trajectory_numpy
+    from allocgen.pipeline.verify import verify_trajectory_numpy
 
     rng = np.random.default_rng(8)
     seen = set()

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import corridor_cases as cc
-from pipeline import minco
-from pipeline.trajopt import evaluate, make_problem, pack
+from allocgen.pipeline import minco
+from allocgen.pipeline.trajopt import evaluate, make_problem, pack
 
 
 def _random_problem(rng: np.random.Generator, kappa: int, M: int):
@@ -166,7 +166,7 @@ def test_penalized_objective_gradient_finite_differences(kappa):
 
 
 def test_tau_map_roundtrip_and_positive():
-    from pipeline.trajopt import T_to_tau, dT_dtau, tau_to_T
+    from allocgen.pipeline.trajopt import T_to_tau, dT_dtau, tau_to_T
 
     for T in [0.01, 0.3, 1.0, 2.0, 50.0]:
         assert tau_to_T(T_to_tau(T)) == pytest.approx(T, rel=1e-12)
@@ -214,9 +214,9 @@ def test_penalty_is_the_documented_smoothed_l1_at_n_samples_per_piece(n_samples)
 
 def test_lbfgs_settings_are_the_record_s():
     """Every L-BFGS setting of LbfgsParams reaches the solver: changing any one changes the run."""
-    from pipeline import labels as L
-    from pipeline.config import LabelConfig
-    from pipeline.trajopt import Status, lbfgs_params, optimize
+    from allocgen.pipeline import labels as L
+    from allocgen.pipeline.config import LabelConfig
+    from allocgen.pipeline.trajopt import Status, lbfgs_params, optimize
 
     cfg = LabelConfig()
     case = cc.random_chain(np.random.default_rng(3))

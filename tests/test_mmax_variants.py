@@ -11,9 +11,9 @@ import h5py
 import numpy as np
 import pytest
 
-from pipeline.cli import main
-from pipeline.workflow import load_workflow
-from storage import ShardDataset
+from allocgen.pipeline.cli import main
+from allocgen.pipeline.workflow import load_workflow
+from allocgen.storage import ShardDataset
 
 pytestmark = pytest.mark.e2e
 REPO = Path(__file__).resolve().parent.parent
@@ -62,8 +62,8 @@ def test_m_max_10_keeps_the_long_corridors_m_max_5_drops(tmp_path: Path) -> None
     long = {q for q, m in seg10.items() if m > 5}
     assert long, f"no corridor of more than 5 polytopes on the cluttered tile: {seg10}"
     assert max(seg5.values()) <= 5
-    assert {q for q, r in rej5.items() if r == "too_many_segments"} == long
-    assert "too_many_segments" not in rej10.values()
+    assert {q for q, r in rej5.items() if r.startswith("too_many_segments")} == long
+    assert not any(r.startswith("too_many_segments") for r in rej10.values())
     for q in seg5:  # the other queries are the same samples in both variants
         assert seg5[q] == seg10[q]
     assert np.all(np.array(sorted(set(seg5) | long)) == np.array(sorted(seg10)))

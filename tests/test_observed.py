@@ -18,11 +18,11 @@ import numpy as np
 import pytest
 
 import make_fixtures as fx
-from pipeline import observed as obs
-from pipeline.cli import main
-from pipeline.collision import CollisionModel
-from pipeline.config import SourceConfig
-from pipeline.sources import SourceError, load_source, source_content_hash
+from allocgen.pipeline import observed as obs
+from allocgen.pipeline.cli import main
+from allocgen.pipeline.collision import CollisionModel
+from allocgen.pipeline.config import SourceConfig
+from allocgen.pipeline.sources import SourceError, load_source, source_content_hash
 
 RES = 0.1  # the default collision grid, one voxel of tolerance
 
@@ -113,7 +113,7 @@ def test_m3ed_sequence_folder_loads_map_and_sensor_positions(sequence, cloud):
     scene = sequence["scene"]
     np.testing.assert_allclose(cloud.sensor_positions + cloud.offset, fx.scene_to_map(scene, scene.positions), atol=1e-9)
     assert cloud.environment == "forest" and len(cloud.points) > 100_000
-    from pipeline.sources import infer_environment
+    from allocgen.pipeline.sources import infer_environment
 
     assert infer_environment(_src(sequence["folder"], environment="urban"), sequence["folder"]) == "urban"
     # raw data beside the map is neither read nor hashed
@@ -178,8 +178,8 @@ def test_hostile_pose_files_are_one_line_errors_naming_file_and_dataset(sequence
 
 
 def test_crop_centres_follow_the_trajectory_without_repeating_tiles(sequence, cloud):
-    from pipeline.config import TileConfig
-    from pipeline.tiles import crop_index, primary_centres
+    from allocgen.pipeline.config import TileConfig
+    from allocgen.pipeline.tiles import crop_index, primary_centres
 
     tc = TileConfig()
     src = _src(sequence["folder"], n_tiles=6)
@@ -310,9 +310,9 @@ def test_compiled_tile_kernels_equal_their_references_on_occluded_scans(sequence
     returns, unobserved space) each gives exactly the reference's answer, so tiles stay bit-identical."""
     from scipy.spatial import cKDTree
 
-    from pipeline.collision import _dilate_ball, _occupancy, free_fraction_bound, voxel_downsample
-    from pipeline.config import TileConfig
-    from pipeline.tiles import crop, crop_index, primary_centres
+    from allocgen.pipeline.collision import _dilate_ball, _occupancy, free_fraction_bound, voxel_downsample
+    from allocgen.pipeline.config import TileConfig
+    from allocgen.pipeline.tiles import crop, crop_index, primary_centres
 
     tc = TileConfig()
     src = _src(sequence["folder"], n_tiles=2)
@@ -370,8 +370,8 @@ def test_compiled_tile_kernels_equal_their_references_on_occluded_scans(sequence
 def test_free_cells_of_scanned_tiles_are_seen_by_the_sensor_only_when_unknown_is_occupied(sequence, cloud, unknown):
     """Free cells of the collision model vs the analytic scene's line of sight: with unknown space as
     an obstacle none is unseen; treating it as free (the old behaviour) flies into shadows."""
-    from pipeline.config import TileConfig
-    from pipeline.tiles import make_tiles
+    from allocgen.pipeline.config import TileConfig
+    from allocgen.pipeline.tiles import make_tiles
 
     tc = TileConfig(min_free_fraction=0.1, unknown=unknown)
     tiles, rejects = make_tiles(tc, _src(sequence["folder"], n_tiles=2), dataclasses.replace(cloud, _index=None), 3, 0, 2)
@@ -469,8 +469,8 @@ def test_cli_build_from_published_layout_keeps_every_sample_in_observed_space(tm
 
 
 def test_tiles_below_min_observed_are_rejected_with_both_numbers(sequence, cloud):
-    from pipeline.config import TileConfig
-    from pipeline.tiles import make_tiles
+    from allocgen.pipeline.config import TileConfig
+    from allocgen.pipeline.tiles import make_tiles
 
     tc = TileConfig(min_free_fraction=0.1, min_observed=0.95, max_attempts=2)
     tiles, rejects = make_tiles(tc, _src(sequence["folder"], n_tiles=1), dataclasses.replace(cloud, _index=None), 3, 0, 1)
@@ -481,8 +481,8 @@ def test_tiles_below_min_observed_are_rejected_with_both_numbers(sequence, cloud
 
 
 def test_random_and_mesh_maps_are_fully_observed_and_bags_carry_their_poses(tmp_path):
-    from pipeline.config import TileConfig
-    from pipeline.tiles import make_tiles
+    from allocgen.pipeline.config import TileConfig
+    from allocgen.pipeline.tiles import make_tiles
 
     tc = TileConfig()
     tiles, _ = make_tiles(tc, SourceConfig(kind="random", name="r", n_tiles=1), None, 1, 0, 1)

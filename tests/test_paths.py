@@ -14,12 +14,12 @@ import pytest
 from scipy.spatial import cKDTree
 
 import maps
-from pipeline.collision import CollisionModel
-from pipeline.config import PathConfig, QueryConfig
-from pipeline.paths import CheckCounter, densify, path_free, plan_path, shortcut
-from pipeline.queries import sample_queries
-from pipeline.records import Query
-from pipeline.rng import stream
+from allocgen.pipeline.collision import CollisionModel
+from allocgen.pipeline.config import PathConfig, QueryConfig
+from allocgen.pipeline.paths import CheckCounter, densify, path_free, plan_path, shortcut
+from allocgen.pipeline.queries import sample_queries
+from allocgen.pipeline.records import Query
+from allocgen.pipeline.rng import stream
 
 SIZE = (12.5, 12.5, 5.0)
 RES, R = 0.1, 0.3
@@ -126,7 +126,7 @@ def test_impossible_queries_give_reasons():
     assert model.points_free(goal[None])[0]
     cfg = replace(PathConfig(), max_iterations=300)
     c = CheckCounter()
-    assert plan_path(cfg, model, _query([-4, 0, 0], goal), stream(0), counter=c) == "no_path"
+    assert plan_path(cfg, model, _query([-4, 0, 0], goal), stream(0), counter=c).startswith("no_path: ")
     assert c.iterations >= 300 and c.motions > 0
     assert plan_path(cfg, model, _query(goal + [0.8, 0, 0], [-4, 0, 0]), stream(0)) == "start_in_collision"
     assert plan_path(cfg, model, _query([-4, 0, 0], [0, 0, 9.0]), stream(0)) == "goal_in_collision"
@@ -151,11 +151,11 @@ def test_no_terminal_noise_from_ompl_or_nanobind():
         """
         import numpy as np
         from dataclasses import replace
-        from pipeline.collision import CollisionModel
-        from pipeline.config import PathConfig
-        from pipeline.paths import plan_path
-        from pipeline.records import Query
-        from pipeline.rng import stream
+        from allocgen.pipeline.collision import CollisionModel
+        from allocgen.pipeline.config import PathConfig
+        from allocgen.pipeline.paths import plan_path
+        from allocgen.pipeline.records import Query
+        from allocgen.pipeline.rng import stream
         from tests import maps
         pts = np.concatenate([maps.wall_with_door(), maps.enclosure([3.0, 3.0, 0.0], 0.8)])
         model = CollisionModel.build(pts, (12.5, 12.5, 5.0), 0.1, 0.3)
@@ -170,7 +170,7 @@ def test_no_terminal_noise_from_ompl_or_nanobind():
     )
     out = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
-    assert out.stdout == "ndarray no_path\n"
+    assert out.stdout == "ndarray no_path: no exact solution in 300 planner iterations (path.max_iterations 300)\n"
     assert out.stderr == ""
 
 
@@ -204,7 +204,7 @@ def test_threads_do_not_break_determinism(pillar_world):
 
 def test_planner_motion_check_equals_segments_free(pillar_world):
     """The planner's scalar check (with open-space skipping) decides exactly like the vectorized one."""
-    from pipeline.paths import _motion_checker
+    from allocgen.pipeline.paths import _motion_checker
 
     _, model, _ = pillar_world
     rng = np.random.default_rng(12)

@@ -9,11 +9,11 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.planning import plan_build
-from pipeline.progress import Progress
-from pipeline.shardwork import compute_shard, plan_shards
-from pipeline.worker import PROGRESS_TOPIC, ShardOutcome, shard_progress
-from pipeline.workflow import workflow_from_dict
+from allocgen.pipeline.planning import plan_build
+from allocgen.pipeline.progress import Progress
+from allocgen.pipeline.shardwork import compute_shard, plan_shards
+from allocgen.pipeline.worker import PROGRESS_TOPIC, ShardOutcome, shard_progress
+from allocgen.pipeline.workflow import workflow_from_dict
 
 PER_TILE = 6
 
@@ -68,9 +68,9 @@ def test_the_line_adds_running_shards_and_ignores_other_builds_events() -> None:
 @pytest.mark.e2e
 def test_progress_events_reach_the_driver_from_a_dask_worker() -> None:
     """The events of a running shard arrive at the client before the shard's result, keyed by its task."""
-    from pipeline.driver import ClusterOptions, dask_client
-    from pipeline.worker import run_shard
-    from pipeline.workflow import workflow_to_dict
+    from allocgen.pipeline.driver import ClusterOptions, dask_client
+    from allocgen.pipeline.worker import outcome_from_bytes, run_shard_encoded
+    from allocgen.pipeline.workflow import workflow_to_dict
 
     wf = workflow(n_tiles=3)
     plan = plan_build(wf, Path("/nonexistent-folder"))[0]
@@ -78,8 +78,9 @@ def test_progress_events_reach_the_driver_from_a_dask_worker() -> None:
     events = []
     try:
         client.subscribe_topic(PROGRESS_TOPIC, events.append)
-        fut = client.submit(run_shard, workflow_to_dict(wf), plan, "/nonexistent-folder", "corridors", key="shard-progress-test")
-        outcome = fut.result(timeout=300)
+        fut = client.submit(run_shard_encoded, workflow_to_dict(wf), plan, "/nonexistent-folder", "corridors",
+                            key="shard-progress-test")
+        outcome = outcome_from_bytes(fut.result(timeout=300), plan)
         deadline = time.monotonic() + 10
         while not events and time.monotonic() < deadline:
             time.sleep(0.1)
@@ -113,3 +114,30 @@ def test_the_line_never_passes_a_shards_share_nor_takes_events_of_the_wrong_shap
     progress.last = -1e9
     progress.update(ShardOutcome("sim-0000", "sim", n_samples=2), "a")
     assert out.getvalue().splitlines()[-1].startswith("shards 1/2  queries 2/4")
+
+
+def test_the_eta_is_withheld_until_enough_work_is_done_to_estimate_it() -> None:
+    """The ETA read 5066 s in a 47 s build's first seconds: elapsed time (cluster start-up included) over the
+    first query. Now it is '?' until 5 % of the queries and 5 s of work are done since the first report, then
+    extrapolates the rate measured since that report."""
+    wf = workflow(n_tiles=2)  # a shard of 2 tiles x 6 queries, as 10 tasks: 120 queries
+    plans = plan_build(wf, Path("/nonexistent-folder"))
+    tasks = {f"t{i}": plans[0] for i in range(10)}
+    now = [0.0]
+    out = io.StringIO()
+    progress = Progress(tasks, PER_TILE, "labels", stream=out, clock=lambda: now[0])
+
+    def event(t: float, task: str, queries: int) -> str:
+        now[0], progress.last = t, -1e9
+        progress.on_event((t, {"task": task, "queries": queries, "samples": queries, "rejects": {}}))
+        return out.getvalue().splitlines()[-1]
+
+    assert "ETA ?" in event(6.0, "t0", 1)  # after 6 s of cluster start: elapsed/queries would say 714 s
+    assert "ETA ?" in event(8.0, "t0", 3)  # 2 queries since the first: under 5 % of 120
+    assert "ETA ?" in event(10.0, "t0", 8)  # 5 % done, but only 4 s since the first report
+    line = event(12.0, "t0", 12)  # 11 queries in 6 s since the first report, 108 left
+    assert f"ETA {6.0 / 11 * 108:.0f}s" in line, line
+    now[0] = 13.0
+    for i in range(10):
+        progress.update(ShardOutcome("sim-0000", "sim", n_samples=12), f"t{i}")
+    assert out.getvalue().splitlines()[-1].startswith("shards 10/10  queries 120/120") and "ETA 0s" in out.getvalue()

@@ -7,10 +7,10 @@ import pytest
 from scipy.optimize import minimize
 
 import corridor_cases as cc
-from pipeline import labels as L
-from pipeline.config import LabelConfig
-from pipeline.qp import OSQPSettings, QPProblem, fixed_time_qp
-from pipeline.records import Label
+from allocgen.pipeline import labels as L
+from allocgen.pipeline.config import LabelConfig
+from allocgen.pipeline.qp import OSQPSettings, QPProblem, fixed_time_qp
+from allocgen.pipeline.records import Label
 
 P = np.polynomial.polynomial
 JERK = LabelConfig()
@@ -194,7 +194,7 @@ def test_single_piece_is_the_boundary_hermite_piece():
 
 def test_post_check_rejects_each_violation():
     """The acceptance check itself: a solved QP passes, and each kind of broken solution fails it."""
-    from pipeline.qp import _post_check
+    from allocgen.pipeline.qp import _post_check
 
     case = cc.zigzag(3, 3)
     lab = L.label_corridor(JERK, case.hpolys, case.start, case.goal)
@@ -219,7 +219,7 @@ def test_osqp_driven_directly_computes_what_the_python_interface_computes():
     import osqp
     import scipy.sparse as sp
 
-    from pipeline.qp import OSQPSettings, _dense_to_csc, _identity_csc, _osqp_setup
+    from allocgen.pipeline.qp import OSQPSettings, _dense_to_csc, _identity_csc, _osqp_setup
 
     rng = np.random.default_rng(4)
     opts = OSQPSettings().options()
@@ -252,7 +252,7 @@ def test_osqp_driven_directly_computes_what_the_python_interface_computes():
 def test_formulate_solve_recover():
     """The three steps of fixed_time_qp: the formulation's rows hold at the solver's joint states (to OSQP's
     tolerance), and recovering them gives the polynomial fixed_time_qp returns, which meets every sample."""
-    from pipeline.qp import OSQPSettings, QPProblem, formulate, recover, solve
+    from allocgen.pipeline.qp import OSQPSettings, QPProblem, formulate, recover, solve
 
     case = cc.zigzag(3, 4)
     lab = L.label_corridor(JERK, case.hpolys, case.start, case.goal)

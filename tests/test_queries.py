@@ -9,10 +9,10 @@ import pytest
 from scipy import ndimage
 
 import maps
-from pipeline.collision import CollisionModel
-from pipeline.config import QueryConfig
-from pipeline.queries import sample_queries
-from pipeline.rng import stream
+from allocgen.pipeline.collision import CollisionModel
+from allocgen.pipeline.config import QueryConfig
+from allocgen.pipeline.queries import sample_queries
+from allocgen.pipeline.rng import stream
 
 SIZE = (12.5, 12.5, 5.0)
 V_MAX, A_MAX = 4.0, 6.0
@@ -62,7 +62,7 @@ def test_queries_satisfy_all_constraints(models, name, seed):
     cfg = QueryConfig(per_tile=40)
     queries, rejects = sample_queries(cfg, models[name], 3, V_MAX, A_MAX, stream(seed, name, "queries"), tile=2)
     assert len(queries) >= 35  # these maps have plenty of free space
-    assert all(r.tile == 2 and r.stage == "queries" and r.reason == "no_free_pair" for r in rejects)
+    assert all(r.tile == 2 and r.stage == "queries" and r.reason.startswith("no_free_pair: ") for r in rejects)
     _check_constraints(models[name], cfg, queries, rejects, 3)
     starts = np.array([q.start[:, 0] for q in queries])
     assert len(np.unique(starts.round(6), axis=0)) == len(queries)  # independent draws
@@ -102,7 +102,7 @@ def test_pairs_only_across_a_sealed_wall_are_rejected():
     queries, rejects = sample_queries(cfg, model, 3, V_MAX, A_MAX, stream(0, "x"), tile=7)
     assert queries == []
     want = [(7, i, "queries", "no_free_pair") for i in range(5)]
-    assert [(r.tile, r.query, r.stage, r.reason) for r in rejects] == want
+    assert [(r.tile, r.query, r.stage, r.reason.split(":")[0]) for r in rejects] == want
 
 
 def test_tile_without_free_space_gives_counted_rejects():
@@ -111,7 +111,7 @@ def test_tile_without_free_space_gives_counted_rejects():
     model = _model(np.stack(np.meshgrid(g, g, gz, indexing="ij"), axis=-1).reshape(-1, 3))
     cfg = QueryConfig(per_tile=3, max_attempts=20)
     queries, rejects = sample_queries(cfg, model, 3, V_MAX, A_MAX, stream(0, "y"), tile=1)
-    assert queries == [] and [r.reason for r in rejects] == ["no_free_pair"] * 3
+    assert queries == [] and [r.reason.split(":")[0] for r in rejects] == ["no_free_pair"] * 3
 
 
 @pytest.mark.parametrize("kappa", [3, 4])

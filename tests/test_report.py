@@ -13,13 +13,13 @@ import matplotlib.image as mpimg
 import numpy as np
 import pytest
 
+from allocgen.pipeline.cli import main
+from allocgen.pipeline.report import FIGURES, evaluate_trajectory, load_sample, polytope_mesh
+from allocgen.storage.dataset import ShardDataset, split_by_tile
+from allocgen.storage.manifest import Manifest
+from allocgen.storage.shard import read_shard
+from allocgen.storage.summary import open_dataset
 from helpers import build_dataset, one_line_error, random_workflow
-from pipeline.cli import main
-from pipeline.report import FIGURES, evaluate_trajectory, load_sample, polytope_mesh
-from storage.dataset import ShardDataset, split_by_tile
-from storage.manifest import Manifest
-from storage.shard import read_shard
-from storage.summary import open_dataset
 
 pytestmark = pytest.mark.e2e
 # max_segments 2 makes the corridor stage reject some queries, so reject counting is exercised
@@ -88,7 +88,9 @@ def test_json_numbers_agree_with_the_data(dataset: Path, report: tuple[Path, dic
     assert rep["validation"]["valid"] is True
 
     by_stage = Counter(str(x) for d in shards for x in d["rejects"]["stage"])
-    by_reason = Counter((str(a), str(b)) for d in shards for a, b in zip(d["rejects"]["stage"], d["rejects"]["reason"]))
+    # by code: a reason carries its measured values after the code ("too_many_segments: 3 polytopes > ...")
+    by_reason = Counter((str(a), str(b).split(":", 1)[0]) for d in shards
+                        for a, b in zip(d["rejects"]["stage"], d["rejects"]["reason"]))
     assert sum(by_stage.values()) > 0, "the workflow is meant to produce rejects"
     assert rep["rejects_by_stage"] == dict(by_stage)
     assert {(st, r): n for st, rs in rep["rejects"].items() for r, n in rs.items()} == dict(by_reason)
@@ -276,7 +278,7 @@ def test_cli_module_usage_error_is_exit_2_without_traceback(tmp_path: Path) -> N
     import sys
 
     root = Path(__file__).resolve().parent.parent
-    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "report", str(tmp_path / "nope")], cwd=root,
+    r = subprocess.run([sys.executable, "-m", "allocgen.pipeline.cli", "report", str(tmp_path / "nope")], cwd=root,
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2, r.stderr
     assert r.stderr.strip() == f"allocgen report: {tmp_path / 'nope'}: no such dataset folder"
@@ -314,9 +316,9 @@ def test_report_reads_through_the_storage_api_and_not_the_cli() -> None:
         elif isinstance(node, ast.ImportFrom):
             imported.add(node.module or "")
             names |= {f"{node.module}.{a.name}" for a in node.names}
-    assert "h5py" not in imported and "pipeline.cli" not in imported, imported
-    assert not [n for n in names if n.startswith("storage") and n.rsplit(".", 1)[1].startswith("_")], names
-    assert "storage.summary" in imported
+    assert "h5py" not in imported and "allocgen.pipeline.cli" not in imported, imported
+    assert not [n for n in names if n.startswith("allocgen.storage") and n.rsplit(".", 1)[1].startswith("_")], names
+    assert "allocgen.storage.summary" in imported
     assert "json.loads" not in src and "read_text" not in src and "manifest.json\"" not in src
 
 
@@ -355,7 +357,7 @@ def test_every_histogram_has_an_x_label_with_units_and_per_environment_counts(re
 
 
 def test_corridor_volume_of_known_boxes() -> None:
-    from pipeline.report import corridor_volume
+    from allocgen.pipeline.report import corridor_volume
 
     box = np.array([12.5, 12.5, 5.0])
     n = np.vstack([np.eye(3), -np.eye(3)])
@@ -420,7 +422,7 @@ def test_empty_dataset_says_why_per_source(tmp_path: Path, capsys: pytest.Captur
 
 def test_show_takes_a_global_index_in_reader_order_and_a_seeded_random_sample(dataset: Path, tmp_path: Path,
                                                                                capsys: pytest.CaptureFixture[str]) -> None:
-    from pipeline.report import resolve_sample
+    from allocgen.pipeline.report import resolve_sample
 
     listing = open_dataset(dataset)
     ds = ShardDataset(dataset)
@@ -457,7 +459,7 @@ def test_show_picture_legend_goal_and_draw_order(dataset: Path) -> None:
     from matplotlib.collections import PathCollection
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
-    from pipeline import figures
+    from allocgen.pipeline import figures
 
     listing = open_dataset(dataset)
     ref = next(r for r in listing.shards if r.n_samples)
@@ -517,7 +519,7 @@ def test_report_page_in_headless_chromium_loads_every_image_without_errors(repor
 
 
 def test_piece_midpoints_are_inside_their_polytopes_and_give_the_lp_volume(dataset: Path) -> None:
-    from pipeline.report import corridor_volume, piece_midpoints
+    from allocgen.pipeline.report import corridor_volume, piece_midpoints
 
     listing = open_dataset(dataset)
     ref = next(r for r in listing.shards if r.n_samples)

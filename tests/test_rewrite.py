@@ -9,7 +9,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from pipeline.cli import main
+from allocgen.pipeline.cli import main
 
 WORKFLOW = """\
 name: rw
@@ -64,7 +64,7 @@ def test_compression_change_rewrites_shards_without_recomputing(tmp_path, capsys
     after = _contents(data)
     for old, new in zip(before_manifest["shards"], manifest["shards"]):
         assert new["path"] != old["path"] and not (data / old["path"]).exists()
-        assert all(v == 0 for v in new["seconds"].values()), new["seconds"]  # no stage ran
+        assert new["seconds"] == old["seconds"]  # no stage ran: the times of the build that ran them
         assert {k: v for k, v in new["keys"].items() if k != "layout"} == {k: v for k, v in old["keys"].items() if k != "layout"}
         assert new["keys"]["layout"] != old["keys"]["layout"]
         assert (new["n_samples"], new["n_rejects"], new["tiles"], new["rejects"]) == \

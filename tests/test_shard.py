@@ -10,11 +10,11 @@ import jsonschema
 import numpy as np
 import pytest
 
-from pipeline.records import Label
-from storage.atomic import sha256_file
-from storage.manifest import Manifest, shard_entry
-from storage.schema import load_schema
-from storage.shard import (
+from allocgen.pipeline.records import Label
+from allocgen.storage.atomic import sha256_file
+from allocgen.storage.manifest import Manifest, shard_entry
+from allocgen.storage.schema import load_schema
+from allocgen.storage.shard import (
     SCHEMA_VERSION,
     ShardWriteError,
     arrays_to_records,
@@ -22,7 +22,7 @@ from storage.shard import (
     write_shard,
     write_shard_arrays,
 )
-from storage.validate import validate_shard
+from allocgen.storage.validate import validate_shard
 from synthetic import make_records, make_shard_arrays
 
 

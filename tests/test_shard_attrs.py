@@ -11,11 +11,12 @@ import h5py
 import numpy as np
 import pytest
 
-from pipeline.config import LabelConfig
-from pipeline.keys import stage_keys
-from pipeline.worker import _shard_meta
-from pipeline.workflow import load_workflow
-from storage.shard import ShardMeta, read_shard, write_shard, write_shard_arrays
+from allocgen.pipeline.config import LabelConfig
+from allocgen.pipeline.keys import stage_keys
+from allocgen.pipeline.planning import plan_build
+from allocgen.pipeline.worker import shard_meta
+from allocgen.pipeline.workflow import load_workflow
+from allocgen.storage.shard import ShardMeta, read_shard, write_shard, write_shard_arrays
 from synthetic import make_records
 
 REPO = Path(__file__).resolve().parent.parent
@@ -75,7 +76,8 @@ def test_samples_tile_description_is_its_own() -> None:
 def test_label_settings_are_root_attributes_with_stable_types(tmp_path: Path, value: str) -> None:
     wf = load_workflow(REPO / "workflows" / "demo.yaml", [f"label.v_max={value}", "label.n_res=12"])
     assert type(wf.label.v_max) is float
-    meta = _shard_meta(wf, "sim-0000", {"labels": "k"})
+    plan = dataclasses.replace(plan_build(wf, tmp_path / "none")[0], keys={"labels": "k"})
+    meta = shard_meta(wf, plan)
     _, tiles, samples, rejects = make_records(2, n_tiles=1, per_tile=2)
     write_shard(tmp_path / "s.h5", meta, tiles, samples, rejects)
     with h5py.File(tmp_path / "s.h5", "r") as f:
@@ -91,3 +93,38 @@ def test_label_settings_are_root_attributes_with_stable_types(tmp_path: Path, va
     a = load_workflow(REPO / "workflows" / "demo.yaml", ["label.v_max=2"])
     b = load_workflow(REPO / "workflows" / "demo.yaml", ["label.v_max=2.0"])
     assert stage_keys(a, a.sources[0], "h", (0,)) == stage_keys(b, b.sources[0], "h", (0,))
+
+
+def test_a_shard_root_says_what_it_is_what_made_it_and_from_what(tmp_path: Path) -> None:
+    """A shard explained its arrays but not itself: now its root carries a one-line description, the generator
+    and its version, the source's file name and sha256, and every setting that shaped it (not only label's)."""
+    import hashlib
+
+    import make_fixtures
+    from allocgen import __version__
+    from allocgen.pipeline.workflow import workflow_from_dict
+    from allocgen.storage.validate import validate_shard
+
+    make_fixtures.write_m3ed_like_pcd(str(tmp_path / "scan.pcd"), n_points=5000)
+    wf = workflow_from_dict({"name": "p", "seed": 3, "sources": [{"kind": "pcd", "name": "scan", "path": str(tmp_path / "scan.pcd"),
+                                                                 "n_tiles": 2, "environment": "forest"}],
+                             "tile": {"min_points": 100}, "queries": {"per_tile": 7}, "corridor": {"max_faces": 40},
+                             "path": {"max_iterations": 1234}})
+    plan = plan_build(wf, tmp_path / "none")[0]
+    _, tiles, samples, rejects = make_records(2, n_tiles=1, per_tile=2, F_max=40)
+    write_shard(tmp_path / "s.h5", shard_meta(wf, plan), tiles, samples, rejects)
+    assert validate_shard(tmp_path / "s.h5") == []
+    with h5py.File(tmp_path / "s.h5", "r") as f:
+        a = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
+    assert "\n" not in a["description"] and "scan" in a["description"] and a["description"].startswith("allocgen shard")
+    assert (a["generator"], a["generator_version"]) == ("allocgen", __version__)
+    assert a["source_file"] == "scan.pcd"
+    assert a["source_checksum"] == hashlib.sha256((tmp_path / "scan.pcd").read_bytes()).hexdigest()
+    settings = json.loads(a["settings"])
+    assert set(settings) == {"seed", "tile", "queries", "path", "corridor", "label"}
+    assert (settings["seed"], settings["tile"]["min_points"], settings["queries"]["per_tile"]) == (3, 100, 7)
+    assert (settings["path"]["max_iterations"], settings["corridor"]["max_faces"]) == (1234, 40)
+    assert json.loads(a["source_settings"])["environment"] == "forest"
+    props = SCHEMA["properties"]["attributes"]["properties"]
+    assert all(k in props and props[k]["description"] for k in
+               ("description", "generator", "generator_version", "source_file", "source_checksum", "settings"))

@@ -26,12 +26,12 @@ import h5py
 import numpy as np
 import pytest
 
-from pipeline.cli import main as cli_main
-from storage.atomic import sha256_file
-from storage.dataset import ShardDataset, ShardReadError
-from storage.manifest import Manifest
-from storage.shard import ShardMeta, read_shard, write_shard_arrays
-from storage.validate import MAX_LINE
+from allocgen.pipeline.cli import main as cli_main
+from allocgen.storage.atomic import sha256_file
+from allocgen.storage.dataset import ShardDataset, ShardReadError
+from allocgen.storage.manifest import Manifest
+from allocgen.storage.shard import ShardMeta, read_shard, write_shard_arrays
+from allocgen.storage.validate import MAX_LINE
 from synthetic import make_dataset
 
 REPO = Path(__file__).resolve().parent.parent
@@ -315,7 +315,7 @@ def test_validate_reports_the_damage(ds: Path, kind: str) -> None:
 
 def _read_in_subprocess(folder: Path, verify: str | None) -> subprocess.CompletedProcess:
     """Open and read every sample in a fresh interpreter (a reader blocked on a FIFO is killed by the timeout)."""
-    code = ("import sys, numpy as np\nfrom storage.dataset import ShardDataset\n"
+    code = ("import sys, numpy as np\nfrom allocgen.storage.dataset import ShardDataset\n"
             f"ds = ShardDataset(sys.argv[1], verify={verify!r})\nds.get_batch(np.arange(len(ds)))\nprint(len(ds))")
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
     return subprocess.run([sys.executable, "-c", code, str(folder)], capture_output=True, text=True, timeout=60,

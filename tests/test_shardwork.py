@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from collections import Counter
 
-from pipeline.shardwork import compute_shard, plan_shards
-from pipeline.workflow import workflow_from_dict
+from allocgen.pipeline.shardwork import compute_shard, plan_shards
+from allocgen.pipeline.workflow import workflow_from_dict
 
 
 def workflow(**queries):

@@ -13,8 +13,8 @@ import pytest
 from scipy.spatial import cKDTree
 
 import make_fixtures as fx
-from pipeline.config import SourceConfig
-from pipeline.sources import SourceError, infer_environment, load_source, source_content_hash
+from allocgen.pipeline.config import SourceConfig
+from allocgen.pipeline.sources import SourceError, infer_environment, load_source, source_content_hash
 
 N_POINTS = 120_000
 

@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from storage import split_by_tile as split_from_package
-from storage.dataset import ShardDataset
-from storage.manifest import Manifest, shard_entry
-from storage.shard import write_shard_arrays
-from storage.splits import split_by_tile, tile_boxes, tile_groups
+from allocgen.storage import split_by_tile as split_from_package
+from allocgen.storage.dataset import ShardDataset
+from allocgen.storage.manifest import Manifest, shard_entry
+from allocgen.storage.shard import write_shard_arrays
+from allocgen.storage.splits import split_by_tile, tile_boxes, tile_groups
 from synthetic import make_shard_arrays
 
 SIZE = np.array([12.5, 12.5, 5.0])
@@ -156,3 +156,38 @@ def test_deterministic_from_tile_ids_and_seed(mapped: Path, tmp_path: Path) -> N
     assert rev.tile_ids != ds.tile_ids and sorted(rev.tile_ids) == sorted(ds.tile_ids)
     assert _split_tiles(rev, split_by_tile(rev, (0.6, 0.2, 0.2), seed=7)) == one
     assert split_from_package is split_by_tile
+
+
+def test_one_flight_of_the_demos_forest_is_split_along_the_flight(tmp_path: Path) -> None:
+    """The demo's forest source with 10 tiles (the real tiles stage on the M3ED-like fixture): its tiles chain
+    into one overlap group, so forest landed in train only and split_by_tile refused. Now the group is cut
+    along the flight: train, val and test each get tiles, and no map point is in two splits."""
+    import make_fixtures
+    from allocgen.pipeline.sources import load_source
+    from allocgen.pipeline.tiles import make_tiles
+    from allocgen.pipeline.workflow import load_workflow
+
+    seq = make_fixtures.write_m3ed_sequence(str(tmp_path / "m3ed"))["folder"]
+    wf = load_workflow(str(Path(__file__).resolve().parent.parent / "workflows" / "demo.yaml"),
+                       ["sources.1.n_tiles=10", f"sources.1.path={seq}"])
+    source = wf.sources[1]
+    tiles, rejects = make_tiles(wf.tile, source, load_source(source, wf.base_dir), wf.seed, 0, source.n_tiles)
+    assert len(tiles) == 10 and not rejects
+    ds = ShardDataset(_write(tmp_path / "ds", [{"source": source.name, "environment": "forest",
+                                                 "origins": np.array([t.origin for t in tiles[i:i + 5]])}
+                                                for i in (0, 5)]))
+    assert len(set(tile_groups(tile_boxes(ds)).tolist())) == 1  # one flight, one overlap group
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        parts = split_by_tile(ds)
+    assert all(len(p) for p in parts), [len(p) for p in parts]
+    where = _box(ds)
+    tiles_of = _split_tiles(ds, parts)
+    for a in range(3):
+        for b in range(a + 1, 3):
+            for ta in tiles_of[a]:
+                for tb in tiles_of[b]:
+                    (sa, oa), (sb, ob) = where[ta], where[tb]
+                    assert not (sa == sb and np.all(np.abs(oa - ob) < SIZE)), (ta, a, tb, b)
+    assert [p.global_indices.tolist() for p in split_by_tile(ds)] == [p.global_indices.tolist() for p in parts]
+    assert all(len(p) for p in split_by_tile(ds, (0.9, 0.1)))  # two splits (the paper's train and val) too

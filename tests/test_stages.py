@@ -9,10 +9,10 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.config import Workflow
-from pipeline.shardwork import compute_shard, plan_shards
-from pipeline.stages import ERROR_PREFIX, STAGE_TABLE, STAGES, stages_through
-from pipeline.workflow import workflow_from_dict
+from allocgen.pipeline.config import Workflow
+from allocgen.pipeline.shardwork import compute_shard, plan_shards
+from allocgen.pipeline.stages import ERROR_PREFIX, STAGE_TABLE, STAGES, stages_through
+from allocgen.pipeline.workflow import workflow_from_dict
 
 PIPELINE = Path(__file__).resolve().parent.parent / "pipeline"
 # a reason code where the stage modules write one: returned, appended to the attempt reasons, or in a

@@ -9,10 +9,10 @@ import pytest
 from scipy.spatial import cKDTree
 
 import make_fixtures as fx
-from pipeline.collision import voxel_downsample
-from pipeline.config import SourceConfig, TileConfig
-from pipeline.sources import MapCloud, load_source
-from pipeline.tiles import free_space_reason, make_tiles, map_tile_warnings, reason_code
+from allocgen.pipeline.collision import voxel_downsample
+from allocgen.pipeline.config import SourceConfig, TileConfig
+from allocgen.pipeline.sources import MapCloud, load_source
+from allocgen.pipeline.tiles import free_space_reason, make_tiles, map_tile_warnings, reason_code
 
 TC = TileConfig()
 HALF = np.asarray(TC.size) / 2
@@ -181,7 +181,7 @@ def test_georeferenced_map_gives_the_same_tiles(tmp_path):
     gives the same tiles to 1 mm: points, and origins in float64, through the shard file."""
     from pathlib import Path
 
-    from storage.shard import ShardMeta, read_shard, tile_records, write_shard
+    from allocgen.storage.shard import ShardMeta, read_shard, tile_records, write_shard
 
     geo = np.array([5e5, 4.4e6, 80.0])
     scene = fx.forest_points(200_000, 6)

@@ -21,13 +21,13 @@ import pytest
 from scipy import sparse
 
 import make_fixtures as fx
-from pipeline.config import CorridorConfig, PathConfig, QueryConfig, SourceConfig, TileConfig
-from pipeline.corridors import CERT_TOL, cover_path, guaranteed_clearance
-from pipeline.paths import plan_path
-from pipeline.queries import sample_queries
-from pipeline.rng import stream
-from pipeline.sources import load_source
-from pipeline.tiles import crop_index, make_tiles, tile_observed
+from allocgen.pipeline.config import CorridorConfig, PathConfig, QueryConfig, SourceConfig, TileConfig
+from allocgen.pipeline.corridors import CERT_TOL, cover_path, guaranteed_clearance
+from allocgen.pipeline.paths import plan_path
+from allocgen.pipeline.queries import sample_queries
+from allocgen.pipeline.rng import stream
+from allocgen.pipeline.sources import load_source
+from allocgen.pipeline.tiles import crop_index, make_tiles, tile_observed
 from test_corridors import _vertices, exact_distance
 
 TC = TileConfig(min_free_fraction=0.1)  # as the demo builds the forest

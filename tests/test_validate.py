@@ -12,10 +12,10 @@ import h5py
 import numpy as np
 import pytest
 
-import storage.schema as schema_mod
-from storage.atomic import sha256_file, temp_name
-from storage.manifest import Manifest
-from storage.validate import validate_dataset, validate_shard
+import allocgen.storage.schema as schema_mod
+from allocgen.storage.atomic import sha256_file, temp_name
+from allocgen.storage.manifest import Manifest
+from allocgen.storage.validate import validate_dataset, validate_shard
 from synthetic import make_dataset
 
 SHARD = "shards/s0001.h5"
@@ -286,7 +286,9 @@ def test_damaged_compressed_chunk(gz: Path) -> None:
 def test_clean_compressed_and_temp_files_ignored(gz: Path) -> None:
     assert validate_dataset(gz) == []
     # a temporary file left by a killed writer does not make the dataset invalid
-    temp_name(gz / "shards" / "s0009.h5").write_bytes(b"partial")
+    tmp = temp_name(gz / "shards" / "s0009.h5")
+    tmp.parent.mkdir()
+    tmp.write_bytes(b"partial")
     assert validate_dataset(gz) == []
 
 

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.config import CorridorConfig, LabelConfig, QueryConfig, TileConfig
-from pipeline.workflow import SECTIONS, ConfigError, load_workflow, workflow_from_dict, workflow_schema, workflow_to_dict
+from allocgen.pipeline.config import CorridorConfig, LabelConfig, QueryConfig, TileConfig
+from allocgen.pipeline.workflow import SECTIONS, ConfigError, load_workflow, workflow_from_dict, workflow_schema, workflow_to_dict
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -145,7 +145,7 @@ def test_source_options_are_checked_per_kind(tmp_path, options, expected):
 
 
 def test_source_option_defaults_match_the_modules():
-    from pipeline.sources.random_maps import DEFAULTS
+    from allocgen.pipeline.sources.random_maps import DEFAULTS
 
     schema = workflow_schema()["$defs"]["options_random"]["properties"]
     assert {k: v["default"] for k, v in schema.items()} == DEFAULTS
@@ -185,7 +185,7 @@ def _cli(*argv: str) -> tuple[int, str]:
     import contextlib
     import io
 
-    from pipeline.cli import main
+    from allocgen.pipeline.cli import main
 
     err = io.StringIO()
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.sources import SourceError, display_path
+from allocgen.pipeline.sources import SourceError, display_path
 
 CHUNK_POINTS = 1_000_000
 # LAZ is arithmetic-coded: even a file of identical points costs more than 1/64 byte per point.

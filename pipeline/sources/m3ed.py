@@ -19,13 +19,14 @@ import os
 
 import numpy as np
 
-from pipeline.sources import SourceError, display_path
+from allocgen.pipeline.sources import MAX_SOURCE_BYTES, SourceError, check_regular_file, display_path
 
 MAX_POSES = 10_000_000  # a claim larger than this is not a pose file (160 bytes per pose)
 
 
-def sequence_files(path: str) -> tuple[str, str, str | None]:
-    """(sequence name, map file, pose file or None) of an M3ED sequence folder (or its map file)."""
+def sequence_files(path: str, poses: bool = True) -> tuple[str, str, str | None]:
+    """(sequence name, map file, pose file or None) of an M3ED sequence folder (or its map file); with `poses`, a
+    pose file that exists but is unusable (a FIFO, a device, unreadable, a dangling link) is a SourceError."""
     if os.path.isfile(path):
         folder, base = os.path.split(path)
         seq = base[: -len("_global.pcd")] if base.endswith("_global.pcd") else os.path.splitext(base)[0]
@@ -40,7 +41,16 @@ def sequence_files(path: str) -> tuple[str, str, str | None]:
                               "sequence folder (M3ED's processed files)")
         map_path = found[0]
     pose = os.path.join(folder, f"{seq}_pose_gt.h5")
-    return seq, map_path, pose if os.path.isfile(pose) else None
+    if not poses or not os.path.lexists(pose):
+        return seq, map_path, None
+    try:  # present but unusable is an error, never "no poses": the build would silently lose its ray casting
+        check_regular_file(pose)
+        if not os.access(pose, os.R_OK):
+            raise SourceError(f"{display_path(pose)}: not readable (permissions)")
+    except (FileNotFoundError, SourceError) as exc:
+        why = f"{display_path(pose)}: a symlink to a file that does not exist" if isinstance(exc, FileNotFoundError) else exc
+        raise SourceError(f"{why} (the sequence's pose file; set options.poses: false to build without poses)") from None
+    return seq, map_path, pose
 
 
 def read_positions(path: str) -> np.ndarray:
@@ -108,9 +118,13 @@ def _checked_dataset(f, name: str, where: str, tail: tuple[int, ...]):
 
 def read_m3ed(path: str, options: dict) -> tuple[np.ndarray, np.ndarray | None, list[str]]:
     """(points (P,3) float64, sensor positions (N,3) or None, the files read) of an M3ED sequence."""
-    from pipeline.sources.pointcloud import read_point_file
+    from allocgen.pipeline.sources.pointcloud import read_point_file
 
-    _, map_path, pose_path = sequence_files(path)
+    _, map_path, pose_path = sequence_files(path, bool(options.get("poses", True)))
+    limit = options.get("max_bytes", MAX_SOURCE_BYTES)
+    check_regular_file(map_path, limit)
+    if pose_path is not None:
+        check_regular_file(pose_path, limit)
     points = read_point_file(map_path)
     files = [map_path]
     positions = None

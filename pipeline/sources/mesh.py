@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.sources import SourceError, display_path
+from allocgen.pipeline.sources import SourceError, display_path
 
 
 def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:

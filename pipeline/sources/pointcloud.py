@@ -23,10 +23,9 @@ import os
 import struct
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
-from pipeline.sources import SourceError, display_path
+from allocgen.pipeline.sources import SourceError, display_path
 
 POINT_EXTENSIONS: tuple[str, ...] = (".pcd", ".ply", ".las", ".laz", ".xyz", ".xyzn", ".xyzrgb", ".pts")
 LZF_MAX_RATIO = 88  # a 3-byte LZF back-reference copies at most 264 bytes
@@ -47,6 +46,7 @@ class PcdHeader:
     points: int
     data: str  # ascii | binary | binary_compressed
     data_offset: int  # byte offset of the data section
+    viewpoint: tuple[float, ...] | None = None  # VIEWPOINT tx ty tz qw qx qy qz (the sensor pose), None if absent/unreadable
 
     @property
     def point_bytes(self) -> int:
@@ -118,7 +118,13 @@ def read_pcd_header(path: str) -> PcdHeader:
     data = entries["DATA"][0].lower()
     if data not in ("ascii", "binary", "binary_compressed"):
         raise SourceError(f"{where}: broken PCD header: unknown DATA {data!r}")
-    hdr = PcdHeader(fields, size, types, count, width, height, points, data, data_offset)
+    viewpoint = None
+    try:
+        vp = tuple(float(v) for v in entries.get("VIEWPOINT", []))
+        viewpoint = vp if len(vp) == 7 and all(np.isfinite(vp)) else None
+    except ValueError:
+        pass
+    hdr = PcdHeader(fields, size, types, count, width, height, points, data, data_offset, viewpoint)
     if points == 0:
         raise SourceError(f"{where}: no points (POINTS 0)")
     _check_pcd_data(path, hdr, file_size)
@@ -133,6 +139,11 @@ def _check_pcd_data(path: str, hdr: PcdHeader, file_size: int) -> None:
         if available < expected:
             raise SourceError(
                 f"{where}: truncated binary PCD: expected {expected} bytes of data, found {available}"
+            )
+        if available - expected >= hdr.point_bytes:  # a whole point more: the header's SIZE/TYPE do not describe the data
+            raise SourceError(
+                f"{where}: broken binary PCD: the data holds {available} bytes, the header declares {expected} "
+                f"(POINTS {hdr.points} x {hdr.point_bytes} bytes from SIZE x COUNT): wrong SIZE/TYPE (float vs double)?"
             )
     elif hdr.data == "binary_compressed":
         if available < 8:
@@ -154,6 +165,11 @@ def _check_pcd_data(path: str, hdr: PcdHeader, file_size: int) -> None:
             raise SourceError(
                 f"{where}: truncated binary_compressed PCD: expected {compressed} compressed bytes, "
                 f"found {available - 8}"
+            )
+        if available - 8 - compressed >= hdr.point_bytes:
+            raise SourceError(
+                f"{where}: broken binary_compressed PCD: {available - 8 - compressed} bytes follow the "
+                f"{compressed} compressed bytes the header's size word declares"
             )
     else:
         lines = _count_data_lines(path, hdr.data_offset)
@@ -186,6 +202,7 @@ class PlyHeader:
     n_vertex: int
     properties: list[tuple[str, str]]  # (numpy type code, name)
     data_offset: int
+    vertex_only: bool = True  # no element follows the vertices
 
 
 def check_ply_header(path: str) -> PlyHeader:
@@ -235,10 +252,16 @@ def check_ply_header(path: str) -> PlyHeader:
             raise SourceError(f"{where}: truncated ascii PLY: header promises {n_vertex} vertices, "
                               f"{available} bytes of data cannot hold them")
     else:
-        need = n_vertex * sum(int(_PLY_TYPES[t][1]) for t, _ in props)
+        record = sum(int(_PLY_TYPES[t][1]) for t, _ in props)
+        need = n_vertex * record
         if available < need:
             raise SourceError(f"{where}: truncated binary PLY: expected {need} bytes of vertex data, found {available}")
-    return PlyHeader(fmt, n_vertex, [(_PLY_TYPES[t], n) for t, n in props], data_offset)
+        if len(elements) == 1 and available - need >= record:  # nothing else may follow the vertices
+            types = " ".join(t for t, _ in props)
+            raise SourceError(f"{where}: broken binary PLY: {available} bytes of data, the header declares {need} "
+                              f"({n_vertex} vertices of {record} bytes: {types}): wrong property types "
+                              "(float vs double) or vertex count?")
+    return PlyHeader(fmt, n_vertex, [(_PLY_TYPES[t], n) for t, n in props], data_offset, len(elements) == 1)
 
 
 def _read_ply_xyz(path: str, hdr: PlyHeader) -> np.ndarray:
@@ -246,7 +269,7 @@ def _read_ply_xyz(path: str, hdr: PlyHeader) -> np.ndarray:
     names = [n for _, n in hdr.properties]
     cols = [names.index(a) for a in "xyz"]
     if hdr.format == "ascii":
-        rows = _loadtxt(path, hdr.data_offset, hdr.n_vertex, len(names), "ascii PLY")
+        rows = _loadtxt(path, hdr.data_offset, hdr.n_vertex, len(names), "ascii PLY", exact=hdr.vertex_only)
         return rows[:, cols]
     order = "<" if hdr.format == "binary_little_endian" else ">"
     dtype = np.dtype([(n, order + t) for t, n in hdr.properties])
@@ -256,8 +279,9 @@ def _read_ply_xyz(path: str, hdr: PlyHeader) -> np.ndarray:
     return out
 
 
-def _loadtxt(path: str, offset: int, n_rows: int, n_cols: int, what: str) -> np.ndarray:
-    """n_rows whitespace-separated numeric rows of exactly n_cols from byte offset on; SourceError otherwise."""
+def _loadtxt(path: str, offset: int, n_rows: int, n_cols: int, what: str, exact: bool = False) -> np.ndarray:
+    """n_rows whitespace-separated numeric rows of exactly n_cols from byte offset on; SourceError otherwise.
+    With `exact`, nothing but blank lines may follow them (the header's count must be the file's)."""
     where = display_path(path)
     with open(path, "rb") as f:
         f.seek(offset)
@@ -265,6 +289,10 @@ def _loadtxt(path: str, offset: int, n_rows: int, n_cols: int, what: str) -> np.
             rows = np.loadtxt(f, dtype=np.float64, max_rows=n_rows, ndmin=2)
         except ValueError as exc:
             raise SourceError(f"{where}: broken {what} data: {str(exc).splitlines()[0]}") from None
+        if exact and rows.shape[0] == n_rows:
+            extra = sum(1 for line in f if line.strip())
+            if extra:
+                raise SourceError(f"{where}: broken {what}: {extra} more data lines than the {n_rows} the header declares")
     if rows.shape[0] < n_rows:
         raise SourceError(f"{where}: truncated {what}: expected {n_rows} point lines, found {rows.shape[0]}")
     if rows.shape[1] != n_cols:
@@ -297,52 +325,8 @@ def _read_ascii_pcd_xyz(path: str, hdr: PcdHeader) -> np.ndarray:
     """x y z of a validated ascii PCD, parsed strictly: Open3D turns text into zeros and short rows into garbage."""
     starts = np.cumsum([0] + hdr.count[:-1])
     cols = [int(starts[hdr.fields.index(a)]) for a in "xyz"]
-    rows = _loadtxt(path, hdr.data_offset, hdr.points, int(sum(hdr.count)), "ascii PCD")
+    rows = _loadtxt(path, hdr.data_offset, hdr.points, int(sum(hdr.count)), "ascii PCD", exact=True)
     return rows[:, cols]
-
-
-@numba.njit(cache=True)
-def _lzf_decode(src: np.ndarray, dst: np.ndarray) -> int:
-    """Decode an LZF stream into dst (its exact expected size): bytes written, or a negative error code
-    (-1 input ends inside a token, -2 output would overflow, -3 back-reference before the start)."""
-    ip, op = 0, 0
-    n_in, n_out = src.shape[0], dst.shape[0]
-    while ip < n_in:
-        ctrl = np.int64(src[ip])
-        ip += 1
-        if ctrl < 32:  # literal run of ctrl + 1 bytes
-            run = ctrl + 1
-            if ip + run > n_in:
-                return -1
-            if op + run > n_out:
-                return -2
-            dst[op:op + run] = src[ip:ip + run]
-            ip += run
-            op += run
-        else:  # back-reference
-            length = ctrl >> 5
-            if length == 7:
-                if ip >= n_in:
-                    return -1
-                length += np.int64(src[ip])
-                ip += 1
-            if ip >= n_in:
-                return -1
-            ref = op - ((ctrl & 0x1F) << 8) - np.int64(src[ip]) - 1
-            ip += 1
-            length += 2
-            if ref < 0:
-                return -3
-            if op + length > n_out:
-                return -2
-            for k in range(length):  # may overlap its own output: byte by byte
-                dst[op + k] = dst[ref + k]
-            op += length
-    return op
-
-
-_LZF_ERRORS = {-1: "the stream ends inside a token", -2: "it expands past the declared size",
-               -3: "a back-reference points before the start"}
 
 
 def _read_compressed_pcd_xyz(path: str, hdr: PcdHeader) -> np.ndarray:
@@ -352,10 +336,12 @@ def _read_compressed_pcd_xyz(path: str, hdr: PcdHeader) -> np.ndarray:
         f.seek(hdr.data_offset)
         compressed, uncompressed = struct.unpack("<II", f.read(8))
         src = np.frombuffer(f.read(compressed), dtype=np.uint8)
+    from allocgen.pipeline.sources.lzf import LZF_ERRORS, lzf_decode  # numba: loaded only to decode
+
     dst = np.empty(uncompressed, dtype=np.uint8)
-    n = _lzf_decode(src, dst)
+    n = lzf_decode(src, dst)
     if n < 0:
-        raise SourceError(f"{where}: corrupt binary_compressed PCD: LZF payload is invalid ({_LZF_ERRORS[n]})")
+        raise SourceError(f"{where}: corrupt binary_compressed PCD: LZF payload is invalid ({LZF_ERRORS[n]})")
     if n != uncompressed:
         raise SourceError(f"{where}: corrupt binary_compressed PCD: LZF payload decodes to {n} bytes, "
                           f"the header declares {uncompressed}")
@@ -368,9 +354,98 @@ def _read_compressed_pcd_xyz(path: str, hdr: PcdHeader) -> np.ndarray:
                 raise SourceError(f"{where}: broken PCD header: field {name} has COUNT {count}")
             col = np.frombuffer(dst, dtype="<" + {"F": "f", "I": "i", "U": "u"}[t] + str(size), count=hdr.points,
                                 offset=start)
+            if t == "F":
+                bad = odd_nan(col)
+                if bad >= 0:  # LZF has no checksum: a flipped byte in a literal run decodes to the declared size
+                    raise SourceError(f"{where}: corrupt binary_compressed PCD: point {bad} field {name} is a NaN "
+                                      f"with bit pattern 0x{col[bad:bad + 1].view(f'<u{size}')[0]:0{2 * size}x}, "
+                                      "which no writer stores (writers store the quiet NaN): damaged data")
             out[:, "xyz".index(name)] = col
         start += nbytes
     return out
+
+
+FLOAT32_QUANTUM_WARN = 0.01  # [m] float32 steps this coarse at the map's coordinates quantize it visibly
+
+
+def stored_quantum(path: str, points: np.ndarray) -> str | None:
+    """A warning when the file stores x y z as float32 and float32's step at the largest coordinate is at least
+    FLOAT32_QUANTUM_WARN (UTM northings of 4.4e6 m: 0.5 m), with the measured quantum per axis; else None.
+    Reading in float64 cannot restore digits the file never held."""
+    ext = os.path.splitext(path)[1].lower()
+    if ext == ".pcd":
+        hdr = read_pcd_header(path)
+        f32 = all((hdr.type[hdr.fields.index(a)], hdr.size[hdr.fields.index(a)]) == ("F", 4) for a in "xyz")
+    elif ext == ".ply":
+        hdr_ply = check_ply_header(path)
+        f32 = all(t == "f4" for t, n in hdr_ply.properties if n in ("x", "y", "z"))
+    else:  # LAS/LAZ store scaled integers (their quantum is the header's scale, chosen by the writer); text keeps its digits
+        return None
+    if not f32 or len(points) == 0:
+        return None
+    top = np.abs(points).max(axis=0)
+    quantum = np.spacing(top.astype(np.float32)).astype(np.float64)
+    if quantum.max() < FLOAT32_QUANTUM_WARN:
+        return None
+    axes = ", ".join(f"{a} {q:.3g} m (|{a}| up to {t:.4g})" for a, q, t in zip("xyz", quantum, top))
+    return (f"{display_path(path)}: coordinates stored as float32 are quantized to {quantum.max():.3g} m (float32 "
+            f"steps at these magnitudes: {axes}; >= {FLOAT32_QUANTUM_WARN:g} m): points lie on a coarse lattice; "
+            "export in float64 or in a local frame")
+
+
+def bounds_claim(path: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """(min, max) (3,) float64 of a file's finite x y z, read cheaply (binary PCD/PLY columns through a memory map in
+    blocks, LAS/LAZ from the header's bounds), or None when that needs a full parse (ascii, compressed, XYZ):
+    lets the planner refuse a map smaller than a tile before any cluster starts."""
+    ext = os.path.splitext(path)[1].lower()
+    if ext in (".las", ".laz"):
+        import laspy
+
+        from allocgen.pipeline.sources.las import check_las_header
+
+        check_las_header(path)
+        with laspy.open(path, laz_backend=laspy.LazBackend.Lazrs) as reader:
+            lo, hi = np.asarray(reader.header.mins, np.float64), np.asarray(reader.header.maxs, np.float64)
+        return (lo, hi) if np.isfinite(lo).all() and np.isfinite(hi).all() and np.all(hi >= lo) else None
+    if ext == ".pcd":
+        hdr = read_pcd_header(path)
+        if hdr.data != "binary" or any(hdr.count[hdr.fields.index(a)] != 1 for a in "xyz"):
+            return None  # the reader parses (and names what is wrong with) the rest
+        fmt = {n: "<" + {"F": "f", "I": "i", "U": "u"}[t] + str(sz) for n, t, sz in zip(hdr.fields, hdr.type, hdr.size)}
+        offs = np.cumsum([0] + [sz * c for sz, c in zip(hdr.size, hdr.count)])[:-1]
+        dtype = np.dtype({"names": list("xyz"), "formats": [fmt[a] for a in "xyz"],
+                          "offsets": [int(offs[hdr.fields.index(a)]) for a in "xyz"], "itemsize": hdr.point_bytes})
+        rec = np.memmap(path, dtype=dtype, mode="r", offset=hdr.data_offset, shape=(hdr.points,))
+    elif ext == ".ply":
+        ply = check_ply_header(path)
+        if ply.format == "ascii":
+            return None
+        order = "<" if ply.format == "binary_little_endian" else ">"
+        rec = np.memmap(path, dtype=np.dtype([(n, order + t) for t, n in ply.properties]), mode="r",
+                        offset=ply.data_offset, shape=(ply.n_vertex,))
+    else:
+        return None
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for start in range(0, len(rec), 1 << 22):
+        block = np.stack([np.asarray(rec[a][start:start + (1 << 22)], np.float64) for a in "xyz"], axis=1)
+        block = block[np.isfinite(block).all(axis=1)]
+        if len(block):
+            lo, hi = np.minimum(lo, block.min(axis=0)), np.maximum(hi, block.max(axis=0))
+    del rec
+    return (lo, hi) if np.isfinite(lo).all() else None
+
+
+def odd_nan(col: np.ndarray) -> int:
+    """Index of the first NaN of a float column whose bits are not the quiet NaN (either sign) that writers
+    store for invalid points, else -1: such a NaN is a damaged value, not a point marked invalid."""
+    nan = np.isnan(col)
+    if not nan.any():
+        return -1
+    bits = col.view(f"<u{col.dtype.itemsize}")
+    quiet = np.uint32(0x7FC00000) if col.dtype.itemsize == 4 else np.uint64(0x7FF8000000000000)
+    sign = np.uint32(0x80000000) if col.dtype.itemsize == 4 else np.uint64(0x8000000000000000)
+    odd = nan & ((bits & ~sign) != quiet)
+    return int(np.argmax(odd)) if odd.any() else -1
 
 
 def read_point_file(path: str) -> np.ndarray:
@@ -391,7 +466,7 @@ def read_point_file(path: str) -> np.ndarray:
     if ext == ".ply":
         return _read_ply_xyz(path, check_ply_header(path))
     if ext in (".las", ".laz"):
-        from pipeline.sources.las import read_las
+        from allocgen.pipeline.sources.las import read_las
 
         return read_las(path)
     import open3d as o3d

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from pipeline.sources import SourceError, display_path
+from allocgen.pipeline.sources import SourceError, display_path
 
 log = logging.getLogger("allocgen.sources")
 

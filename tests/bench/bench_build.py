@@ -2,6 +2,8 @@
 
     python tests/bench/bench_build.py [--shards 8] [--queries 25]
         samples/s with 1 and 2 workers, identical samples, relabel time vs full build, per-stage time per query
+    python tests/bench/bench_build.py --baseline REV --paper --queries 100 --budget 200 [--shards 4] [--cores 2]
+        the same, at the paper's per-tile settings, plus workflows/paper.yaml extrapolated to hours on N cores
     python tests/bench/bench_build.py --baseline REV [--shards 8] [--queries 25] [--reps 3] [--sets random,forest]
         verified samples/s per core of this tree against revision REV (checked out with `git worktree` into a
         temporary folder and removed afterwards, or kept in --baseline-dir): builds with one worker, alternating
@@ -47,11 +49,26 @@ def build_cpu(wf: Path, out: Path, *extra: str, tree: Path = REPO) -> tuple[floa
     r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     env = {**os.environ, "PYTHONPATH": str(tree)}
-    subprocess.run([sys.executable, "-m", "pipeline.cli", "build", str(wf), "--out", str(out), "--quiet", *extra],
+    subprocess.run([sys.executable, "-m", "allocgen.pipeline.cli", "build", str(wf), "--out", str(out), "--quiet", *extra],
                    cwd=tree, check=True, stdout=subprocess.DEVNULL, env=env)
     wall = time.perf_counter() - t0
     r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     return wall, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+
+
+def link_package(tree: Path) -> None:
+    """Make `PYTHONPATH=tree` import the tree's own code. The installed (editable) `allocgen` maps
+    allocgen.pipeline/storage onto *this* worktree's folders; another tree's `allocgen/` holds only `__init__.py`,
+    so without links its `allocgen.pipeline` would silently be this tree's. Links as `build/lint` makes them (not
+    in this tree, which the editable install already maps); then checks."""
+    pkg = tree / "allocgen"
+    for name in ("pipeline", "storage"):
+        if tree.resolve() != REPO.resolve() and (pkg / "__init__.py").exists() and not (pkg / name).exists():
+            (pkg / name).symlink_to(Path("..") / name)
+    got = subprocess.run([sys.executable, "-c", "import allocgen.pipeline.tiles as t; print(t.__file__)"], cwd=tree,
+                         env={**os.environ, "PYTHONPATH": str(tree)}, check=True, capture_output=True, text=True).stdout
+    if not Path(got.strip()).resolve().is_relative_to(tree.resolve()):
+        raise SystemExit(f"{tree}: PYTHONPATH={tree} imports {got.strip()}, not the tree's own code")
 
 
 def samples(folder: Path) -> dict[str, bytes]:
@@ -68,7 +85,7 @@ def has_m3ed(tree: Path) -> bool:
     return (tree / "pipeline" / "sources" / "m3ed.py").exists()
 
 
-def workflow_text(kind: str, shards: int, queries: int, tree: Path = REPO) -> str:
+def workflow_text(kind: str, shards: int, queries: int, tree: Path = REPO, budget: int | None = None) -> str:
     if kind == "forest" and has_m3ed(tree):
         source = (f"  - kind: m3ed\n    name: forest\n    path: {FOREST_SEQ}\n    n_tiles: {shards}\n"
                   "    options:\n      max_range: 25\n")
@@ -76,7 +93,8 @@ def workflow_text(kind: str, shards: int, queries: int, tree: Path = REPO) -> st
         source = f"  - kind: pcd\n    name: forest\n    path: {FOREST}\n    n_tiles: {shards}\n"
     else:
         source = f"  - kind: random\n    name: sim\n    n_tiles: {shards}\n"
-    return f"name: bench\nseed: 5\nsources:\n{source}queries:\n  per_tile: {queries}\nshards:\n  tiles_per_shard: 1\n"
+    extra = f"  max_per_tile: {budget}\n" if budget else ""
+    return f"name: bench\nseed: 5\nsources:\n{source}queries:\n  per_tile: {queries}\n{extra}shards:\n  tiles_per_shard: 1\n"
 
 
 def stage_ms(folder: Path, queries: int) -> dict[str, float]:
@@ -108,6 +126,10 @@ def compare(args: argparse.Namespace, work: Path) -> int:
         raise SystemExit(f"{base} holds {have}, not {args.baseline} ({rev})")
     try:
         trees = {"baseline": base, "candidate": REPO}
+        for tree in trees.values():
+            link_package(tree)
+        budget = args.budget
+        summary: dict[str, dict[str, float]] = {}
         if "forest" in args.sets and not FOREST.exists():
             subprocess.run([sys.executable, str(REPO / "tests" / "fixtures" / "make_fixtures.py"), str(FOREST_SEQ.parent)],
                            check=True, stdout=subprocess.DEVNULL)
@@ -117,7 +139,7 @@ def compare(args: argparse.Namespace, work: Path) -> int:
             wfs = {}
             for name, tree in trees.items():  # untimed: numba cache and OS file cache warm for both trees
                 wfs[name] = work / f"{kind}-{name}.yaml"
-                wfs[name].write_text(workflow_text(kind, args.shards, args.queries, tree))
+                wfs[name].write_text(workflow_text(kind, args.shards, args.queries, tree, budget))
                 small = work / f"{kind}-{name}-warm.yaml"
                 small.write_text(workflow_text(kind, 1, 12, tree))
                 build(small, work / f"warm-{kind}-{name}", "--workers", "1", tree=tree)
@@ -148,10 +170,47 @@ def compare(args: argparse.Namespace, work: Path) -> int:
                 f"{k} {sb[k]:.1f} -> {sc.get(k, float('nan')):.1f}" for k in sb))
             print(f"  stage time per query, all stages: {sum(sb.values()):.1f} -> {sum(sc.values()):.1f} ms "
                   f"({sum(sb.values()) / max(sum(sc.values()), 1e-9):.2f}x)")
+            diff = subprocess.run([sys.executable, str(REPO / "tests" / "bench" / "compare_datasets.py"), str(last["baseline"]),
+                                   str(last["candidate"])], capture_output=True, text=True).stdout.strip().splitlines()
+            print(f"  compare_datasets (last runs): {diff[0] if len(diff) == 1 else f'{len(diff)} differing items (first: {diff[0]})'}")
+            summary[kind] = {k: statistics.median(v) for k, v in cpu_rates.items()}
+        if args.paper:
+            paper_hours(args, summary)
         return 0
     finally:
         if not keep:
             subprocess.run(["git", "worktree", "remove", "--force", str(base)], cwd=REPO, capture_output=True)
+
+
+def paper_hours(args: argparse.Namespace, rates: dict[str, dict[str, float]]) -> None:
+    """workflows/paper.yaml extrapolated to hours on `--cores` cores: its samples per source kind at the measured
+    samples per CPU-second (CPU time of whole builds, so the per-build fixed cost is included at this build's size),
+    plus, for the candidate, each scanned source's one-time map cost (observation grid) measured on a synthetic
+    flight of `--paper-points` points (tests/bench/bench_observation.py). Assumes CPU time adds up across cores."""
+    import yaml
+
+    wf = yaml.safe_load((REPO / "workflows" / "paper.yaml").read_text())
+    per_tile = int(wf["queries"]["per_tile"])
+    need = {"random": 0, "forest": 0}
+    n_maps = 0
+    for src in wf["sources"]:
+        kind = "random" if src["kind"] == "random" else "forest"
+        need[kind] += int(src["n_tiles"]) * per_tile
+        n_maps += kind == "forest"
+    out = subprocess.run([sys.executable, str(REPO / "tests" / "bench" / "bench_observation.py"), "--points",
+                          str(args.paper_points), "--length", str(args.paper_points / 30_000_000 * 800), "--tiles", "5"],
+                         cwd=REPO, check=True, capture_output=True, text=True).stdout
+    grid = next(line for line in out.splitlines() if line.startswith("observation grid"))
+    map_cpu = float(grid.split(":")[1].split("CPU-s")[0])
+    print(f"== paper workflow (workflows/paper.yaml: {need['random']:,} random + {need['forest']:,} forest samples, "
+          f"{n_maps} scanned maps) on {args.cores} cores")
+    print(f"  one-time map cost (candidate), synthetic flight of {args.paper_points:,} points: {grid}")
+    for name in ("baseline", "candidate"):
+        if not all(name in rates.get(k, {}) for k in need):
+            continue
+        cpu = sum(need[k] / rates[k][name] for k in need) + (n_maps * map_cpu if name == "candidate" else 0.0)
+        print(f"  {name:<9} random {rates['random'][name]:6.2f}  forest {rates['forest'][name]:6.2f} samples/CPU-s  "
+              f"-> {cpu / 3600:5.2f} CPU-h = {cpu / 3600 / args.cores:5.2f} h on {args.cores} cores")
 
 
 def scaling(args: argparse.Namespace, work: Path) -> int:
@@ -183,6 +242,12 @@ def main() -> int:
     ap.add_argument("--baseline-dir", default=None,
                     help="keep the baseline worktree here and reuse it next time (its numba cache stays warm)")
     ap.add_argument("--sets", type=lambda s: s.split(","), default=["random", "forest"])
+    ap.add_argument("--budget", type=int, default=None, help="queries.max_per_tile of the timed builds")
+    ap.add_argument("--paper", action="store_true", help="with --baseline: also extrapolate workflows/paper.yaml to "
+                    "hours (use --queries 100 --budget 200, the paper's per-tile settings)")
+    ap.add_argument("--paper-points", type=int, default=10_000_000, help="points of the synthetic flight whose "
+                    "observation grid stands for one scanned map's one-time cost")
+    ap.add_argument("--cores", type=int, default=2)
     args = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="bench_build_"))
     try:

@@ -33,12 +33,12 @@ REPO = Path(__file__).resolve().parents[2]
 
 def collect(args: argparse.Namespace) -> int:
     sys.path.insert(0, str(REPO))
-    from pipeline import worker
-    from pipeline.rng import stream
-    from pipeline.shardwork import corridor_candidates, plan_shards
-    from pipeline.stages import STAGE
-    from pipeline.tiles import tile_collision_model
-    from pipeline.workflow import load_workflow
+    from allocgen.pipeline import worker
+    from allocgen.pipeline.rng import stream
+    from allocgen.pipeline.shardwork import corridor_candidates, plan_shards
+    from allocgen.pipeline.stages import STAGE
+    from allocgen.pipeline.tiles import tile_collision_model
+    from allocgen.pipeline.workflow import load_workflow
 
     wf = load_workflow(args.workflow)
     sample_queries, plan_path = (STAGE[s].load() for s in ("queries", "paths"))
@@ -69,8 +69,12 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     sys.path.insert(0, args.tree)
-    from pipeline.config import CorridorConfig
-    from pipeline.corridors import cover_path
+    from allocgen.pipeline import corridors
+    from allocgen.pipeline.config import CorridorConfig
+    from allocgen.pipeline.corridors import cover_path
+
+    if not Path(corridors.__file__).resolve().is_relative_to(Path(args.tree).resolve()):
+        raise SystemExit(f"--tree {args.tree} imports {corridors.__file__}, not the tree's own code")
 
     with open(args.cases, "rb") as f:
         data = pickle.load(f)
@@ -112,6 +116,11 @@ def compare(args: argparse.Namespace) -> int:
         git("worktree", "add", "--detach", str(base), args.against)
     if git("rev-parse", "--short", "HEAD", cwd=base) != rev:
         raise SystemExit(f"{base} does not hold {args.against} ({rev})")
+    # the editable install maps allocgen.pipeline onto this tree: link the baseline's own folders (bench_build)
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_build import link_package
+
+    link_package(base)
     status = 0
     try:
         trees = {"baseline": base, "candidate": REPO}

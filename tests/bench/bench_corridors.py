@@ -19,13 +19,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from pipeline.collision import CollisionModel  # noqa: E402
-from pipeline.config import CorridorConfig, PathConfig, QueryConfig, TileConfig  # noqa: E402
-from pipeline.corridors import cover_path  # noqa: E402
-from pipeline.paths import plan_path  # noqa: E402
-from pipeline.polytope import volume  # noqa: E402
-from pipeline.queries import sample_queries  # noqa: E402
-from pipeline.rng import stream  # noqa: E402
+from allocgen.pipeline.collision import CollisionModel  # noqa: E402
+from allocgen.pipeline.config import CorridorConfig, PathConfig, QueryConfig, TileConfig  # noqa: E402
+from allocgen.pipeline.corridors import cover_path  # noqa: E402
+from allocgen.pipeline.paths import plan_path  # noqa: E402
+from allocgen.pipeline.polytope import volume  # noqa: E402
+from allocgen.pipeline.queries import sample_queries  # noqa: E402
+from allocgen.pipeline.rng import stream  # noqa: E402
 from tests import maps  # noqa: E402
 
 

@@ -33,9 +33,9 @@ def child(seq: str, n_tiles: int) -> None:
     """Run in a subprocess (PYTHONPATH: the tree under test): print a JSON line with CPU time and digests."""
     import numpy as np
 
-    from pipeline.config import SourceConfig, TileConfig
-    from pipeline.sources import load_source
-    from pipeline.tiles import make_tiles
+    from allocgen.pipeline.config import SourceConfig, TileConfig
+    from allocgen.pipeline.sources import load_source
+    from allocgen.pipeline.tiles import make_tiles
 
     src = SourceConfig(kind="m3ed", name="forest", path=seq, n_tiles=n_tiles, options={"max_range": 25})
     cloud = load_source(src, "/")
@@ -59,6 +59,10 @@ def child(seq: str, n_tiles: int) -> None:
 
 
 def run_tree(tree: Path, seq: Path, n_tiles: int) -> dict:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_build import link_package  # the tree must import its own code, not this one's (see there)
+
+    link_package(tree)
     env = dict(os.environ, PYTHONPATH=str(tree))
     out = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--child", str(seq), str(n_tiles)], env=env,
                          cwd=str(tree), check=True, capture_output=True, text=True, timeout=1800)

@@ -36,18 +36,18 @@ REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tests" / "fixtures"))
 
-from pipeline import labels as L  # noqa: E402
-from pipeline.collision import CollisionModel  # noqa: E402
-from pipeline.config import LabelConfig, SourceConfig, Workflow  # noqa: E402
-from pipeline.corridors import cover_path  # noqa: E402
-from pipeline.minco import control_energy, minco_coeffs, solve_coeffs, to_record_layout  # noqa: E402
-from pipeline.paths import plan_path  # noqa: E402
-from pipeline.qp import QPProblem, fixed_time_qp  # noqa: E402
-from pipeline.queries import sample_queries  # noqa: E402
-from pipeline.records import Label  # noqa: E402
-from pipeline.rng import stream  # noqa: E402
-from pipeline.trajopt import lbfgs_params, optimize  # noqa: E402
-from pipeline.verify import verify_trajectory  # noqa: E402
+from allocgen.pipeline import labels as L  # noqa: E402
+from allocgen.pipeline.collision import CollisionModel  # noqa: E402
+from allocgen.pipeline.config import LabelConfig, SourceConfig, Workflow  # noqa: E402
+from allocgen.pipeline.corridors import cover_path  # noqa: E402
+from allocgen.pipeline.minco import control_energy, minco_coeffs, solve_coeffs, to_record_layout  # noqa: E402
+from allocgen.pipeline.paths import plan_path  # noqa: E402
+from allocgen.pipeline.qp import QPProblem, fixed_time_qp  # noqa: E402
+from allocgen.pipeline.queries import sample_queries  # noqa: E402
+from allocgen.pipeline.records import Label  # noqa: E402
+from allocgen.pipeline.rng import stream  # noqa: E402
+from allocgen.pipeline.trajopt import lbfgs_params, optimize  # noqa: E402
+from allocgen.pipeline.verify import verify_trajectory  # noqa: E402
 
 CLUTTERED = {"pillars": [10, 20], "boxes": [4, 10], "walls": [1, 3], "bars": [2, 6], "spheres": [2, 6]}
 FOREST = REPO / "data" / "fixtures" / "falcon_forest_fixture_global.pcd"
@@ -55,8 +55,8 @@ FOREST = REPO / "data" / "fixtures" / "falcon_forest_fixture_global.pcd"
 
 def corridor_set(name: str, n_tiles: int, per_tile: int, seed: int = 11) -> list[tuple[list[np.ndarray], np.ndarray, np.ndarray]]:
     """(hpolys, start, goal) of every accepted corridor of `n_tiles` tiles x `per_tile` queries of one set."""
-    from pipeline.sources import load_source
-    from pipeline.tiles import make_tiles
+    from allocgen.pipeline.sources import load_source
+    from allocgen.pipeline.tiles import make_tiles
 
     if name == "forest":
         if not FOREST.exists():
@@ -195,9 +195,9 @@ def run_set(cfg: LabelConfig, name: str, cases, gaps_too: bool = True) -> dict:
 _STAGE_TIMER = """
 import pickle, sys, time
 import numpy as np
-from pipeline import qp
-from pipeline.config import LabelConfig
-from pipeline.labels import label_corridor
+from allocgen.pipeline import qp
+from allocgen.pipeline.config import LabelConfig
+from allocgen.pipeline.labels import label_corridor
 def run_qp(cfg, h, s, g, lab):
     args = (h, s, g, lab.ref_times, cfg.kappa, cfg.v_max, cfg.a_max, cfg.j_max, cfg.n_res)
     if hasattr(qp, "QPProblem"):

@@ -53,9 +53,9 @@ def write_sequence(root: str, n_points: int, n_poses: int) -> str:
 
 def child(folder: str, n_tiles: int, poses: bool) -> None:
     """Load + tile; print the figures (run as a subprocess)."""
-    from pipeline.config import SourceConfig, TileConfig
-    from pipeline.sources import load_source
-    from pipeline.tiles import crop, crop_index, make_tiles, primary_centres, tile_observed
+    from allocgen.pipeline.config import SourceConfig, TileConfig
+    from allocgen.pipeline.sources import load_source
+    from allocgen.pipeline.tiles import crop, crop_index, make_tiles, primary_centres, tile_observed
 
     src = SourceConfig(kind="m3ed", name="big", path=folder, n_tiles=n_tiles, options={"poses": poses})
     tc = TileConfig(min_free_fraction=0.1)  # as the demo: unknown space counts as occupied

@@ -22,11 +22,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from pipeline.collision import CollisionModel  # noqa: E402
-from pipeline.config import PathConfig, QueryConfig, TileConfig  # noqa: E402
-from pipeline.paths import CheckCounter, plan_path  # noqa: E402
-from pipeline.queries import sample_queries  # noqa: E402
-from pipeline.rng import stream  # noqa: E402
+from allocgen.pipeline.collision import CollisionModel  # noqa: E402
+from allocgen.pipeline.config import PathConfig, QueryConfig, TileConfig  # noqa: E402
+from allocgen.pipeline.paths import CheckCounter, plan_path  # noqa: E402
+from allocgen.pipeline.queries import sample_queries  # noqa: E402
+from allocgen.pipeline.rng import stream  # noqa: E402
 from tests import maps  # noqa: E402
 
 
@@ -49,7 +49,7 @@ def bench_model(points: np.ndarray, tc: TileConfig, rng: np.random.Generator) ->
         model.segments_free(a[i : i + 1], b[i : i + 1], 0.05)
     seg1 = 2000 / (time.perf_counter() - t0)
     # the planner's scalar motion checker (what OMPL calls), on 1.5 m motions
-    from pipeline.paths import _motion_checker
+    from allocgen.pipeline.paths import _motion_checker
 
     c = CheckCounter()
     check = _motion_checker(model, 0.025, c)
@@ -133,15 +133,15 @@ _AGAINST = r"""
 import json, sys, time
 import numpy as np
 from dataclasses import replace
-from pipeline.collision import CollisionModel
-from pipeline.config import SourceConfig, Workflow
-from pipeline.paths import plan_path
-from pipeline.queries import sample_queries
-from pipeline.rng import stream
-from pipeline.tiles import make_tiles
+from allocgen.pipeline.collision import CollisionModel
+from allocgen.pipeline.config import SourceConfig, Workflow
+from allocgen.pipeline.paths import plan_path
+from allocgen.pipeline.queries import sample_queries
+from allocgen.pipeline.rng import stream
+from allocgen.pipeline.tiles import make_tiles
 kind, forest, n_tiles, per_tile = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
 if kind == "forest":
-    from pipeline.sources import load_source
+    from allocgen.pipeline.sources import load_source
     src = SourceConfig(kind="pcd", name="forest", path=forest, n_tiles=n_tiles)
     cloud = load_source(src, ".")
 else:
@@ -230,9 +230,9 @@ def main() -> None:
         against(args.against, args.reps, args.against_dir)
         return
     if args.knearest:
-        import pipeline.paths
+        import allocgen.pipeline.paths
 
-        pipeline.paths._KNEAREST = True
+        allocgen.pipeline.paths._KNEAREST = True
     if args.quality:
         quality(args.seed)
         return

@@ -27,10 +27,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 import corridor_cases as cc  # noqa: E402
-from pipeline import labels as L  # noqa: E402
-from pipeline.config import LabelConfig  # noqa: E402
-from pipeline.qp import CHECK_TOL, QPProblem, QPResult, fixed_time_qp  # noqa: E402
-from pipeline.records import Label  # noqa: E402
+from allocgen.pipeline import labels as L  # noqa: E402
+from allocgen.pipeline.config import LabelConfig  # noqa: E402
+from allocgen.pipeline.qp import CHECK_TOL, QPProblem, QPResult, fixed_time_qp  # noqa: E402
+from allocgen.pipeline.records import Label  # noqa: E402
 
 
 # ---- baseline: the previous formulation (coefficients + equality rows, all sample rows, one OSQP solve) ----

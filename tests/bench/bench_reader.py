@@ -28,9 +28,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
-from storage.dataset import ShardDataset, collate_batch  # noqa: E402
-from storage.manifest import Manifest, shard_entry  # noqa: E402
-from storage.shard import write_shard_arrays  # noqa: E402
+from allocgen.storage.dataset import ShardDataset, collate_batch  # noqa: E402
+from allocgen.storage.manifest import Manifest, shard_entry  # noqa: E402
+from allocgen.storage.shard import write_shard_arrays  # noqa: E402
 from synthetic import make_shard_arrays  # noqa: E402
 
 M_MAX, F_MAX, TILES_PER_SHARD, PER_TILE, BATCH = 10, 50, 4, 100, 256

@@ -23,13 +23,13 @@ WORKFLOW = "name: bench\nseed: 5\nsources:\n  - kind: random\n    name: sim\n   
 
 
 def main() -> int:
-    from pipeline.cli import main as cli
-    from pipeline.report import gather, write_report
-    from storage.summary import open_dataset
-    from storage.manifest import Manifest, shard_entry
-    from storage.shard import ShardMeta, read_shard, write_shard_arrays
-    from storage.validate import validate_dataset
-    import storage.dataset  # noqa: F401 - torch's one-off import (~2 s) is not the report's cost
+    from allocgen.pipeline.cli import main as cli
+    from allocgen.pipeline.report import gather, write_report
+    from allocgen.storage.summary import open_dataset
+    from allocgen.storage.manifest import Manifest, shard_entry
+    from allocgen.storage.shard import ShardMeta, read_shard, write_shard_arrays
+    from allocgen.storage.validate import validate_dataset
+    import allocgen.storage.dataset  # noqa: F401 - torch's one-off import (~2 s) is not the report's cost
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--copies", type=int, default=40, help="copies of each built shard")

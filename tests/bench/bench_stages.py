@@ -23,17 +23,17 @@ REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tests" / "fixtures"))
 
+from allocgen.pipeline.collision import CollisionModel  # noqa: E402
+from allocgen.pipeline.config import SourceConfig, Workflow  # noqa: E402
+from allocgen.pipeline.corridors import cover_path  # noqa: E402
+from allocgen.pipeline.labels import label_corridor  # noqa: E402
+from allocgen.pipeline.paths import plan_path  # noqa: E402
+from allocgen.pipeline.polytope import volume  # noqa: E402
+from allocgen.pipeline.queries import sample_queries  # noqa: E402
+from allocgen.pipeline.rng import stream  # noqa: E402
+from allocgen.pipeline.sources import load_source  # noqa: E402
+from allocgen.pipeline.tiles import make_tiles  # noqa: E402
 from make_fixtures import write_m3ed_like_pcd  # noqa: E402
-from pipeline.collision import CollisionModel  # noqa: E402
-from pipeline.config import SourceConfig, Workflow  # noqa: E402
-from pipeline.corridors import cover_path  # noqa: E402
-from pipeline.labels import label_corridor  # noqa: E402
-from pipeline.paths import plan_path  # noqa: E402
-from pipeline.polytope import volume  # noqa: E402
-from pipeline.queries import sample_queries  # noqa: E402
-from pipeline.rng import stream  # noqa: E402
-from pipeline.sources import load_source  # noqa: E402
-from pipeline.tiles import make_tiles  # noqa: E402
 
 
 def stats(ms: list[float]) -> str:
@@ -114,7 +114,7 @@ def main() -> int:
     args = ap.parse_args()
     import yaml
 
-    from pipeline.workflow import apply_override, workflow_from_dict
+    from allocgen.pipeline.workflow import apply_override, workflow_from_dict
 
     with tempfile.TemporaryDirectory() as tmp:
         pcd = Path(tmp) / "falcon_forest_bench_global.pcd"

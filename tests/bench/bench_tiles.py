@@ -24,9 +24,9 @@ sys.path.insert(0, os.path.join(HERE, "..", ".."))
 
 import make_fixtures as fx  # noqa: E402
 
-from pipeline.config import SourceConfig, TileConfig  # noqa: E402
-from pipeline.sources import load_source  # noqa: E402
-from pipeline.tiles import make_tiles  # noqa: E402
+from allocgen.pipeline.config import SourceConfig, TileConfig  # noqa: E402
+from allocgen.pipeline.sources import load_source  # noqa: E402
+from allocgen.pipeline.tiles import make_tiles  # noqa: E402
 
 
 def _rate(tc: TileConfig, src: SourceConfig, cloud, n: int) -> tuple[float, list, list]:

@@ -22,9 +22,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", ".."))
-from pipeline.sources import SourceError  # noqa: E402
-from pipeline.sources.pointcloud import read_point_file  # noqa: E402
-from pipeline.workflow import ConfigError, load_workflow  # noqa: E402
+from allocgen.pipeline.sources import SourceError  # noqa: E402
+from allocgen.pipeline.sources.pointcloud import read_point_file  # noqa: E402
+from allocgen.pipeline.workflow import ConfigError, load_workflow  # noqa: E402
 
 TMP = tempfile.mkdtemp(prefix="fuzz-inputs-")
 PCD_KEYS = ("VERSION", "FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "VIEWPOINT", "POINTS", "DATA")

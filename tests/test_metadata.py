@@ -1,0 +1,106 @@
+"""Dataset metadata ML tools read: a build writes croissant.json (Croissant 1.0, validated and loaded by
+mlcroissant from PyPI), samples.csv (the per-sample index it loads) and a dataset card README.md, and every
+command that changes the manifest (build, relabel, regen) keeps them in step; a user's own README.md is kept."""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+import h5py
+import pytest
+
+from allocgen import __version__
+from allocgen.pipeline.cli import main
+
+mlc = pytest.importorskip("mlcroissant")  # the test extra pins it
+pytestmark = pytest.mark.e2e
+
+WORKFLOW = """\
+name: meta
+seed: 5
+sources:
+  - kind: random
+    name: sim
+    n_tiles: 2
+queries:
+  per_tile: 3
+shards:
+  tiles_per_shard: 1
+"""
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    top = tmp_path_factory.mktemp("meta")
+    (top / "wf.yaml").write_text(WORKFLOW)
+    assert main(["build", str(top / "wf.yaml"), "--out", str(top / "data"), "--quiet", "--workers", "1"]) == 0
+    return top
+
+
+def _loaded(folder: Path) -> tuple[dict, dict[str, list[dict]]]:
+    doc = json.loads((folder / "croissant.json").read_text())
+    ds = mlc.Dataset(jsonld=folder / "croissant.json")  # validates: raises on an invalid document
+    return doc, {rs: list(ds.records(record_set=rs)) for rs in ("shards", "samples")}
+
+
+def _in_step(folder: Path) -> dict[str, list[dict]]:
+    """croissant.json lists the manifest's shards with their sha256 (== the files'), and its record sets load."""
+    manifest = json.loads((folder / "manifest.json").read_text())
+    doc, records = _loaded(folder)
+    files = {f["@id"]: f for f in doc["distribution"]}
+    assert files["manifest.json"]["sha256"] == hashlib.sha256((folder / "manifest.json").read_bytes()).hexdigest()
+    assert files["samples.csv"]["sha256"] == hashlib.sha256((folder / "samples.csv").read_bytes()).hexdigest()
+    for e in manifest["shards"]:
+        assert files[e["path"]]["sha256"] == e["sha256"] == hashlib.sha256((folder / e["path"]).read_bytes()).hexdigest()
+        assert files[e["path"]]["encodingFormat"] == "application/x-hdf5"
+    assert len(files) == len(manifest["shards"]) + 2
+    assert [r["shards/id"].decode() for r in records["shards"]] == [e["id"] for e in manifest["shards"]]
+    assert [r["shards/sha256"].decode() for r in records["shards"]] == [e["sha256"] for e in manifest["shards"]]
+    assert len(records["samples"]) == sum(e["n_samples"] for e in manifest["shards"]) > 0
+    return records
+
+
+def test_a_build_writes_croissant_that_mlcroissant_validates_and_loads(built: Path) -> None:
+    folder = built / "data"
+    records = _in_step(folder)
+    doc = json.loads((folder / "croissant.json").read_text())
+    assert doc["conformsTo"] == "http://mlcommons.org/croissant/1.0" and "AllocNet" in doc["citeAs"]
+    fields = {f["name"]: f for rs in doc["recordSet"] if rs["name"] == "samples" for f in rs["field"]}
+    assert "units: s" in fields["total_time"]["description"] and "units: 1" in fields["n_segments"]["description"]
+    # each sample record points at its row: the values are the shard's own
+    manifest = json.loads((folder / "manifest.json").read_text())
+    first = manifest["shards"][0]
+    with h5py.File(folder / first["path"], "r") as f:
+        times, tiles = f["samples/total_time"][()], f["tiles/tile_id"].asstr()[()][f["samples/tile"][()]]
+        attrs = dict(f.attrs)
+    rows = [r for r in records["samples"] if r["samples/shard"].decode() == first["id"]]
+    assert [r["samples/total_time"] for r in rows] == pytest.approx(times.tolist(), rel=1e-6)
+    assert [r["samples/tile_id"].decode() for r in rows] == list(tiles)
+    assert {r["samples/split"].decode() for r in records["samples"]} <= {"train", "val", "test"}
+    # the shard explains itself (description, generator and version, every setting)
+    assert attrs["generator"] == "allocgen" and attrs["generator_version"] == __version__
+    assert "sim" in attrs["description"] and json.loads(attrs["settings"])["queries"]["per_tile"] == 3
+    card = (folder / "README.md").read_text()
+    n = sum(e["n_samples"] for e in manifest["shards"])
+    assert f"samples: {n} in 2 shards" in card and "Deep Learning for Optimization of Trajectories" in card
+    assert "splits" in card and '"per_tile": 3' in card
+
+
+def test_relabel_and_regen_keep_the_metadata_in_step_and_a_users_readme_is_kept(built: Path, tmp_path: Path) -> None:
+    shutil.copytree(built / "data", tmp_path / "data")
+    folder, wf = tmp_path / "data", str(built / "wf.yaml")
+    before = list(csv.DictReader((folder / "samples.csv").open()))
+    assert main(["build", wf, "--out", str(folder), "--quiet", "--workers", "1", "--set", "label.w_t=30"]) == 0
+    _in_step(folder)
+    after = list(csv.DictReader((folder / "samples.csv").open()))
+    assert [r["total_time"] for r in after] != [r["total_time"] for r in before]  # the relabelled values
+    assert "w_t\": 30" in (folder / "README.md").read_text()
+    (folder / "README.md").write_text("my notes\n")
+    assert main(["regen", str(folder), "--shard", "sim-0001", "--quiet", "--workers", "1"]) == 0
+    _in_step(folder)
+    assert (folder / "README.md").read_text() == "my notes\n"
+    assert not [p for p in folder.iterdir() if p.name.startswith(".") and p.name != ".lock"]
