@@ -407,7 +407,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     if isinstance(folder, str):  # a bucket prefix: its manifest read into a local mirror, named by its URL
         from allocgen.pipeline.remote import RemoteDataset
 
-        target = RemoteDataset(folder)
+        target = RemoteDataset(folder, wf.storage_options)
         target.store.check_bucket()
         target.state()  # a prefix that build would refuse: the same one-line error, exit 2
         plans = plan_build(wf, target, verify=args.verify)

@@ -107,3 +107,5 @@ class Workflow:
     label: LabelConfig = LabelConfig()
     shards: ShardConfig = ShardConfig()
     base_dir: str = "."  # folder of the workflow file; relative source paths resolve against it
+    # how s3:// sources and outputs are reached (s3fs's keys); never recorded, printed or compared: may hold a secret
+    storage_options: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)

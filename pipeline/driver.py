@@ -318,8 +318,8 @@ def _run_on_dask(opts: BuildOptions, wf: Workflow, folder: Path | RemoteDataset,
             log.info("dask dashboard: %s", client.dashboard_link)
         wf_data = workflow_to_dict(wf)
         where = folder.url if isinstance(folder, RemoteDataset) else str(folder)  # what the workers write into
-        futures = {client.submit(run_shard_encoded, wf_data, p, where, until, key=f"shard-{p.shard_id}-{uuid.uuid4().hex[:8]}"): p
-                   for p in todo}
+        futures = {client.submit(run_shard_encoded, wf_data, p, where, until, wf.storage_options,
+                                 key=f"shard-{p.shard_id}-{uuid.uuid4().hex[:8]}"): p for p in todo}
         progress = Progress({fut.key: plan for fut, plan in futures.items()}, wf.queries.per_tile, until, quiet=opts.quiet)
         client.subscribe_topic(PROGRESS_TOPIC, progress.on_event)
         for fut in _as_completed(list(futures), as_completed, guard, opts.cluster.scheduler):
@@ -416,7 +416,7 @@ def build(wf: Workflow, folder: Path | str, opts: BuildOptions) -> BuildResult:
     if opts.cluster.scheduler:
         check_scheduler(opts.cluster)  # before the folder is made or locked
     if isinstance(folder, str) and is_url(folder):
-        target = RemoteDataset(folder)
+        target = RemoteDataset(folder, wf.storage_options)
         if opts.until != "labels":
             target.state()
             plans = [replace(p, action="build") for p in plan_build(wf, target) if p.spec is not None]

@@ -98,7 +98,7 @@ def plan_build(wf: Workflow, folder: Path | DatasetTarget, verify: bool = False)
         src = spec.source
         if src.name not in hashes:
             try:
-                hashes[src.name] = source_content_hash(src, wf.base_dir)
+                hashes[src.name] = source_content_hash(src, wf.base_dir, wf.storage_options)
                 # refusals that need no cluster: a map smaller than the tile, known from its files' bounds
                 refusal = precheck_source(src, wf.base_dir, (wf.tile.size[0], wf.tile.size[1]))
                 if refusal is not None:

@@ -20,6 +20,7 @@ import shutil
 import tempfile
 import weakref
 from pathlib import Path
+from typing import Any
 
 from allocgen.pipeline.config import Workflow
 from allocgen.pipeline.landing import ManifestKeeper
@@ -33,8 +34,8 @@ from allocgen.storage.paths import ManifestError
 class RemoteDataset:
     """A dataset prefix seen by the build driver: the store, the manifest's ETag, its local mirror."""
 
-    def __init__(self, url: str):
-        self.store = ObjectStore(url)
+    def __init__(self, url: str, storage_options: dict[str, Any] | None = None):
+        self.store = ObjectStore(url, storage_options)
         self.url = self.store.url
         self.mirror = Path(tempfile.mkdtemp(prefix="allocgen-manifest-"))
         (self.mirror / "shards").mkdir()

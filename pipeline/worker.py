@@ -242,10 +242,10 @@ def shard_meta(wf: Workflow, plan: ShardPlan) -> ShardMeta:
                      source_settings=json.dumps(source, sort_keys=True))
 
 
-def fetch_listed_shard(url: str, rel: str, sha256: str) -> Path:
+def fetch_listed_shard(url: str, rel: str, sha256: str, storage_options: dict[str, Any] | None = None) -> Path:
     """A listed shard of a bucket dataset in this worker's cache, its content checked against the manifest's sha256
     (a damaged object is never relabelled or rewritten into a new shard)."""
-    store = ObjectStore(url)
+    store = ObjectStore(url, storage_options)
     cache = ObjectCache()
     obj, got = cache.fetch(store, rel)
     cache.trim(keep={obj})  # bounded: older fetched shards go first
@@ -273,11 +273,12 @@ TEXT_MAX = 2000  # characters of one warning, error or reject detail kept from a
 _SHA256 = re.compile(r"[0-9a-f]{64}")
 
 
-def run_shard_encoded(wf_data: dict[str, Any], plan: ShardPlan, folder: str, until: str = "labels") -> bytes:
+def run_shard_encoded(wf_data: dict[str, Any], plan: ShardPlan, folder: str, until: str = "labels",
+                      storage_options: dict[str, Any] | None = None) -> bytes:
     """`run_shard` on a Dask worker: the outcome as JSON bytes (`outcome_from_bytes` decodes it). An exception is
     a crashed outcome with its first line, so nothing pickled (an outcome object, an exception) travels back."""
     try:
-        out = run_shard(wf_data, plan, folder, until)
+        out = run_shard(wf_data, plan, folder, until, storage_options)
         return _encode(out)
     except Exception as exc:  # noqa: BLE001 - a crashed shard is reported, as plain data
         return _encode(ShardOutcome(plan.shard_id, plan.spec.source.name if plan.spec else plan.shard_id,
@@ -357,7 +358,8 @@ def outcome_from_bytes(data: object, plan: ShardPlan) -> ShardOutcome:
         bytes=_count(d["bytes"], "bytes"), keys=keys, tiles=[_text(t, "tiles") for t in d["tiles"]])
 
 
-def run_shard(wf_data: dict[str, Any], plan: ShardPlan, folder: str, until: str = "labels") -> ShardOutcome:
+def run_shard(wf_data: dict[str, Any], plan: ShardPlan, folder: str, until: str = "labels",
+              storage_options: dict[str, Any] | None = None) -> ShardOutcome:
     """Compute one shard and write it atomically to `plan.dest` (nothing written before `until` == labels).
     `folder` may be a bucket prefix (s3://...): the shard is written to a local temporary folder of this worker,
     uploaded to `plan.dest`, read back and checked; a stored shard it starts from is fetched and checked first."""
@@ -367,7 +369,7 @@ def run_shard(wf_data: dict[str, Any], plan: ShardPlan, folder: str, until: str 
             (local / "shards").mkdir()
             if plan.action in ("relabel", "rewrite") and plan.old_path:
                 try:
-                    fetched = fetch_listed_shard(folder, plan.old_path, plan.old_sha256)
+                    fetched = fetch_listed_shard(folder, plan.old_path, plan.old_sha256, storage_options)
                 except ObjectStoreError as exc:  # this shard's stored data cannot be used: it fails, the others go on
                     return ShardOutcome(plan.shard_id, plan.spec.source.name, action=plan.action, error=str(exc))
                 shard_path(local, plan.old_path).parent.mkdir(parents=True, exist_ok=True)
@@ -375,9 +377,9 @@ def run_shard(wf_data: dict[str, Any], plan: ShardPlan, folder: str, until: str 
                     os.link(fetched, shard_path(local, plan.old_path))
                 except OSError:  # the cache on another file system
                     shutil.copyfile(fetched, shard_path(local, plan.old_path))
-            out = run_shard(wf_data, plan, str(local), until)
+            out = run_shard(wf_data, plan, str(local), until, storage_options)
             if out.path is not None:
-                ObjectStore(folder).upload_verified(out.path, shard_path(local, out.path), out.sha256)
+                ObjectStore(folder, storage_options).upload_verified(out.path, shard_path(local, out.path), out.sha256)
             return out
     wf = workflow_from_dict(wf_data)
     spec = plan.spec
@@ -402,7 +404,8 @@ def run_shard(wf_data: dict[str, Any], plan: ShardPlan, folder: str, until: str 
                 source = spec.source
                 if isinstance(source.path, str) and is_url(source.path):  # from the bucket into this worker's cache, once
                     try:
-                        local_map = local_source(source.path, source.kind, expect_key=plan.source_hash)
+                        local_map = local_source(source.path, source.kind, expect_key=plan.source_hash,
+                                                 storage_options=storage_options)
                     except (ObjectStoreError, FileNotFoundError) as exc:
                         raise SourceError(f"{source.path}: cannot read source {source.name!r}: {exc}") from None
                     source = dataclasses.replace(source, path=local_map)

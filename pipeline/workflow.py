@@ -38,7 +38,7 @@ from allocgen.pipeline.config import (
     Workflow,
 )
 from allocgen.storage.files import FileRefused, read_limited
-from allocgen.storage.objectstore import is_url
+from allocgen.storage.objectstore import ObjectStoreError, is_url, parse_url
 from allocgen.storage.schema import load_schema
 
 SECTIONS: dict[str, type] = {
@@ -318,6 +318,12 @@ def _sources(raw: list[dict[str, Any]], label: str, lines: dict[tuple, int | str
             path = ("sources", i, "name")
             raise ConfigError(f"{_where(label, lines, path)}: sources.{i}.name: duplicate source name {name!r}")
         seen.add(name)
+        for path in [entry["path"]] if isinstance(entry.get("path"), str) else entry.get("path") or []:
+            if is_url(path):  # only s3:// is storage: another scheme is refused here, before anything is written
+                try:
+                    parse_url(path)
+                except ObjectStoreError as exc:
+                    raise ConfigError(f"{_where(label, lines, ('sources', i, 'path'))}: sources.{i}.path: {exc}") from None
         out.append(
             SourceConfig(
                 kind=entry["kind"],
@@ -345,7 +351,8 @@ def workflow_from_dict(data: Any, label: str = "<workflow>", lines: dict[tuple, 
         raise ConfigError(problem)
     sections = {key: _section(cls, data.get(key) or {}) for key, cls in SECTIONS.items()}
     _check_cross_fields(sections, label, lines)
-    return Workflow(name=data["name"], seed=int(data["seed"]), sources=_sources(data["sources"], label, lines, base_dir), base_dir=base_dir, **sections)
+    return Workflow(name=data["name"], seed=int(data["seed"]), sources=_sources(data["sources"], label, lines, base_dir),
+                    base_dir=base_dir, storage_options=copy.deepcopy(data.get("storage_options") or {}), **sections)
 
 
 MAX_WORKFLOW_BYTES = 16 << 20
@@ -378,7 +385,8 @@ def load_workflow(path: str | Path, overrides: list[str] | tuple[str, ...] = ())
 
 
 def workflow_to_dict(wf: Workflow) -> dict[str, Any]:
-    """The resolved workflow as JSON-able data (stored in the manifest, reloadable by workflow_from_dict)."""
+    """The resolved workflow as JSON-able data (stored in the manifest, reloadable by workflow_from_dict); never
+    its storage_options (they may hold a secret)."""
     out: dict[str, Any] = {"name": wf.name, "seed": wf.seed, "sources": []}
     for src in wf.sources:
         out["sources"].append({k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(src).items()

@@ -11,7 +11,8 @@ removed whenever it is left empty, and writers recreate it when it vanished unde
 `fault_point(step)` marks each step of a write (for tests only): with ALLOCGEN_FAULT_AT=STEP#N in the
 environment the Nth such step of a process SIGKILLs the build (its process group when the driver leads one),
 so a test can stop a build at every write point, not only at random moments; ALLOCGEN_FAULT_TRACE=FILE
-appends "PID STEP" for every step passed.
+appends "PID STEP" for every step passed. ALLOCGEN_FAULT_ONCE=FILE fires the fault in one process only, the first
+to create FILE (a Dask worker restarted by its nanny must not die again at the same step).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from allocgen.storage.files import DirHandle, FileRefused, check_name, open_regu
 TEMP_DIR = ".allocgen-tmp"
 TEMP_PATTERN = re.compile(r"^(\d+)-[0-9a-f]{8}\.(.+)$")  # inside TEMP_DIR: <pid>-<hex>.<final name>
 FAULT_ENV, FAULT_PGID_ENV, FAULT_TRACE_ENV = "ALLOCGEN_FAULT_AT", "ALLOCGEN_FAULT_PGID", "ALLOCGEN_FAULT_TRACE"
+FAULT_ONCE_ENV = "ALLOCGEN_FAULT_ONCE"
 _fault_counts: Counter = Counter()
 
 
@@ -46,6 +48,12 @@ def fault_point(step: str) -> None:
         with open(trace, "a", encoding="utf-8") as fh:
             fh.write(f"{os.getpid()} {step}\n")
     if at == f"{step}#{_fault_counts[step]}":
+        once = os.environ.get(FAULT_ONCE_ENV)
+        if once:
+            try:
+                os.close(os.open(once, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600))
+            except FileExistsError:
+                return  # fired already, in this or another process
         pgid = os.environ.get(FAULT_PGID_ENV, "")
         if pgid.isdigit() and int(pgid) > 1 and os.getpgid(0) == int(pgid):
             os.killpg(int(pgid), signal.SIGKILL)  # the driver and its workers at once, like a power cut

@@ -29,6 +29,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from allocgen.storage.atomic import fault_point
+
 log = logging.getLogger("allocgen.objectstore")
 
 URL_RE = re.compile(r"^([a-zA-Z][a-zA-Z0-9+.-]*)://(.*)$")
@@ -178,7 +180,10 @@ class ObjectStore:
                     logging.getLogger(name).setLevel(logging.WARNING)
             kw = dict(self._options)
             session = boto3.session.Session(profile_name=kw.pop("profile")) if "profile" in kw else boto3.session.Session()
-            config = Config(retries={"max_attempts": 4, "mode": "standard"}, connect_timeout=10, read_timeout=60,
+            # retries: AWS_MAX_ATTEMPTS / AWS_RETRY_MODE as the AWS chain reads them, else 4 attempts, "standard"
+            chain = os.environ.get("AWS_MAX_ATTEMPTS") or os.environ.get("AWS_RETRY_MODE")
+            retries = {} if chain else {"retries": {"max_attempts": 4, "mode": "standard"}}
+            config = Config(**retries, connect_timeout=10, read_timeout=60,
                             request_checksum_calculation="when_required", response_checksum_validation="when_required")
             kw.setdefault("region_name", session.region_name or "us-east-1")
             self._client, self._pid = session.client("s3", config=config, **kw), os.getpid()
@@ -309,6 +314,7 @@ class ObjectStore:
             r = self.client.put_object(Bucket=self.loc.bucket, Key=self.loc.key(rel), Body=fh, ContentLength=size,
                                        ChecksumSHA256=base64.b64encode(bytes.fromhex(sha256)).decode(),
                                        Metadata={"sha256": sha256})
+        fault_point("object:uploaded")
         h = hashlib.sha256()
         with self.errors(rel):
             g = self.client.get_object(Bucket=self.loc.bucket, Key=self.loc.key(rel), IfMatch=r["ETag"])

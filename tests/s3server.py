@@ -66,6 +66,7 @@ class S3Server:
     folder: Path
     proc: subprocess.Popen
     env: dict[str, str] = field(default_factory=dict)
+    cmd: list[str] = field(default_factory=list)
 
     def client(self):
         import boto3
@@ -77,8 +78,17 @@ class S3Server:
     def url(self, prefix: str) -> str:
         return f"s3://{self.bucket}/{prefix.strip('/')}"
 
-    def stop(self) -> None:
-        stop_process(self.proc)
+    def stop(self, grace: float = STOP_GRACE) -> None:
+        stop_process(self.proc, grace)
+
+    def restart(self, timeout: float = START_TIMEOUT) -> None:
+        """Start the stopped server again on the same ports and data (what it stored is kept)."""
+        self.proc = _spawn(self.cmd, self.folder)
+        try:
+            _wait_ready(self, timeout)
+        except BaseException:
+            self.stop()
+            raise
 
 
 def stop_process(proc: subprocess.Popen, grace: float = STOP_GRACE) -> None:
@@ -124,18 +134,22 @@ def start_seaweedfs(folder: Path, bucket: str = "allocgen-test", timeout: float 
            "-volume.max=0", "-master.volumeSizeLimitMB=64",
            # no fixed ports (a second server, e.g. of another pytest process, would collide) and no call home
            "-s3.port.iceberg=0", "-s3.port.lance=0", "-master.telemetry=false"]
-    # its own process group and session: stop_process signals the group, and a test's Ctrl-C does not reach it
-    with open(folder / "weed.log", "wb") as log:
-        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=folder,
-                                start_new_session=True)
     endpoint = f"http://127.0.0.1:{s3}"
-    server = S3Server(endpoint, bucket, folder, proc, client_env(endpoint))
+    server = S3Server(endpoint, bucket, folder, _spawn(cmd, folder), client_env(endpoint), cmd)
     try:
         _wait_ready(server, timeout)
     except BaseException:
         server.stop()
         raise
     return server
+
+
+def _spawn(cmd: list[str], folder: Path) -> subprocess.Popen:
+    """`weed` in its own process group and session: stop_process signals the group, and a test's Ctrl-C does not
+    reach it; its log is appended to folder/weed.log."""
+    with open(folder / "weed.log", "ab") as log:
+        return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=folder,
+                                start_new_session=True)
 
 
 def _wait_ready(server: S3Server, timeout: float) -> None:
@@ -152,15 +166,15 @@ def _wait_ready(server: S3Server, timeout: float) -> None:
         if server.proc.poll() is not None:
             raise RuntimeError(f"weed exited with {server.proc.returncode}; see {server.folder / 'weed.log'}")
         try:
-            s3.create_bucket(Bucket=server.bucket)
+            try:
+                s3.create_bucket(Bucket=server.bucket)
+            except ClientError as exc:  # a restarted server keeps its bucket
+                if exc.response.get("Error", {}).get("Code") not in ("BucketAlreadyExists", "BucketAlreadyOwnedByYou"):
+                    raise
             s3.put_object(Bucket=server.bucket, Key=".ready", Body=b"1")  # a volume takes writes
             s3.delete_object(Bucket=server.bucket, Key=".ready")
             return
-        except ClientError as exc:
-            if exc.response.get("Error", {}).get("Code") in ("BucketAlreadyExists", "BucketAlreadyOwnedByYou"):
-                continue
-            last = exc
-        except BotoCoreError as exc:
+        except (ClientError, BotoCoreError) as exc:
             last = exc
         time.sleep(0.5)
     raise RuntimeError(f"SeaweedFS did not come up within {timeout:.0f} s ({last}); see {server.folder / 'weed.log'}")

@@ -211,3 +211,18 @@ def test_cache_trims_least_recently_used_objects_no_view_links(remote, tmp_path:
     cache.max_bytes = one + 10
     cache.trim(keep={paths[0]})
     assert [p.exists() for p in paths] == [True, False, False]  # the kept one stays, the others go oldest first
+
+
+@pytest.mark.parametrize("where", ["out", "source", "dataset"])
+def test_a_scheme_other_than_s3_is_refused_at_once_and_nothing_is_written(tmp_path: Path, where: str):
+    """gs://, az:// and the like are not storage here: one line naming the URL, exit 2, no folder made."""
+    (tmp_path / "wf.yaml").write_text("name: t\nseed: 1\nsources:\n  - kind: pcd\n    name: f\n    path: "
+                                      + ("gs://maps/forest.pcd" if where == "source" else str(tmp_path / "none.pcd"))
+                                      + "\n    n_tiles: 1\n")
+    if where == "dataset":
+        r = cli("validate", "az://container/ds")
+    else:
+        r = cli("build", tmp_path / "wf.yaml", "--out", "gs://bucket/ds" if where == "out" else tmp_path / "out", "--quiet")
+    assert r.rc == 2 and len(r.err.strip().splitlines()) == 1 and "unsupported URL scheme" in r.err, r.err
+    assert ("gs://" if where != "dataset" else "az://") in r.err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["wf.yaml"]

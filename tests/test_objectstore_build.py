@@ -5,12 +5,14 @@ and a held lock are one-line errors; a rebuild deletes only what builds wrote.""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import subprocess
 import sys
 import time
 import uuid
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -19,7 +21,7 @@ from allocgen.pipeline.remote import RemoteDataset, RemoteKeeper
 from allocgen.pipeline.workflow import load_workflow
 from allocgen.storage.cache import snapshot
 from allocgen.storage.objectstore import CommitConflict, LeaseLock, ObjectStore
-from helpers import cli
+from helpers import build_dataset, cli, random_workflow
 from make_fixtures import write_m3ed_like_pcd
 
 pytestmark = pytest.mark.e2e
@@ -61,6 +63,48 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@contextlib.contextmanager
+def separate_cluster(ws: Path, s3_env: dict[str, str], workers: tuple[str, ...] = ("worker-a", "worker-b"),
+                     worker_env: dict[str, str] | None = None) -> Iterator[str]:
+    """`dask scheduler` and `dask worker`s as processes of their own, each in an empty folder of its own (its home,
+    cache and temporary folder: nothing shared with the driver), the workers with the bucket's credentials and
+    `worker_env`; yields the scheduler's address, and stops them all (SIGKILL after 30 s) at the end."""
+    port = _free_port()
+    addr = f"tcp://127.0.0.1:{port}"
+    base = {k: v for k, v in os.environ.items() if not k.startswith(("AWS_", "ALLOCGEN_"))}
+    procs = []
+    try:
+        (ws / "scheduler").mkdir()
+        procs.append(subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
+                                       "--port", str(port), "--no-dashboard"], cwd=ws / "scheduler", env=base,
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True))
+        for name in workers:
+            (ws / name).mkdir()
+            env = base | s3_env | {"HOME": str(ws / name), "ALLOCGEN_CACHE": str(ws / name / "cache"),
+                                   "TMPDIR": str(ws / name)} | (worker_env or {})
+            procs.append(subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", addr, "--nthreads", "1",
+                                           "--nworkers", "1", "--no-dashboard", "--local-directory", str(ws / name)],
+                                          cwd=ws / name, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                          start_new_session=True))
+        from distributed import Client
+
+        with Client(addr, timeout="60s") as client:
+            deadline = time.monotonic() + 90
+            while len(client.scheduler_info()["workers"]) < len(workers) and time.monotonic() < deadline:
+                time.sleep(0.3)
+            assert len(client.scheduler_info()["workers"]) == len(workers)
+        yield addr
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in reversed(procs):
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
 @pytest.fixture(scope="module")
 def built(tmp_path_factory: pytest.TempPathFactory, s3_server):
     """The workflow built locally, and built into the bucket by a separate-process cluster from the map in the
@@ -74,45 +118,15 @@ def built(tmp_path_factory: pytest.TempPathFactory, s3_server):
     old = {k: os.environ.get(k) for k in s3_server.env}
     os.environ.update(s3_server.env)
     os.environ["ALLOCGEN_CACHE"] = str(ws / "driver-cache")
-    port = _free_port()
-    addr = f"tcp://127.0.0.1:{port}"
-    procs = []
     try:
         r = cli("build", ws / "local.yaml", "--out", ws / "local", "--workers", "1", "--quiet")
         assert r.rc == 0, r.err
-        for name in ("scheduler", "worker-a", "worker-b"):
-            (ws / name).mkdir()
-        base = {k: v for k, v in os.environ.items() if not k.startswith(("AWS_", "ALLOCGEN_"))}
-        procs.append(subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
-                                       "--port", str(port), "--no-dashboard"], cwd=ws / "scheduler", env=base,
-                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True))
-        for name in ("worker-a", "worker-b"):  # each its own empty folder, home and cache: nothing shared with the driver
-            env = base | s3_server.env | {"HOME": str(ws / name), "ALLOCGEN_CACHE": str(ws / name / "cache"),
-                                          "TMPDIR": str(ws / name)}
-            procs.append(subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", addr, "--nthreads", "1",
-                                           "--nworkers", "1", "--no-dashboard", "--local-directory", str(ws / name)],
-                                          cwd=ws / name, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                          start_new_session=True))
-        from distributed import Client
-
-        with Client(addr, timeout="60s") as client:
-            deadline = time.monotonic() + 90
-            while len(client.scheduler_info()["workers"]) < 2 and time.monotonic() < deadline:
-                time.sleep(0.3)
-            assert len(client.scheduler_info()["workers"]) == 2
         url = s3_server.url(prefix)
-        r = cli("build", ws / "remote.yaml", "--out", url, "--scheduler", addr, "--insecure", "--quiet")
+        with separate_cluster(ws, s3_server.env) as addr:
+            r = cli("build", ws / "remote.yaml", "--out", url, "--scheduler", addr, "--insecure", "--quiet")
         assert r.rc == 0, r.err
         yield ws, ws / "local", url
     finally:
-        for p in reversed(procs):
-            p.terminate()
-        for p in reversed(procs):
-            try:
-                p.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
         for k, v in old.items():
             if v is None:
                 os.environ.pop(k, None)
@@ -121,13 +135,25 @@ def built(tmp_path_factory: pytest.TempPathFactory, s3_server):
         os.environ.pop("ALLOCGEN_CACHE", None)
 
 
+def same_data(local: Path, url: str) -> list[str]:
+    """How the dataset at `url` differs from the local one, apart from the shards' provenance (it names where the
+    source was read: a bucket's objects, not the local file; the same data, another origin)."""
+    provenance = {"/@source_checksum", "/@source_settings"}
+    return [d for d in differences(local, snapshot(url).folder) if d.split(": ", 1)[1].removesuffix(" differs")
+            not in provenance]
+
+
+def converged(url: str) -> bool:
+    """Nothing staged, no lock, and the objects under shards/ are exactly the listed ones (no orphaned upload)."""
+    store = ObjectStore(url)
+    m = json.loads(store.read("manifest.json")[0])
+    return m["staging"] == [] and store.head(".lock") is None and \
+        {o.rel for o in store.list("shards/")} == {e["path"] for e in m["shards"]}
+
+
 def test_cluster_without_shared_disk_builds_the_local_data_byte_for_byte(built, s3_server):
     ws, local, url = built
-    # the shards' provenance names where the source was read (a bucket's objects, not the local file): the
-    # same data, another origin
-    provenance = {"/@source_checksum", "/@source_settings"}
-    assert [d for d in differences(local, snapshot(url).folder) if d.split(": ", 1)[1].removesuffix(" differs")
-            not in provenance] == []
+    assert same_data(local, url) == []
     r = cli("validate", url)
     assert r.rc == 0 and r.out.strip() == f"{url}: ok: 2 shard(s), 4 sample(s)", (r.out, r.err)
     # the workers downloaded the map into their own caches; the driver's cache never held it
@@ -208,14 +234,69 @@ def test_sigkill_of_the_driver_during_uploads_then_a_rerun_converges(built, s3_s
     out, err = p.communicate(timeout=600)
     assert p.returncode == 0, err
     assert "took over the stale lock" in err
-    # the shards' provenance names where the source was read (a bucket's objects, not the local file): the
-    # same data, another origin
-    provenance = {"/@source_checksum", "/@source_settings"}
-    assert [d for d in differences(local, snapshot(url).folder) if d.split(": ", 1)[1].removesuffix(" differs")
-            not in provenance] == []
-    m = json.loads(store.read("manifest.json")[0])
-    assert m["staging"] == [] and store.head(".lock") is None
-    assert {o.rel for o in store.list("shards/")} == {e["path"] for e in m["shards"]}  # the orphaned upload was removed
+    assert same_data(local, url) == []
+    assert converged(url)  # the orphaned upload was removed
+
+
+def test_sigkill_of_a_worker_between_upload_and_read_back_and_the_build_converges(built, s3_server, tmp_path: Path):
+    """A remote worker killed after its shard's bytes reached the bucket but before they were read back and checked:
+    its nanny starts it again, the scheduler runs the shard again, and the build lists only verified uploads."""
+    ws, local, _ = built
+    url = s3_server.url(f"worker-killed-{uuid.uuid4().hex[:8]}")
+    fired = tmp_path / "fired"
+    kill = {"ALLOCGEN_FAULT_AT": "object:uploaded#1", "ALLOCGEN_FAULT_ONCE": str(fired)}
+    with separate_cluster(tmp_path, s3_server.env, ("worker-k",), kill) as addr:
+        r = cli("build", ws / "remote.yaml", "--out", url, "--scheduler", addr, "--insecure", "--quiet")
+    assert fired.exists()  # the worker did die there
+    assert r.rc == 0, r.err
+    assert same_data(local, url) == []
+    assert converged(url)
+
+
+def test_the_s3_server_stopped_mid_build_is_one_line_and_the_dataset_stays_valid(tmp_path: Path):
+    """The server (a server of this test's own) killed while a build uploads: the build stops with one line naming
+    the bucket; started again, the prefix validates at the last committed generation, and a rerun converges to
+    the data of a local build."""
+    from s3server import start_seaweedfs
+
+    (tmp_path / "wf.yaml").write_text(random_workflow("stopped", 11, n_tiles=6, per_tile=2))
+    local = build_dataset(tmp_path / "local", random_workflow("stopped", 11, n_tiles=6, per_tile=2))
+    server = start_seaweedfs(tmp_path / "weed")
+    try:
+        url = server.url("stopped")
+        # one attempt per request (the AWS chain's own setting): the build gives up at once, not after its retries
+        env = os.environ | server.env | {"ALLOCGEN_S3_LEASE": "2", "ALLOCGEN_CACHE": str(tmp_path / "cache"),
+                                         "AWS_MAX_ATTEMPTS": "1"}
+        build = [sys.executable, "-m", "allocgen.pipeline.cli", "build", str(tmp_path / "wf.yaml"), "--out", url,
+                 "--workers", "1", "--quiet"]
+        p = subprocess.Popen(build, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             start_new_session=True)
+        client, deadline, listed = server.client(), time.monotonic() + 300, 0
+        while listed < 1 and p.poll() is None and time.monotonic() < deadline:
+            with contextlib.suppress(Exception):
+                listed = len(json.loads(client.get_object(Bucket=server.bucket, Key="stopped/manifest.json")["Body"].read())["shards"])
+            time.sleep(0.1)
+        assert listed == 1, "the build listed no shard, or all of them, before the server could be stopped"
+        server.stop(grace=0)  # SIGKILL: the server is gone mid-build
+        _, err = p.communicate(timeout=600)
+        assert p.returncode in (1, 2) and "Traceback" not in err, err
+        last = err.strip().splitlines()[-1]
+        assert last.startswith("allocgen build: ") and url in last, err
+        server.restart()
+        with pytest.MonkeyPatch.context() as mp:
+            for k, v in server.env.items():
+                mp.setenv(k, v)
+            r = cli("validate", url)
+            assert r.rc == 0, (r.out, r.err)  # the generation committed before the stop; the staged upload is not in it
+            m = json.loads(ObjectStore(url).read("manifest.json")[0])
+            assert 1 <= len(m["shards"]) < 6
+            # the stopped build's lease (2 s) ran out while the server started again: the rerun takes its lock over
+            p = subprocess.run(build, env=env, capture_output=True, text=True, timeout=600)
+            assert p.returncode == 0, p.stderr
+            assert differences(local, snapshot(url).folder) == []
+            assert converged(url)
+    finally:
+        server.stop(grace=0)
 
 
 def test_two_builds_racing_on_one_prefix_exactly_one_commits(built, s3_server, tmp_path: Path):
@@ -228,11 +309,7 @@ def test_two_builds_racing_on_one_prefix_exactly_one_commits(built, s3_server, t
     assert codes[0] == 0 and codes[1] != 0, results
     loser = next(err for rc, err in results if rc != 0)
     assert len(loser.strip().splitlines()) == 1 and ("in use by another build" in loser or "changed by another build" in loser), loser
-    # the shards' provenance names where the source was read (a bucket's objects, not the local file): the
-    # same data, another origin
-    provenance = {"/@source_checksum", "/@source_settings"}
-    assert [d for d in differences(local, snapshot(url).folder) if d.split(": ", 1)[1].removesuffix(" differs")
-            not in provenance] == []
+    assert same_data(local, url) == []
 
 
 def test_relabel_in_a_bucket_refuses_a_stored_shard_whose_bytes_changed(built, s3_server):
@@ -252,3 +329,27 @@ def test_relabel_in_a_bucket_refuses_a_stored_shard_whose_bytes_changed(built, s
     after = {e["id"]: e for e in json.loads(store.read("manifest.json")[0])["shards"]}
     assert after["sim-0000"]["keys"]["labels"] != entries["sim-0000"]["keys"]["labels"]  # relabelled
     assert after["forest-0000"]["sha256"] == forest["sha256"]  # still the old entry, its shard marked failed
+
+
+def test_storage_options_in_the_workflow_reach_driver_and_workers_and_are_never_recorded(built, s3_server, tmp_path: Path,
+                                                                                         monkeypatch: pytest.MonkeyPatch):
+    """With no AWS_* variable anywhere, a workflow's storage_options alone let the driver plan (the map's ETags),
+    commit, and the workers fetch the map and upload: and the secret is in no manifest, shard, or line printed."""
+    ws, local, _ = built
+    for k in ("AWS_ENDPOINT_URL", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_DEFAULT_REGION"):
+        monkeypatch.delenv(k, raising=False)
+    monkeypatch.setenv("ALLOCGEN_CACHE", str(tmp_path / "cache"))
+    key, secret = s3_server.env["AWS_ACCESS_KEY_ID"], s3_server.env["AWS_SECRET_ACCESS_KEY"]
+    text = (ws / "remote.yaml").read_text() + (f"storage_options:\n  key: {key}\n  secret: {secret}\n"
+                                               f"  endpoint_url: {s3_server.endpoint}\n  region_name: us-east-1\n")
+    (tmp_path / "wf.yaml").write_text(text)
+    url = s3_server.url(f"options-{uuid.uuid4().hex[:8]}")
+    r = cli("build", tmp_path / "wf.yaml", "--out", url, "--workers", "1")
+    assert r.rc == 0, r.err
+    assert secret not in r.out + r.err
+    store = ObjectStore(url, {"key": key, "secret": secret, "endpoint_url": s3_server.endpoint})
+    assert all(secret.encode() not in store.read(o.rel)[0] for o in store.list())  # manifest and shards
+    r = cli("plan", tmp_path / "wf.yaml", "--out", url)
+    assert r.rc == 0 and "up to date" in r.out + r.err and secret not in r.out + r.err, (r.out, r.err)
+    r = cli("build", ws / "remote.yaml", "--out", url, "--workers", "1", "--quiet")  # the same without them: refused
+    assert r.rc == 2 and len(r.err.strip().splitlines()) == 1 and "credentials" in r.err, r.err

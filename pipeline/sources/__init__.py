@@ -217,15 +217,16 @@ def path_sha256(path: str, max_bytes: int = MAX_SOURCE_BYTES) -> str:
     return h.hexdigest()
 
 
-def source_content_hash(cfg: SourceConfig, base_dir: str) -> str:
-    """Key of a source's content for stage keys: sha256 of its file(s), "random:<options>" for random."""
+def source_content_hash(cfg: SourceConfig, base_dir: str, storage_options: dict[str, Any] | None = None) -> str:
+    """Key of a source's content for stage keys: sha256 of its file(s), "random:<options>" for random; of a map in
+    a bucket (reached with `storage_options`), its objects' names, ETags and sizes."""
     if cfg.kind == "random":
         return "random:" + json.dumps(cfg.options, sort_keys=True, separators=(",", ":"), default=str)
     if cfg.kind not in KINDS:
         raise SourceError(f"source {cfg.name!r}: unknown kind {cfg.kind!r} (expected one of {KINDS})")
     if isinstance(cfg.path, str) and is_url(cfg.path):  # a map in a bucket: its objects' names, ETags and sizes (the driver reads no map)
         try:
-            return objects_key(source_objects(cfg.path, cfg.kind)[1])
+            return objects_key(source_objects(cfg.path, cfg.kind, storage_options)[1])
         except (ObjectStoreError, FileNotFoundError) as exc:
             raise SourceError(f"{cfg.path}: cannot read source {cfg.name!r}: {exc}") from None
     if cfg.kind == "pcd" and (is_multi_file(cfg) or cfg.options.get("poses")):
