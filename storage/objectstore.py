@@ -151,6 +151,45 @@ def _boto_options(storage_options: dict[str, Any] | None) -> dict[str, Any]:
     return kw
 
 
+_clients: dict[tuple[int, str], Any] = {}
+_clients_lock = threading.Lock()
+
+
+def _forget_clients() -> None:  # in a forked child: the parent's clients (and a lock another thread held) are not its
+    global _clients_lock
+    _clients.clear()
+    _clients_lock = threading.Lock()
+
+
+os.register_at_fork(after_in_child=_forget_clients)
+
+
+def _client_for(options: dict[str, Any]) -> Any:
+    """This process's boto3 client for these options and AWS_* environment, made once (a client costs ~0.1 CPU-s
+    to make, a worker used several per shard; boto3's clients are thread-safe). Made anew after a fork."""
+    aws = sorted((k, v) for k, v in os.environ.items() if k.startswith("AWS_"))
+    key = (os.getpid(), json.dumps([options, aws], sort_keys=True, default=str))
+    with _clients_lock:
+        if key in _clients:
+            return _clients[key]
+        import boto3
+        from botocore.config import Config
+
+        for name in ("botocore", "boto3", "s3transfer", "urllib3"):  # their INFO lines are not for the user
+            if not logging.getLogger(name).level and not log.isEnabledFor(logging.DEBUG):
+                logging.getLogger(name).setLevel(logging.WARNING)
+        kw = dict(options)
+        session = boto3.session.Session(profile_name=kw.pop("profile")) if "profile" in kw else boto3.session.Session()
+        # retries: AWS_MAX_ATTEMPTS / AWS_RETRY_MODE as the AWS chain reads them, else 4 attempts, "standard"
+        chain = os.environ.get("AWS_MAX_ATTEMPTS") or os.environ.get("AWS_RETRY_MODE")
+        retries = {} if chain else {"retries": {"max_attempts": 4, "mode": "standard"}}
+        config = Config(**retries, connect_timeout=10, read_timeout=60,
+                        request_checksum_calculation="when_required", response_checksum_validation="when_required")
+        kw.setdefault("region_name", session.region_name or "us-east-1")
+        _clients[key] = client = session.client("s3", config=config, **kw)
+        return client
+
+
 class ObjectStore:
     """The objects under one dataset prefix, through boto3. The client is made per process on first use (never
     pickled, remade after a fork), so DataLoader and Dask workers each have their own."""
@@ -172,21 +211,7 @@ class ObjectStore:
     @property
     def client(self) -> Any:
         if self._client is None or self._pid != os.getpid():
-            import boto3
-            from botocore.config import Config
-
-            for name in ("botocore", "boto3", "s3transfer", "urllib3"):  # their INFO lines are not for the user
-                if not logging.getLogger(name).level and not log.isEnabledFor(logging.DEBUG):
-                    logging.getLogger(name).setLevel(logging.WARNING)
-            kw = dict(self._options)
-            session = boto3.session.Session(profile_name=kw.pop("profile")) if "profile" in kw else boto3.session.Session()
-            # retries: AWS_MAX_ATTEMPTS / AWS_RETRY_MODE as the AWS chain reads them, else 4 attempts, "standard"
-            chain = os.environ.get("AWS_MAX_ATTEMPTS") or os.environ.get("AWS_RETRY_MODE")
-            retries = {} if chain else {"retries": {"max_attempts": 4, "mode": "standard"}}
-            config = Config(**retries, connect_timeout=10, read_timeout=60,
-                            request_checksum_calculation="when_required", response_checksum_validation="when_required")
-            kw.setdefault("region_name", session.region_name or "us-east-1")
-            self._client, self._pid = session.client("s3", config=config, **kw), os.getpid()
+            self._client, self._pid = _client_for(self._options), os.getpid()
         return self._client
 
     def where(self, rel: str = "") -> str:
