@@ -6,10 +6,14 @@ from the sample; then the project's independent verifier (`pipeline.verify`) che
 every piece's whole interval at the labeler's tolerance (`labels.VERIFY_TOL`). Per sample:
 
 - success: the QP solved (its own direct check of every constraint at its N_res samples per piece: what the
-  labeler stores as `qp_feasible`) and the verifier passed. A prediction whose segment count differs from the
+  labeler stores as `qp_feasible`) and the verifier passed, where a QP trajectory that leaves the corridor or a
+  limit between its samples is solved again at 2 N_res - 1 samples per piece, up to REFINE_ROUNDS times, as a
+  planner re-solves a trajectory that failed its check (`refinements` counts them; durations that a verified
+  trajectory flies, such as the reference labels', pass). A prediction whose segment count differs from the
   corridor's fails with "wrong_segment_count" (no QP is run); a QP that fails, or stops at its iteration budget,
-  fails with "qp_<status>" (e.g. "qp_maximum_iterations_reached", "qp_primal_infeasible"); a QP trajectory that
-  leaves the corridor or a limit between the QP's samples fails with the verifier's code ("verify_corridor", ...).
+  fails with "qp_<status>" (e.g. "qp_maximum_iterations_reached", "qp_primal_infeasible"); a trajectory that
+  still leaves the corridor or a limit after the re-solves (or whose denser QP has no solution) fails with the
+  verifier's code ("verify_corridor", ...).
 - control effort ∫‖d^κx/dt^κ‖² dt of the QP's solution, total time ΣΔt, objective = effort + w_t·ΣΔt,
   and the CPU milliseconds of QP + verification (plus the model's inference time when the predictions give
   `inference_ms`, as the paper's AllocNet row counts it).
@@ -17,9 +21,10 @@ every piece's whole interval at the labeler's tolerance (`labels.VERIFY_TOL`). P
   over the samples both solve (the label "solves" where the labeler's QP at the reference times did,
   `qp_feasible`); shards without the stored `qp_effort` get the reference scored in the same run.
 
-Aggregates (per environment and overall, `Aggregate`): Succ. Rate, QP solved rate (the paper's criterion, without
-the continuous check), Min Control (mean effort of the successes), Traj. Time (mean total time of the
-successes), Comp. Time (median and p95 ms of the problems a QP ran on), mean objective ratio, failures by reason.
+Aggregates (per environment and overall, `Aggregate`): Succ. Rate, QP solved rate (the paper's criterion at N_res,
+without the continuous check), Min Control (mean effort of the successes), Traj. Time (mean total time of the
+successes), Comp. Time (median and p95 ms of the problems a QP ran on, re-solves included), mean objective
+ratio, failures by reason, and how many successes needed re-solves.
 
 Solver: the same problem (`qp.formulate`), the same direct check and coefficients (`qp.recover`) and the same
 constraint generation, solved by DAQP's dual active-set method (`qp.solve_active_set`, solver="daqp", the
@@ -95,6 +100,7 @@ class SampleScore:
     ref_objective: float  # the label's QP objective (nan when the labeler's QP failed)
     ratio: float  # objective / ref_objective when both solve, else nan
     inference_ms: float = 0.0  # the model's time for this sample, when the predictions say (Comp. Time adds it)
+    refinements: int = 0  # re-solves at denser samples until the verifier passed (score_problem)
 
 
 @dataclass
@@ -112,6 +118,7 @@ class Aggregate:
     objective_ratio: float | None
     n_ratio: int
     failures: dict[str, int] = field(default_factory=dict)
+    n_refined: int = 0  # successes whose QP was re-solved at denser samples (score_problem)
 
 
 @dataclass
@@ -171,21 +178,42 @@ def _reason(status: str) -> str:
     return "qp_" + "_".join(status.replace("-", " ").split())
 
 
+REFINE_ROUNDS = 4  # N_res -> 2 N_res - 1 per round: up to 16x the samples per piece
+
+
 def score_problem(hpolys: list[np.ndarray], start: np.ndarray, goal: np.ndarray, times: np.ndarray, limits: Limits,
-                  settings: OSQPSettings = SCORER_SETTINGS, solver: str = "daqp") -> tuple[str | None, bool, float, int]:
+                  settings: OSQPSettings = SCORER_SETTINGS, solver: str = "daqp") -> tuple[str | None, bool, float, int, int]:
     """Score one corridor at durations `times` (len == its segment count): (failure reason or None, QP solved,
-    QP effort, OSQP iterations). Never raises on a bad problem: an exception of the solver is a failure."""
-    try:
-        q = fixed_time_qp(QPProblem.of(hpolys, start, goal, times, limits.kappa, limits.v_max, limits.a_max,
-                                       limits.j_max, limits.n_res), settings=settings, solver=solver)
-    except (ValueError, ArithmeticError, np.linalg.LinAlgError) as e:
-        return f"qp_error: {type(e).__name__}", False, float("nan"), 0
-    if not q.feasible or q.coeffs is None:
-        why = "qp_check_failed" if q.status in ("solved", "solved inaccurate") else _reason(q.status)
-        return why, False, float("nan"), q.iterations
-    code = verify_trajectory(hpolys, start, goal, times, q.coeffs, limits.kappa, limits.v_max, limits.a_max,
-                             limits.j_max, tol=VERIFY_TOL)
-    return code, True, float(q.effort), q.iterations
+    QP effort, solver iterations, refinements). Never raises on a bad problem: an exception of the solver is a
+    failure.
+
+    The QP constrains N_res samples per piece; where the verifier finds its trajectory leaving the corridor or a
+    limit between them, the QP is solved again at 2 N_res - 1 samples (the old ones kept), up to REFINE_ROUNDS
+    times, as an online planner re-solves a trajectory that failed its check: the durations are what is scored, and
+    any durations with a feasible trajectory (the reference labels') pass. `refinements` counts the re-solves."""
+    n_res, iterations, first, error = int(limits.n_res), 0, None, ""
+    for refinement in range(REFINE_ROUNDS + 1):
+        try:
+            q = fixed_time_qp(QPProblem.of(hpolys, start, goal, times, limits.kappa, limits.v_max, limits.a_max,
+                                           limits.j_max, n_res), settings=settings, solver=solver)
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError) as e:
+            q, error = None, f"qp_error: {type(e).__name__}"
+        if q is not None:
+            iterations += q.iterations
+        if q is None or not q.feasible or q.coeffs is None:
+            if first is not None:  # solved with fewer samples, none of them verified: the verifier's failure
+                return first, True, float("nan"), iterations, refinement
+            if q is None:
+                return error, False, float("nan"), iterations, 0
+            why = "qp_check_failed" if q.status in ("solved", "solved inaccurate") else _reason(q.status)
+            return why, False, float("nan"), iterations, 0
+        code = verify_trajectory(hpolys, start, goal, times, q.coeffs, limits.kappa, limits.v_max, limits.a_max,
+                                 limits.j_max, tol=VERIFY_TOL)
+        if code is None:
+            return None, True, float(q.effort), iterations, refinement
+        first = first or code
+        n_res = 2 * n_res - 1
+    return first, True, float("nan"), iterations, REFINE_ROUNDS
 
 
 def score_rows(rows: ShardRows, times: np.ndarray, counts: np.ndarray | None = None,
@@ -212,20 +240,20 @@ def score_rows(rows: ShardRows, times: np.ndarray, counts: np.ndarray | None = N
             ref_obj = (float(ref_eff[i]) + lim.w_t * float(fl["total_time"][i])) if bool(fl["qp_feasible"][i]) else float("nan")
         else:  # no stored QP effort: the reference scored here, by the same code
             Tr = fl["ref_times"][i, :M].astype(np.float64)
-            why_r, _, eff_r, _ = score_problem(hp, start, goal, Tr, lim, settings, solver)
+            why_r, _, eff_r, _, _ = score_problem(hp, start, goal, Tr, lim, settings, solver)
             ref_obj = eff_r + lim.w_t * float(Tr.sum()) if why_r is None else float("nan")
         if m != M:
             out.append(SampleScore(key, rows.environment[i], M, m, False, "wrong_segment_count", False, float("nan"),
                                    total, float("nan"), 0.0, False, 0, ref_obj, float("nan")))
             continue
         t0 = time.process_time()
-        why, solved, effort, iters = score_problem(hp, start, goal, T, lim, settings, solver)
+        why, solved, effort, iters, refined = score_problem(hp, start, goal, T, lim, settings, solver)
         ms = (time.process_time() - t0) * 1e3
         ok = why is None
         obj = effort + lim.w_t * total if solved else float("nan")
         ratio = obj / ref_obj if ok and np.isfinite(ref_obj) and ref_obj > 0 else float("nan")
         out.append(SampleScore(key, rows.environment[i], M, m, ok, why, solved, effort if ok else float("nan"), total,
-                               obj if ok else float("nan"), ms, True, iters, ref_obj, ratio))
+                               obj if ok else float("nan"), ms, True, iters, ref_obj, ratio, refinements=refined))
     return out
 
 
@@ -243,7 +271,8 @@ def aggregate(scores: Sequence[SampleScore]) -> Aggregate:
         comp_ms_median=float(np.median(ran)) if ran else None,
         comp_ms_p95=float(np.percentile(ran, 95)) if ran else None,
         objective_ratio=float(np.mean(ratios)) if ratios else None, n_ratio=len(ratios),
-        failures=dict(Counter(s.reason for s in scores if s.reason is not None)))
+        failures=dict(Counter(s.reason for s in scores if s.reason is not None)),
+        n_refined=sum(1 for s in ok if s.refinements))
 
 
 def _report(name: str, samples: SplitSamples, scores: list[SampleScore], limits: Limits | None, solver: str) -> Report:

@@ -12,6 +12,7 @@ import h5py
 import numpy as np
 import pytest
 
+from allocgen.pipeline import evaluate
 from allocgen.pipeline.evaluate import (
     EmptySplit,
     score,
@@ -20,14 +21,14 @@ from allocgen.pipeline.evaluate import (
     train_segment_means,
     trapezoid_time,
 )
-from allocgen.pipeline.qp import OSQPSettings
+from allocgen.pipeline.qp import OSQPSettings, QPProblem, fixed_time_qp
 from allocgen.storage.predictions import (
     PredictionsError,
     dataset_fingerprint,
     read_predictions,
     write_predictions,
 )
-from allocgen.storage.problems import read_rows, sample_keys, split_samples
+from allocgen.storage.problems import Limits, read_rows, sample_keys, split_samples
 from helpers import build_dataset, cli, one_line_error, random_workflow, samples_by_shard
 
 pytestmark = pytest.mark.e2e
@@ -71,11 +72,35 @@ def test_reference_scores_what_the_labeler_checked(ref_report, reference):
     assert o.n == len(keys) >= 8
     assert o.qp_solved_rate == 1.0  # every label is qp_feasible, and the scorer's QP agrees
     assert all(_stored(stored, k, "qp_feasible") for k in keys)
-    # the demo has QP solutions that leave the corridor by 1-5 mm between the QP's samples: those are the only
-    # possible failures of the reference, and this build has none
-    assert o.succ_rate == 1.0, o.failures
+    assert o.succ_rate == 1.0, o.failures  # a QP leaving the corridor between its samples is re-solved denser
     assert o.objective_ratio == pytest.approx(1.0, abs=1e-5) and o.n_ratio == o.n
     assert o.comp_ms_median is not None and o.comp_ms_p95 >= o.comp_ms_median > 0
+
+
+def _box(lo: list[float], hi: list[float]) -> np.ndarray:
+    return np.array([[*(np.eye(3)[k] * sign), hi[k] if sign > 0 else -lo[k]] for k in range(3) for sign in (1, -1)])
+
+
+@pytest.mark.parametrize("rounds", [0, evaluate.REFINE_ROUNDS])
+def test_a_qp_leaving_the_corridor_between_its_samples_is_solved_again_at_denser_samples(rounds, monkeypatch):
+    """An L of two 0.3 m channels at N_res = 3: the QP's trajectory cuts the corner between its samples (the
+    verifier fails it); solved again at 5, 9, 17 samples per piece it stays inside (the verifier passes), at an
+    effort no lower than the coarse QP's. Without the re-solves the same durations fail."""
+    monkeypatch.setattr(evaluate, "REFINE_ROUNDS", rounds)
+    w = 0.3
+    corridor = [_box([0, 0, 0], [4, w, 1]), _box([4 - w, 0, 0], [4, 4, 1])]
+    start, goal = np.zeros((3, 3)), np.zeros((3, 3))
+    start[:, 0], goal[:, 0] = [w / 2, w / 2, 0.5], [4 - w / 2, 3.8, 0.5]
+    lim = Limits(kappa=3, v_max=4.0, a_max=6.0, j_max=8.0, n_res=3, w_t=17.5, M_max=5)
+    times = np.array([3.0, 3.0])
+    coarse = fixed_time_qp(QPProblem.of(corridor, start, goal, times, 3, 4.0, 6.0, 8.0, 3), solver="daqp")
+    assert coarse.feasible
+    why, solved, effort, _, refinements = evaluate.score_problem(corridor, start, goal, times, lim)
+    assert solved
+    if rounds:
+        assert why is None and 1 <= refinements <= rounds and effort >= coarse.effort
+    else:
+        assert why == "verify_corridor" and refinements == 0
 
 
 def test_both_qp_solvers_agree(ds, reference, ref_report):
