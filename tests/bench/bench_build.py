@@ -49,11 +49,17 @@ def build_cpu(wf: Path, out: Path, *extra: str, tree: Path = REPO) -> tuple[floa
     r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     env = {**os.environ, "PYTHONPATH": str(tree)}
-    subprocess.run([sys.executable, "-m", "allocgen.pipeline.cli", "build", str(wf), "--out", str(out), "--quiet", *extra],
+    subprocess.run([sys.executable, "-m", f"{package(tree)}pipeline.cli", "build", str(wf), "--out", str(out), "--quiet", *extra],
                    cwd=tree, check=True, stdout=subprocess.DEVNULL, env=env)
     wall = time.perf_counter() - t0
     r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     return wall, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+
+
+def package(tree: Path) -> str:
+    """The import prefix of a tree's modules: "allocgen." or, before the one namespace (e.g. 12ef9c1, where
+    issue 23 was filed), "" (its top-level `pipeline` and `storage`, which the installed wheel does not claim)."""
+    return "allocgen." if (tree / "allocgen" / "__init__.py").exists() else ""
 
 
 def link_package(tree: Path) -> None:
@@ -65,7 +71,7 @@ def link_package(tree: Path) -> None:
     for name in ("pipeline", "storage"):
         if tree.resolve() != REPO.resolve() and (pkg / "__init__.py").exists() and not (pkg / name).exists():
             (pkg / name).symlink_to(Path("..") / name)
-    got = subprocess.run([sys.executable, "-c", "import allocgen.pipeline.tiles as t; print(t.__file__)"], cwd=tree,
+    got = subprocess.run([sys.executable, "-c", f"import {package(tree)}pipeline.tiles as t; print(t.__file__)"], cwd=tree,
                          env={**os.environ, "PYTHONPATH": str(tree)}, check=True, capture_output=True, text=True).stdout
     if not Path(got.strip()).resolve().is_relative_to(tree.resolve()):
         raise SystemExit(f"{tree}: PYTHONPATH={tree} imports {got.strip()}, not the tree's own code")
