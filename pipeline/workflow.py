@@ -156,6 +156,11 @@ def _parse_yaml(text: str, label: str) -> tuple[Any, dict[tuple, int]]:
     return data, (_key_lines(node, label) if node is not None else {})
 
 
+def _secret(key: str) -> bool:
+    """A `--set` key whose value may be a secret (storage_options: credentials), never echoed."""
+    return key.split(".", 1)[0].split("=", 1)[0] == "storage_options"
+
+
 def apply_override(data: dict[str, Any], assignment: str) -> tuple:
     """Apply one `--set dotted.key=value` (value parsed as YAML) to the raw workflow dict; list items by
     index (`sources.0.n_tiles=5`). Returns the key path it replaced or created (its outermost new mapping)."""
@@ -163,10 +168,11 @@ def apply_override(data: dict[str, Any], assignment: str) -> tuple:
     key, sep, raw = assignment.partition("=")
     if not sep or not key:
         raise ConfigError(f"--set {assignment}: expected dotted.key=value")
+    shown = "(not shown: it may be a secret)" if _secret(key) else repr(raw[:80])
     try:
-        value, _ = _safe_yaml(raw, f"--set {key}: value {raw[:80]!r}", with_line=False)
+        value, _ = _safe_yaml(raw, f"--set {key}: value {shown}", with_line=False)
     except yaml.YAMLError:
-        raise ConfigError(f"--set {key}: value {raw[:80]!r} is not valid YAML") from None
+        raise ConfigError(f"--set {key}: value {shown} is not valid YAML") from None
     parts: list[str | int] = [int(p) if p.isdigit() else p for p in key.split(".")]
     target: Any = data
     created: tuple | None = None  # the first mapping this assignment had to create
@@ -212,7 +218,21 @@ def _first_error(data: Any, lines: dict[tuple, int | str], label: str) -> str | 
             hint = f"; did you mean {_dotted(path + (close[0],))}?" if close else f" (known: {', '.join(known)})"
             path = path + (extra[0],)
             return f"{_where(label, lines, path)}: {_dotted(path)}: unknown key{hint}"
+    if path[:1] == ("storage_options",):  # may hold a secret: say what is wrong, never the value
+        return f"{_where(label, lines, path)}: {_dotted(path)}: {_without_value(err)} (the value is not shown: it may be a secret)"
     return f"{_where(label, lines, path)}: {_dotted(path)}: {err.message}"
+
+
+def _without_value(err: jsonschema.ValidationError) -> str:
+    """A schema error's complaint without the offending value (jsonschema's messages start with its repr)."""
+    rule = err.schema.get(err.validator) if isinstance(err.schema, dict) else None
+    if err.validator == "type":
+        return f"must be of type {rule}"
+    if err.validator == "minLength":
+        return "must not be empty"
+    if err.validator == "pattern":
+        return f"must match {rule}"
+    return f"fails the schema's {err.validator!r} rule"
 
 
 def _where(label: str, lines: dict[tuple, int | str], path: tuple) -> str:
@@ -380,7 +400,7 @@ def load_workflow(path: str | Path, overrides: list[str] | tuple[str, ...] = ())
         assigned = apply_override(data, assignment)
         # errors at or under the assigned key name the command line, not the file's (replaced) lines
         lines = {k: v for k, v in lines.items() if k[: len(assigned)] != assigned}
-        lines[assigned] = f"--set {assignment[:120]}"
+        lines[assigned] = f"--set {assignment.partition('=')[0]}" if _secret(assignment) else f"--set {assignment[:120]}"
     return workflow_from_dict(data, label, lines, base_dir=str(path.resolve().parent))
 
 

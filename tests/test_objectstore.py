@@ -226,3 +226,20 @@ def test_a_scheme_other_than_s3_is_refused_at_once_and_nothing_is_written(tmp_pa
     assert r.rc == 2 and len(r.err.strip().splitlines()) == 1 and "unsupported URL scheme" in r.err, r.err
     assert ("gs://" if where != "dataset" else "az://") in r.err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["wf.yaml"]
+
+
+@pytest.mark.parametrize("value, flag", [("123456789", None), ('"abc"', "--set"), ("[s3cr3t]", None)])
+def test_a_bad_storage_option_is_named_and_its_value_never_echoed(tmp_path: Path, value: str, flag: str | None):
+    """storage_options may hold a secret: a wrong one is one line naming the key and what is wrong, exit 2, and
+    neither the file's value nor a --set value appears in it."""
+    base = "name: t\nseed: 1\nsources:\n  - kind: random\n    name: s\n    n_tiles: 1\n"
+    if flag:
+        (tmp_path / "wf.yaml").write_text(base)
+        r = cli("plan", tmp_path / "wf.yaml", "--out", tmp_path / "out", "--set", "storage_options.secret=12345678",
+                "--set", f"storage_options.key={value}x")
+    else:
+        (tmp_path / "wf.yaml").write_text(base + f"storage_options:\n  secret: {value}\n")
+        r = cli("plan", tmp_path / "wf.yaml", "--out", tmp_path / "out")
+    assert r.rc == 2 and len(r.err.strip().splitlines()) == 1, r.err
+    assert "storage_options." in r.err and "not shown: it may be a secret" in r.err
+    assert not any(v in r.out + r.err for v in ("123456789", "12345678", "s3cr3t", "abc"))
