@@ -189,9 +189,10 @@ def score_problem(hpolys: list[np.ndarray], start: np.ndarray, goal: np.ndarray,
 
     The QP constrains N_res samples per piece; where the verifier finds its trajectory leaving the corridor or a
     limit between them, the QP is solved again at 2 N_res - 1 samples (the old ones kept), up to REFINE_ROUNDS
-    times, as an online planner re-solves a trajectory that failed its check: the durations are what is scored, and
-    any durations with a feasible trajectory (the reference labels') pass. `refinements` counts the re-solves."""
-    n_res, iterations, first, error = int(limits.n_res), 0, None, ""
+    times, as an online planner re-solves a trajectory that failed its check: the durations are what is scored
+    (durations a verified trajectory flies, e.g. the reference labels', passed on every demo and benchmark
+    problem). `refinements` counts the re-solves; a failure names the densest QP's verifier code."""
+    n_res, iterations, last, error = int(limits.n_res), 0, None, ""
     for refinement in range(REFINE_ROUNDS + 1):
         try:
             q = fixed_time_qp(QPProblem.of(hpolys, start, goal, times, limits.kappa, limits.v_max, limits.a_max,
@@ -201,8 +202,8 @@ def score_problem(hpolys: list[np.ndarray], start: np.ndarray, goal: np.ndarray,
         if q is not None:
             iterations += q.iterations
         if q is None or not q.feasible or q.coeffs is None:
-            if first is not None:  # solved with fewer samples, none of them verified: the verifier's failure
-                return first, True, float("nan"), iterations, refinement
+            if last is not None:  # solved with fewer samples, none of them verified: the verifier's failure
+                return last, True, float("nan"), iterations, refinement
             if q is None:
                 return error, False, float("nan"), iterations, 0
             why = "qp_check_failed" if q.status in ("solved", "solved inaccurate") else _reason(q.status)
@@ -211,9 +212,9 @@ def score_problem(hpolys: list[np.ndarray], start: np.ndarray, goal: np.ndarray,
                                  limits.j_max, tol=VERIFY_TOL)
         if code is None:
             return None, True, float(q.effort), iterations, refinement
-        first = first or code
+        last = code
         n_res = 2 * n_res - 1
-    return first, True, float("nan"), iterations, REFINE_ROUNDS
+    return last, True, float("nan"), iterations, REFINE_ROUNDS
 
 
 def score_rows(rows: ShardRows, times: np.ndarray, counts: np.ndarray | None = None,

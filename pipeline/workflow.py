@@ -156,18 +156,21 @@ def _parse_yaml(text: str, label: str) -> tuple[Any, dict[tuple, int]]:
     return data, (_key_lines(node, label) if node is not None else {})
 
 
-def _secret(key: str) -> bool:
-    """A `--set` key whose value may be a secret (storage_options: credentials), never echoed."""
-    return key.split(".", 1)[0].split("=", 1)[0] == "storage_options"
+def _secret(assignment: str) -> bool:
+    """A `--set` whose value may be a secret, never echoed: under storage_options (credentials), however the key is
+    misspelt, or any key naming a key, secret, token or password."""
+    key = re.split(r"[=:\s]", assignment, maxsplit=1)[0].lower()
+    return key.startswith("storage") or bool(re.search(r"secret|token|passw|(^|[._])key($|[._])", key))
 
 
 def apply_override(data: dict[str, Any], assignment: str) -> tuple:
     """Apply one `--set dotted.key=value` (value parsed as YAML) to the raw workflow dict; list items by
     index (`sources.0.n_tiles=5`). Returns the key path it replaced or created (its outermost new mapping)."""
-    _need_yaml(f"--set {assignment}")
+    origin = f"--set {re.split(r'[=:]', assignment, maxsplit=1)[0]}" if _secret(assignment) else f"--set {assignment[:120]}"
+    _need_yaml(origin)
     key, sep, raw = assignment.partition("=")
     if not sep or not key:
-        raise ConfigError(f"--set {assignment}: expected dotted.key=value")
+        raise ConfigError(f"{origin}: expected dotted.key=value")
     shown = "(not shown: it may be a secret)" if _secret(key) else repr(raw[:80])
     try:
         value, _ = _safe_yaml(raw, f"--set {key}: value {shown}", with_line=False)

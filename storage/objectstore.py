@@ -151,8 +151,10 @@ def _boto_options(storage_options: dict[str, Any] | None) -> dict[str, Any]:
     return kw
 
 
-_clients: dict[tuple[int, str], Any] = {}
+_clients: dict[tuple[int, str], tuple[float, Any]] = {}  # key -> (made at, client)
 _clients_lock = threading.Lock()
+CLIENT_SECONDS = 300.0  # a client is remade after this: credentials read from a file are read again
+MAX_CLIENTS = 8
 
 
 def _forget_clients() -> None:  # in a forked child: the parent's clients (and a lock another thread held) are not its
@@ -165,19 +167,22 @@ os.register_at_fork(after_in_child=_forget_clients)
 
 
 def _client_for(options: dict[str, Any]) -> Any:
-    """This process's boto3 client for these options and AWS_* environment, made once (a client costs ~0.1 CPU-s
-    to make, a worker used several per shard; boto3's clients are thread-safe). Made anew after a fork."""
+    """This process's boto3 client for these options and AWS_* environment, made at most every CLIENT_SECONDS (a
+    client costs ~0.1 CPU-s to make, a worker used several per shard; boto3's clients are thread-safe; the
+    credentials of a file or profile are read when it is made). Made anew after a fork."""
     aws = sorted((k, v) for k, v in os.environ.items() if k.startswith("AWS_"))
     key = (os.getpid(), json.dumps([options, aws], sort_keys=True, default=str))
+    now = time.monotonic()
     with _clients_lock:
-        if key in _clients:
-            return _clients[key]
+        if key in _clients and now - _clients[key][0] < CLIENT_SECONDS:
+            return _clients[key][1]
         import boto3
         from botocore.config import Config
 
-        for name in ("botocore", "boto3", "s3transfer", "urllib3"):  # their INFO lines are not for the user
-            if not logging.getLogger(name).level and not log.isEnabledFor(logging.DEBUG):
-                logging.getLogger(name).setLevel(logging.WARNING)
+        # their lines are not for the user, and at DEBUG botocore logs every request's headers, session token
+        # included: never below WARNING, --debug or not
+        for name in ("botocore", "boto3", "s3transfer", "urllib3"):
+            logging.getLogger(name).setLevel(logging.WARNING)
         kw = dict(options)
         session = boto3.session.Session(profile_name=kw.pop("profile")) if "profile" in kw else boto3.session.Session()
         # retries: AWS_MAX_ATTEMPTS / AWS_RETRY_MODE as the AWS chain reads them, else 4 attempts, "standard"
@@ -186,7 +191,11 @@ def _client_for(options: dict[str, Any]) -> Any:
         config = Config(**retries, connect_timeout=10, read_timeout=60,
                         request_checksum_calculation="when_required", response_checksum_validation="when_required")
         kw.setdefault("region_name", session.region_name or "us-east-1")
-        _clients[key] = client = session.client("s3", config=config, **kw)
+        client = session.client("s3", config=config, **kw)
+        _clients.pop(key, None)
+        while len(_clients) >= MAX_CLIENTS:  # the oldest first (insertion order)
+            _clients.pop(next(iter(_clients)))
+        _clients[key] = (now, client)
         return client
 
 

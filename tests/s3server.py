@@ -132,6 +132,8 @@ def start_seaweedfs(folder: Path, bucket: str = "allocgen-test", timeout: float 
     cmd = [weed_binary(), "server", "-s3", "-ip=127.0.0.1", "-ip.bind=127.0.0.1", f"-master.port={master}",
            f"-volume.port={volume}", f"-filer.port={filer}", f"-s3.port={s3}", f"-dir={folder}", f"-s3.config={folder / 's3.json'}",
            "-volume.max=0", "-master.volumeSizeLimitMB=64",
+           # one master on loopback: a short election (default 10 s) lets a restarted server answer in seconds
+           "-master.electionTimeout=1s",
            # no fixed ports (a second server, e.g. of another pytest process, would collide) and no call home
            "-s3.port.iceberg=0", "-s3.port.lance=0", "-master.telemetry=false"]
     endpoint = f"http://127.0.0.1:{s3}"

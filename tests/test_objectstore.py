@@ -228,18 +228,17 @@ def test_a_scheme_other_than_s3_is_refused_at_once_and_nothing_is_written(tmp_pa
     assert sorted(p.name for p in tmp_path.iterdir()) == ["wf.yaml"]
 
 
-@pytest.mark.parametrize("value, flag", [("123456789", None), ('"abc"', "--set"), ("[s3cr3t]", None)])
-def test_a_bad_storage_option_is_named_and_its_value_never_echoed(tmp_path: Path, value: str, flag: str | None):
-    """storage_options may hold a secret: a wrong one is one line naming the key and what is wrong, exit 2, and
-    neither the file's value nor a --set value appears in it."""
+@pytest.mark.parametrize("how", ["file-int", "file-list", "set-int", "set-typo", "set-no-equals"])
+def test_a_bad_storage_option_is_named_and_its_value_never_echoed(tmp_path: Path, how: str):
+    """storage_options may hold a secret: a wrong one (in the file, or on the command line, misspelt or not) is one
+    line naming the key, exit 2, and its value appears nowhere in the output."""
     base = "name: t\nseed: 1\nsources:\n  - kind: random\n    name: s\n    n_tiles: 1\n"
-    if flag:
-        (tmp_path / "wf.yaml").write_text(base)
-        r = cli("plan", tmp_path / "wf.yaml", "--out", tmp_path / "out", "--set", "storage_options.secret=12345678",
-                "--set", f"storage_options.key={value}x")
-    else:
-        (tmp_path / "wf.yaml").write_text(base + f"storage_options:\n  secret: {value}\n")
-        r = cli("plan", tmp_path / "wf.yaml", "--out", tmp_path / "out")
+    (tmp_path / "wf.yaml").write_text(base + {"file-int": "storage_options:\n  secret: 123456789\n",
+                                              "file-list": "storage_options:\n  secret: [s3cr3t]\n"}.get(how, ""))
+    flags = {"set-int": ["--set", "storage_options.secret=123456789"],
+             "set-typo": ["--set", "storage_option.secret=s3cr3t"],
+             "set-no-equals": ["--set", "storage_options.secret:s3cr3t"]}.get(how, [])
+    r = cli("plan", tmp_path / "wf.yaml", "--out", tmp_path / "out", *flags)
     assert r.rc == 2 and len(r.err.strip().splitlines()) == 1, r.err
-    assert "storage_options." in r.err and "not shown: it may be a secret" in r.err
-    assert not any(v in r.out + r.err for v in ("123456789", "12345678", "s3cr3t", "abc"))
+    assert "storage_option" in r.err and "secret" in r.err, r.err
+    assert "123456789" not in r.out + r.err and "s3cr3t" not in r.out + r.err, r.err

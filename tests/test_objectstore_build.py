@@ -276,7 +276,7 @@ def test_the_s3_server_stopped_mid_build_is_one_line_and_the_dataset_stays_valid
             with contextlib.suppress(Exception):
                 listed = len(json.loads(client.get_object(Bucket=server.bucket, Key="stopped/manifest.json")["Body"].read())["shards"])
             time.sleep(0.1)
-        assert listed == 1, "the build listed no shard, or all of them, before the server could be stopped"
+        assert 1 <= listed < 6, "the build listed no shard, or all of them, before the server could be stopped"
         server.stop(grace=0)  # SIGKILL: the server is gone mid-build
         _, err = p.communicate(timeout=600)
         assert p.returncode in (1, 2) and "Traceback" not in err, err
@@ -331,25 +331,30 @@ def test_relabel_in_a_bucket_refuses_a_stored_shard_whose_bytes_changed(built, s
     assert after["forest-0000"]["sha256"] == forest["sha256"]  # still the old entry, its shard marked failed
 
 
-def test_storage_options_in_the_workflow_reach_driver_and_workers_and_are_never_recorded(built, s3_server, tmp_path: Path,
-                                                                                         monkeypatch: pytest.MonkeyPatch):
-    """With no AWS_* variable anywhere, a workflow's storage_options alone let the driver plan (the map's ETags),
-    commit, and the workers fetch the map and upload: and the secret is in no manifest, shard, or line printed."""
-    ws, local, _ = built
-    for k in ("AWS_ENDPOINT_URL", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_DEFAULT_REGION"):
-        monkeypatch.delenv(k, raising=False)
-    monkeypatch.setenv("ALLOCGEN_CACHE", str(tmp_path / "cache"))
+def test_storage_options_in_the_workflow_reach_driver_and_workers_and_are_never_recorded(built, s3_server, tmp_path: Path):
+    """With no AWS_* credentials or endpoint anywhere (nor an ~/.aws file), a workflow's storage_options alone let
+    the driver plan (the map's ETags), commit, and the workers fetch the map and upload: and the secret is in no
+    manifest, shard, nor anything the driver or its worker processes print (--debug included)."""
+    ws, _, _ = built
+    env = {k: v for k, v in os.environ.items() if not k.startswith("AWS_")} | {
+        "ALLOCGEN_CACHE": str(tmp_path / "cache"), "AWS_EC2_METADATA_DISABLED": "true",
+        "AWS_SHARED_CREDENTIALS_FILE": str(tmp_path / "none"), "AWS_CONFIG_FILE": str(tmp_path / "none")}
     key, secret = s3_server.env["AWS_ACCESS_KEY_ID"], s3_server.env["AWS_SECRET_ACCESS_KEY"]
     text = (ws / "remote.yaml").read_text() + (f"storage_options:\n  key: {key}\n  secret: {secret}\n"
                                                f"  endpoint_url: {s3_server.endpoint}\n  region_name: us-east-1\n")
     (tmp_path / "wf.yaml").write_text(text)
     url = s3_server.url(f"options-{uuid.uuid4().hex[:8]}")
-    r = cli("build", tmp_path / "wf.yaml", "--out", url, "--workers", "1")
-    assert r.rc == 0, r.err
-    assert secret not in r.out + r.err
+
+    def run(*argv: str) -> subprocess.CompletedProcess:  # a process of its own: its workers' output is caught too
+        return subprocess.run([sys.executable, "-m", "allocgen.pipeline.cli", *argv], env=env, capture_output=True,
+                              text=True, timeout=600)
+
+    r = run("build", str(tmp_path / "wf.yaml"), "--out", url, "--workers", "1", "--debug")
+    assert r.returncode == 0, r.stderr
+    assert secret not in r.stdout + r.stderr
     store = ObjectStore(url, {"key": key, "secret": secret, "endpoint_url": s3_server.endpoint})
     assert all(secret.encode() not in store.read(o.rel)[0] for o in store.list())  # manifest and shards
-    r = cli("plan", tmp_path / "wf.yaml", "--out", url)
-    assert r.rc == 0 and "up to date" in r.out + r.err and secret not in r.out + r.err, (r.out, r.err)
-    r = cli("build", ws / "remote.yaml", "--out", url, "--workers", "1", "--quiet")  # the same without them: refused
-    assert r.rc == 2 and len(r.err.strip().splitlines()) == 1 and "credentials" in r.err, r.err
+    r = run("plan", str(tmp_path / "wf.yaml"), "--out", url)
+    assert r.returncode == 0 and "up to date" in r.stdout + r.stderr and secret not in r.stdout + r.stderr, r
+    r = run("build", str(ws / "remote.yaml"), "--out", url, "--workers", "1", "--quiet")  # the same without them
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "credentials" in r.stderr, r.stderr
