@@ -28,9 +28,10 @@ ratio, failures by reason, and how many successes needed re-solves.
 
 Solver: the same problem (`qp.formulate`), the same direct check and coefficients (`qp.recover`) and the same
 constraint generation, solved by DAQP's dual active-set method (`qp.solve_active_set`, solver="daqp", the
-default) instead of OSQP's ADMM (solver="osqp", the labeler's): on the demo's 263 corridors at 0.7x-1.3x the
-reference times both give the same successes and QP-solved sets and efforts within 6e-5, at about 1/8 of the
-CPU time (OSQP's iterations were 85 % of the scorer's time; tests/bench/bench_evaluate.py), and DAQP stays exact
+default) instead of OSQP's ADMM (solver="osqp", the labeler's): on the demo's corridors at 0.7x-1.3x the
+reference times both gave the same successes and QP-solved sets and efforts within 6e-5 (before the re-solves;
+with them OSQP succeeds on one of 281 fewer at 0.8x), at 1/7 to 1/12 of the CPU time (OSQP's iterations were
+85 % of the scorer's time; tests/bench/bench_evaluate.py), and DAQP stays exact
 on long durations where OSQP fails its own check (10 s segments and more). Either runs with an iteration limit
 of 10,000 (SCORER_SETTINGS; OSQP cold-started at the reference times needs more than the labeler's 4000 on 2 of the demo's
 corridors: the labeler warm-starts from the label, a prediction has no trajectory to start from).
