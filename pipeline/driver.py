@@ -235,6 +235,13 @@ def dask_client(opts: ClusterOptions):
                 half.close(timeout=10)
             # else Dask's atexit hook closes it again and prints that assertion's 20-line traceback
             SpecCluster._instances.discard(half)
+        import multiprocessing
+
+        for child in multiprocessing.active_children():  # a worker process still reading its start-up data would
+            child.kill()  # print a traceback when the semaphores it unpickles vanish with this process
+            child.join(5)
+        # the nanny's start task then fails, and asyncio logs "Task exception was never retrieved" at exit
+        logging.getLogger("asyncio").setLevel(logging.CRITICAL + 1)
         raise
 
 
