@@ -54,7 +54,7 @@ class RemoteDataset:
         self.etag = got[1]
         return True
 
-    def state(self) -> str:
+    def state(self, again: bool = True) -> str:
         """"dataset" or "empty" (a build makes it one); ConfigError for a prefix of other objects or another manifest."""
         if self.refresh():
             try:
@@ -65,6 +65,8 @@ class RemoteDataset:
                 raise ConfigError(f"{self.url}/{MANIFEST_NAME}: not an allocgen dataset manifest; choose another --out")
             return "dataset"
         others = [o.rel for o in self.store.list() if o.rel != ".lock"]
+        if MANIFEST_NAME in others and again:  # another build created it after the read above: read it
+            return self.state(again=False)
         if others:
             raise ConfigError(f"{self.url}: holds {len(others)} object(s) and no {MANIFEST_NAME} (e.g. {others[0]}): "
                               "not an allocgen dataset; choose a new or empty --out prefix")
