@@ -8,12 +8,12 @@ every piece's whole interval at the labeler's tolerance (`labels.VERIFY_TOL`). P
 - success: the QP solved (its own direct check of every constraint at its N_res samples per piece: what the
   labeler stores as `qp_feasible`) and the verifier passed, where a QP trajectory that leaves the corridor or a
   limit between its samples is solved again at 2 N_res - 1 samples per piece, up to REFINE_ROUNDS times, as a
-  planner re-solves a trajectory that failed its check (`refinements` counts them; durations that a verified
-  trajectory flies, such as the reference labels', pass). A prediction whose segment count differs from the
-  corridor's fails with "wrong_segment_count" (no QP is run); a QP that fails, or stops at its iteration budget,
-  fails with "qp_<status>" (e.g. "qp_maximum_iterations_reached", "qp_primal_infeasible"); a trajectory that
-  still leaves the corridor or a limit after the re-solves (or whose denser QP has no solution) fails with the
-  verifier's code ("verify_corridor", ...).
+  planner re-solves a trajectory that failed its check (`refinements` counts them; the reference labels'
+  durations, which a verified trajectory flies, passed on every demo and benchmark problem). A prediction whose
+  segment count differs from the corridor's fails with "wrong_segment_count" (no QP is run); a QP that fails, or
+  stops at its iteration budget, fails with "qp_<status>" (e.g. "qp_maximum_iterations_reached",
+  "qp_primal_infeasible"); a trajectory that still leaves the corridor or a limit after the re-solves (or whose
+  denser QP has no solution) fails with the verifier's code ("verify_corridor", ...).
 - control effort ∫‖d^κx/dt^κ‖² dt of the QP's solution, total time ΣΔt, objective = effort + w_t·ΣΔt,
   and the CPU milliseconds of QP + verification (plus the model's inference time when the predictions give
   `inference_ms`, as the paper's AllocNet row counts it).

@@ -163,10 +163,15 @@ def _secret(assignment: str) -> bool:
     return key.startswith("storage") or bool(re.search(r"secret|token|passw|(^|[._])key($|[._])", key))
 
 
+def _origin(assignment: str) -> str:
+    """How an error names a `--set`: with its value, unless that may be a secret."""
+    return f"--set {re.split(r'[=:]', assignment, maxsplit=1)[0]}" if _secret(assignment) else f"--set {assignment[:120]}"
+
+
 def apply_override(data: dict[str, Any], assignment: str) -> tuple:
     """Apply one `--set dotted.key=value` (value parsed as YAML) to the raw workflow dict; list items by
     index (`sources.0.n_tiles=5`). Returns the key path it replaced or created (its outermost new mapping)."""
-    origin = f"--set {re.split(r'[=:]', assignment, maxsplit=1)[0]}" if _secret(assignment) else f"--set {assignment[:120]}"
+    origin = _origin(assignment)
     _need_yaml(origin)
     key, sep, raw = assignment.partition("=")
     if not sep or not key:
@@ -403,7 +408,7 @@ def load_workflow(path: str | Path, overrides: list[str] | tuple[str, ...] = ())
         assigned = apply_override(data, assignment)
         # errors at or under the assigned key name the command line, not the file's (replaced) lines
         lines = {k: v for k, v in lines.items() if k[: len(assigned)] != assigned}
-        lines[assigned] = f"--set {assignment.partition('=')[0]}" if _secret(assignment) else f"--set {assignment[:120]}"
+        lines[assigned] = _origin(assignment)
     return workflow_from_dict(data, label, lines, base_dir=str(path.resolve().parent))
 
 
