@@ -52,6 +52,7 @@ from allocgen.pipeline.records import Corridor
 
 SEED_MARGIN = 0.02  # every face keeps this distance from the seed segment, start and goal [m]
 CERT_TOL = 1e-6  # tolerance of the obstacle certificate n.q - b >= s(q) [m]
+EXPANDED = -2  # the keeping row of a block centre whose members entered the sweep (`_greedy_sweep`)
 
 
 @dataclass
@@ -90,12 +91,12 @@ def _cell_of(x: float, origin: float, side: float, dim: int) -> int:
 
 @numba.njit(cache=True)
 def _bucket(
-    points: np.ndarray, lo: np.ndarray, hi: np.ndarray, cell_points: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+    points: np.ndarray, blk: np.ndarray, lo: np.ndarray, hi: np.ndarray, cell_points: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
     """The finite points inside the box [lo, hi] sorted into a uniform grid (counting sort, input order kept within a
-    cell), so that an inflation reads only the cells its box overlaps: (sorted points, their indices in
-    `points`, cell starts, grid origin, grid dims, cell side). Cell of x: min(int((x - origin) / side),
-    dims - 1) per axis, about `cell_points` points per cell over the points' bounds."""
+    cell), so that an inflation reads only the cells its box overlaps: (sorted points, their blocks (`ObstacleSet`:
+    -1 for a plain point), their indices in `points`, cell starts, grid origin, grid dims, cell side). Cell of x:
+    min(int((x - origin) / side), dims - 1) per axis, about `cell_points` points per cell over the points' bounds."""
     keep = np.empty(points.shape[0], dtype=np.int64)
     b_lo = np.full(3, np.inf)
     b_hi = np.full(3, -np.inf)
@@ -135,6 +136,7 @@ def _bucket(
         start[c + 1] += start[c]
     fill = start[:-1].copy()
     sorted_pts = np.empty((n, 3))
+    sorted_blk = np.empty(n, dtype=np.int64)
     rank = np.empty(n, dtype=np.int64)
     for j in range(n):
         i = keep[j]
@@ -143,8 +145,9 @@ def _bucket(
         sorted_pts[p, 0] = points[i, 0]
         sorted_pts[p, 1] = points[i, 1]
         sorted_pts[p, 2] = points[i, 2]
+        sorted_blk[p] = blk[i]
         rank[p] = i
-    return sorted_pts, rank, start, origin, dims, side
+    return sorted_pts, sorted_blk, rank, start, origin, dims, side
 
 
 _EVERYWHERE = (np.full(3, -np.inf), np.full(3, np.inf))
@@ -160,14 +163,18 @@ def _cell_range(lo: float, hi: float, origin: float, side: float, dim: int) -> t
 
 @numba.njit(cache=True)
 def _local_points(
-    pts: np.ndarray, rank: np.ndarray, start: np.ndarray, origin: np.ndarray, dims: np.ndarray, side: float,
-    lo: np.ndarray, hi: np.ndarray, c_lo: np.ndarray, c_hi: np.ndarray, r: float,
-    a: np.ndarray, b: np.ndarray, seed_margin: float,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, tuple, np.ndarray]:
+    pts: np.ndarray, blk: np.ndarray, rank: np.ndarray, start: np.ndarray, origin: np.ndarray, dims: np.ndarray,
+    side: float, lo: np.ndarray, hi: np.ndarray, c_lo: np.ndarray, c_hi: np.ndarray, r: float,
+    a: np.ndarray, b: np.ndarray, seed_margin: float, radius: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, tuple, np.ndarray, float, np.ndarray]:
     """One pass over the grid cells (`_bucket`) the crop box [c_lo, c_hi] overlaps, for an inflation: the
     points q in the crop box with their input indices (`rank`: the order every tie is broken by), their
-    distance to the seed [a, b] and shifts s = min(r, dist - seed_margin). The points no face of the box
-    [lo, hi] keeps out (n.q - b >= s) come first, in groups of one cell each (`seg`: where each group
+    distance to the seed [a, b] and shifts s = min(r, dist - seed_margin), the smallest of those distances (inf
+    when none), and their blocks. A block's centre C (blk >= 0, radius e = radius[blk]: `ObstacleSet`) stands
+    for its members until the sweep expands it: its shift is r + e (a face keeping C's ball of radius r + e out
+    keeps every member's ball of radius r out) and its "distance" d(C, seed) - e, below every member's, so
+    the sweep reaches it before any of them; it counts d - e toward the smallest distance. The points no face
+    of the box [lo, hi] keeps out (n.q - b >= s) come first, in groups of one cell each (`seg`: where each group
     starts), with what both greedy passes share (`groups`: each group's bounding box and range of
     shifts, and the margin of a whole-group decision, far above the rounding of n.q - o for unit n and
     |o| <= scale); the others follow, with the box face that keeps them out (`by_box`, rows in
@@ -176,6 +183,7 @@ def _local_points(
     The box rows are +-unit vectors, so their test n.q - b >= s is exactly x - hi_x >= s (or lo_x - x >= s)
     in floating point.
     """
+    near = np.inf
     x0, x1 = _cell_range(c_lo[0], c_hi[0], origin[0], side, dims[0])
     y0, y1 = _cell_range(c_lo[1], c_hi[1], origin[1], side, dims[1])
     z0, z1 = _cell_range(c_lo[2], c_hi[2], origin[2], side, dims[2])
@@ -190,6 +198,7 @@ def _local_points(
     dist = np.empty(n_in)
     shift = np.empty(n_in)
     by_box = np.full(n_in, -1, dtype=np.int64)
+    q_blk = np.empty(n_in, dtype=np.int64)
     seg = np.empty(n_in + 1, dtype=np.int64)
     bmin = np.empty((n_in, 3))
     bmax = np.empty((n_in, 3))
@@ -214,7 +223,13 @@ def _local_points(
                         continue
                     s0, s1, s2 = _seed_point(a, ab0, ab1, ab2, l2, x, y, z)
                     d = np.sqrt(((x - s0) ** 2 + (y - s1) ** 2) + (z - s2) ** 2)
-                    s = min(r, d - seed_margin)
+                    if blk[i] >= 0:
+                        e = radius[blk[i]]
+                        d = d - e - 1e-9  # a lower bound of every member's distance, rounding included
+                        s = min(r, d - seed_margin) + e
+                    else:
+                        s = min(r, d - seed_margin)
+                    near = min(near, d)
                     f = -1
                     if x - hi[0] >= s:
                         f = 0
@@ -244,6 +259,7 @@ def _local_points(
                     q[j, 1] = y
                     q[j, 2] = z
                     q_rank[j] = rank[i]
+                    q_blk[j] = blk[i]
                     dist[j] = d
                     shift[j] = s
                 if n_act > seg[n_seg]:
@@ -256,6 +272,7 @@ def _local_points(
         src, dst = n_in - n_out + k, n_act + k
         q[dst] = q[src]
         q_rank[dst] = q_rank[src]
+        q_blk[dst] = q_blk[src]
         dist[dst] = dist[src]
         shift[dst] = shift[src]
         by_box[dst] = by_box[src]
@@ -264,7 +281,7 @@ def _local_points(
     seg = seg[: n_seg + 1].copy()
     groups = (bmin[:n_seg].copy(), bmax[:n_seg].copy(), smin[:n_seg].copy(), smax[:n_seg].copy(),
               1e-9 * (1.0 + 2.0 * scale))
-    return q[:n], q_rank[:n], dist[:n], shift[:n], seg, groups, by_box[:n]
+    return q[:n], q_rank[:n], dist[:n], shift[:n], seg, groups, by_box[:n], near, q_blk[:n]
 
 
 @numba.njit(cache=True, inline="always")
@@ -306,7 +323,7 @@ def _plane_normal(
 
 
 @numba.njit(cache=True)
-def _greedy_planes(
+def _greedy_sweep(
     q: np.ndarray,
     rank: np.ndarray,
     seg: np.ndarray,
@@ -321,7 +338,11 @@ def _greedy_planes(
     use_metric: bool,
     n_box: int,
     seed_margin: float,
-) -> tuple[np.ndarray, np.ndarray]:
+    blk: np.ndarray,
+    blocks: tuple,
+    box: np.ndarray,
+    r: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Separating planes for the points q (one inflation pass), nearest first in the chosen metric, and for
     each point the row of [box; planes] that keeps it out (the certificate `_uncertified` checks first).
 
@@ -337,19 +358,46 @@ def _greedy_planes(
     stays below every shift (none), by more than a margin far above the rounding of n.q - o, so the
     decision is the one the per-point test would take; only the groups the plane crosses are swept
     point by point.
+
+    A block centre (blk >= 0; `blocks` = the `ObstacleSet`'s radius, starts, members and their ranks) makes
+    no plane: when it is the nearest (its key is below every member's, its rank -1 below every point's) its
+    members enter, each with its distance, shift and key computed as for a plain point, minus those a box
+    face or an earlier plane keeps out. So every plane is the one the members themselves would have made.
+    Returns (planes, the keeping row per point, EXPANDED for an expanded centre, and the entered members'
+    points, shifts and keeping rows, for the certificate).
     """
     bmin, bmax, smin, smax, margin = groups
+    radius, starts, members, member_rank = blocks
     n_active = seg[-1]  # q[:n_active]: the active points, in group order
     n_seg = seg.shape[0] - 1
     by = by_box.copy()
-    if use_metric:
-        ks = np.empty(n_active)
-        m = metric
-        for j in range(n_active):
-            v0, v1, v2, w0, w1, w2 = _metric_image(q, j, center, m)
+    trace = metric[0, 0] + metric[1, 1] + metric[2, 2]
+    ks = np.empty(n_active)
+    n_members = 0
+    for j in range(n_active):
+        if use_metric:
+            v0, v1, v2, w0, w1, w2 = _metric_image(q, j, center, metric)
             ks[j] = v0 * w0 + v1 * w1 + v2 * w2
-    else:
-        ks = dist
+        else:
+            ks[j] = dist[j]
+        if blk[j] >= 0:
+            n_members += starts[blk[j] + 1] - starts[blk[j]]
+            if use_metric:  # |m - c|_M >= |C - c|_M - e sqrt(lambda_max(M)), and lambda_max <= trace
+                root = np.sqrt(max(ks[j], 0.0)) * (1.0 - 1e-12) - radius[blk[j]] * np.sqrt(trace) * (1.0 + 1e-12) - 1e-9
+                ks[j] = max(root, 0.0) ** 2 * (1.0 - 1e-12)
+    # the members of expanded centres: x[:n_x] (shift, key, rank, keeping row), xlive[:x_alive] the active ones
+    xq = np.empty((n_members, 3))
+    xdist = np.empty(n_members)
+    xshift = np.empty(n_members)
+    xkey = np.empty(n_members)
+    xrank = np.empty(n_members, dtype=np.int64)
+    xby = np.full(n_members, -1, dtype=np.int64)
+    xlive = np.empty(n_members, dtype=np.int64)
+    n_x = 0
+    x_alive = 0
+    x_near = -1
+    ab0, ab1, ab2 = b[0] - a[0], b[1] - a[1], b[2] - a[2]
+    l2 = ab0 * ab0 + ab1 * ab1 + ab2 * ab2
     # live[seg[g] : seg[g] + alive[g]]: the positions of group g's active points, increasing (compacted in place)
     live = np.arange(n_active)
     alive = np.empty(n_seg, dtype=np.int64)
@@ -361,7 +409,7 @@ def _greedy_planes(
                 nb = j
         alive[g] = seg[g + 1] - seg[g]
         near[g] = nb
-    planes = np.empty((n_active, 4))
+    planes = np.empty((n_active + n_members, 4))
     normal = np.empty(3)
     n_planes = 0
     while True:
@@ -375,25 +423,88 @@ def _greedy_planes(
                     jb = near[gb]
                     if ks[j] < ks[jb] or (ks[j] == ks[jb] and rank[j] < rank[jb]):
                         gb = g
-        if gb < 0:
+        from_x = x_near >= 0 and (gb < 0 or xkey[x_near] < ks[near[gb]]
+                                   or (xkey[x_near] == ks[near[gb]] and xrank[x_near] < rank[near[gb]]))
+        if gb < 0 and not from_x:
             break
-        best = near[gb]
-        i_best = best
-        _plane_normal(q, i_best, shift, dist, a, b, center, metric, use_metric, seed_margin, normal)
-        p0, p1, p2 = normal[0], normal[1], normal[2]
-        off = p0 * q[i_best, 0] + p1 * q[i_best, 1] + p2 * q[i_best, 2] - shift[i_best]
+        if not from_x and blk[near[gb]] >= 0:  # the nearest is a block centre: its members enter instead
+            c = near[gb]
+            by[c] = EXPANDED
+            kept = seg[gb]
+            nb = -1
+            for j in range(seg[gb], seg[gb] + alive[gb]):
+                p = live[j]
+                if p != c:
+                    live[kept] = p
+                    if nb < 0 or ks[p] < ks[nb] or (ks[p] == ks[nb] and rank[p] < rank[nb]):
+                        nb = p
+                    kept += 1
+            alive[gb] = kept - seg[gb]
+            near[gb] = nb
+            for i in range(starts[blk[c]], starts[blk[c] + 1]):
+                x, y, z = members[i, 0], members[i, 1], members[i, 2]
+                s0, s1, s2 = _seed_point(a, ab0, ab1, ab2, l2, x, y, z)
+                d = np.sqrt(((x - s0) ** 2 + (y - s1) ** 2) + (z - s2) ** 2)
+                sh = min(r, d - seed_margin)
+                k = n_x
+                n_x += 1
+                xq[k, 0], xq[k, 1], xq[k, 2] = x, y, z
+                xdist[k], xshift[k], xrank[k] = d, sh, member_rank[i]
+                for f in range(n_box + n_planes):  # box faces first, in their order, then the planes made so far
+                    h = box[f] if f < n_box else planes[f - n_box]
+                    if h[0] * x + h[1] * y + h[2] * z - h[3] >= sh:
+                        xby[k] = f
+                        break
+                if xby[k] >= 0:
+                    continue
+                if use_metric:
+                    v0, v1, v2, w0, w1, w2 = _metric_image(xq, k, center, metric)
+                    xkey[k] = v0 * w0 + v1 * w1 + v2 * w2
+                else:
+                    xkey[k] = d
+                xlive[x_alive] = k
+                x_alive += 1
+                if x_near < 0 or xkey[k] < xkey[x_near] or (xkey[k] == xkey[x_near] and xrank[k] < xrank[x_near]):
+                    x_near = k
+            continue
+        if from_x:
+            best = -1
+            _plane_normal(xq, x_near, xshift, xdist, a, b, center, metric, use_metric, seed_margin, normal)
+            p0, p1, p2 = normal[0], normal[1], normal[2]
+            off = p0 * xq[x_near, 0] + p1 * xq[x_near, 1] + p2 * xq[x_near, 2] - xshift[x_near]
+        else:
+            best = near[gb]
+            _plane_normal(q, best, shift, dist, a, b, center, metric, use_metric, seed_margin, normal)
+            p0, p1, p2 = normal[0], normal[1], normal[2]
+            off = p0 * q[best, 0] + p1 * q[best, 1] + p2 * q[best, 2] - shift[best]
         planes[n_planes, 0] = p0
         planes[n_planes, 1] = p1
         planes[n_planes, 2] = p2
         planes[n_planes, 3] = off
         row = n_box + n_planes
-        by[i_best] = row
+        if from_x:
+            xby[x_near] = row
+        else:
+            by[best] = row
         n_planes += 1
+        kept = 0
+        nb = -1
+        for j in range(x_alive):  # the entered members this plane keeps out (the generator among them)
+            k = xlive[j]
+            if xby[k] < 0 and p0 * xq[k, 0] + p1 * xq[k, 1] + p2 * xq[k, 2] - off < xshift[k]:
+                xlive[kept] = k
+                if nb < 0 or xkey[k] < xkey[nb] or (xkey[k] == xkey[nb] and xrank[k] < xrank[nb]):
+                    nb = k
+                kept += 1
+            elif xby[k] < 0:
+                xby[k] = row
+        x_alive = kept
+        x_near = nb
         for g in range(n_seg):
             if alive[g] == 0:
                 continue
             start = seg[g]
-            if g != gb:
+            if g != gb or from_x:
                 lo_v = -off
                 hi_v = -off
                 for k, pk in ((0, p0), (1, p1), (2, p2)):
@@ -425,7 +536,8 @@ def _greedy_planes(
                     by[p] = row
             alive[g] = kept - start
             near[g] = nb
-    return planes[:n_planes].copy(), by
+    return planes[:n_planes].copy(), by, xq[:n_x].copy(), xshift[:n_x].copy(), xby[:n_x].copy()
+
 
 
 @numba.njit(cache=True)
@@ -434,11 +546,14 @@ def _uncertified(q: np.ndarray, shift: np.ndarray, h: np.ndarray, tol: float, hi
 
     Face hint[i] is tried first (the face that kept point i out when the planes were chosen), then every
     face: the hint only orders the search, each point still passes only by a face of h it satisfies.
+    A point with hint EXPANDED is skipped: its members are certified instead.
     """
     bad = np.empty(q.shape[0], dtype=np.int64)
     n_bad = 0
     for i in range(q.shape[0]):
         f = hint[i]
+        if f == EXPANDED:  # a block centre whose members the caller certifies one by one
+            continue
         if 0 <= f < h.shape[0] and h[f, 0] * q[i, 0] + h[f, 1] * q[i, 1] + h[f, 2] * q[i, 2] - h[f, 3] >= shift[i] - tol:
             continue
         ok = False
@@ -466,12 +581,13 @@ def _seed_inside(h: np.ndarray, a: np.ndarray, b: np.ndarray, margin: float) -> 
 @numba.njit(cache=True)
 def _certify(
     h: np.ndarray, h_pruned: np.ndarray, verts: np.ndarray, q: np.ndarray, shift: np.ndarray, by: np.ndarray,
-    a: np.ndarray, b: np.ndarray, seed_margin: float, cert_tol: float,
+    members: tuple, a: np.ndarray, b: np.ndarray, seed_margin: float, cert_tol: float,
 ) -> int:
     """The final checks of an inflation, independent of how the faces were found: 0 when the vertices of the
-    pruned faces satisfy every face of h (so pruned == full), every point has a face of h with
-    n.q - b >= shift - cert_tol and the seed keeps seed_margin inside the pruned faces; 1 when one of the first
-    two fails ("inflation_failed"), 2 when only the last does ("seed_not_contained")."""
+    pruned faces satisfy every face of h (so pruned == full), every point (and every member of an expanded block
+    centre: `members` = their points, shifts, rows) has a face of h with n.q - b >= shift - cert_tol and the
+    seed keeps seed_margin inside the pruned faces; 1 when one of the first two fails ("inflation_failed"), 2
+    when only the last does ("seed_not_contained")."""
     if verts.shape[0] == 0:
         return 1
     for v in range(verts.shape[0]):
@@ -479,6 +595,8 @@ def _certify(
             if verts[v, 0] * h[f, 0] + verts[v, 1] * h[f, 1] + verts[v, 2] * h[f, 2] - h[f, 3] > 1e-9:
                 return 1
     if _uncertified(q, shift, h, cert_tol, by).shape[0] > 0:
+        return 1
+    if _uncertified(members[0], members[1], h, cert_tol, members[2]).shape[0] > 0:
         return 1
     return 0 if _seed_inside(h_pruned, a, b, seed_margin - 1e-9) else 2
 
@@ -504,8 +622,9 @@ def local_box(cfg: CorridorConfig, size: np.ndarray, a: np.ndarray, b: np.ndarra
 
 @numba.njit(cache=True)
 def _inflate_kernel(
-    pts: np.ndarray, rank: np.ndarray, start: np.ndarray, origin: np.ndarray, dims: np.ndarray, side: float,
-    a: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray, r: float, clearance_slack: float, iterations: int,
+    pts: np.ndarray, blk: np.ndarray, rank: np.ndarray, start: np.ndarray, origin: np.ndarray, dims: np.ndarray,
+    side: float, blocks: tuple, pad_max: float, a: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+    r: float, clearance_slack: float, iterations: int,
 ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
     """`inflate` in one compiled call: (verdict, pruned faces, their vertices, analytic centre); verdict 0 is
     a polytope, 1 "inflation_failed", 2 "seed_not_contained", 3 "path_clearance"."""
@@ -519,10 +638,11 @@ def _inflate_kernel(
     if not _seed_inside(box, a, b, SEED_MARGIN - 1e-12):
         return 2, empty, np.empty((0, 3)), np.zeros(3)
     # the points whose inflated ball can reach the box, their seed distances and shifts, in one pass
-    q, q_rank, dist, shift, seg, groups, by_box = _local_points(
-        pts, rank, start, origin, dims, side, lo, hi, lo - r, hi + r, r, a, b, SEED_MARGIN
+    reach = r + pad_max
+    q, q_rank, dist, shift, seg, groups, by_box, near, q_blk = _local_points(
+        pts, blk, rank, start, origin, dims, side, lo, hi, lo - reach, hi + reach, r, a, b, SEED_MARGIN, blocks[0]
     )
-    if q.shape[0] > 0 and dist.min() - SEED_MARGIN < r - clearance_slack:
+    if near - SEED_MARGIN < r - clearance_slack:
         return 3, empty, np.empty((0, 3)), np.zeros(3)
     mid = 0.5 * (a + b)
     center, metric = mid, np.eye(3)
@@ -532,11 +652,14 @@ def _inflate_kernel(
     verts = np.empty((0, 3))
     ac = mid
     by = by_box
+    entered = (np.empty((0, 3)), np.empty(0), np.empty(0, dtype=np.int64))
     n_pass = max(iterations, 1)
     for it in range(n_pass):
-        planes, by = _greedy_planes(
-            q, q_rank, seg, groups, by_box, shift, dist, a, b, center, metric, it > 0, 6, SEED_MARGIN
+        planes, by, xq, xshift, xby = _greedy_sweep(
+            q, q_rank, seg, groups, by_box, shift, dist, a, b, center, metric, it > 0, 6, SEED_MARGIN,
+            q_blk, blocks, box, r,
         )
+        entered = (xq, xshift, xby)
         h = np.empty((6 + planes.shape[0], 4))
         h[:6] = box
         h[6:] = planes
@@ -560,8 +683,26 @@ def _inflate_kernel(
     # the pruned polytope must equal the full one (its vertices satisfy every face), and every
     # cropped point must be certified by a face of the full set; pruning may drop a certifying
     # face, but a dropped face is implied by the kept ones, so the ball stays outside
-    verdict = _certify(h, h_pruned, verts, q, shift, by, a, b, SEED_MARGIN, CERT_TOL)
+    verdict = _certify(h, h_pruned, verts, q, shift, by, entered, a, b, SEED_MARGIN, CERT_TOL)
     return verdict, h_pruned, verts, ac
+
+
+_NO_BLOCKS = (np.empty(0), np.zeros(1, dtype=np.int64), np.empty((0, 3)), np.empty(0, dtype=np.int64))
+
+
+def _bucketed(points: np.ndarray, blk: np.ndarray | None = None, ident: np.ndarray | None = None,
+              blocks: tuple = _NO_BLOCKS) -> tuple:
+    """What `_inflate_kernel` reads of the points: `_bucket` of all of them (blk: their blocks, -1 for plain
+    points; ident: the ranks ties are broken by, their positions by default), the blocks (radius, starts,
+    members, member ranks: `ObstacleSet`) and the largest radius of a block among the points."""
+    points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    blk = np.full(len(points), -1, dtype=np.int64) if blk is None else np.ascontiguousarray(blk, dtype=np.int64)
+    sorted_pts, sorted_blk, rank, start, origin, dims, side = _bucket(points, blk, *_EVERYWHERE, CELL_POINTS)
+    if ident is not None:
+        rank = np.ascontiguousarray(np.asarray(ident, dtype=np.int64)[rank])
+    used = sorted_blk[sorted_blk >= 0]
+    pad_max = float(blocks[0][used].max()) if len(used) else 0.0
+    return sorted_pts, sorted_blk, rank, start, origin, dims, side, blocks, pad_max
 
 
 def inflate(
@@ -577,7 +718,8 @@ def inflate(
 ) -> Polytope | str:
     """A polytope inside the box [lo, hi] that contains the seed segment [a, b] and keeps every
     point's ball of radius min(safety_radius, dist(point, seed) - SEED_MARGIN) outside; or a reason.
-    `grid`: `_bucket(points, ...)` when the caller inflates many seeds against the same points.
+    `grid`: `_bucketed(points, ...)` when the caller inflates many seeds against the same points (its block
+    centres stand for their members: `ObstacleSet`).
 
     Steps (`_inflate_kernel`): the seed inside the box with SEED_MARGIN; the points of the box grown
     by the radius, with their shifts; no point closer to the seed than allowed ("path_clearance");
@@ -586,7 +728,7 @@ def inflate(
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
     if grid is None:
-        grid = _bucket(np.ascontiguousarray(points, dtype=np.float64), *_EVERYWHERE, CELL_POINTS)
+        grid = _bucketed(points)
     verdict, h, verts, center = _inflate_kernel(
         *grid, a, b, np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64), float(safety_radius),
         float(clearance_slack), int(iterations),
@@ -598,6 +740,162 @@ def inflate(
     if verdict == 3:
         return "path_clearance"
     return Polytope(h=h, vertices=verts, center=center)
+
+
+BLOCK = 0.4  # edge of the cubes `ObstacleSet` groups points in [m]: 4 grid cells (the forest's corridors 2.6x faster
+# than plain points, random maps' 1.45x, bench_corridor_cases; 0.3 and 0.6 are slower on one or the other)
+
+
+@dataclass(frozen=True)
+class ObstacleSet:
+    """A tile's obstacle points for the corridors stage, grouped in axis-aligned cubes (blocks), each with a
+    centre C (of its members' bounds) and a radius e >= |m - C| for every member m; a block of one point, and
+    every point with `block` 0, stays a plain point.
+
+    Where the path keeps a block far, dist(C, path) >= safety_radius + e + SEED_MARGIN, every member's shift is
+    safety_radius in every inflation, and the block enters the inflation as C alone (`_local_points`): C's
+    ball of radius r + e covers its members' balls, so a plane keeping it out keeps them all out, and the sweep
+    lets C's members in, one by one, before any of them could be nearest (`_greedy_sweep`). The corridor is
+    the one the points themselves give, bit for bit (ties broken by the points' indices in the array given);
+    the work is a point per block until a plane's neighbourhood needs the members. Made once per tile."""
+
+    exact: np.ndarray  # (n, 3) plain points
+    exact_rank: np.ndarray  # (n,) their indices in the array given
+    centres: np.ndarray  # (k, 3)
+    radius: np.ndarray  # (k,)
+    starts: np.ndarray  # (k + 1,) block j holds members[starts[j]:starts[j + 1]]
+    members: np.ndarray  # (m, 3)
+    member_rank: np.ndarray  # (m,)
+
+    @classmethod
+    def of(cls, points: np.ndarray, block: float = BLOCK) -> ObstacleSet:
+        """The points grouped in cubes of edge `block` [m] (none grouped when it is 0)."""
+        points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        if not block > 0.0 or len(points) == 0:
+            return cls(points, np.arange(len(points)), np.empty((0, 3)), *_NO_BLOCKS)
+        rank = np.flatnonzero(np.all(np.isfinite(points), axis=1))  # a non-finite point is cropped away anyway
+        rest = points[rank]
+        if len(rest) == 0:
+            return cls(rest, rank, np.empty((0, 3)), *_NO_BLOCKS)
+        key = np.floor(rest / block).astype(np.int64)
+        order = np.lexsort(key.T[::-1])
+        return cls(*_grouped(rest[order], key[order], rank[order]))
+
+    def blocks(self) -> tuple:
+        """(radius, starts, members, member ranks): what the kernels read of the blocks."""
+        return self.radius, self.starts, self.members, self.member_rank
+
+
+@numba.njit(cache=True)
+def _grouped(
+    pts: np.ndarray, key: np.ndarray, rank: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """`ObstacleSet`'s fields from points sorted by their cube (`key`, one row per point): runs of one key are
+    blocks; a block of one point is a plain point."""
+    n = pts.shape[0]
+    first = np.empty(n + 1, dtype=np.int64)
+    n_runs = 0
+    for i in range(n):
+        if i == 0 or key[i, 0] != key[i - 1, 0] or key[i, 1] != key[i - 1, 1] or key[i, 2] != key[i - 1, 2]:
+            first[n_runs] = i
+            n_runs += 1
+    first[n_runs] = n
+    n_single = 0
+    for j in range(n_runs):
+        n_single += first[j + 1] - first[j] == 1
+    exact = np.empty((n_single, 3))
+    exact_rank = np.empty(n_single, dtype=np.int64)
+    centres = np.empty((n_runs - n_single, 3))
+    radius = np.empty(n_runs - n_single)
+    starts = np.zeros(n_runs - n_single + 1, dtype=np.int64)
+    members = np.empty((n - n_single, 3))
+    member_rank = np.empty(n - n_single, dtype=np.int64)
+    n_e = n_b = n_m = 0
+    for j in range(n_runs):
+        i0, i1 = first[j], first[j + 1]
+        if i1 - i0 == 1:
+            exact[n_e] = pts[i0]
+            exact_rank[n_e] = rank[i0]
+            n_e += 1
+            continue
+        for k in range(3):
+            lo, hi = pts[i0, k], pts[i0, k]
+            for i in range(i0 + 1, i1):
+                lo, hi = min(lo, pts[i, k]), max(hi, pts[i, k])
+            centres[n_b, k] = 0.5 * (lo + hi)
+        e = 0.0
+        for i in range(i0, i1):
+            g = np.sqrt((pts[i, 0] - centres[n_b, 0]) ** 2 + (pts[i, 1] - centres[n_b, 1]) ** 2
+                        + (pts[i, 2] - centres[n_b, 2]) ** 2)
+            e = max(e, g)
+            members[n_m] = pts[i]
+            member_rank[n_m] = rank[i]
+            n_m += 1
+        radius[n_b] = e * (1.0 + 1e-12) + 1e-12  # above |m - C| as rounded
+        n_b += 1
+        starts[n_b] = n_m
+    return exact, exact_rank, centres, radius, starts, members, member_rank
+
+
+@numba.njit(cache=True)
+def _path_points(
+    exact: np.ndarray, exact_rank: np.ndarray, centres: np.ndarray, radius: np.ndarray, starts: np.ndarray,
+    members: np.ndarray, member_rank: np.ndarray, path: np.ndarray, far: float, lo: np.ndarray, hi: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(points, blocks, ranks) for one path's inflations: the plain points in the box [lo, hi]; per block in the
+    box grown by its radius, its centre (block id) when the path keeps it farther than `far` + radius, else its
+    members in the box (block -1)."""
+    n_blk = centres.shape[0]
+    use = np.zeros(n_blk, dtype=np.int64)  # 0 out of the box, 1 its centre, 2 its members
+    n = 0
+    for i in range(exact.shape[0]):
+        n += lo[0] <= exact[i, 0] <= hi[0] and lo[1] <= exact[i, 1] <= hi[1] and lo[2] <= exact[i, 2] <= hi[2]
+    for j in range(n_blk):
+        e = radius[j]
+        c0, c1, c2 = centres[j, 0], centres[j, 1], centres[j, 2]
+        if not (lo[0] - e <= c0 <= hi[0] + e and lo[1] - e <= c1 <= hi[1] + e and lo[2] - e <= c2 <= hi[2] + e):
+            continue
+        limit = (far + e) * (far + e)
+        d2 = np.inf
+        for k in range(max(path.shape[0] - 1, 1)):
+            a = path[k]
+            b = path[min(k + 1, path.shape[0] - 1)]
+            ab0, ab1, ab2 = b[0] - a[0], b[1] - a[1], b[2] - a[2]
+            s0, s1, s2 = _seed_point(a, ab0, ab1, ab2, ab0 * ab0 + ab1 * ab1 + ab2 * ab2, c0, c1, c2)
+            d2 = min(d2, (c0 - s0) ** 2 + (c1 - s1) ** 2 + (c2 - s2) ** 2)
+            if d2 < limit:
+                break
+        if d2 >= limit and starts[j + 1] - starts[j] > 1:
+            use[j] = 1
+            n += 1
+        else:
+            use[j] = 2
+            for i in range(starts[j], starts[j + 1]):
+                m = members[i]
+                n += lo[0] <= m[0] <= hi[0] and lo[1] <= m[1] <= hi[1] and lo[2] <= m[2] <= hi[2]
+    pts = np.empty((n, 3))
+    blk = np.full(n, -1, dtype=np.int64)
+    rank = np.empty(n, dtype=np.int64)
+    m = 0
+    for i in range(exact.shape[0]):
+        if lo[0] <= exact[i, 0] <= hi[0] and lo[1] <= exact[i, 1] <= hi[1] and lo[2] <= exact[i, 2] <= hi[2]:
+            pts[m] = exact[i]
+            rank[m] = exact_rank[i]
+            m += 1
+    for j in range(n_blk):
+        if use[j] == 1:
+            pts[m] = centres[j]
+            blk[m] = j
+            rank[m] = -1  # the sweep expands a centre before a point of equal key (members are farther either way)
+            m += 1
+        elif use[j] == 2:
+            for i in range(starts[j], starts[j + 1]):
+                p = members[i]
+                if lo[0] <= p[0] <= hi[0] and lo[1] <= p[1] <= hi[1] and lo[2] <= p[2] <= hi[2]:
+                    pts[m] = p
+                    rank[m] = member_rank[i]
+                    m += 1
+    return pts, blk, rank
 
 
 def seed_segments(path: np.ndarray, step: float, first: float | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -660,9 +958,10 @@ def short_cut(polys: list[Polytope], min_overlap: float) -> list[Polytope]:
 
 
 def cover_path(
-    cfg: CorridorConfig, obstacles: np.ndarray, size: np.ndarray, safety_radius: float, path: np.ndarray
+    cfg: CorridorConfig, obstacles: np.ndarray | ObstacleSet, size: np.ndarray, safety_radius: float, path: np.ndarray
 ) -> Corridor | str:
-    """The safe flight corridor of a collision-free path (start path[0], goal path[-1]), or a reject reason."""
+    """The safe flight corridor of a collision-free path (start path[0], goal path[-1]), or a reject reason.
+    `obstacles`: points, or their `ObstacleSet` (made once per tile): the same corridor, with less work."""
     path = np.asarray(path, dtype=np.float64)
     size = np.asarray(size, dtype=np.float64)
     if path.ndim != 2 or path.shape[1] != 3 or len(path) < 1 or not np.all(np.isfinite(path)):
@@ -671,11 +970,14 @@ def cover_path(
         return "path_outside_tile"
     slack = float(cfg.clearance_slack)
     iterations = int(cfg.iterations)
-    obstacles = np.asarray(obstacles, dtype=np.float64).reshape(-1, 3)
+    if not isinstance(obstacles, ObstacleSet):
+        obstacles = ObstacleSet.of(obstacles, 0.0)
     reach = cfg.local_box + safety_radius + SEED_MARGIN
     # the obstacle points near the path, bucketed once: every inflation below reads only the cells its box overlaps
-    grid = _bucket(np.ascontiguousarray(obstacles), path.min(axis=0) - reach, path.max(axis=0) + reach, CELL_POINTS)
-    points = grid[0]
+    o = obstacles
+    points, blk, rank = _path_points(o.exact, o.exact_rank, o.centres, o.radius, o.starts, o.members, o.member_rank,
+                                     path, safety_radius + SEED_MARGIN, path.min(axis=0) - reach, path.max(axis=0) + reach)
+    grid = _bucketed(points, blk, rank, o.blocks())
 
     def capped(a: np.ndarray, b: np.ndarray) -> Polytope | str:
         # ellipsoid passes can fan a flat wall into many faces: fall back to the segment pass

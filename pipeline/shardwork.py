@@ -97,9 +97,9 @@ def guarded(stage_call, *args):
 
 def corridor_candidates(wf: Workflow, spec: ShardSpec, cloud, until: str = "corridors", watch: Watcher = None) -> ShardResult:
     """Stages tiles .. corridors (or fewer, with `until`) for one shard."""
-    from allocgen.pipeline.tiles import (
-        tile_collision_model,  # the stage modules load on first use (pipeline.stages)
-    )
+    # the stage modules load on first use (pipeline.stages)
+    from allocgen.pipeline.corridors import ObstacleSet
+    from allocgen.pipeline.tiles import tile_collision_model
 
     make_tiles, sample_queries, plan_path, cover_path = (STAGE[s].load() for s in ("tiles", "queries", "paths", "corridors"))
     runs = stages_through(until)
@@ -129,6 +129,7 @@ def corridor_candidates(wf: Workflow, spec: ShardSpec, cloud, until: str = "corr
         # Process query indices in order; with a budget, stop once `wanted` passed the last stage run, so the
         # result never depends on anything but the workflow.
         by_index = {q.index: q for q in queries} | {r.query: r for r in rejects}
+        obstacles = None
         passed = 0
         for index in range(budget):
             if passed >= wanted:
@@ -156,7 +157,9 @@ def corridor_candidates(wf: Workflow, spec: ShardSpec, cloud, until: str = "corr
                 continue
             t0 = time.perf_counter()
             res.entered["corridors"] += 1
-            corridor = guarded(cover_path, wf.corridor, model.obstacles, size, wf.tile.safety_radius, path)
+            if obstacles is None:  # once per tile, on its first path
+                obstacles = ObstacleSet.of(model.obstacles)
+            corridor = guarded(cover_path, wf.corridor, obstacles, size, wf.tile.safety_radius, path)
             res.seconds["corridors"] += time.perf_counter() - t0
             if isinstance(corridor, str):
                 res.rejects.append(Reject(row, query.index, "corridors", corridor))

@@ -64,7 +64,7 @@ def warm_geometry() -> None:
     """Queries (at rest and in motion), paths and corridors on a small random tile."""
     from allocgen.pipeline.collision import CollisionModel
     from allocgen.pipeline.config import CorridorConfig, PathConfig, QueryConfig, TileConfig
-    from allocgen.pipeline.corridors import cover_path
+    from allocgen.pipeline.corridors import ObstacleSet, cover_path
     from allocgen.pipeline.paths import plan_path
     from allocgen.pipeline.queries import sample_queries
     from allocgen.pipeline.sources.random_maps import generate_random_map
@@ -73,6 +73,7 @@ def warm_geometry() -> None:
     size = np.asarray(tc.size)
     points = generate_random_map(size, np.random.default_rng(3), {"pillars": [8, 8], "boxes": [2, 2], "walls": [1, 1]})
     model = CollisionModel.build(points, size, tc.grid_resolution, tc.safety_radius)
+    obstacles = ObstacleSet.of(model.obstacles)
     corridors = 0
     for kappa, boundary in ((3, "rest"), (3, "nonrest"), (4, "nonrest")):
         qc = replace(QueryConfig(), per_tile=5, boundary=boundary)
@@ -80,7 +81,7 @@ def warm_geometry() -> None:
         for q in queries:
             path = plan_path(PathConfig(), model, q, np.random.default_rng(q.index))
             if not isinstance(path, str):
-                corridors += not isinstance(cover_path(CorridorConfig(), model.obstacles, size, tc.safety_radius, path), str)
+                corridors += not isinstance(cover_path(CorridorConfig(), obstacles, size, tc.safety_radius, path), str)
     if corridors == 0:
         raise RuntimeError("pipeline.warmup: no corridor on the warm-up tile")
 

@@ -18,12 +18,13 @@ from allocgen.pipeline.corridors import (
     CELL_POINTS,
     SEED_MARGIN,
     _bucket,
-    _greedy_planes,
     _local_points,
     local_box,
 )
+from test_corridor_kernels import _greedy_planes
 
 SIZE = np.array(TileConfig().size)
+NO_RADIUS = np.empty(0)  # no block centres among the points
 RS = TileConfig().safety_radius
 
 
@@ -53,14 +54,14 @@ def inflation_polytopes(n: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]
     rng = np.random.default_rng(seed)
     out = []
     points = maps.pillars(rng, 30)
-    grid = _bucket(points, *_EVERYWHERE, CELL_POINTS)
+    grid = _bucket(points, np.full(len(points), -1), *_EVERYWHERE, CELL_POINTS)
     cfg = CorridorConfig()
     while len(out) < n:
         a = rng.uniform(-4, 4, 3) * [1, 1, 0.3]
         b = a + rng.normal(size=3) * 0.8
         lo, hi = local_box(cfg, SIZE, a, b)
-        q, rank, dist, shift, seg, groups, by_box = _local_points(*grid, lo, hi, lo - RS, hi + RS, RS, a, b,
-                                                                          SEED_MARGIN)
+        q, rank, dist, shift, seg, groups, by_box, _, _ = _local_points(*grid, lo, hi, lo - RS, hi + RS, RS, a, b,
+                                                                          SEED_MARGIN, NO_RADIUS)
         if len(q) == 0 or dist.min() < RS + SEED_MARGIN:
             continue
         box = P.box_hpoly(lo, hi)

@@ -7,6 +7,8 @@ tie goes to the earlier input point in both). Their face hints must certify ever
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numba
 import numpy as np
 import pytest
@@ -17,14 +19,19 @@ from allocgen.pipeline.config import CorridorConfig, TileConfig
 from allocgen.pipeline.corridors import (
     _EVERYWHERE,
     CELL_POINTS,
+    EXPANDED,
     SEED_MARGIN,
+    ObstacleSet,
     _bucket,
-    _greedy_planes,
+    _bucketed,
+    _greedy_sweep,
     _local_points,
+    _path_points,
     local_box,
 )
 
 SIZE = np.array(TileConfig().size)
+NO_RADIUS = np.empty(0)  # no block centres among the points
 RS = TileConfig().safety_radius
 
 
@@ -179,6 +186,14 @@ def old_greedy_planes(
     return planes[:n_planes].copy(), by
 
 
+def _greedy_planes(q, rank, seg, groups, by_box, shift, dist, a, b, center, metric, use_metric, n_box, seed_margin):
+    """`_greedy_sweep` over plain points (no block centres): (planes, the keeping row per point)."""
+    no_blocks = (np.empty(0), np.zeros(1, dtype=np.int64), np.empty((0, 3)), np.empty(0, dtype=np.int64))
+    planes, by, *_ = _greedy_sweep(q, rank, seg, groups, by_box, shift, dist, a, b, center, metric, use_metric, n_box,
+                                   seed_margin, np.full(len(q), -1), no_blocks, np.empty((0, 4)), 0.0)
+    return planes, by
+
+
 def old_path(points, a, b, lo, hi, center, metric, use_metric, RS=RS):
     """What inflate did before: crop in input order, seed distances, shifts, the greedy sweep with the box."""
     c_lo, c_hi = lo - RS, hi + RS
@@ -193,9 +208,9 @@ def old_path(points, a, b, lo, hi, center, metric, use_metric, RS=RS):
 def compare(points, a, b, cell_points=CELL_POINTS, passes=2, RS=RS) -> int:
     """Both paths on one seed, both passes (the ellipsoid of pass 1 from pass 0's polytope); the planes made."""
     lo, hi = local_box(CorridorConfig(), SIZE, a, b)
-    grid = _bucket(points, *_EVERYWHERE, cell_points)
-    q, rank, dist, shift, seg, groups, by_box = _local_points(*grid, lo, hi, lo - RS, hi + RS, RS, a, b,
-                                                                      SEED_MARGIN)
+    grid = _bucket(points, np.full(len(points), -1), *_EVERYWHERE, cell_points)
+    q, rank, dist, shift, seg, groups, by_box, _, _ = _local_points(*grid, lo, hi, lo - RS, hi + RS, RS, a, b,
+                                                                      SEED_MARGIN, NO_RADIUS)
     order = np.argsort(rank, kind="stable")
     center, metric, made = 0.5 * (a + b), np.eye(3), 0
     for it in range(passes):
@@ -265,7 +280,7 @@ def test_bucket_crops_like_a_box_test() -> None:
     rng = np.random.default_rng(2)
     points = np.vstack([maps.pillars(rng, 20), [[np.nan, 0.0, 0.0], [0.0, np.inf, 0.0]]])
     lo, hi = np.array([-3.0, -2.0, -1.0]), np.array([2.5, 4.0, 1.5])
-    sorted_pts, rank, start, origin, dims, side = _bucket(points, lo, hi, CELL_POINTS)
+    sorted_pts, blk, rank, start, origin, dims, side = _bucket(points, np.full(len(points), -1), lo, hi, CELL_POINTS)
     inside = np.flatnonzero(np.all((points >= lo) & (points <= hi), axis=1))
     np.testing.assert_array_equal(np.sort(rank), inside)
     np.testing.assert_array_equal(sorted_pts, points[rank])
@@ -273,7 +288,7 @@ def test_bucket_crops_like_a_box_test() -> None:
     for c in range(len(start) - 1):  # input order within each cell
         assert np.all(np.diff(rank[start[c]:start[c + 1]]) > 0)
     # without a box (inflate called alone): every finite point, and a grid of finite cells
-    sorted_pts, rank, start, origin, dims, side = _bucket(points, *_EVERYWHERE, CELL_POINTS)
+    sorted_pts, blk, rank, start, origin, dims, side = _bucket(points, np.full(len(points), -1), *_EVERYWHERE, CELL_POINTS)
     np.testing.assert_array_equal(np.sort(rank), np.arange(len(points) - 2))
     assert np.isfinite(side) and np.all(np.isfinite(origin)) and start[-1] == len(points) - 2
 
@@ -288,7 +303,106 @@ def test_points_a_box_face_keeps_out() -> None:
     face = np.column_stack([np.full(50, 4.25), rng.uniform(-2, 2, 50), rng.uniform(-2, 2, 50)])
     points = np.vstack([maps.pillars(rng, 20), face])
     points = points[rng.permutation(len(points))]
-    grid = _bucket(points, *_EVERYWHERE, CELL_POINTS)
-    *_, by_box = _local_points(*grid, lo, hi, lo - 0.25, hi + 0.25, 0.25, a, b, SEED_MARGIN)
+    grid = _bucket(points, np.full(len(points), -1), *_EVERYWHERE, CELL_POINTS)
+    by_box = _local_points(*grid, lo, hi, lo - 0.25, hi + 0.25, 0.25, a, b, SEED_MARGIN, NO_RADIUS)[6]
     assert np.sum(by_box == 0) >= 50
     assert compare(points, a, b, RS=0.25) > 0
+
+
+def blocked_sweeps(points, a, b, block, passes=2):
+    """Both passes of one seed twice: over the plain points (`_greedy_planes`) and over `ObstacleSet.of(points,
+    block)` (block centres far from the seed, members near it; `_greedy_sweep`); the planes of each pass, and
+    what the blocked sweeps did: centres kept out whole, centres expanded, members that entered."""
+    lo, hi = local_box(CorridorConfig(), SIZE, a, b)
+    plain = _bucketed(points)
+    obstacles = ObstacleSet.of(points, block)
+    o = obstacles
+    reach = CorridorConfig().local_box + RS + SEED_MARGIN
+    pts, blk, rank = _path_points(o.exact, o.exact_rank, o.centres, o.radius, o.starts, o.members, o.member_rank,
+                                  np.stack([a, b]), RS + SEED_MARGIN, np.minimum(a, b) - reach, np.maximum(a, b) + reach)
+    grouped = _bucketed(pts, blk, rank, o.blocks())
+    box = P.box_hpoly(lo, hi)
+    runs = []
+    for grid in (plain, grouped):
+        c = RS + grid[8]
+        q, q_rank, dist, shift, seg, groups, by_box, _, q_blk = _local_points(*grid[:7], lo, hi, lo - c, hi + c, RS, a, b,
+                                                                               SEED_MARGIN, o.radius)
+        center, metric, out = 0.5 * (a + b), np.eye(3), []
+        for it in range(passes):
+            planes, by, xq, xshift, xby = _greedy_sweep(q, q_rank, seg, groups, by_box, shift, dist, a, b, center,
+                                                        metric, it > 0, 6, SEED_MARGIN, q_blk, o.blocks(), box, RS)
+            h = np.vstack([box, planes])
+            # every plain point and every entered member is kept out by its row; a centre kept out whole covers
+            # its members' balls of radius RS (their own shift: the block is far)
+            live = by != EXPANDED
+            assert np.all(np.einsum("ij,ij->i", h[by[live], :3], q[live]) - h[by[live], 3] >= shift[live] - 1e-9)
+            if len(xq):
+                assert np.all(np.einsum("ij,ij->i", h[xby, :3], xq) - h[xby, 3] >= xshift - 1e-9)
+            out.append((planes, int(np.sum((q_blk >= 0) & live)), int(np.sum(by == EXPANDED)), len(xq)))
+            ac = P.analytic_center(h, 0.5 * (a + b))
+            if ac is None:
+                break
+            center, metric = ac
+        runs.append(out)
+    return runs
+
+
+@pytest.mark.parametrize("kind", ["forest", "lattice"])
+def test_block_centres_give_the_planes_of_their_members(kind) -> None:
+    rng = np.random.default_rng(7)
+    if kind == "forest":
+        points = maps.forest(rng, 0.15)
+        cases = seeds(rng, points, 6)
+    else:  # lattice walls: members of one block tie exactly in distance with each other and with other blocks
+        g = np.arange(-30, 31) * 0.1
+        x, y = np.meshgrid(g, g, indexing="ij")
+        wall = np.stack([x.ravel(), y.ravel(), np.full(x.size, 0.6)], axis=1)
+        points = np.vstack([wall, wall * [1, 1, -1], wall[:, [0, 2, 1]] * [1, 2, 1]])
+        points = points[rng.permutation(len(points))]
+        cases = [(np.array([-0.5, 0.0, 0.0]), np.array([0.5, 0.0, 0.0])), (np.array([0.0, -0.3, 0.1]), np.array([0.2, 0.4, -0.1]))]
+    kept_whole = expanded = entered = 0
+    for block in (0.2, 0.4, 1.0):
+        for a, b in cases:
+            plain, grouped = blocked_sweeps(points, a, b, block)
+            assert len(plain) == len(grouped)
+            for (p_planes, *_), (g_planes, k, e, n) in zip(plain, grouped):
+                assert p_planes.shape == g_planes.shape and p_planes.tobytes() == g_planes.tobytes()
+                kept_whole, expanded, entered = kept_whole + k, expanded + e, entered + n
+    # the blocked path did both things it can do with a centre
+    assert kept_whole > 100 and expanded > 10 and entered > expanded
+
+
+def test_blocks_corridors_equal_the_points_corridors_on_scanned_and_random_tiles() -> None:
+    """cover_path with the pipeline's ObstacleSet (made once per tile) against the plain points, path for path."""
+    from allocgen.pipeline.collision import CollisionModel
+    from allocgen.pipeline.config import PathConfig, QueryConfig
+    from allocgen.pipeline.corridors import cover_path
+    from allocgen.pipeline.paths import plan_path
+    from allocgen.pipeline.queries import sample_queries
+    from allocgen.pipeline.rng import stream
+
+    tc = TileConfig()
+    rng = np.random.default_rng(3)
+    # a scanned-looking tile: a forest whose far half (x > 2) and everything above 1.5 m are unknown space
+    shape = np.ceil(np.asarray(tc.size) / tc.grid_resolution - 1e-9).astype(int)
+    centres = (np.indices(shape).reshape(3, -1).T + 0.5) * tc.grid_resolution - np.asarray(tc.size) / 2
+    unknown = ((centres[:, 0] > 2.0) | (centres[:, 2] > 1.5)).reshape(shape)
+    same = compared = 0
+    for points, unk in ((maps.forest(rng, 0.1), unknown), (maps.pillars(rng, 30), None)):
+        model = CollisionModel.build(points, tc.size, tc.grid_resolution, tc.safety_radius, unknown=unk)
+        obstacles = ObstacleSet.of(model.obstacles)
+        assert len(obstacles.centres) > 0
+        queries, _ = sample_queries(replace(QueryConfig(), per_tile=6), model, 3, 4.0, 6.0, stream(1, "q"), 0)
+        for q in queries:
+            path = plan_path(PathConfig(), model, q, stream(1, "p", q.index))
+            if isinstance(path, str):
+                continue
+            x = cover_path(CorridorConfig(), model.obstacles, SIZE, RS, path)
+            y = cover_path(CorridorConfig(), obstacles, SIZE, RS, path)
+            compared += 1
+            if isinstance(x, str):
+                same += x == y
+            else:
+                same += not isinstance(y, str) and len(x.hpolys) == len(y.hpolys) and all(
+                    u.tobytes() == v.tobytes() for u, v in zip(x.hpolys, y.hpolys))
+    assert compared >= 6 and same == compared

@@ -22,7 +22,7 @@ from scipy import sparse
 
 import make_fixtures as fx
 from allocgen.pipeline.config import CorridorConfig, PathConfig, QueryConfig, SourceConfig, TileConfig
-from allocgen.pipeline.corridors import CERT_TOL, cover_path, guaranteed_clearance
+from allocgen.pipeline.corridors import CERT_TOL, ObstacleSet, cover_path, guaranteed_clearance
 from allocgen.pipeline.paths import plan_path
 from allocgen.pipeline.queries import sample_queries
 from allocgen.pipeline.rng import stream
@@ -54,7 +54,8 @@ def forest(tmp_path_factory) -> list[dict]:
         queries, _ = sample_queries(replace(QueryConfig(), per_tile=6), model, 3, 4.0, 6.0, stream(3, i, "q"), 0)
         paths = [p for p in (plan_path(PathConfig(), model, q, stream(3, i, q.index, "p")) for q in queries)
                  if not isinstance(p, str)]
-        corridors = [cover_path(CFG, model.obstacles, SIZE, TC.safety_radius, p) for p in paths]
+        obstacles = ObstacleSet.of(model.obstacles)  # as the pipeline inflates them
+        corridors = [cover_path(CFG, obstacles, SIZE, TC.safety_radius, p) for p in paths]
         bare = [cover_path(CFG, tile.points, SIZE, TC.safety_radius, p) for p in paths]
         out.append({"points": np.asarray(tile.points, np.float64), "unknown": unknown,
                     "corridors": [c for c in corridors if not isinstance(c, str)],
