@@ -30,6 +30,12 @@ GCOPTER's convex cover (Wang et al. 2022) with FIRI-style inflation (Wang et al.
    Chebyshev radius below `cfg.min_overlap`, then drop polytopes that later ones make redundant
    (GCOPTER's shortCut).
 
+Step 2 reads the points through an `ObstacleSet` (made once per tile): points grouped in 0.4 m cubes, a
+cube the path keeps far entering each inflation as one ball that covers its members' balls, and the greedy
+sweep letting the members in only when that ball would be the nearest point. The planes are the ones the
+points give one by one, bit for bit; a scanned tile's ~80k points (most of them unknown-space boundary
+centres) cost ~6k balls until a plane's neighbourhood needs the members.
+
 Every guarantee is checked before returning; a failed check is a reject reason, never a wrong
 corridor: seed segments inside with SEED_MARGIN, every cropped obstacle point certified by a
 face of the unpruned set (n.q - b >= s(q) - 1e-6) and the pruned set equal to it (its vertices,

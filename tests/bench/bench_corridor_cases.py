@@ -80,10 +80,17 @@ def run(args: argparse.Namespace) -> int:
         data = pickle.load(f)
     cfg = CorridorConfig(**data["corridor"])
     size, r = np.asarray(data["size"]), data["safety_radius"]
+    # as the pipeline runs the stage: a tree with ObstacleSet makes one per tile (its cases share the tile's array)
+    prepare = getattr(corridors, "ObstacleSet", None)
     for obstacles, path in data["cases"][:3]:  # numba cache load
-        cover_path(cfg, obstacles, size, r, path)
+        cover_path(cfg, prepare.of(obstacles) if prepare else obstacles, size, r, path)
     t0 = time.process_time()
-    out = [cover_path(cfg, obstacles, size, r, path) for obstacles, path in data["cases"]]
+    sets: dict[int, object] = {}
+    out = []
+    for obstacles, path in data["cases"]:
+        if prepare and id(obstacles) not in sets:
+            sets[id(obstacles)] = prepare.of(obstacles)
+        out.append(cover_path(cfg, sets.get(id(obstacles), obstacles), size, r, path))
     cpu = time.process_time() - t0
     with open(args.out, "wb") as f:
         pickle.dump({"cpu": cpu, "out": [c if isinstance(c, str) else [np.asarray(h) for h in c.hpolys] for c in out]}, f)
