@@ -388,9 +388,10 @@ def _greedy_sweep(
             ks[j] = dist[j]
         if blk[j] >= 0:
             n_members += starts[blk[j] + 1] - starts[blk[j]]
-            if use_metric:  # |m - c|_M >= |C - c|_M - e sqrt(lambda_max(M)), and lambda_max <= trace
-                root = np.sqrt(max(ks[j], 0.0)) * (1.0 - 1e-12) - radius[blk[j]] * np.sqrt(trace) * (1.0 + 1e-12) - 1e-9
-                ks[j] = max(root, 0.0) ** 2 * (1.0 - 1e-12)
+            if use_metric:  # |m - c|_M >= |C - c|_M - e sqrt(lambda_max(M)), and lambda_max <= trace; the margins
+                # exceed the rounding of a member's key v.Mv, relative ~1e-16 times M's condition number
+                root = np.sqrt(max(ks[j], 0.0)) * (1.0 - 1e-9) - radius[blk[j]] * np.sqrt(trace) * (1.0 + 1e-9) - 1e-9
+                ks[j] = max(root, 0.0) ** 2 * (1.0 - 1e-9)
     # the members of expanded centres: x[:n_x] (shift, key, rank, keeping row), xlive[:x_alive] the active ones
     xq = np.empty((n_members, 3))
     xdist = np.empty(n_members)
