@@ -368,7 +368,8 @@ def _greedy_sweep(
     A block centre (blk >= 0; `blocks` = the `ObstacleSet`'s radius, starts, members and their ranks) makes
     no plane: when it is the nearest (its key is below every member's, its rank -1 below every point's) its
     members enter, each with its distance, shift and key computed as for a plain point, minus those a box
-    face or an earlier plane keeps out. So every plane is the one the members themselves would have made.
+    face or an earlier plane keeps out, as a group of their own that later planes decide like a cell's group.
+    So every plane is the one the members themselves would have made.
     Returns (planes, the keeping row per point, EXPANDED for an expanded centre, and the entered members'
     points, shifts and keeping rows, for the certificate).
     """
@@ -377,7 +378,10 @@ def _greedy_sweep(
     n_active = seg[-1]  # q[:n_active]: the active points, in group order
     n_seg = seg.shape[0] - 1
     by = by_box.copy()
-    trace = metric[0, 0] + metric[1, 1] + metric[2, 2]
+    # sqrt of an upper bound of M's largest eigenvalue: its Frobenius norm or its largest absolute row sum
+    frobenius = np.sqrt(np.sum(metric * metric))
+    rows = max(np.abs(metric[0]).sum(), np.abs(metric[1]).sum(), np.abs(metric[2]).sum())
+    lam = np.sqrt(min(frobenius, rows))
     ks = np.empty(n_active)
     n_members = 0
     for j in range(n_active):
@@ -388,11 +392,16 @@ def _greedy_sweep(
             ks[j] = dist[j]
         if blk[j] >= 0:
             n_members += starts[blk[j] + 1] - starts[blk[j]]
-            if use_metric:  # |m - c|_M >= |C - c|_M - e sqrt(lambda_max(M)), and lambda_max <= trace; the margins
-                # exceed the rounding of a member's key v.Mv, relative ~1e-16 times M's condition number
-                root = np.sqrt(max(ks[j], 0.0)) * (1.0 - 1e-9) - radius[blk[j]] * np.sqrt(trace) * (1.0 + 1e-9) - 1e-9
+            if use_metric:  # |m - c|_M >= |C - c|_M - e sqrt(lambda_max(M)); the margins exceed the rounding of a
+                # member's key v.Mv (relative ~1e-16 times M's condition number) and of the bound
+                root = np.sqrt(max(ks[j], 0.0)) * (1.0 - 1e-9) - radius[blk[j]] * lam * (1.0 + 1e-9) - 1e-9
                 ks[j] = max(root, 0.0) ** 2 * (1.0 - 1e-9)
-    # the members of expanded centres: x[:n_x] (shift, key, rank, keeping row), xlive[:x_alive] the active ones
+    # the members of expanded centres, x[:n_x] (point, distance, shift, key, rank, keeping row), in groups of one
+    # centre each, like the cells' groups: group h holds x[xg[h]:xg[h + 1]], its active ones at
+    # xlive[xg[h]:xg[h] + x_alive[h]], with their bounds, range of shifts and nearest point
+    n_centres = 0
+    for j in range(n_active):
+        n_centres += blk[j] >= 0
     xq = np.empty((n_members, 3))
     xdist = np.empty(n_members)
     xshift = np.empty(n_members)
@@ -400,9 +409,15 @@ def _greedy_sweep(
     xrank = np.empty(n_members, dtype=np.int64)
     xby = np.full(n_members, -1, dtype=np.int64)
     xlive = np.empty(n_members, dtype=np.int64)
+    xg = np.zeros(n_centres + 1, dtype=np.int64)
+    x_alive = np.zeros(n_centres, dtype=np.int64)
+    x_near = np.full(n_centres, -1, dtype=np.int64)
+    x_lo = np.empty((n_centres, 3))
+    x_hi = np.empty((n_centres, 3))
+    x_smin = np.empty(n_centres)
+    x_smax = np.empty(n_centres)
     n_x = 0
-    x_alive = 0
-    x_near = -1
+    n_xg = 0
     ab0, ab1, ab2 = b[0] - a[0], b[1] - a[1], b[2] - a[2]
     l2 = ab0 * ab0 + ab1 * ab1 + ab2 * ab2
     # live[seg[g] : seg[g] + alive[g]]: the positions of group g's active points, increasing (compacted in place)
@@ -430,8 +445,14 @@ def _greedy_sweep(
                     jb = near[gb]
                     if ks[j] < ks[jb] or (ks[j] == ks[jb] and rank[j] < rank[jb]):
                         gb = g
-        from_x = x_near >= 0 and (gb < 0 or xkey[x_near] < ks[near[gb]]
-                                   or (xkey[x_near] == ks[near[gb]] and xrank[x_near] < rank[near[gb]]))
+        hb = -1  # the same among the entered members' groups
+        for h in range(n_xg):
+            if x_alive[h] > 0:
+                k = x_near[h]
+                if hb < 0 or xkey[k] < xkey[x_near[hb]] or (xkey[k] == xkey[x_near[hb]] and xrank[k] < xrank[x_near[hb]]):
+                    hb = h
+        from_x = hb >= 0 and (gb < 0 or xkey[x_near[hb]] < ks[near[gb]]
+                              or (xkey[x_near[hb]] == ks[near[gb]] and xrank[x_near[hb]] < rank[near[gb]]))
         if gb < 0 and not from_x:
             break
         if not from_x and blk[near[gb]] >= 0:  # the nearest is a block centre: its members enter instead
@@ -448,6 +469,12 @@ def _greedy_sweep(
                     kept += 1
             alive[gb] = kept - seg[gb]
             near[gb] = nb
+            h = n_xg
+            n_xg += 1
+            xg[h] = n_x
+            n_in = 0
+            lx = ly = lz = ls = np.inf
+            hx = hy = hz = hs = -np.inf
             for i in range(starts[blk[c]], starts[blk[c] + 1]):
                 x, y, z = members[i, 0], members[i, 1], members[i, 2]
                 s0, s1, s2 = _seed_point(a, ab0, ab1, ab2, l2, x, y, z)
@@ -458,8 +485,8 @@ def _greedy_sweep(
                 xq[k, 0], xq[k, 1], xq[k, 2] = x, y, z
                 xdist[k], xshift[k], xrank[k] = d, sh, member_rank[i]
                 for f in range(n_box + n_planes):  # box faces first, in their order, then the planes made so far
-                    h = box[f] if f < n_box else planes[f - n_box]
-                    if h[0] * x + h[1] * y + h[2] * z - h[3] >= sh:
+                    hf = box[f] if f < n_box else planes[f - n_box]
+                    if hf[0] * x + hf[1] * y + hf[2] * z - hf[3] >= sh:
                         xby[k] = f
                         break
                 if xby[k] >= 0:
@@ -469,16 +496,27 @@ def _greedy_sweep(
                     xkey[k] = v0 * w0 + v1 * w1 + v2 * w2
                 else:
                     xkey[k] = d
-                xlive[x_alive] = k
-                x_alive += 1
-                if x_near < 0 or xkey[k] < xkey[x_near] or (xkey[k] == xkey[x_near] and xrank[k] < xrank[x_near]):
-                    x_near = k
+                xlive[xg[h] + n_in] = k
+                n_in += 1
+                lx, hx = min(lx, x), max(hx, x)
+                ly, hy = min(ly, y), max(hy, y)
+                lz, hz = min(lz, z), max(hz, z)
+                ls, hs = min(ls, sh), max(hs, sh)
+                nb = x_near[h]
+                if nb < 0 or xkey[k] < xkey[nb] or (xkey[k] == xkey[nb] and xrank[k] < xrank[nb]):
+                    x_near[h] = k
+            xg[h + 1] = n_x
+            x_alive[h] = n_in
+            x_lo[h, 0], x_lo[h, 1], x_lo[h, 2] = lx, ly, lz
+            x_hi[h, 0], x_hi[h, 1], x_hi[h, 2] = hx, hy, hz
+            x_smin[h], x_smax[h] = ls, hs
             continue
         if from_x:
             best = -1
-            _plane_normal(xq, x_near, xshift, xdist, a, b, center, metric, use_metric, seed_margin, normal)
+            xb = x_near[hb]
+            _plane_normal(xq, xb, xshift, xdist, a, b, center, metric, use_metric, seed_margin, normal)
             p0, p1, p2 = normal[0], normal[1], normal[2]
-            off = p0 * xq[x_near, 0] + p1 * xq[x_near, 1] + p2 * xq[x_near, 2] - xshift[x_near]
+            off = p0 * xq[xb, 0] + p1 * xq[xb, 1] + p2 * xq[xb, 2] - xshift[xb]
         else:
             best = near[gb]
             _plane_normal(q, best, shift, dist, a, b, center, metric, use_metric, seed_margin, normal)
@@ -490,23 +528,44 @@ def _greedy_sweep(
         planes[n_planes, 3] = off
         row = n_box + n_planes
         if from_x:
-            xby[x_near] = row
+            xby[x_near[hb]] = row
         else:
             by[best] = row
         n_planes += 1
-        kept = 0
-        nb = -1
-        for j in range(x_alive):  # the entered members this plane keeps out (the generator among them)
-            k = xlive[j]
-            if xby[k] < 0 and p0 * xq[k, 0] + p1 * xq[k, 1] + p2 * xq[k, 2] - off < xshift[k]:
-                xlive[kept] = k
-                if nb < 0 or xkey[k] < xkey[nb] or (xkey[k] == xkey[nb] and xrank[k] < xrank[nb]):
-                    nb = k
-                kept += 1
-            elif xby[k] < 0:
-                xby[k] = row
-        x_alive = kept
-        x_near = nb
+        for h in range(n_xg):  # the entered members this plane keeps out, decided per group where it can be
+            if x_alive[h] == 0:
+                continue
+            x0 = xg[h]
+            if h != hb or not from_x:
+                lo_v = -off
+                hi_v = -off
+                for k, pk in ((0, p0), (1, p1), (2, p2)):
+                    if pk >= 0.0:
+                        lo_v += pk * x_lo[h, k]
+                        hi_v += pk * x_hi[h, k]
+                    else:
+                        lo_v += pk * x_hi[h, k]
+                        hi_v += pk * x_lo[h, k]
+                if lo_v - x_smax[h] > margin:
+                    for j in range(x0, x0 + x_alive[h]):
+                        xby[xlive[j]] = row
+                    x_alive[h] = 0
+                    continue
+                if hi_v - x_smin[h] < -margin:
+                    continue
+            kept = x0
+            nb = -1
+            for j in range(x0, x0 + x_alive[h]):
+                k = xlive[j]
+                if xby[k] < 0 and p0 * xq[k, 0] + p1 * xq[k, 1] + p2 * xq[k, 2] - off < xshift[k]:
+                    xlive[kept] = k
+                    if nb < 0 or xkey[k] < xkey[nb] or (xkey[k] == xkey[nb] and xrank[k] < xrank[nb]):
+                        nb = k
+                    kept += 1
+                elif xby[k] < 0:
+                    xby[k] = row
+            x_alive[h] = kept - x0
+            x_near[h] = nb
         for g in range(n_seg):
             if alive[g] == 0:
                 continue
@@ -749,6 +808,7 @@ def inflate(
     return Polytope(h=h, vertices=verts, center=center)
 
 
+FAR_MARGIN = 1e-7  # [m] how much farther than its radius a block centre must be from the path (`_path_points`)
 BLOCK = 0.4  # edge of the cubes `ObstacleSet` groups points in [m]: 4 grid cells (the forest's corridors 2.6x faster
 # than plain points, random maps' 1.45x, bench_corridor_cases; 0.3 and 0.6 are slower on one or the other)
 
@@ -759,7 +819,7 @@ class ObstacleSet:
     centre C (of its members' bounds) and a radius e >= |m - C| for every member m; a block of one point, and
     every point with `block` 0, stays a plain point.
 
-    Where the path keeps a block far, dist(C, path) >= safety_radius + e + SEED_MARGIN, every member's shift is
+    Where the path keeps a block far, dist(C, path) >= safety_radius + e + SEED_MARGIN (+ FAR_MARGIN), every member's shift is
     safety_radius in every inflation, and the block enters the inflation as C alone (`_local_points`): C's
     ball of radius r + e covers its members' balls, so a plane keeping it out keeps them all out, and the sweep
     lets C's members in, one by one, before any of them could be nearest (`_greedy_sweep`). The corridor is
@@ -780,13 +840,19 @@ class ObstacleSet:
         points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
         if not block > 0.0 or len(points) == 0:
             return cls(points, np.arange(len(points)), np.empty((0, 3)), *_NO_BLOCKS)
-        rank = np.flatnonzero(np.all(np.isfinite(points), axis=1))  # a non-finite point is cropped away anyway
+        # a non-finite point is cropped away anyway; one beyond the int64 cube keys stays plain (and far away)
+        ok = np.all(np.abs(points) < block * 2.0**60, axis=1)
+        rank = np.flatnonzero(ok)
         rest = points[rank]
         if len(rest) == 0:
-            return cls(rest, rank, np.empty((0, 3)), *_NO_BLOCKS)
+            return cls(points[~ok], np.flatnonzero(~ok), np.empty((0, 3)), *_NO_BLOCKS)
         key = np.floor(rest / block).astype(np.int64)
         order = np.lexsort(key.T[::-1])
-        return cls(*_grouped(rest[order], key[order], rank[order]))
+        exact, exact_rank, *blocks = _grouped(rest[order], key[order], rank[order])
+        far = np.flatnonzero(~ok & np.all(np.isfinite(points), axis=1))
+        if len(far):
+            exact, exact_rank = np.concatenate([exact, points[far]]), np.concatenate([exact_rank, far])
+        return cls(exact, exact_rank, *blocks)
 
     def blocks(self) -> tuple:
         """(radius, starts, members, member ranks): what the kernels read of the blocks."""
@@ -850,8 +916,10 @@ def _path_points(
     members: np.ndarray, member_rank: np.ndarray, path: np.ndarray, far: float, lo: np.ndarray, hi: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(points, blocks, ranks) for one path's inflations: the plain points in the box [lo, hi]; per block in the
-    box grown by its radius, its centre (block id) when the path keeps it farther than `far` + radius, else its
-    members in the box (block -1)."""
+    box grown by its radius, its centre (block id) when the path keeps it farther than `far` + radius +
+    FAR_MARGIN, else its members in the box (block -1). FAR_MARGIN exceeds the 1e-9 `_local_points` takes off a
+    centre's distance (and any rounding of a seed's distance against the path's), so a centre's shift is r + e
+    exactly and it never counts toward "path_clearance"."""
     n_blk = centres.shape[0]
     use = np.zeros(n_blk, dtype=np.int64)  # 0 out of the box, 1 its centre, 2 its members
     n = 0
@@ -862,7 +930,7 @@ def _path_points(
         c0, c1, c2 = centres[j, 0], centres[j, 1], centres[j, 2]
         if not (lo[0] - e <= c0 <= hi[0] + e and lo[1] - e <= c1 <= hi[1] + e and lo[2] - e <= c2 <= hi[2] + e):
             continue
-        limit = (far + e) * (far + e)
+        limit = (far + e + FAR_MARGIN) ** 2
         d2 = np.inf
         for k in range(max(path.shape[0] - 1, 1)):
             a = path[k]
@@ -872,7 +940,7 @@ def _path_points(
             d2 = min(d2, (c0 - s0) ** 2 + (c1 - s1) ** 2 + (c2 - s2) ** 2)
             if d2 < limit:
                 break
-        if d2 >= limit and starts[j + 1] - starts[j] > 1:
+        if d2 >= limit:
             use[j] = 1
             n += 1
         else:

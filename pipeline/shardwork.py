@@ -97,7 +97,7 @@ def guarded(stage_call, *args):
 
 def corridor_candidates(wf: Workflow, spec: ShardSpec, cloud, until: str = "corridors", watch: Watcher = None) -> ShardResult:
     """Stages tiles .. corridors (or fewer, with `until`) for one shard."""
-    # the stage modules load on first use (pipeline.stages)
+    # the stage modules load on first use (pipeline.stages), these two with them
     from allocgen.pipeline.corridors import ObstacleSet
     from allocgen.pipeline.tiles import tile_collision_model
 

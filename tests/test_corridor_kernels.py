@@ -406,3 +406,54 @@ def test_blocks_corridors_equal_the_points_corridors_on_scanned_and_random_tiles
                 same += not isinstance(y, str) and len(x.hpolys) == len(y.hpolys) and all(
                     u.tobytes() == v.tobytes() for u, v in zip(x.hpolys, y.hpolys))
     assert compared >= 6 and same == compared
+
+
+def test_a_block_centre_just_beyond_the_far_limit_changes_nothing() -> None:
+    """A two-point block whose centre sits within a hair of the far limit (where its distance bound loses 1e-9), and a
+    plain point whose plane almost keeps a member out (by less than 1e-9): with a centre whose shift fell short of
+    r + e, that plane kept the centre out whole and the member made no plane of its own (found by a review; the
+    corridor had 6 faces, the points' 7), and with clearance_slack 0 the bound made the path a "path_clearance"
+    reject."""
+    from allocgen.pipeline.corridors import FAR_MARGIN, cover_path
+
+    s = np.array([0.1, 0.2, 0.2])
+    half = 0.02  # members at C -+ half * n
+    e = half * (1 + 1e-12) + 1e-12
+    checked = 0
+    for beta in (-2e-10, 1e-11, 2e-10, 4e-10):
+        for gamma in (3e-10, 5e-10, 9e-10):
+            c_dist = RS + SEED_MARGIN + e + FAR_MARGIN + beta
+            theta = np.sqrt(2 * gamma / c_dist)  # the member's margin to the plain point's plane ~ gamma
+            n = np.array([np.cos(theta), np.sin(theta), 0.0])
+            centre = s + c_dist * np.array([1.0, 0.0, 0.0])
+            points = np.array([s + 0.25 * n, centre - half * n, centre + half * n])
+            for cfg in (CorridorConfig(), replace(CorridorConfig(), iterations=1),
+                        replace(CorridorConfig(), clearance_slack=0.0)):
+                plain = cover_path(cfg, points, SIZE, RS, s[None])
+                grouped = cover_path(cfg, ObstacleSet.of(points), SIZE, RS, s[None])
+                if isinstance(plain, str):
+                    assert plain == grouped
+                else:
+                    assert not isinstance(grouped, str), grouped
+                    assert [h.tobytes() for h in plain.hpolys] == [h.tobytes() for h in grouped.hpolys], (beta, gamma)
+                checked += 1
+    assert checked == 36
+
+
+def test_obstacle_set_of_non_finite_and_huge_points() -> None:
+    """NaN and inf points are dropped, points beyond the cubes' int64 keys stay plain (no cast warning), and the
+    corridor is the plain points' one."""
+    import warnings
+
+    from allocgen.pipeline.corridors import cover_path
+
+    rng = np.random.default_rng(2)
+    points = np.vstack([maps.pillars(rng, 20), [[np.nan, 0, 0], [np.inf, 1, 1], [1e19, 0, 0], [-4e18, 2, 2]]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        o = ObstacleSet.of(points)
+    assert len(o.exact) + len(o.members) == len(points) - 2 and {len(points) - 2, len(points) - 1} <= set(o.exact_rank)
+    path = np.array([[-4.0, -4.0, 0.0], [4.0, 4.0, 0.0]])
+    plain, grouped = cover_path(CorridorConfig(), points, SIZE, RS, path), cover_path(CorridorConfig(), o, SIZE, RS, path)
+    assert isinstance(plain, str) and plain == grouped or [h.tobytes() for h in plain.hpolys] == [
+        h.tobytes() for h in grouped.hpolys]
