@@ -31,10 +31,10 @@ GCOPTER's convex cover (Wang et al. 2022) with FIRI-style inflation (Wang et al.
    (GCOPTER's shortCut).
 
 Step 2 reads the points through an `ObstacleSet` (made once per tile): points grouped in 0.4 m cubes, a
-cube the path keeps far entering each inflation as one ball that covers its members' balls, and the greedy
-sweep letting the members in only when that ball would be the nearest point. The planes are the ones the
-points give one by one, bit for bit; a scanned tile's ~80k points (most of them unknown-space boundary
-centres) cost ~6k balls until a plane's neighbourhood needs the members.
+cube the path keeps far entering each inflation as the box of its members (kept out when its every point
+is), and the greedy sweep letting the members in only when a bound of their distance makes the box the
+nearest point. The planes are the ones the points give one by one, bit for bit; a scanned tile's ~80k points
+(most of them unknown-space boundary centres) cost ~6k boxes until a plane's neighbourhood needs the members.
 
 Every guarantee is checked before returning; a failed check is a reject reason, never a wrong
 corridor: seed segments inside with SEED_MARGIN, every cropped obstacle point certified by a
@@ -171,15 +171,17 @@ def _cell_range(lo: float, hi: float, origin: float, side: float, dim: int) -> t
 def _local_points(
     pts: np.ndarray, blk: np.ndarray, rank: np.ndarray, start: np.ndarray, origin: np.ndarray, dims: np.ndarray,
     side: float, lo: np.ndarray, hi: np.ndarray, c_lo: np.ndarray, c_hi: np.ndarray, r: float,
-    a: np.ndarray, b: np.ndarray, seed_margin: float, radius: np.ndarray,
+    a: np.ndarray, b: np.ndarray, seed_margin: float, extent: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, tuple, np.ndarray, float, np.ndarray]:
     """One pass over the grid cells (`_bucket`) the crop box [c_lo, c_hi] overlaps, for an inflation: the
     points q in the crop box with their input indices (`rank`: the order every tie is broken by), their
     distance to the seed [a, b] and shifts s = min(r, dist - seed_margin), the smallest of those distances (inf
-    when none), and their blocks. A block's centre C (blk >= 0, radius e = radius[blk]: `ObstacleSet`) stands
-    for its members until the sweep expands it: its shift is r + e (a face keeping C's ball of radius r + e out
-    keeps every member's ball of radius r out) and its "distance" d(C, seed) - e, below every member's, so
-    the sweep reaches it before any of them; it counts d - e toward the smallest distance. The points no face
+    when none), and their blocks. A block's centre C (blk >= 0: `ObstacleSet`) stands for the box C +- extent[blk]
+    holding its members until the sweep expands it: its shift is r, every member's own (the block is far), its
+    tests take the box's extreme point (a face keeping the box's points' balls of radius r out keeps every
+    member's out), and its "distance" is a bound below every member's, so the sweep reaches it before any of
+    them: with c the seed point closest to C and u = (C - c) / |C - c|, the seed lies behind the plane through c
+    normal to u, so dist(m, seed) >= u.(m - c) >= |C - c| - sum_k |u_k| extent_k. The points no face
     of the box [lo, hi] keeps out (n.q - b >= s) come first, in groups of one cell each (`seg`: where each group
     starts), with what both greedy passes share (`groups`: each group's bounding box and range of
     shifts, and the margin of a whole-group decision, far above the rounding of n.q - o for unit n and
@@ -229,34 +231,33 @@ def _local_points(
                         continue
                     s0, s1, s2 = _seed_point(a, ab0, ab1, ab2, l2, x, y, z)
                     d = np.sqrt(((x - s0) ** 2 + (y - s1) ** 2) + (z - s2) ** 2)
+                    ex = ey = ez = 0.0
                     if blk[i] >= 0:
-                        e = radius[blk[i]]
-                        d = d - e - 1e-9  # a lower bound of every member's distance, rounding included
-                        s = min(r, d - seed_margin) + e
-                    else:
-                        s = min(r, d - seed_margin)
+                        ex, ey, ez = extent[blk[i], 0], extent[blk[i], 1], extent[blk[i], 2]
+                        d = d - (abs(x - s0) * ex + abs(y - s1) * ey + abs(z - s2) * ez) / d - 1e-9 if d > 0.0 else -np.inf
+                    s = min(r, d - seed_margin)
                     near = min(near, d)
                     f = -1
-                    if x - hi[0] >= s:
+                    if (x - ex) - hi[0] >= s:  # x - 0.0 is x: a plain point's tests are what they were
                         f = 0
-                    elif lo[0] - x >= s:
+                    elif lo[0] - (x + ex) >= s:
                         f = 1
-                    elif y - hi[1] >= s:
+                    elif (y - ey) - hi[1] >= s:
                         f = 2
-                    elif lo[1] - y >= s:
+                    elif lo[1] - (y + ey) >= s:
                         f = 3
-                    elif z - hi[2] >= s:
+                    elif (z - ez) - hi[2] >= s:
                         f = 4
-                    elif lo[2] - z >= s:
+                    elif lo[2] - (z + ez) >= s:
                         f = 5
                     if f < 0:
                         j = n_act
                         n_act += 1
-                        lx, hx = min(lx, x), max(hx, x)
-                        ly, hy = min(ly, y), max(hy, y)
-                        lz, hz = min(lz, z), max(hz, z)
+                        lx, hx = min(lx, x - ex), max(hx, x + ex)
+                        ly, hy = min(ly, y - ey), max(hy, y + ey)
+                        lz, hz = min(lz, z - ez), max(hz, z + ez)
                         ls, hs = min(ls, s), max(hs, s)
-                        scale = max(scale, abs(x) + abs(y) + abs(z) + abs(s))
+                        scale = max(scale, abs(x) + abs(y) + abs(z) + ex + ey + ez + abs(s))
                     else:
                         n_out += 1
                         j = n_in - n_out
@@ -374,14 +375,10 @@ def _greedy_sweep(
     points, shifts and keeping rows, for the certificate).
     """
     bmin, bmax, smin, smax, margin = groups
-    radius, starts, members, member_rank = blocks
+    radius, extent, starts, members, member_rank = blocks
     n_active = seg[-1]  # q[:n_active]: the active points, in group order
     n_seg = seg.shape[0] - 1
     by = by_box.copy()
-    # sqrt of an upper bound of M's largest eigenvalue: its Frobenius norm or its largest absolute row sum
-    frobenius = np.sqrt(np.sum(metric * metric))
-    rows = max(np.abs(metric[0]).sum(), np.abs(metric[1]).sum(), np.abs(metric[2]).sum())
-    lam = np.sqrt(min(frobenius, rows))
     ks = np.empty(n_active)
     n_members = 0
     for j in range(n_active):
@@ -392,9 +389,15 @@ def _greedy_sweep(
             ks[j] = dist[j]
         if blk[j] >= 0:
             n_members += starts[blk[j] + 1] - starts[blk[j]]
-            if use_metric:  # |m - c|_M >= |C - c|_M - e sqrt(lambda_max(M)); the margins exceed the rounding of a
-                # member's key v.Mv (relative ~1e-16 times M's condition number) and of the bound
-                root = np.sqrt(max(ks[j], 0.0)) * (1.0 - 1e-9) - radius[blk[j]] * lam * (1.0 + 1e-9) - 1e-9
+            if use_metric:  # |v + delta|_M >= (M v).(v + delta) / |v|_M >= |v|_M - sum_k |(M v)_k| extent_k / |v|_M
+                # for v = C - center, |delta_k| <= extent_k (Cauchy-Schwarz in M); the margins exceed the rounding
+                # of a member's key v.Mv
+                norm = np.sqrt(max(ks[j], 0.0))
+                root = -np.inf
+                if norm > 0.0:
+                    _, _, _, u0, u1, u2 = _metric_image(q, j, center, metric)
+                    sup = abs(u0) * extent[blk[j], 0] + abs(u1) * extent[blk[j], 1] + abs(u2) * extent[blk[j], 2]
+                    root = norm * (1.0 - 1e-9) - sup / norm * (1.0 + 1e-9) - 1e-9
                 ks[j] = max(root, 0.0) ** 2 * (1.0 - 1e-9)
     # the members of expanded centres, x[:n_x] (point, distance, shift, key, rank, keeping row), in groups of one
     # centre each, like the cells' groups: group h holds x[xg[h]:xg[h + 1]], its active ones at
@@ -532,6 +535,7 @@ def _greedy_sweep(
         else:
             by[best] = row
         n_planes += 1
+        a0, a1, a2 = abs(p0), abs(p1), abs(p2)
         for h in range(n_xg):  # the entered members this plane keeps out, decided per group where it can be
             if x_alive[h] == 0:
                 continue
@@ -593,7 +597,10 @@ def _greedy_sweep(
                 p = live[j]
                 if p == best:
                     continue
-                if p0 * q[p, 0] + p1 * q[p, 1] + p2 * q[p, 2] - off < shift[p]:
+                val = p0 * q[p, 0] + p1 * q[p, 1] + p2 * q[p, 2] - off
+                if blk[p] >= 0:  # a centre: the least of n.x - o over its box
+                    val -= a0 * extent[blk[p], 0] + a1 * extent[blk[p], 1] + a2 * extent[blk[p], 2]
+                if val < shift[p]:
                     live[kept] = p
                     if nb < 0 or ks[p] < ks[nb] or (ks[p] == ks[nb] and rank[p] < rank[nb]):
                         nb = p
@@ -607,8 +614,10 @@ def _greedy_sweep(
 
 
 @numba.njit(cache=True)
-def _uncertified(q: np.ndarray, shift: np.ndarray, h: np.ndarray, tol: float, hint: np.ndarray) -> np.ndarray:
-    """Indices of points with no face n.q - b >= shift - tol (their inflated ball may touch the polytope).
+def _uncertified(q: np.ndarray, shift: np.ndarray, h: np.ndarray, tol: float, hint: np.ndarray,
+                 blk: np.ndarray, extent: np.ndarray) -> np.ndarray:
+    """Indices of points with no face n.q - b >= shift - tol (their inflated ball may touch the polytope); for a
+    block centre (blk >= 0) the least n.x - b over its box C +- extent[blk].
 
     Face hint[i] is tried first (the face that kept point i out when the planes were chosen), then every
     face: the hint only orders the search, each point still passes only by a face of h it satisfies.
@@ -620,13 +629,17 @@ def _uncertified(q: np.ndarray, shift: np.ndarray, h: np.ndarray, tol: float, hi
         f = hint[i]
         if f == EXPANDED:  # a block centre whose members the caller certifies one by one
             continue
-        if 0 <= f < h.shape[0] and h[f, 0] * q[i, 0] + h[f, 1] * q[i, 1] + h[f, 2] * q[i, 2] - h[f, 3] >= shift[i] - tol:
-            continue
+        ex = ey = ez = 0.0
+        if blk[i] >= 0:
+            ex, ey, ez = extent[blk[i], 0], extent[blk[i], 1], extent[blk[i], 2]
         ok = False
-        for f in range(h.shape[0]):
-            if h[f, 0] * q[i, 0] + h[f, 1] * q[i, 1] + h[f, 2] * q[i, 2] - h[f, 3] >= shift[i] - tol:
-                ok = True
-                break
+        for k in range(-1, h.shape[0]):
+            g = f if k < 0 else k
+            if 0 <= g < h.shape[0]:
+                support = abs(h[g, 0]) * ex + abs(h[g, 1]) * ey + abs(h[g, 2]) * ez
+                if h[g, 0] * q[i, 0] + h[g, 1] * q[i, 1] + h[g, 2] * q[i, 2] - h[g, 3] - support >= shift[i] - tol:
+                    ok = True
+                    break
         if not ok:
             bad[n_bad] = i
             n_bad += 1
@@ -647,11 +660,13 @@ def _seed_inside(h: np.ndarray, a: np.ndarray, b: np.ndarray, margin: float) -> 
 @numba.njit(cache=True)
 def _certify(
     h: np.ndarray, h_pruned: np.ndarray, verts: np.ndarray, q: np.ndarray, shift: np.ndarray, by: np.ndarray,
-    members: tuple, a: np.ndarray, b: np.ndarray, seed_margin: float, cert_tol: float,
+    blk: np.ndarray, extent: np.ndarray, members: tuple, a: np.ndarray, b: np.ndarray, seed_margin: float,
+    cert_tol: float,
 ) -> int:
     """The final checks of an inflation, independent of how the faces were found: 0 when the vertices of the
-    pruned faces satisfy every face of h (so pruned == full), every point (and every member of an expanded block
-    centre: `members` = their points, shifts, rows) has a face of h with n.q - b >= shift - cert_tol and the
+    pruned faces satisfy every face of h (so pruned == full), every point (a block centre: every point of its box,
+    and every member of an expanded one: `members` = their points, shifts, rows) has a face of h with
+    n.q - b >= shift - cert_tol and the
     seed keeps seed_margin inside the pruned faces; 1 when one of the first two fails ("inflation_failed"), 2
     when only the last does ("seed_not_contained")."""
     if verts.shape[0] == 0:
@@ -660,9 +675,10 @@ def _certify(
         for f in range(h.shape[0]):
             if verts[v, 0] * h[f, 0] + verts[v, 1] * h[f, 1] + verts[v, 2] * h[f, 2] - h[f, 3] > 1e-9:
                 return 1
-    if _uncertified(q, shift, h, cert_tol, by).shape[0] > 0:
+    if _uncertified(q, shift, h, cert_tol, by, blk, extent).shape[0] > 0:
         return 1
-    if _uncertified(members[0], members[1], h, cert_tol, members[2]).shape[0] > 0:
+    plain = np.full(members[0].shape[0], -1, dtype=np.int64)
+    if _uncertified(members[0], members[1], h, cert_tol, members[2], plain, extent).shape[0] > 0:
         return 1
     return 0 if _seed_inside(h_pruned, a, b, seed_margin - 1e-9) else 2
 
@@ -706,7 +722,7 @@ def _inflate_kernel(
     # the points whose inflated ball can reach the box, their seed distances and shifts, in one pass
     reach = r + pad_max
     q, q_rank, dist, shift, seg, groups, by_box, near, q_blk = _local_points(
-        pts, blk, rank, start, origin, dims, side, lo, hi, lo - reach, hi + reach, r, a, b, SEED_MARGIN, blocks[0]
+        pts, blk, rank, start, origin, dims, side, lo, hi, lo - reach, hi + reach, r, a, b, SEED_MARGIN, blocks[1]
     )
     if near - SEED_MARGIN < r - clearance_slack:
         return 3, empty, np.empty((0, 3)), np.zeros(3)
@@ -749,11 +765,11 @@ def _inflate_kernel(
     # the pruned polytope must equal the full one (its vertices satisfy every face), and every
     # cropped point must be certified by a face of the full set; pruning may drop a certifying
     # face, but a dropped face is implied by the kept ones, so the ball stays outside
-    verdict = _certify(h, h_pruned, verts, q, shift, by, entered, a, b, SEED_MARGIN, CERT_TOL)
+    verdict = _certify(h, h_pruned, verts, q, shift, by, q_blk, blocks[1], entered, a, b, SEED_MARGIN, CERT_TOL)
     return verdict, h_pruned, verts, ac
 
 
-_NO_BLOCKS = (np.empty(0), np.zeros(1, dtype=np.int64), np.empty((0, 3)), np.empty(0, dtype=np.int64))
+_NO_BLOCKS = (np.empty(0), np.empty((0, 3)), np.zeros(1, dtype=np.int64), np.empty((0, 3)), np.empty(0, dtype=np.int64))
 
 
 def _bucketed(points: np.ndarray, blk: np.ndarray | None = None, ident: np.ndarray | None = None,
@@ -809,27 +825,29 @@ def inflate(
 
 
 FAR_MARGIN = 1e-7  # [m] how much farther than its radius a block centre must be from the path (`_path_points`)
-BLOCK = 0.4  # edge of the cubes `ObstacleSet` groups points in [m]: 4 grid cells (the forest's corridors 2.6x faster
-# than plain points, random maps' 1.45x, bench_corridor_cases; 0.3 and 0.6 are slower on one or the other)
+BLOCK = 0.4  # edge of the cubes `ObstacleSet` groups points in [m], 4 grid cells: corridors of forest tiles 3.4x faster
+# than from the plain points, random tiles' 1.5x (tests/bench/bench_corridor_cases.py cases); 0.6 is within 5 % on
+# both, 0.3 slower on both, 0.8 slower on the forest
 
 
 @dataclass(frozen=True)
 class ObstacleSet:
-    """A tile's obstacle points for the corridors stage, grouped in axis-aligned cubes (blocks), each with a
-    centre C (of its members' bounds) and a radius e >= |m - C| for every member m; a block of one point, and
-    every point with `block` 0, stays a plain point.
+    """A tile's obstacle points for the corridors stage, grouped in axis-aligned cubes (blocks), each with the box
+    C +- extent that holds its members and a radius e = |extent| >= |m - C| for every member m; a block of one
+    point, and every point with `block` 0, stays a plain point.
 
-    Where the path keeps a block far, dist(C, path) >= safety_radius + e + SEED_MARGIN (+ FAR_MARGIN), every member's shift is
-    safety_radius in every inflation, and the block enters the inflation as C alone (`_local_points`): C's
-    ball of radius r + e covers its members' balls, so a plane keeping it out keeps them all out, and the sweep
-    lets C's members in, one by one, before any of them could be nearest (`_greedy_sweep`). The corridor is
-    the one the points themselves give, bit for bit (ties broken by the points' indices in the array given);
+    Where the path keeps a block far, dist(C, path) >= safety_radius + e + SEED_MARGIN + FAR_MARGIN, every
+    member's shift is safety_radius in every inflation, and the block enters the inflation as C alone
+    (`_local_points`): a face keeping every point of the box safety_radius out keeps every member out, and the
+    sweep lets C's members in, one by one, before any of them could be nearest (`_greedy_sweep`). The corridor
+    is the one the points themselves give, bit for bit (ties broken by the points' indices in the array given);
     the work is a point per block until a plane's neighbourhood needs the members. Made once per tile."""
 
     exact: np.ndarray  # (n, 3) plain points
     exact_rank: np.ndarray  # (n,) their indices in the array given
     centres: np.ndarray  # (k, 3)
-    radius: np.ndarray  # (k,)
+    radius: np.ndarray  # (k,) |extent|: every member is within it of its centre
+    extent: np.ndarray  # (k, 3) half edges of the box around each centre that holds its members
     starts: np.ndarray  # (k + 1,) block j holds members[starts[j]:starts[j + 1]]
     members: np.ndarray  # (m, 3)
     member_rank: np.ndarray  # (m,)
@@ -855,14 +873,14 @@ class ObstacleSet:
         return cls(exact, exact_rank, *blocks)
 
     def blocks(self) -> tuple:
-        """(radius, starts, members, member ranks): what the kernels read of the blocks."""
-        return self.radius, self.starts, self.members, self.member_rank
+        """(radius, extent, starts, members, member ranks): what the kernels read of the blocks."""
+        return self.radius, self.extent, self.starts, self.members, self.member_rank
 
 
 @numba.njit(cache=True)
 def _grouped(
     pts: np.ndarray, key: np.ndarray, rank: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """`ObstacleSet`'s fields from points sorted by their cube (`key`, one row per point): runs of one key are
     blocks; a block of one point is a plain point."""
     n = pts.shape[0]
@@ -880,6 +898,7 @@ def _grouped(
     exact_rank = np.empty(n_single, dtype=np.int64)
     centres = np.empty((n_runs - n_single, 3))
     radius = np.empty(n_runs - n_single)
+    extent = np.empty((n_runs - n_single, 3))
     starts = np.zeros(n_runs - n_single + 1, dtype=np.int64)
     members = np.empty((n - n_single, 3))
     member_rank = np.empty(n - n_single, dtype=np.int64)
@@ -896,18 +915,16 @@ def _grouped(
             for i in range(i0 + 1, i1):
                 lo, hi = min(lo, pts[i, k]), max(hi, pts[i, k])
             centres[n_b, k] = 0.5 * (lo + hi)
-        e = 0.0
+            # above the members' offsets as rounded: relative to the coordinates, and absolute
+            extent[n_b, k] = 0.5 * (hi - lo) * (1.0 + 1e-10) + 1e-12 * max(abs(lo), abs(hi)) + 1e-10
+        radius[n_b] = np.sqrt(extent[n_b, 0] ** 2 + extent[n_b, 1] ** 2 + extent[n_b, 2] ** 2)
         for i in range(i0, i1):
-            g = np.sqrt((pts[i, 0] - centres[n_b, 0]) ** 2 + (pts[i, 1] - centres[n_b, 1]) ** 2
-                        + (pts[i, 2] - centres[n_b, 2]) ** 2)
-            e = max(e, g)
             members[n_m] = pts[i]
             member_rank[n_m] = rank[i]
             n_m += 1
-        radius[n_b] = e * (1.0 + 1e-12) + 1e-12  # above |m - C| as rounded
         n_b += 1
         starts[n_b] = n_m
-    return exact, exact_rank, centres, radius, starts, members, member_rank
+    return exact, exact_rank, centres, radius, extent, starts, members, member_rank
 
 
 @numba.njit(cache=True)

@@ -24,7 +24,7 @@ from allocgen.pipeline.corridors import (
 from test_corridor_kernels import _greedy_planes
 
 SIZE = np.array(TileConfig().size)
-NO_RADIUS = np.empty(0)  # no block centres among the points
+NO_EXTENT = np.empty((0, 3))  # no block centres among the points (their extents)
 RS = TileConfig().safety_radius
 
 
@@ -61,7 +61,7 @@ def inflation_polytopes(n: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]
         b = a + rng.normal(size=3) * 0.8
         lo, hi = local_box(cfg, SIZE, a, b)
         q, rank, dist, shift, seg, groups, by_box, _, _ = _local_points(*grid, lo, hi, lo - RS, hi + RS, RS, a, b,
-                                                                          SEED_MARGIN, NO_RADIUS)
+                                                                          SEED_MARGIN, NO_EXTENT)
         if len(q) == 0 or dist.min() < RS + SEED_MARGIN:
             continue
         box = P.box_hpoly(lo, hi)

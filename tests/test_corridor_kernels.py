@@ -31,7 +31,7 @@ from allocgen.pipeline.corridors import (
 )
 
 SIZE = np.array(TileConfig().size)
-NO_RADIUS = np.empty(0)  # no block centres among the points
+NO_EXTENT = np.empty((0, 3))  # no block centres among the points (their extents)
 RS = TileConfig().safety_radius
 
 
@@ -188,7 +188,7 @@ def old_greedy_planes(
 
 def _greedy_planes(q, rank, seg, groups, by_box, shift, dist, a, b, center, metric, use_metric, n_box, seed_margin):
     """`_greedy_sweep` over plain points (no block centres): (planes, the keeping row per point)."""
-    no_blocks = (np.empty(0), np.zeros(1, dtype=np.int64), np.empty((0, 3)), np.empty(0, dtype=np.int64))
+    no_blocks = (np.empty(0), np.empty((0, 3)), np.zeros(1, dtype=np.int64), np.empty((0, 3)), np.empty(0, dtype=np.int64))
     planes, by, *_ = _greedy_sweep(q, rank, seg, groups, by_box, shift, dist, a, b, center, metric, use_metric, n_box,
                                    seed_margin, np.full(len(q), -1), no_blocks, np.empty((0, 4)), 0.0)
     return planes, by
@@ -210,7 +210,7 @@ def compare(points, a, b, cell_points=CELL_POINTS, passes=2, RS=RS) -> int:
     lo, hi = local_box(CorridorConfig(), SIZE, a, b)
     grid = _bucket(points, np.full(len(points), -1), *_EVERYWHERE, cell_points)
     q, rank, dist, shift, seg, groups, by_box, _, _ = _local_points(*grid, lo, hi, lo - RS, hi + RS, RS, a, b,
-                                                                      SEED_MARGIN, NO_RADIUS)
+                                                                      SEED_MARGIN, NO_EXTENT)
     order = np.argsort(rank, kind="stable")
     center, metric, made = 0.5 * (a + b), np.eye(3), 0
     for it in range(passes):
@@ -304,7 +304,7 @@ def test_points_a_box_face_keeps_out() -> None:
     points = np.vstack([maps.pillars(rng, 20), face])
     points = points[rng.permutation(len(points))]
     grid = _bucket(points, np.full(len(points), -1), *_EVERYWHERE, CELL_POINTS)
-    by_box = _local_points(*grid, lo, hi, lo - 0.25, hi + 0.25, 0.25, a, b, SEED_MARGIN, NO_RADIUS)[6]
+    by_box = _local_points(*grid, lo, hi, lo - 0.25, hi + 0.25, 0.25, a, b, SEED_MARGIN, NO_EXTENT)[6]
     assert np.sum(by_box == 0) >= 50
     assert compare(points, a, b, RS=0.25) > 0
 
@@ -326,16 +326,18 @@ def blocked_sweeps(points, a, b, block, passes=2):
     for grid in (plain, grouped):
         c = RS + grid[8]
         q, q_rank, dist, shift, seg, groups, by_box, _, q_blk = _local_points(*grid[:7], lo, hi, lo - c, hi + c, RS, a, b,
-                                                                               SEED_MARGIN, o.radius)
+                                                                               SEED_MARGIN, o.extent)
         center, metric, out = 0.5 * (a + b), np.eye(3), []
         for it in range(passes):
             planes, by, xq, xshift, xby = _greedy_sweep(q, q_rank, seg, groups, by_box, shift, dist, a, b, center,
                                                         metric, it > 0, 6, SEED_MARGIN, q_blk, o.blocks(), box, RS)
             h = np.vstack([box, planes])
-            # every plain point and every entered member is kept out by its row; a centre kept out whole covers
-            # its members' balls of radius RS (their own shift: the block is far)
+            # every plain point and every entered member is kept out by its row; a centre kept out whole: every
+            # point of its box, so its members' balls of radius RS (their own shift: the block is far)
             live = by != EXPANDED
-            assert np.all(np.einsum("ij,ij->i", h[by[live], :3], q[live]) - h[by[live], 3] >= shift[live] - 1e-9)
+            ext = np.where((q_blk >= 0)[:, None], o.extent[np.maximum(q_blk, 0)] if len(o.extent) else 0.0, 0.0)
+            support = np.einsum("ij,ij->i", np.abs(h[by[live], :3]), ext[live])
+            assert np.all(np.einsum("ij,ij->i", h[by[live], :3], q[live]) - h[by[live], 3] - support >= shift[live] - 1e-9)
             if len(xq):
                 assert np.all(np.einsum("ij,ij->i", h[xby, :3], xq) - h[xby, 3] >= xshift - 1e-9)
             out.append((planes, int(np.sum((q_blk >= 0) & live)), int(np.sum(by == EXPANDED)), len(xq)))
