@@ -136,6 +136,7 @@ def compare(args: argparse.Namespace, work: Path) -> int:
             link_package(tree)
         budget = args.budget
         summary: dict[str, dict[str, float]] = {}
+        costs: dict[str, dict[str, tuple[float, float, float]]] = {}
         if "forest" in args.sets and not FOREST.exists():
             subprocess.run([sys.executable, str(REPO / "tests" / "fixtures" / "make_fixtures.py"), str(FOREST_SEQ.parent)],
                            check=True, stdout=subprocess.DEVNULL)
@@ -180,28 +181,57 @@ def compare(args: argparse.Namespace, work: Path) -> int:
                                    str(last["candidate"])], capture_output=True, text=True).stdout.strip().splitlines()
             print(f"  compare_datasets (last runs): {diff[0] if len(diff) == 1 else f'{len(diff)} differing items (first: {diff[0]})'}")
             summary[kind] = {k: statistics.median(v) for k, v in cpu_rates.items()}
+            if args.paper:
+                costs[kind] = cost_model(args, work, kind, trees, {k: n_samples(last[k]) for k in trees}, cpu_rates)
         if args.paper:
-            paper_hours(args, summary)
+            paper_hours(args, summary, costs)
         return 0
     finally:
         if not keep:
             subprocess.run(["git", "worktree", "remove", "--force", str(base)], cwd=REPO, capture_output=True)
 
 
-def paper_hours(args: argparse.Namespace, rates: dict[str, dict[str, float]]) -> None:
-    """workflows/paper.yaml extrapolated to hours on `--cores` cores: its samples per source kind at the measured
-    samples per CPU-second (CPU time of whole builds, so the per-build fixed cost is included at this build's size),
-    plus, for the candidate, each scanned source's one-time map cost (observation grid) measured on a synthetic
-    flight of `--paper-points` points (tests/bench/bench_observation.py). Assumes CPU time adds up across cores."""
+def cost_model(args: argparse.Namespace, work: Path, kind: str, trees: dict[str, Path], n_big: dict[str, int],
+               cpu_rates: dict[str, list[float]]) -> dict[str, tuple[float, float, float]]:
+    """Per tree, what a build's CPU time is made of, from two more builds of the set (medians of --reps): one
+    shard of one tile and one query, and --shards tiles of one query each: (fixed cost of a build, cost per tile
+    with its shard and first query, cost per further sample), the last from the timed builds."""
+    out = {}
+    for name, tree in trees.items():
+        cpu = {}
+        for label, shards in (("one", 1), ("few", args.shards)):
+            wf = work / f"{kind}-{name}-{label}.yaml"
+            wf.write_text(workflow_text(kind, shards, 1, tree))
+            runs = [build_cpu(wf, work / f"{kind}-{name}-{label}-{r}", "--workers", "1", tree=tree)[1] for r in range(args.reps)]
+            cpu[label] = statistics.median(runs)
+        per_tile = (cpu["few"] - cpu["one"]) / max(args.shards - 1, 1)
+        big = n_big[name] / statistics.median(cpu_rates[name])
+        per_sample = (big - cpu["few"]) / max(n_big[name] - args.shards, 1)
+        out[name] = (cpu["one"] - per_tile, per_tile, per_sample)
+        print(f"  {name:<9} CPU of a build: fixed {out[name][0]:.2f} s + {per_tile:.3f} s per tile (with its shard and "
+              f"first sample) + {1000 * per_sample:.1f} ms per further sample")
+    return out
+
+
+def paper_hours(args: argparse.Namespace, rates: dict[str, dict[str, float]],
+                costs: dict[str, dict[str, tuple[float, float, float]]]) -> None:
+    """workflows/paper.yaml extrapolated to hours on `--cores` cores, twice: its samples per source kind at the
+    measured samples per CPU-second of whole builds (the per-build fixed cost included at the timed builds' size:
+    an upper bound), and from the cost model (`cost_model`: the fixed cost once, every tile, every further sample;
+    tiles cost as with one tile per shard, the timed builds' layout); plus, for the candidate, each scanned
+    source's one-time map cost (observation grid) measured on a synthetic flight of `--paper-points` points
+    (tests/bench/bench_observation.py). Assumes CPU time adds up across cores."""
     import yaml
 
     wf = yaml.safe_load((REPO / "workflows" / "paper.yaml").read_text())
     per_tile = int(wf["queries"]["per_tile"])
     need = {"random": 0, "forest": 0}
+    tiles = {"random": 0, "forest": 0}
     n_maps = 0
     for src in wf["sources"]:
         kind = "random" if src["kind"] == "random" else "forest"
         need[kind] += int(src["n_tiles"]) * per_tile
+        tiles[kind] += int(src["n_tiles"])
         n_maps += kind == "forest"
     out = subprocess.run([sys.executable, str(REPO / "tests" / "bench" / "bench_observation.py"), "--points",
                           str(args.paper_points), "--length", str(args.paper_points / 30_000_000 * 800), "--tiles", "5"],
@@ -214,9 +244,14 @@ def paper_hours(args: argparse.Namespace, rates: dict[str, dict[str, float]]) ->
     for name in ("baseline", "candidate"):
         if not all(name in rates.get(k, {}) for k in need):
             continue
-        cpu = sum(need[k] / rates[k][name] for k in need) + (n_maps * map_cpu if name == "candidate" else 0.0)
+        maps = n_maps * map_cpu if name == "candidate" else 0.0
+        cpu = sum(need[k] / rates[k][name] for k in need) + maps
         print(f"  {name:<9} random {rates['random'][name]:6.2f}  forest {rates['forest'][name]:6.2f} samples/CPU-s  "
-              f"-> {cpu / 3600:5.2f} CPU-h = {cpu / 3600 / args.cores:5.2f} h on {args.cores} cores")
+              f"-> {cpu / 3600:5.2f} CPU-h = {cpu / 3600 / args.cores:5.2f} h on {args.cores} cores (whole-build rates)")
+        if all(name in costs.get(k, {}) for k in need):
+            fixed = max(costs[k][name][0] for k in need)  # one build, one cluster
+            cpu = fixed + maps + sum(tiles[k] * costs[k][name][1] + (need[k] - tiles[k]) * costs[k][name][2] for k in need)
+            print(f"  {name:<9} cost model: {cpu / 3600:5.2f} CPU-h = {cpu / 3600 / args.cores:5.2f} h on {args.cores} cores")
 
 
 def scaling(args: argparse.Namespace, work: Path) -> int:
