@@ -329,6 +329,21 @@ def _plane_normal(
         out[k] = (q[i, k] - c[k]) / dist[i]
 
 
+@numba.njit(cache=True, inline="always")
+def _plane_span(p0: float, p1: float, p2: float, off: float, lo: np.ndarray, hi: np.ndarray, g: int) -> tuple[float, float]:
+    """The least and the largest n.x - off over the box [lo[g], hi[g]] (a group's bounds), n = (p0, p1, p2)."""
+    lo_v = -off
+    hi_v = -off
+    for k, pk in ((0, p0), (1, p1), (2, p2)):
+        if pk >= 0.0:
+            lo_v += pk * lo[g, k]
+            hi_v += pk * hi[g, k]
+        else:
+            lo_v += pk * hi[g, k]
+            hi_v += pk * lo[g, k]
+    return lo_v, hi_v
+
+
 @numba.njit(cache=True)
 def _greedy_sweep(
     q: np.ndarray,
@@ -541,15 +556,7 @@ def _greedy_sweep(
                 continue
             x0 = xg[h]
             if h != hb or not from_x:
-                lo_v = -off
-                hi_v = -off
-                for k, pk in ((0, p0), (1, p1), (2, p2)):
-                    if pk >= 0.0:
-                        lo_v += pk * x_lo[h, k]
-                        hi_v += pk * x_hi[h, k]
-                    else:
-                        lo_v += pk * x_hi[h, k]
-                        hi_v += pk * x_lo[h, k]
+                lo_v, hi_v = _plane_span(p0, p1, p2, off, x_lo, x_hi, h)
                 if lo_v - x_smax[h] > margin:
                     for j in range(x0, x0 + x_alive[h]):
                         xby[xlive[j]] = row
@@ -575,15 +582,7 @@ def _greedy_sweep(
                 continue
             start = seg[g]
             if g != gb or from_x:
-                lo_v = -off
-                hi_v = -off
-                for k, pk in ((0, p0), (1, p1), (2, p2)):
-                    if pk >= 0.0:
-                        lo_v += pk * bmin[g, k]
-                        hi_v += pk * bmax[g, k]
-                    else:
-                        lo_v += pk * bmax[g, k]
-                        hi_v += pk * bmin[g, k]
+                lo_v, hi_v = _plane_span(p0, p1, p2, off, bmin, bmax, g)
                 if lo_v - smax[g] > margin:  # the plane keeps the whole group out
                     for j in range(start, start + alive[g]):
                         by[live[j]] = row
