@@ -381,7 +381,7 @@ def _greedy_sweep(
     decision is the one the per-point test would take; only the groups the plane crosses are swept
     point by point.
 
-    A block centre (blk >= 0; `blocks` = the `ObstacleSet`'s radius, starts, members and their ranks) makes
+    A block centre (blk >= 0; `blocks`: `ObstacleSet.blocks`) makes
     no plane: when it is the nearest (its key is below every member's, its rank -1 below every point's) its
     members enter, each with its distance, shift and key computed as for a plain point, minus those a box
     face or an earlier plane keeps out, as a group of their own that later planes decide like a cell's group.
@@ -390,12 +390,12 @@ def _greedy_sweep(
     points, shifts and keeping rows, for the certificate).
     """
     bmin, bmax, smin, smax, margin = groups
-    radius, extent, starts, members, member_rank = blocks
+    _, extent, starts, members, member_rank = blocks
     n_active = seg[-1]  # q[:n_active]: the active points, in group order
     n_seg = seg.shape[0] - 1
     by = by_box.copy()
     ks = np.empty(n_active)
-    n_members = 0
+    n_members = n_centres = 0
     for j in range(n_active):
         if use_metric:
             v0, v1, v2, w0, w1, w2 = _metric_image(q, j, center, metric)
@@ -403,6 +403,7 @@ def _greedy_sweep(
         else:
             ks[j] = dist[j]
         if blk[j] >= 0:
+            n_centres += 1
             n_members += starts[blk[j] + 1] - starts[blk[j]]
             if use_metric:  # |v + delta|_M >= (M v).(v + delta) / |v|_M >= |v|_M - sum_k |(M v)_k| extent_k / |v|_M
                 # for v = C - center, |delta_k| <= extent_k (Cauchy-Schwarz in M); the margins exceed the rounding
@@ -417,9 +418,6 @@ def _greedy_sweep(
     # the members of expanded centres, x[:n_x] (point, distance, shift, key, rank, keeping row), in groups of one
     # centre each, like the cells' groups: group h holds x[xg[h]:xg[h + 1]], its active ones at
     # xlive[xg[h]:xg[h] + x_alive[h]], with their bounds, range of shifts and nearest point
-    n_centres = 0
-    for j in range(n_active):
-        n_centres += blk[j] >= 0
     xq = np.empty((n_members, 3))
     xdist = np.empty(n_members)
     xshift = np.empty(n_members)
@@ -611,7 +609,6 @@ def _greedy_sweep(
     return planes[:n_planes].copy(), by, xq[:n_x].copy(), xshift[:n_x].copy(), xby[:n_x].copy()
 
 
-
 @numba.njit(cache=True)
 def _uncertified(q: np.ndarray, shift: np.ndarray, h: np.ndarray, tol: float, hint: np.ndarray,
                  blk: np.ndarray, extent: np.ndarray) -> np.ndarray:
@@ -663,11 +660,10 @@ def _certify(
     cert_tol: float,
 ) -> int:
     """The final checks of an inflation, independent of how the faces were found: 0 when the vertices of the
-    pruned faces satisfy every face of h (so pruned == full), every point (a block centre: every point of its box,
-    and every member of an expanded one: `members` = their points, shifts, rows) has a face of h with
-    n.q - b >= shift - cert_tol and the
-    seed keeps seed_margin inside the pruned faces; 1 when one of the first two fails ("inflation_failed"), 2
-    when only the last does ("seed_not_contained")."""
+    pruned faces satisfy every face of h (so pruned == full), every point (a block centre: every point of its
+    box; and every member of an expanded one: `members` = their points, shifts, rows) has a face of h with
+    n.q - b >= shift - cert_tol, and the seed keeps seed_margin inside the pruned faces; 1 when one of the first
+    two fails ("inflation_failed"), 2 when only the last does ("seed_not_contained")."""
     if verts.shape[0] == 0:
         return 1
     for v in range(verts.shape[0]):
@@ -774,8 +770,8 @@ _NO_BLOCKS = (np.empty(0), np.empty((0, 3)), np.zeros(1, dtype=np.int64), np.emp
 def _bucketed(points: np.ndarray, blk: np.ndarray | None = None, ident: np.ndarray | None = None,
               blocks: tuple = _NO_BLOCKS) -> tuple:
     """What `_inflate_kernel` reads of the points: `_bucket` of all of them (blk: their blocks, -1 for plain
-    points; ident: the ranks ties are broken by, their positions by default), the blocks (radius, starts,
-    members, member ranks: `ObstacleSet`) and the largest radius of a block among the points."""
+    points; ident: the ranks ties are broken by, their positions by default), the blocks (`ObstacleSet.blocks`)
+    and the largest radius of a block among the points."""
     points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
     blk = np.full(len(points), -1, dtype=np.int64) if blk is None else np.ascontiguousarray(blk, dtype=np.int64)
     sorted_pts, sorted_blk, rank, start, origin, dims, side = _bucket(points, blk, *_EVERYWHERE, CELL_POINTS)
@@ -857,19 +853,14 @@ class ObstacleSet:
         points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
         if not block > 0.0 or len(points) == 0:
             return cls(points, np.arange(len(points)), np.empty((0, 3)), *_NO_BLOCKS)
-        # a non-finite point is cropped away anyway; one beyond the int64 cube keys stays plain (and far away)
+        # a point beyond the int64 cube keys stays plain; one not finite is dropped (cropped away anyway)
         ok = np.all(np.abs(points) < block * 2.0**60, axis=1)
         rank = np.flatnonzero(ok)
-        rest = points[rank]
-        if len(rest) == 0:
-            return cls(points[~ok], np.flatnonzero(~ok), np.empty((0, 3)), *_NO_BLOCKS)
-        key = np.floor(rest / block).astype(np.int64)
+        key = np.floor(points[rank] / block).astype(np.int64)
         order = np.lexsort(key.T[::-1])
-        exact, exact_rank, *blocks = _grouped(rest[order], key[order], rank[order])
-        far = np.flatnonzero(~ok & np.all(np.isfinite(points), axis=1))
-        if len(far):
-            exact, exact_rank = np.concatenate([exact, points[far]]), np.concatenate([exact_rank, far])
-        return cls(exact, exact_rank, *blocks)
+        exact, exact_rank, *blocks = _grouped(points[rank[order]], key[order], rank[order])
+        rest = np.flatnonzero(~ok & np.all(np.isfinite(points), axis=1))
+        return cls(np.concatenate([exact, points[rest]]), np.concatenate([exact_rank, rest]), *blocks)
 
     def blocks(self) -> tuple:
         """(radius, extent, starts, members, member ranks): what the kernels read of the blocks."""
@@ -934,7 +925,7 @@ def _path_points(
     """(points, blocks, ranks) for one path's inflations: the plain points in the box [lo, hi]; per block in the
     box grown by its radius, its centre (block id) when the path keeps it farther than `far` + radius +
     FAR_MARGIN, else its members in the box (block -1). FAR_MARGIN exceeds the 1e-9 `_local_points` takes off a
-    centre's distance (and any rounding of a seed's distance against the path's), so a centre's shift is r + e
+    centre's distance bound (and any rounding of a seed's distance against the path's), so a centre's shift is r
     exactly and it never counts toward "path_clearance"."""
     n_blk = centres.shape[0]
     use = np.zeros(n_blk, dtype=np.int64)  # 0 out of the box, 1 its centre, 2 its members
