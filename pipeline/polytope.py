@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import numba
 import numpy as np
-from scipy.spatial import ConvexHull, HalfspaceIntersection, QhullError
 
 
 def unit_rows(h: np.ndarray) -> np.ndarray:
@@ -242,6 +241,8 @@ def prune(h: np.ndarray, interior: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     if np.any(slack <= 0.0):
         raise ValueError("interior point is not strictly inside")
     dual = h[:, :3] / slack[:, None]
+    from scipy.spatial import ConvexHull, QhullError  # here, like linprog: ~0.25 s of CPU a relabel never needs
+
     try:
         hull = ConvexHull(dual)
     except QhullError as exc:  # flat dual set: the polytope is unbounded in some direction
@@ -261,6 +262,8 @@ def vertices(h: np.ndarray, interior: np.ndarray | None = None) -> np.ndarray:
         interior, radius = chebyshev_center(h)
         if not radius > 0.0:
             return np.empty((0, 3))
+    from scipy.spatial import HalfspaceIntersection
+
     hs = HalfspaceIntersection(np.hstack([h[:, :3], -h[:, 3:4]]), np.asarray(interior, dtype=np.float64))
     return hs.intersections.copy()
 
@@ -270,6 +273,8 @@ def volume(h: np.ndarray, interior: np.ndarray | None = None) -> float:
     verts = vertices(h, interior)
     if len(verts) < 4:
         return 0.0
+    from scipy.spatial import ConvexHull, QhullError
+
     try:
         return float(ConvexHull(verts).volume)
     except QhullError:

@@ -111,7 +111,7 @@ STAGE_LIBRARIES = ("numba", "scipy", "ompl", "osqp", "open3d", "torch")
 def _loaded_after(code: str) -> set[str]:
     """Top-level and pipeline modules loaded in a fresh interpreter after running `code`."""
     code += ("\nimport sys; print(' '.join(sorted(m for m in sys.modules if m.split('.')[0] in "
-             f"{STAGE_LIBRARIES!r} and '.' not in m or m.startswith('allocgen.pipeline.') or m == 'scipy.optimize')))")
+             f"{STAGE_LIBRARIES!r} and '.' not in m or m.startswith('allocgen.pipeline.') or m in ('scipy.optimize', 'scipy.spatial'))))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT, check=True)
     return set(out.stdout.split())
 
@@ -139,6 +139,15 @@ def test_the_stages_do_not_load_scipy_optimize() -> None:
     loaded = _loaded_after("from allocgen.pipeline.stages import STAGE\n" + "".join(f"STAGE[{s!r}].load()\n" for s in STAGES))
     assert {"allocgen.pipeline.labels", "allocgen.pipeline.corridors", "numba", "scipy"} <= loaded  # the stages did load
     assert "scipy.optimize" not in loaded
+
+
+def test_a_relabel_does_not_load_scipy_spatial() -> None:
+    """A relabel runs the label stage only: `polytope`'s Qhull functions (prune, vertices, volume) import
+    scipy.spatial (~0.25 s of CPU) where they run, which the label stage never does; it used to be a top import."""
+    loaded = _loaded_after("from allocgen.pipeline.stages import STAGE\nSTAGE['labels'].load()\n"
+                           "import allocgen.pipeline.worker\nimport allocgen.pipeline.polytope")
+    assert {"allocgen.pipeline.labels", "allocgen.pipeline.polytope", "scipy"} <= loaded
+    assert "scipy.spatial" not in loaded
 
 
 def test_no_module_imports_another_modules_private_name() -> None:
