@@ -81,13 +81,16 @@ def _verify_option(p: argparse.ArgumentParser) -> None:
 
 
 def _cluster_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--workers", type=_positive, default=None, help="LocalCluster worker processes (default: cores)")
+    p.add_argument("--workers", type=_positive, default=None,
+                   help="LocalCluster worker processes (default: cores; at most one per shard)")
     p.add_argument("--scheduler", help="address of an existing Dask scheduler, e.g. tcp://host:8786 or tls://host:8786")
     p.add_argument("--tls-ca-file", help="CA certificate that signed the scheduler's (TLS to a remote scheduler)")
     p.add_argument("--tls-cert", help="this client's certificate (PEM)")
     p.add_argument("--tls-key", help="this client's private key (PEM)")
     p.add_argument("--insecure", action="store_true",
                    help="allow a --scheduler without TLS (tcp://): anyone who can reach it runs code as the workers' user")
+    p.add_argument("--dashboard", action="store_true",
+                   help="start the LocalCluster's Dask dashboard on 127.0.0.1 and log its URL (costs ~0.4 s of CPU)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -353,7 +356,7 @@ def _build_options(args: argparse.Namespace, until: str = "labels", keep_going: 
 
     cluster = ClusterOptions(workers=args.workers, scheduler=args.scheduler, tls_ca_file=args.tls_ca_file,
                              tls_cert=args.tls_cert, tls_key=args.tls_key, insecure=args.insecure,
-                             dashboard=not args.quiet)
+                             dashboard=args.dashboard)
     return BuildOptions(cluster=cluster, until=until, keep_going=keep_going, quiet=args.quiet,
                         verify=getattr(args, "verify", False))
 

@@ -55,8 +55,9 @@ class ClusterOptions:
     tls_cert: str | None = None
     tls_key: str | None = None
     insecure: bool = False  # a scheduler without TLS (tcp://) is used only when asked for (--insecure)
-    # the LocalCluster's dashboard (its URL is logged); `--quiet` logs no URL, so it starts none (bokeh: ~0.4 s CPU)
-    dashboard: bool = True
+    # the LocalCluster's dashboard (its URL is logged), only when asked for (`--dashboard`): bokeh costs ~0.4 s of
+    # CPU in every build, and the progress lines say what a build does
+    dashboard: bool = False
 
 
 @dataclass(frozen=True)
@@ -185,8 +186,9 @@ class PickleGuard:
                                f"a worker died); the folder stays valid and a rerun resumes")
 
 
-def dask_client(opts: ClusterOptions):
-    """A Dask client: an existing scheduler (--scheduler) or a LocalCluster bound to 127.0.0.1 with per-build TLS.
+def dask_client(opts: ClusterOptions, n_tasks: int | None = None):
+    """A Dask client: an existing scheduler (--scheduler) or a LocalCluster bound to 127.0.0.1 with per-build TLS,
+    of at most `n_tasks` workers (a worker with no shard to run would only cost its ~0.6 s of CPU to start).
     Results come back as msgpack only (`deserializers`): a task's result is bytes the driver decodes itself.
 
     Returns (client, cluster); cluster is None for an existing scheduler."""
@@ -221,6 +223,8 @@ def dask_client(opts: ClusterOptions):
             log.warning(INSECURE_WARNING.format(address=opts.scheduler))
         return Client(opts.scheduler, security=security, timeout="30s", deserializers=["msgpack"]), None
     n = opts.workers or os.cpu_count() or 1
+    if n_tasks:
+        n = min(n, n_tasks)
     # Any local process can reach 127.0.0.1, and a Dask client runs code on the workers: the cluster speaks
     # mutual TLS with a key and CA made for this build only (in memory), so only this build's client connects.
     before = set(SpecCluster._instances)
@@ -320,7 +324,7 @@ def _run_on_dask(opts: BuildOptions, wf: Workflow, folder: Path | RemoteDataset,
     client = cluster = None
     try:
         with sigint_deferred():
-            client, cluster = dask_client(opts.cluster)
+            client, cluster = dask_client(opts.cluster, len(todo))
         if cluster is None or opts.cluster.dashboard:
             log.info("dask dashboard: %s", client.dashboard_link)
         wf_data = workflow_to_dict(wf)
@@ -375,7 +379,7 @@ def _run_on_dask(opts: BuildOptions, wf: Workflow, folder: Path | RemoteDataset,
 
 
 def _as_completed(futures: list, as_completed, guard: PickleGuard, address: str | None) -> Iterator:
-    """The futures as they finish, checking every 0.2 s that the cluster sent nothing the guard refused (a
+    """The futures as they finish, checking every 0.05 s that the cluster sent nothing the guard refused (a
     refused message breaks Dask's stream to the scheduler, after which nothing would ever finish). Polls Dask's
     `as_completed` queue rather than calling `wait(timeout=...)` in a loop: a signal arriving inside one of those
     `sync` calls made distributed print a NameError traceback from its cancel callback."""
@@ -387,8 +391,8 @@ def _as_completed(futures: list, as_completed, guard: PickleGuard, address: str 
         except RefusedPickle:  # the stream to the scheduler broke on it
             done = []
         guard.check(address)
-        if not done:
-            time.sleep(0.2)
+        if not done:  # a finished shard waits 25 ms on average to be landed (0.1 s at 0.2 s, a regen's wall time)
+            time.sleep(0.05)
         yield from sorted(done, key=lambda f: order[f.key])  # submission order within one wake-up
 
 

@@ -1,6 +1,7 @@
 """The per-build fixed cost of the LocalCluster: timers that run all through a build for diagnostics only are
-slowed or off (the event-loop tick, the worker profiler), and a `--quiet` build, which logs no dashboard URL,
-starts no dashboard (bokeh). The cluster's safety (TLS per build, 127.0.0.1 only) is tests/test_faults.py's."""
+slowed or off (the event-loop tick, the worker profiler), only `--dashboard` starts the dashboard (bokeh), and
+no more workers start than there are shards. The cluster's safety (TLS per build, 127.0.0.1 only) is
+tests/test_faults.py's."""
 
 from __future__ import annotations
 
@@ -19,13 +20,14 @@ CLUSTER = """\
 import json, sys
 from allocgen.pipeline.driver import ClusterOptions, dask_client
 
-client, cluster = dask_client(ClusterOptions(workers=1, dashboard=False))
+client, cluster = dask_client(ClusterOptions(workers=2), n_tasks=1)  # the defaults: no dashboard
 try:
     def timers(dask_worker):
         return {k: v.callback_time for k, v in dask_worker.periodic_callbacks.items()}
 
-    (worker,) = client.run(timers).values()
-    out = {"bokeh": "bokeh" in sys.modules, "address": cluster.scheduler_address,
+    per_worker = client.run(timers)
+    worker = next(iter(per_worker.values()))
+    out = {"bokeh": "bokeh" in sys.modules, "workers": len(per_worker), "address": cluster.scheduler_address,
            "http": [s.getsockname()[:2] for s in cluster.scheduler.http_server._sockets.values()],
            "scheduler": {k: v.callback_time for k, v in cluster.scheduler.periodic_callbacks.items()}, "worker": worker,
            "answers": client.submit(sum, [1, 2]).result(timeout=60)}
@@ -37,14 +39,16 @@ print(json.dumps(out))
 
 
 @pytest.mark.e2e
-def test_local_cluster_runs_no_diagnostic_timers_and_no_dashboard_when_asked() -> None:
+def test_local_cluster_runs_no_diagnostic_timers_and_no_dashboard_by_default() -> None:
     """Before: the scheduler, nanny and worker each woke every 20 ms (tick) and the worker every 10 ms more
     (profiler), about 25 ms of CPU per second of build; the dashboard imported bokeh (~0.4 s of CPU) in builds
-    that never showed its URL."""
+    that never showed its URL. A build of one shard asked for two workers started both (~0.6 s of CPU for the
+    idle one)."""
     r = subprocess.run([sys.executable, "-c", CLUSTER], capture_output=True, text=True, timeout=180, cwd=ROOT)
     assert r.returncode == 0, r.stderr[-2000:]
     out = json.loads(r.stdout.splitlines()[-1])
     assert out["answers"] == 3
+    assert out["workers"] == 1
     assert out["address"].startswith("tls://127.0.0.1:")  # still the per-build TLS cluster on loopback
     assert out["http"] and all(host == "127.0.0.1" for host, _ in out["http"]), out["http"]
     assert not out["bokeh"]
@@ -53,8 +57,10 @@ def test_local_cluster_runs_no_diagnostic_timers_and_no_dashboard_when_asked() -
     assert "memory_monitor" in out["worker"]  # the memory limit's guard still runs
 
 
-def test_only_a_quiet_build_goes_without_the_dashboard() -> None:
+def test_only_a_build_asked_for_it_starts_the_dashboard() -> None:
+    """The dashboard was on in every build that logged (all but `--quiet` ones): ~0.4 s of CPU each."""
     parser = build_parser()
-    assert _build_options(parser.parse_args(["build", "wf.yaml", "--quiet"])).cluster.dashboard is False
-    assert _build_options(parser.parse_args(["build", "wf.yaml"])).cluster.dashboard is True
-    assert _build_options(parser.parse_args(["regen", "d", "--shard", "s", "--quiet"])).cluster.dashboard is False
+    assert _build_options(parser.parse_args(["build", "wf.yaml"])).cluster.dashboard is False
+    assert _build_options(parser.parse_args(["build", "wf.yaml", "--dashboard"])).cluster.dashboard is True
+    assert _build_options(parser.parse_args(["regen", "d", "--shard", "s"])).cluster.dashboard is False
+    assert _build_options(parser.parse_args(["regen", "d", "--shard", "s", "--dashboard"])).cluster.dashboard is True

@@ -995,7 +995,7 @@ def test_local_cluster_refuses_clients_without_its_credentials() -> None:
 
     from allocgen.pipeline.driver import ClusterOptions, dask_client
 
-    client, cluster = dask_client(ClusterOptions(workers=1))
+    client, cluster = dask_client(ClusterOptions(workers=1, dashboard=True))
     try:
         address = cluster.scheduler_address
         assert address.startswith("tls://127.0.0.1:"), address

@@ -66,6 +66,6 @@ def test_ctrl_c_prints_interrupted_and_nothing_of_dask(tmp_path: Path, moment: s
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
-    lines = [ln for ln in stderr.splitlines() if ln.strip() and not ln.startswith(("I dask dashboard", "shards "))]
+    lines = [ln for ln in stderr.splitlines() if ln.strip() and not ln.startswith("shards ")]
     assert proc.returncode == 130 and lines == ["allocgen build: interrupted"], (proc.returncode, stderr)
     assert validate_dataset(out) == [] and not (out / ".lock").exists()

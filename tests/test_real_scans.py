@@ -469,13 +469,14 @@ def test_refusals_that_need_no_cluster_come_before_it(survey, tmp_path):
     r = cli("plan", tmp_path / "wf.yaml", "--out", tmp_path / "ds")
     assert "map_smaller_than_tile: map extent 8 x 8 x" in r.out + r.err and "tile.size" in r.out + r.err
     assert "gone.las: file not found" in r.out + r.err
-    r = cli("build", tmp_path / "wf.yaml", "--out", tmp_path / "ds", "--workers", "1")
+    # --dashboard: a build that starts a cluster says so ("dask dashboard: URL"), so its absence means none started
+    r = cli("build", tmp_path / "wf.yaml", "--out", tmp_path / "ds", "--workers", "1", "--dashboard")
     assert r.rc == 1
     assert "dask dashboard" not in r.err + r.out  # no cluster was started
     assert "map_smaller_than_tile" in r.err and "set tile.size smaller" in r.err and "gone.las: file not found" in r.err
     failed = json.loads((tmp_path / "ds" / "manifest.json").read_text())["failed"]
     assert {f["source"] for f in failed} == {"cut", "gone"}
-    r = cli("build", tmp_path / "wf.yaml", "--until", "tiles", "--workers", "1")
+    r = cli("build", tmp_path / "wf.yaml", "--until", "tiles", "--workers", "1", "--dashboard")
     assert r.rc == 1 and "dask dashboard" not in r.err + r.out and "map_smaller_than_tile" in r.err
 
 
