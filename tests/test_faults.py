@@ -36,7 +36,7 @@ from allocgen.pipeline.landing import FolderLock
 from allocgen.storage.manifest import Manifest
 from allocgen.storage.shard import sha256_file
 from allocgen.storage.validate import validate_dataset
-from helpers import assert_same_samples, cli, samples_by_shard
+from helpers import assert_same_samples, cli, samples_by_shard, self_signed_cert
 from synthetic import make_dataset
 
 REPO = Path(__file__).resolve().parent.parent
@@ -757,21 +757,13 @@ def test_stored_data_holds_nothing_pickled(reference: dict) -> None:
 
 # ----------------------------------------------------------------------------- TLS to a remote scheduler
 
-def _certs(folder: Path) -> tuple[Path, Path]:
-    cert, key = folder / "cert.pem", folder / "key.pem"
-    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out", str(cert),
-                    "-days", "2", "-subj", "/CN=localhost", "-addext", "subjectAltName=IP:127.0.0.1,DNS:localhost"],
-                   check=True, capture_output=True, timeout=60)
-    return cert, key
-
-
 @pytest.mark.e2e
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl CLI not available")
 def test_build_on_a_tls_scheduler(small: dict, tmp_path: Path) -> None:
     """A real TLS scheduler and worker (self-signed certificate): `allocgen build --scheduler tls://...
     --tls-ca-file/--tls-cert/--tls-key` builds the reference samples; a plain-TCP client is refused."""
     wf, reference = small["wf"], small
-    cert, key = _certs(tmp_path)
+    cert, key = self_signed_cert(tmp_path)
     tls = ["--tls-ca-file", str(cert), "--tls-cert", str(cert), "--tls-key", str(key)]
     sched_file = tmp_path / "scheduler.json"
     dask = str(Path(PY).with_name("dask"))
