@@ -330,6 +330,12 @@ def _plane_normal(
 
 
 @numba.njit(cache=True, inline="always")
+def _precedes(key_a: float, rank_a: int, key_b: float, rank_b: int) -> bool:
+    """The sweep's order: nearer first (the smaller key), ties broken by the smaller rank."""
+    return key_a < key_b or (key_a == key_b and rank_a < rank_b)
+
+
+@numba.njit(cache=True, inline="always")
 def _plane_span(p0: float, p1: float, p2: float, off: float, lo: np.ndarray, hi: np.ndarray, g: int) -> tuple[float, float]:
     """The least and the largest n.x - off over the box [lo[g], hi[g]] (a group's bounds), n = (p0, p1, p2)."""
     lo_v = -off
@@ -443,7 +449,7 @@ def _greedy_sweep(
     for g in range(n_seg):
         nb = seg[g]
         for j in range(seg[g] + 1, seg[g + 1]):
-            if ks[j] < ks[nb] or (ks[j] == ks[nb] and rank[j] < rank[nb]):
+            if _precedes(ks[j], rank[j], ks[nb], rank[nb]):
                 nb = j
         alive[g] = seg[g + 1] - seg[g]
         near[g] = nb
@@ -459,16 +465,15 @@ def _greedy_sweep(
                     gb = g
                 else:
                     jb = near[gb]
-                    if ks[j] < ks[jb] or (ks[j] == ks[jb] and rank[j] < rank[jb]):
+                    if _precedes(ks[j], rank[j], ks[jb], rank[jb]):
                         gb = g
         hb = -1  # the same among the entered members' groups
         for h in range(n_xg):
             if x_alive[h] > 0:
                 k = x_near[h]
-                if hb < 0 or xkey[k] < xkey[x_near[hb]] or (xkey[k] == xkey[x_near[hb]] and xrank[k] < xrank[x_near[hb]]):
+                if hb < 0 or _precedes(xkey[k], xrank[k], xkey[x_near[hb]], xrank[x_near[hb]]):
                     hb = h
-        from_x = hb >= 0 and (gb < 0 or xkey[x_near[hb]] < ks[near[gb]]
-                              or (xkey[x_near[hb]] == ks[near[gb]] and xrank[x_near[hb]] < rank[near[gb]]))
+        from_x = hb >= 0 and (gb < 0 or _precedes(xkey[x_near[hb]], xrank[x_near[hb]], ks[near[gb]], rank[near[gb]]))
         if gb < 0 and not from_x:
             break
         if not from_x and blk[near[gb]] >= 0:  # the nearest is a block centre: its members enter instead
@@ -480,7 +485,7 @@ def _greedy_sweep(
                 p = live[j]
                 if p != c:
                     live[kept] = p
-                    if nb < 0 or ks[p] < ks[nb] or (ks[p] == ks[nb] and rank[p] < rank[nb]):
+                    if nb < 0 or _precedes(ks[p], rank[p], ks[nb], rank[nb]):
                         nb = p
                     kept += 1
             alive[gb] = kept - seg[gb]
@@ -519,7 +524,7 @@ def _greedy_sweep(
                 lz, hz = min(lz, z), max(hz, z)
                 ls, hs = min(ls, sh), max(hs, sh)
                 nb = x_near[h]
-                if nb < 0 or xkey[k] < xkey[nb] or (xkey[k] == xkey[nb] and xrank[k] < xrank[nb]):
+                if nb < 0 or _precedes(xkey[k], xrank[k], xkey[nb], xrank[nb]):
                     x_near[h] = k
             xg[h + 1] = n_x
             x_alive[h] = n_in
@@ -568,7 +573,7 @@ def _greedy_sweep(
                 k = xlive[j]
                 if xby[k] < 0 and p0 * xq[k, 0] + p1 * xq[k, 1] + p2 * xq[k, 2] - off < xshift[k]:
                     xlive[kept] = k
-                    if nb < 0 or xkey[k] < xkey[nb] or (xkey[k] == xkey[nb] and xrank[k] < xrank[nb]):
+                    if nb < 0 or _precedes(xkey[k], xrank[k], xkey[nb], xrank[nb]):
                         nb = k
                     kept += 1
                 elif xby[k] < 0:
@@ -599,7 +604,7 @@ def _greedy_sweep(
                     val -= a0 * extent[blk[p], 0] + a1 * extent[blk[p], 1] + a2 * extent[blk[p], 2]
                 if val < shift[p]:
                     live[kept] = p
-                    if nb < 0 or ks[p] < ks[nb] or (ks[p] == ks[nb] and rank[p] < rank[nb]):
+                    if nb < 0 or _precedes(ks[p], rank[p], ks[nb], rank[nb]):
                         nb = p
                     kept += 1
                 else:
@@ -917,6 +922,11 @@ def _grouped(
     return exact, exact_rank, centres, radius, extent, starts, members, member_rank
 
 
+@numba.njit(cache=True, inline="always")
+def _in_box(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
+    return lo[0] <= p[0] <= hi[0] and lo[1] <= p[1] <= hi[1] and lo[2] <= p[2] <= hi[2]
+
+
 @numba.njit(cache=True)
 def _path_points(
     exact: np.ndarray, exact_rank: np.ndarray, centres: np.ndarray, radius: np.ndarray, starts: np.ndarray,
@@ -931,7 +941,7 @@ def _path_points(
     use = np.zeros(n_blk, dtype=np.int64)  # 0 out of the box, 1 its centre, 2 its members
     n = 0
     for i in range(exact.shape[0]):
-        n += lo[0] <= exact[i, 0] <= hi[0] and lo[1] <= exact[i, 1] <= hi[1] and lo[2] <= exact[i, 2] <= hi[2]
+        n += _in_box(exact[i], lo, hi)
     for j in range(n_blk):
         e = radius[j]
         c0, c1, c2 = centres[j, 0], centres[j, 1], centres[j, 2]
@@ -954,13 +964,13 @@ def _path_points(
             use[j] = 2
             for i in range(starts[j], starts[j + 1]):
                 m = members[i]
-                n += lo[0] <= m[0] <= hi[0] and lo[1] <= m[1] <= hi[1] and lo[2] <= m[2] <= hi[2]
+                n += _in_box(m, lo, hi)
     pts = np.empty((n, 3))
     blk = np.full(n, -1, dtype=np.int64)
     rank = np.empty(n, dtype=np.int64)
     m = 0
     for i in range(exact.shape[0]):
-        if lo[0] <= exact[i, 0] <= hi[0] and lo[1] <= exact[i, 1] <= hi[1] and lo[2] <= exact[i, 2] <= hi[2]:
+        if _in_box(exact[i], lo, hi):
             pts[m] = exact[i]
             rank[m] = exact_rank[i]
             m += 1
@@ -973,7 +983,7 @@ def _path_points(
         elif use[j] == 2:
             for i in range(starts[j], starts[j + 1]):
                 p = members[i]
-                if lo[0] <= p[0] <= hi[0] and lo[1] <= p[1] <= hi[1] and lo[2] <= p[2] <= hi[2]:
+                if _in_box(p, lo, hi):
                     pts[m] = p
                     rank[m] = member_rank[i]
                     m += 1
