@@ -4,6 +4,7 @@
         samples/s with 1 and 2 workers, identical samples, relabel time vs full build, per-stage time per query
     python tests/bench/bench_build.py --baseline REV --paper --queries 100 --budget 200 [--shards 4] [--cores 2]
         the same, at the paper's per-tile settings, plus workflows/paper.yaml extrapolated to hours on N cores
+        (from the rates, from a cost model, and from a direct build of --paper-tiles tiles of each kind on N workers)
     python tests/bench/bench_build.py --baseline REV [--shards 8] [--queries 25] [--reps 3] [--sets random,forest]
         verified samples/s per core of this tree against revision REV (checked out with `git worktree` into a
         temporary folder and removed afterwards, or kept in --baseline-dir): builds with one worker, alternating
@@ -36,6 +37,13 @@ import h5py
 REPO = Path(__file__).resolve().parents[2]
 FOREST_SEQ = REPO / "data" / "fixtures" / "falcon_forest_fixture"
 FOREST = FOREST_SEQ / "falcon_forest_fixture.pcd"
+PAPER = REPO / "workflows" / "paper.yaml"
+
+
+def paper_workflow() -> dict:
+    import yaml
+
+    return yaml.safe_load(PAPER.read_text())
 
 
 def build(wf: Path, out: Path, *extra: str, tree: Path = REPO) -> float:
@@ -91,7 +99,8 @@ def has_m3ed(tree: Path) -> bool:
     return (tree / "pipeline" / "sources" / "m3ed.py").exists()
 
 
-def workflow_text(kind: str, shards: int, queries: int, tree: Path = REPO, budget: int | None = None) -> str:
+def workflow_text(kind: str, shards: int, queries: int, tree: Path = REPO, budget: int | None = None,
+                  tiles_per_shard: int = 1) -> str:
     if kind == "forest" and has_m3ed(tree):
         source = (f"  - kind: m3ed\n    name: forest\n    path: {FOREST_SEQ}\n    n_tiles: {shards}\n"
                   "    options:\n      max_range: 25\n")
@@ -100,7 +109,8 @@ def workflow_text(kind: str, shards: int, queries: int, tree: Path = REPO, budge
     else:
         source = f"  - kind: random\n    name: sim\n    n_tiles: {shards}\n"
     extra = f"  max_per_tile: {budget}\n" if budget else ""
-    return f"name: bench\nseed: 5\nsources:\n{source}queries:\n  per_tile: {queries}\n{extra}shards:\n  tiles_per_shard: 1\n"
+    return (f"name: bench\nseed: 5\nsources:\n{source}queries:\n  per_tile: {queries}\n{extra}shards:\n"
+            f"  tiles_per_shard: {tiles_per_shard}\n")
 
 
 def stage_ms(folder: Path, queries: int) -> dict[str, float]:
@@ -136,7 +146,7 @@ def compare(args: argparse.Namespace, work: Path) -> int:
             link_package(tree)
         budget = args.budget
         summary: dict[str, dict[str, float]] = {}
-        costs: dict[str, dict[str, tuple[float, float, float]]] = {}
+        costs: dict[str, dict[str, tuple[float, float, float, float]]] = {}
         if "forest" in args.sets and not FOREST.exists():
             subprocess.run([sys.executable, str(REPO / "tests" / "fixtures" / "make_fixtures.py"), str(FOREST_SEQ.parent)],
                            check=True, stdout=subprocess.DEVNULL)
@@ -185,6 +195,7 @@ def compare(args: argparse.Namespace, work: Path) -> int:
                 costs[kind] = cost_model(args, work, kind, trees, {k: n_samples(last[k]) for k in trees}, cpu_rates)
         if args.paper:
             paper_hours(args, summary, costs)
+            paper_direct(args, work)
         return 0
     finally:
         if not keep:
@@ -192,46 +203,52 @@ def compare(args: argparse.Namespace, work: Path) -> int:
 
 
 def cost_model(args: argparse.Namespace, work: Path, kind: str, trees: dict[str, Path], n_big: dict[str, int],
-               cpu_rates: dict[str, list[float]]) -> dict[str, tuple[float, float, float]]:
-    """Per tree, what a build's CPU time is made of, from two more builds of the set (medians of --reps): one
-    shard of one tile and one query, and --shards tiles of one query each: (fixed cost of a build, cost per tile
-    with its shard and first query, cost per further sample), the last from the timed builds."""
+               cpu_rates: dict[str, list[float]]) -> dict[str, tuple[float, float, float, float]]:
+    """Per tree, what a build's CPU time is made of, from three more builds of the set (medians of --reps), each of
+    one query per tile: one tile, n = max(--shards, 2) tiles of a shard each, and the same tiles packed by the
+    paper's tiles_per_shard: (fixed cost of a build, cost per shard, per tile with its first query, per further sample),
+    the last from the timed builds. The same tiles in every layout (a tile's seed is its source's and index)."""
     out = {}
+    n, per_shard_paper = max(args.shards, 2), max(int(paper_workflow()["shards"]["tiles_per_shard"]), 2)
+    packed = -(-n // per_shard_paper)  # fewer shards than n, so the per-shard cost is defined
     for name, tree in trees.items():
         cpu = {}
-        for label, shards in (("one", 1), ("few", args.shards)):
+        for label, tiles, per_shard in (("one", 1, 1), ("few", n, 1), ("packed", n, per_shard_paper)):
             wf = work / f"{kind}-{name}-{label}.yaml"
-            wf.write_text(workflow_text(kind, shards, 1, tree))
+            wf.write_text(workflow_text(kind, tiles, 1, tree, tiles_per_shard=per_shard))
             runs = [build_cpu(wf, work / f"{kind}-{name}-{label}-{r}", "--workers", "1", tree=tree)[1] for r in range(args.reps)]
             cpu[label] = statistics.median(runs)
-        per_tile = (cpu["few"] - cpu["one"]) / max(args.shards - 1, 1)
-        big = n_big[name] / statistics.median(cpu_rates[name])
-        per_sample = (big - cpu["few"]) / max(n_big[name] - args.shards, 1)
-        out[name] = (cpu["one"] - per_tile, per_tile, per_sample)
-        print(f"  {name:<9} CPU of a build: fixed {out[name][0]:.2f} s + {per_tile:.3f} s per tile (with its shard and "
-              f"first sample) + {1000 * per_sample:.1f} ms per further sample")
+        per_shard = (cpu["few"] - cpu["packed"]) / (n - packed)
+        per_tile = (cpu["few"] - cpu["one"]) / (n - 1) - per_shard
+        fixed = cpu["one"] - per_shard - per_tile
+        big = n_big[name] / statistics.median(cpu_rates[name])  # the timed builds: --shards tiles of a shard each
+        per_sample = (big - fixed - args.shards * (per_shard + per_tile)) / max(n_big[name] - args.shards, 1)
+        out[name] = (fixed, per_shard, per_tile, per_sample)
+        print(f"  {name:<9} CPU of a build: fixed {out[name][0]:.2f} s + {per_shard:.3f} s per shard + {per_tile:.3f} s "
+              f"per tile (with its first sample) + {1000 * per_sample:.1f} ms per further sample")
     return out
 
 
 def paper_hours(args: argparse.Namespace, rates: dict[str, dict[str, float]],
-                costs: dict[str, dict[str, tuple[float, float, float]]]) -> None:
+                costs: dict[str, dict[str, tuple[float, float, float, float]]]) -> None:
     """workflows/paper.yaml extrapolated to hours on `--cores` cores, twice: its samples per source kind at the
     measured samples per CPU-second of whole builds (the per-build fixed cost included at the timed builds' size:
-    an upper bound), and from the cost model (`cost_model`: the fixed cost once, every tile, every further sample;
-    tiles cost as with one tile per shard, the timed builds' layout); plus, for the candidate, each scanned
-    source's one-time map cost (observation grid) measured on a synthetic flight of `--paper-points` points
-    (tests/bench/bench_observation.py). Assumes CPU time adds up across cores."""
-    import yaml
-
-    wf = yaml.safe_load((REPO / "workflows" / "paper.yaml").read_text())
+    an upper bound), and from the cost model (`cost_model`: the fixed cost once, every shard, every tile, every
+    further sample); plus, for the candidate, each scanned source's one-time map cost (observation grid) measured
+    on a synthetic flight of `--paper-points` points (tests/bench/bench_observation.py). Assumes CPU time adds up
+    across cores."""
+    wf = paper_workflow()
     per_tile = int(wf["queries"]["per_tile"])
     need = {"random": 0, "forest": 0}
     tiles = {"random": 0, "forest": 0}
+    shards = {"random": 0, "forest": 0}  # shards never mix sources
+    per_shard = int(wf["shards"]["tiles_per_shard"])
     n_maps = 0
     for src in wf["sources"]:
         kind = "random" if src["kind"] == "random" else "forest"
         need[kind] += int(src["n_tiles"]) * per_tile
         tiles[kind] += int(src["n_tiles"])
+        shards[kind] += -(-int(src["n_tiles"]) // per_shard)
         n_maps += kind == "forest"
     out = subprocess.run([sys.executable, str(REPO / "tests" / "bench" / "bench_observation.py"), "--points",
                           str(args.paper_points), "--length", str(args.paper_points / 30_000_000 * 800), "--tiles", "5"],
@@ -250,8 +267,36 @@ def paper_hours(args: argparse.Namespace, rates: dict[str, dict[str, float]],
               f"-> {cpu / 3600:5.2f} CPU-h = {cpu / 3600 / args.cores:5.2f} h on {args.cores} cores (whole-build rates)")
         if all(name in costs.get(k, {}) for k in need):
             fixed = max(costs[k][name][0] for k in need)  # one build, one cluster
-            cpu = fixed + maps + sum(tiles[k] * costs[k][name][1] + (need[k] - tiles[k]) * costs[k][name][2] for k in need)
+            cpu = fixed + maps + sum(shards[k] * costs[k][name][1] + tiles[k] * costs[k][name][2]
+                                     + (need[k] - tiles[k]) * costs[k][name][3] for k in need)
             print(f"  {name:<9} cost model: {cpu / 3600:5.2f} CPU-h = {cpu / 3600 / args.cores:5.2f} h on {args.cores} cores")
+
+
+def paper_direct(args: argparse.Namespace, work: Path) -> None:
+    """The check of both extrapolations: workflows/paper.yaml's settings and mix (random and forest tiles alike, the
+    forest fixture standing for the M3ED maps), `--paper-tiles` tiles of each kind, built by this tree on `--cores`
+    workers; wall time scaled to the paper's samples, the fixed wall time of a one-sample build counted once. It
+    measures what the cost model assumes: that CPU time adds up across busy cores."""
+    import yaml
+
+    if not FOREST.exists():
+        subprocess.run([sys.executable, str(REPO / "tests" / "fixtures" / "make_fixtures.py"), str(FOREST_SEQ.parent)],
+                       check=True, stdout=subprocess.DEVNULL)
+    wf = paper_workflow()
+    forest = {"kind": "m3ed", "name": "forest", "path": str(FOREST_SEQ), "n_tiles": args.paper_tiles,
+              "options": {"max_range": 25}}
+    wf["sources"] = [{"kind": "random", "name": "sim", "n_tiles": args.paper_tiles}, forest]
+    need = sum(int(src["n_tiles"]) for src in paper_workflow()["sources"]) * int(wf["queries"]["per_tile"])
+    direct, one = work / "paper-direct.yaml", work / "paper-one.yaml"
+    direct.write_text(yaml.safe_dump(wf))
+    one.write_text(workflow_text("random", 1, 1))
+    fixed, _ = build_cpu(one, work / "paper-one", "--workers", str(args.cores))
+    wall, cpu = build_cpu(direct, work / "paper-direct", "--workers", str(args.cores))
+    got = n_samples(work / "paper-direct")
+    hours = (fixed + (wall - fixed) * need / got) / 3600
+    print(f"  candidate direct: {args.paper_tiles} random + {args.paper_tiles} forest tiles at the paper's settings on "
+          f"{args.cores} workers: {got:,} samples in {wall:.1f} s wall ({cpu:.1f} CPU-s; a one-sample build {fixed:.1f} s) "
+          f"-> {hours:5.2f} h on {args.cores} cores for {need:,} samples")
 
 
 def scaling(args: argparse.Namespace, work: Path) -> int:
@@ -289,6 +334,7 @@ def main() -> int:
     ap.add_argument("--paper-points", type=int, default=10_000_000, help="points of the synthetic flight whose "
                     "observation grid stands for one scanned map's one-time cost")
     ap.add_argument("--cores", type=int, default=2)
+    ap.add_argument("--paper-tiles", type=int, default=16, help="tiles of each kind in --paper's direct build")
     args = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="bench_build_"))
     try:
