@@ -5,8 +5,10 @@
   envelope of the parabolas (q - p)^2 + f(p). All values are integers held exactly in float64, so
   sqrt(squared_edt(occ)) equals scipy's `distance_transform_edt(~occ)` bit for bit.
 - `nearest_point_distances`: the exact distance from given cell centres to the nearest of a point set,
-  within an upper bound: the centres are taken by blocks of _BLOCK^3 cells, and each block is compared
-  by brute force with the points of the cells any of its centres could reach within the bound. The sum
+  within an upper bound: points are kept in buckets of _BLOCK^3 cells with their bounding boxes, and each
+  centre visits the buckets nearer than the bound, nearest box first, until a box is farther than the best
+  point found (by more than rounding: a box's squared distance, rounded, is within 1e-15 relative of a
+  lower bound of its points', so no nearer point is passed over). The sum
   (dx^2 + dy^2) + dz^2, the strict bound test on squares and the final sqrt are those of scipy's cKDTree
   query, so the distances equal it bit for bit (tests/test_distance_field.py).
 """
@@ -99,7 +101,8 @@ def squared_edt(occupied: np.ndarray) -> np.ndarray:
     return g
 
 
-_BLOCK = 4  # cells per axis of the blocks of centres that share one candidate list
+_BLOCK = 8  # cells per axis of the buckets points are kept in (0.8 m at 0.1 m: fewest box tests plus distances on forest tiles)
+_ROUNDING = 1.0 + 1e-9  # a bucket is passed over only if its bound beats the best by more than rounding
 
 
 @numba.njit(cache=True)
@@ -110,7 +113,8 @@ def _nearest(points: np.ndarray, cells: np.ndarray, origin: np.ndarray, res: flo
     nb = _BLOCK
     bx, by, bz = (shape[0] + nb - 1) // nb, (shape[1] + nb - 1) // nb, (shape[2] + nb - 1) // nb
     n_blocks = bx * by * bz
-    # points by block of the padded grid (CSR); a point outside it is never within `bound` of a centre
+    # points by bucket of the padded grid, contiguous (CSR), with each bucket's bounding box; a point outside
+    # the padded grid is never within `bound` of a centre
     start = np.zeros(n_blocks + 1, dtype=np.int64)
     for p in range(points.shape[0]):
         if cells[p, 0] >= 0:
@@ -118,59 +122,62 @@ def _nearest(points: np.ndarray, cells: np.ndarray, origin: np.ndarray, res: flo
     for b in range(n_blocks):
         start[b + 1] += start[b]
     fill = start[:-1].copy()
-    members = np.empty(start[n_blocks], dtype=np.int64)
+    pts = np.empty((start[n_blocks], 3))
+    box_lo = np.full((n_blocks, 3), np.inf)
+    box_hi = np.full((n_blocks, 3), -np.inf)
     for p in range(points.shape[0]):
         if cells[p, 0] >= 0:
             b = ((cells[p, 0] // nb) * by + cells[p, 1] // nb) * bz + cells[p, 2] // nb
-            members[fill[b]] = p
+            for a in range(3):
+                pts[fill[b], a] = points[p, a]
+                box_lo[b, a] = min(box_lo[b, a], points[p, a])
+                box_hi[b, a] = max(box_hi[b, a], points[p, a])
             fill[b] += 1
-    # centres by block, in order
-    block_of = np.empty(centres.shape[0], dtype=np.int64)
-    for s in range(centres.shape[0]):
-        block_of[s] = (((centres[s, 0] + pad) // nb) * by + (centres[s, 1] + pad) // nb) * bz + (centres[s, 2] + pad) // nb
-    order = np.argsort(block_of, kind="mergesort")
     # a point within `bound` of a cell centre lies in a cell at most `reach` cells away along each axis
     reach = int(math.ceil(bound / res)) + 1
     bound2 = bound * bound
     out = np.full(centres.shape[0], np.inf)
-    cand = np.empty((max(points.shape[0], 1), 3))
-    first = 0
-    while first < order.shape[0]:
-        b = block_of[order[first]]
-        last = first
-        while last < order.shape[0] and block_of[order[last]] == b:
-            last += 1
-        i0, j0, k0 = (b // (by * bz)) * nb, ((b // bz) % by) * nb, (b % bz) * nb
-        lo0, lo1, lo2 = i0 - reach, j0 - reach, k0 - reach
-        hi0, hi1, hi2 = i0 + nb - 1 + reach, j0 + nb - 1 + reach, k0 + nb - 1 + reach
-        n_cand = 0
-        for qi in range(max(lo0, 0) // nb, min(hi0, shape[0] - 1) // nb + 1):
-            for qj in range(max(lo1, 0) // nb, min(hi1, shape[1] - 1) // nb + 1):
-                for qk in range(max(lo2, 0) // nb, min(hi2, shape[2] - 1) // nb + 1):
+    n_near = (2 * reach // nb + 2) ** 3
+    near, near_lb = np.empty(n_near, dtype=np.int64), np.empty(n_near)
+    for s in range(centres.shape[0]):
+        ci, cj, ck = centres[s, 0] + pad, centres[s, 1] + pad, centres[s, 2] + pad
+        x = origin[0] + (centres[s, 0] + 0.5) * res
+        y = origin[1] + (centres[s, 1] + 0.5) * res
+        z = origin[2] + (centres[s, 2] + 0.5) * res
+        # the buckets whose box is nearer than the bound, nearest first (insertion sort: a few dozen at most)
+        k = 0
+        for qi in range(max(ci - reach, 0) // nb, min(ci + reach, shape[0] - 1) // nb + 1):
+            for qj in range(max(cj - reach, 0) // nb, min(cj + reach, shape[1] - 1) // nb + 1):
+                for qk in range(max(ck - reach, 0) // nb, min(ck + reach, shape[2] - 1) // nb + 1):
                     q = (qi * by + qj) * bz + qk
-                    for m in range(start[q], start[q + 1]):
-                        p = members[m]
-                        if (lo0 <= cells[p, 0] <= hi0 and lo1 <= cells[p, 1] <= hi1 and lo2 <= cells[p, 2] <= hi2):
-                            cand[n_cand, 0] = points[p, 0]
-                            cand[n_cand, 1] = points[p, 1]
-                            cand[n_cand, 2] = points[p, 2]
-                            n_cand += 1
-        for t in range(first, last):
-            s = order[t]
-            x = origin[0] + (centres[s, 0] + 0.5) * res
-            y = origin[1] + (centres[s, 1] + 0.5) * res
-            z = origin[2] + (centres[s, 2] + 0.5) * res
-            best = np.inf
-            for c in range(n_cand):
-                dx = x - cand[c, 0]
-                dy = y - cand[c, 1]
-                dz = z - cand[c, 2]
+                    if start[q] == start[q + 1]:
+                        continue
+                    gx = max(box_lo[q, 0] - x, x - box_hi[q, 0], 0.0)
+                    gy = max(box_lo[q, 1] - y, y - box_hi[q, 1], 0.0)
+                    gz = max(box_lo[q, 2] - z, z - box_hi[q, 2], 0.0)
+                    lb = gx * gx + gy * gy + gz * gz
+                    if lb > bound2 * _ROUNDING:
+                        continue
+                    t = k
+                    while t > 0 and near_lb[t - 1] > lb:
+                        near[t], near_lb[t] = near[t - 1], near_lb[t - 1]
+                        t -= 1
+                    near[t], near_lb[t] = q, lb
+                    k += 1
+        best = np.inf
+        for t in range(k):
+            if near_lb[t] > best * _ROUNDING:  # so is every later bucket's: none holds a nearer point
+                break
+            q = near[t]
+            for c in range(start[q], start[q + 1]):
+                dx = x - pts[c, 0]
+                dy = y - pts[c, 1]
+                dz = z - pts[c, 2]
                 d2 = dx * dx + dy * dy
                 d2 += dz * dz
                 best = min(best, d2)
-            if best < bound2:
-                out[s] = math.sqrt(best)
-        first = last
+        if best < bound2:
+            out[s] = math.sqrt(best)
     return out
 
 
