@@ -191,19 +191,13 @@ def free_space_reason(points: np.ndarray, tile_cfg: TileConfig, model: Collision
     return None
 
 
-def map_extent(cloud: MapCloud) -> np.ndarray:
-    """(3,) extent of a loaded map [m]."""
-    pts = cloud.points
-    return np.ptp(pts, axis=0).astype(np.float64) if len(pts) else np.zeros(3)
-
-
 def _fmt3(v) -> str:
     return " x ".join(f"{float(x):.3g}" for x in v)
 
 
 def map_size_reason(cloud: MapCloud, tile_cfg: TileConfig) -> str | None:
     """Refusal of a map smaller than the tile in x or y (a crop would be mostly unmapped space), else None."""
-    ext, size = map_extent(cloud), np.asarray(tile_cfg.size, dtype=float)
+    ext, size = cloud.extent(), np.asarray(tile_cfg.size, dtype=float)
     if np.any(ext[:2] < size[:2]):
         return (f"map_smaller_than_tile: map extent {_fmt3(ext)} m < tile {_fmt3(size)} m in x or y "
                 "(set tile.size smaller, or give a larger map)")
@@ -212,7 +206,7 @@ def map_size_reason(cloud: MapCloud, tile_cfg: TileConfig) -> str | None:
 
 def map_tile_warnings(cloud: MapCloud, tile_cfg: TileConfig) -> list[str]:
     """Warnings about a map against the tile size (both extents): lower than the tile's height."""
-    ext, size = map_extent(cloud), np.asarray(tile_cfg.size, dtype=float)
+    ext, size = cloud.extent(), np.asarray(tile_cfg.size, dtype=float)
     if np.all(ext[:2] >= size[:2]) and ext[2] < size[2]:
         return [f"source {cloud.source!r}: map height {ext[2]:.3g} m < tile height {size[2]:.3g} m "
                 f"(map extent {_fmt3(ext)} m, tile {_fmt3(size)} m): tiles reach above everything scanned"]

@@ -220,6 +220,9 @@ def test_map_smaller_than_the_tile_is_refused_with_both_extents():
                     source="flat", content_hash="x")
     (warning,) = map_tile_warnings(flat, TC)
     assert "map height 2 m < tile height 5 m" in warning and "40 x 40 x 2" in warning, warning
+    # the extent is kept per points array (computed once per map, not per tile): new points, a new extent
+    flat.points = room.points
+    assert map_tile_warnings(flat, TC) == [] and reason_code(make_tiles(TC, src, flat, 0, 0, 1)[1][0].reason) == "map_smaller_than_tile"
 
 
 def test_crop_index_grows_with_the_footprint_not_the_bounding_box():

@@ -82,6 +82,15 @@ class MapCloud:
     scanned: bool = True  # False for meshes: every cell of the map is known
     observed_model: str = "footprint rule (no sensor poses)"  # how observed space is decided, for info and the report
     _index: Any = field(default=None, repr=False, compare=False)  # tiles' crop index, built lazily
+    _extent: Any = field(default=None, repr=False, compare=False)  # (points, their extent), `extent`
+
+    def extent(self) -> np.ndarray:
+        """(3,) extent of the points [m], computed once per points array (every tile of a shard asks for it:
+        ~11 ms for a 1 M-point map)."""
+        if self._extent is None or self._extent[0] is not self.points:
+            pts = self.points
+            self._extent = (pts, np.ptp(pts, axis=0).astype(np.float64) if len(pts) else np.zeros(3))
+        return self._extent[1].copy()
 
 
 def display_path(path: str) -> str:
