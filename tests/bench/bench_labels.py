@@ -12,7 +12,7 @@ Corridor sets, each made by the pipeline's tiles -> queries -> paths -> corridor
 - default:   random tiles with the source's default options;
 - cluttered: random tiles with more pillars, boxes, walls and bars (corridors of 4-5 pieces);
 - forest:    the M3ED-like forest fixture written by tests/fixtures/make_fixtures.py
-             (data/fixtures/falcon_forest_fixture_global.pcd, made when missing).
+             (data/fixtures/falcon_forest_fixture/falcon_forest_fixture.pcd, the map of the demo's sequence, made when missing).
 
 Per set (one core, after numba warm-up): time per corridor of the optimizer alone (initial guess +
 L-BFGS), of the verification, of the fixed-time QP and of the whole labels stage (medians, and the
@@ -50,7 +50,7 @@ from allocgen.pipeline.trajopt import lbfgs_params, optimize  # noqa: E402
 from allocgen.pipeline.verify import verify_trajectory  # noqa: E402
 
 CLUTTERED = {"pillars": [10, 20], "boxes": [4, 10], "walls": [1, 3], "bars": [2, 6], "spheres": [2, 6]}
-FOREST = REPO / "data" / "fixtures" / "falcon_forest_fixture_global.pcd"
+FOREST = REPO / "data" / "fixtures" / "falcon_forest_fixture" / "falcon_forest_fixture.pcd"
 
 
 def corridor_set(name: str, n_tiles: int, per_tile: int, seed: int = 11) -> list[tuple[list[np.ndarray], np.ndarray, np.ndarray]]:
@@ -62,7 +62,7 @@ def corridor_set(name: str, n_tiles: int, per_tile: int, seed: int = 11) -> list
         if not FOREST.exists():
             import subprocess
 
-            subprocess.run([sys.executable, str(REPO / "tests" / "fixtures" / "make_fixtures.py"), str(FOREST.parent)],
+            subprocess.run([sys.executable, str(REPO / "tests" / "fixtures" / "make_fixtures.py"), str(FOREST.parent.parent)],
                            check=True, stdout=subprocess.DEVNULL)
         source = SourceConfig(kind="pcd", name="forest", path=str(FOREST), n_tiles=n_tiles)
         cloud = load_source(source, str(REPO))

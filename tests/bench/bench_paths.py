@@ -175,9 +175,9 @@ def against(rev: str, reps: int, keep_dir: str | None, n_tiles: int = 3, per_til
     import tempfile
 
     repo = Path(__file__).resolve().parents[2]
-    forest = repo / "data" / "fixtures" / "falcon_forest_fixture_global.pcd"
+    forest = repo / "data" / "fixtures" / "falcon_forest_fixture" / "falcon_forest_fixture.pcd"
     if not forest.exists():
-        subprocess.run([sys.executable, str(repo / "tests" / "fixtures" / "make_fixtures.py"), str(forest.parent)],
+        subprocess.run([sys.executable, str(repo / "tests" / "fixtures" / "make_fixtures.py"), str(forest.parent.parent)],
                        check=True, stdout=subprocess.DEVNULL)
     base = Path(keep_dir).resolve() if keep_dir else Path(tempfile.mkdtemp(prefix="bench_paths_")) / "baseline"
     if not base.exists():
