@@ -66,6 +66,13 @@ def _grid(model: CollisionModel, step: float) -> tuple[np.ndarray, np.ndarray, n
     return hit[1], hit[2], geo
 
 
+def compiled_for(kernel, *args):
+    """`kernel`'s compiled entry point for the types of `args` (loaded from numba's cache, or compiled, once):
+    a call to it skips numba's type dispatch, ~0.65 of the ~0.9 us a dispatched call of `_motion` costs, which
+    OMPL's ~1000 motion checks per plan pay each. Only for arguments of exactly these types (it converts none)."""
+    return kernel.compile(tuple(nb.typeof(a) for a in args))
+
+
 @nb.njit(cache=True, nogil=True, error_model="numpy")
 def _value(x: float, y: float, z: float, dist: np.ndarray, free: np.ndarray, geo: np.ndarray) -> float:
     """ScalarLookup.value with the same arithmetic: the distance of a free cell, -1 otherwise (and outside the box)."""
@@ -132,9 +139,10 @@ def _motion_checker(model: CollisionModel, step: float, counter: CheckCounter):
     The loop is compiled (numba, `_motion`); this wrapper only counts.
     """
     dist, free, geo = _grid(model, step)
+    motion = compiled_for(_motion, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, dist, free, geo)
 
     def check(ax: float, ay: float, az: float, bx: float, by: float, bz: float) -> bool:
-        r = _motion(ax, ay, az, bx, by, bz, dist, free, geo)
+        r = motion(float(ax), float(ay), float(az), float(bx), float(by), float(bz), dist, free, geo)
         if r == 0:  # the new state is outside the box
             return False
         counter.motions += 1
@@ -311,10 +319,12 @@ def _solve(
 def _solve_locked(cfg, model, start, goal, seed, step, counter, custom_motion, o: dict) -> np.ndarray | str:
     ob, og, ou = _ompl()
     dist, free, geo = _grid(model, step)
+    value = compiled_for(_value, 0.0, 0.0, 0.0, dist, free, geo)
+    motion = compiled_for(_motion, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, dist, free, geo)
 
     def valid(state) -> bool:
         counter.points += 1
-        return _value(state[0], state[1], state[2], dist, free, geo) > 0.0
+        return value(state[0], state[1], state[2], dist, free, geo) > 0.0
 
     ou.RNG.setSeed(seed)  # before any planner object exists: its samplers take seeds from here
     o["space"] = space = ob.RealVectorStateSpace(3)
@@ -331,7 +341,7 @@ def _solve_locked(cfg, model, start, goal, seed, step, counter, custom_motion, o
         class _Motion(ob.MotionValidator):
             def checkMotion(self, a, b) -> bool:  # noqa: N802 (OMPL's name)
                 # _motion_checker's check, inlined: this is called about a thousand times per plan
-                r = _motion(a[0], a[1], a[2], b[0], b[1], b[2], dist, free, geo)
+                r = motion(a[0], a[1], a[2], b[0], b[1], b[2], dist, free, geo)
                 if r > 0:
                     counter.motions += 1
                     counter.points += r
