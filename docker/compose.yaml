@@ -11,6 +11,9 @@ services:
   worker:
     build: {context: .., dockerfile: docker/Dockerfile}
     command: ["dask", "worker", "tcp://scheduler:8786", "--nthreads", "1", "--memory-limit", "4GiB"]
+    # Dask's nanny sets MALLOC_TRIM_THRESHOLD_=65536, which freezes glibc's mmap threshold at 128 KiB: the stages'
+    # arrays above it would be mapped and page-faulted anew each time (README, "Running on a cluster")
+    environment: {MALLOC_MMAP_THRESHOLD_: "33554432"}
     depends_on: [scheduler]
     volumes: ["../data:/opt/allocgen/data"]
   build:

@@ -6,6 +6,7 @@ tests/test_faults.py's."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -25,9 +26,14 @@ try:
     def timers(dask_worker):
         return {k: v.callback_time for k, v in dask_worker.periodic_callbacks.items()}
 
+    def trim(dask_worker):
+        import os
+        return os.environ.get("MALLOC_TRIM_THRESHOLD_")
+
     per_worker = client.run(timers)
     worker = next(iter(per_worker.values()))
     out = {"bokeh": "bokeh" in sys.modules, "workers": len(per_worker), "address": cluster.scheduler_address,
+           "trim": list(client.run(trim).values()),
            "http": [s.getsockname()[:2] for s in cluster.scheduler.http_server._sockets.values()],
            "scheduler": {k: v.callback_time for k, v in cluster.scheduler.periodic_callbacks.items()}, "worker": worker,
            "answers": client.submit(sum, [1, 2]).result(timeout=60)}
@@ -43,12 +49,15 @@ def test_local_cluster_runs_no_diagnostic_timers_and_no_dashboard_by_default() -
     """Before: the scheduler, nanny and worker each woke every 20 ms (tick) and the worker every 10 ms more
     (profiler), about 25 ms of CPU per second of build; the dashboard imported bokeh (~0.4 s of CPU) in builds
     that never showed its URL. A build of one shard asked for two workers started both (~0.6 s of CPU for the
-    idle one)."""
-    r = subprocess.run([sys.executable, "-c", CLUSTER], capture_output=True, text=True, timeout=180, cwd=ROOT)
+    idle one). Dask's MALLOC_TRIM_THRESHOLD_ in the workers froze glibc's mmap threshold: forest corridors took
+    2.1x their CPU."""
+    env = {k: v for k, v in os.environ.items() if k != "MALLOC_TRIM_THRESHOLD_"}  # one a user exported is kept
+    r = subprocess.run([sys.executable, "-c", CLUSTER], capture_output=True, text=True, timeout=180, cwd=ROOT, env=env)
     assert r.returncode == 0, r.stderr[-2000:]
     out = json.loads(r.stdout.splitlines()[-1])
     assert out["answers"] == 3
     assert out["workers"] == 1
+    assert out["trim"] == [None]  # glibc's own (adaptive) thresholds
     assert out["address"].startswith("tls://127.0.0.1:")  # still the per-build TLS cluster on loopback
     assert out["http"] and all(host == "127.0.0.1" for host, _ in out["http"]), out["http"]
     assert not out["bokeh"]

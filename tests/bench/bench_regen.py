@@ -82,8 +82,9 @@ def start_cluster(work: Path, tls: list[str]) -> tuple[str, list[subprocess.Pope
         time.sleep(0.1)
     time.sleep(0.2)
     address = json.loads(sched_file.read_text())["address"]
+    worker_env = {**env, "MALLOC_MMAP_THRESHOLD_": "33554432"}  # as the README says to start workers
     worker = subprocess.Popen([dask, "worker", address, "--nworkers", "1", "--nthreads", "1", "--host", "127.0.0.1",
-                               "--no-dashboard", *tls], **quiet)
+                               "--no-dashboard", *tls], **{**quiet, "env": worker_env})
     return address, [sched, worker]
 
 
