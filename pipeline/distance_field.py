@@ -7,8 +7,8 @@
 - `nearest_point_distances`: the exact distance from given cell centres to the nearest of a point set,
   within an upper bound: points are kept in buckets of _BLOCK^3 cells with their bounding boxes, and each
   centre visits the buckets nearer than the bound, nearest box first, until a box is farther than the best
-  point found (by more than rounding: a box's squared distance, rounded, is within 1e-15 relative of a
-  lower bound of its points', so no nearer point is passed over). The sum
+  point found. No nearer point is passed over: rounding is monotone, so a box's gap on each axis, squared and
+  summed in the same order as a point's, is at most every one of its points' computed squared distances. The sum
   (dx^2 + dy^2) + dz^2, the strict bound test on squares and the final sqrt are those of scipy's cKDTree
   query, so the distances equal it bit for bit (tests/test_distance_field.py).
 """
@@ -102,7 +102,7 @@ def squared_edt(occupied: np.ndarray) -> np.ndarray:
 
 
 _BLOCK = 8  # cells per axis of the buckets points are kept in (0.8 m at 0.1 m: fewest box tests plus distances on forest tiles)
-_ROUNDING = 1.0 + 1e-9  # a bucket is passed over only if its bound beats the best by more than rounding
+_ROUNDING = 1.0 + 1e-9  # slack on the box bounds (exact without it, see above): insurance against fused arithmetic
 
 
 @numba.njit(cache=True)
@@ -144,7 +144,8 @@ def _nearest(points: np.ndarray, cells: np.ndarray, origin: np.ndarray, res: flo
         x = origin[0] + (centres[s, 0] + 0.5) * res
         y = origin[1] + (centres[s, 1] + 0.5) * res
         z = origin[2] + (centres[s, 2] + 0.5) * res
-        # the buckets whose box is nearer than the bound, nearest first (insertion sort: a few dozen at most)
+        # the buckets whose box is nearer than the bound, nearest first (insertion sort: 8 to 27 of them with
+        # 0.1 m cells and 8^3-cell buckets; quadratic in their number, so slower where bound / res is large)
         k = 0
         for qi in range(max(ci - reach, 0) // nb, min(ci + reach, shape[0] - 1) // nb + 1):
             for qj in range(max(cj - reach, 0) // nb, min(cj + reach, shape[1] - 1) // nb + 1):

@@ -186,15 +186,6 @@ class PickleGuard:
                                f"a worker died); the folder stays valid and a rerun resumes")
 
 
-def worker_environ(pre_spawn: dict) -> dict:
-    """Dask's `distributed.nanny.pre-spawn-environ` for the LocalCluster's workers, without the
-    MALLOC_TRIM_THRESHOLD_ Dask sets (65536, to give freed memory back to the OS sooner): any such setting also
-    freezes glibc's mmap threshold at 128 KiB, so every array above it is mapped and page-faulted anew, and the
-    stages allocate many (forest corridors took 2.1x, tiles 1.3x the CPU). A value the user exported is inherited
-    from the environment as before; memory stays bounded by the worker's memory limit."""
-    return {k: v for k, v in (pre_spawn or {}).items() if k != "MALLOC_TRIM_THRESHOLD_"}
-
-
 def dask_client(opts: ClusterOptions, n_tasks: int | None = None):
     """A Dask client: an existing scheduler (--scheduler) or a LocalCluster bound to 127.0.0.1 with per-build TLS,
     of at most `n_tasks` workers (a worker with no shard to run would only cost its ~0.6 s of CPU to start).
@@ -212,9 +203,13 @@ def dask_client(opts: ClusterOptions, n_tasks: int | None = None):
     # cost CPU all through a build and serve only diagnostics: the event-loop health tick every 20 ms in each of
     # them, and the worker's statistical profiler every 10 ms (the dashboard's profile page): about 25 ms of CPU
     # per second of build with one worker, more with more. The tick still warns of a loop blocked for 3 s.
+    # The nanny's MALLOC_TRIM_THRESHOLD_=65536 (Dask's default, to hand freed memory back to the OS sooner) is unset
+    # (None, Dask's way): any such setting also freezes glibc's mmap threshold at 128 KiB, so every larger array the
+    # stages allocate is mapped and page-faulted anew (a forest build took 1.3x its CPU, its corridors 2.1x). One
+    # exported in the environment is still inherited. A remote cluster's workers are started by their operator.
     dask.config.set({"distributed.worker.daemon": False, "distributed.admin.system-monitor.gil.enabled": False,
                      "distributed.admin.tick.interval": "1s", "distributed.worker.profile.enabled": False,
-                     "distributed.nanny.pre-spawn-environ": worker_environ(dask.config.get("distributed.nanny.pre-spawn-environ"))})
+                     "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None})
     if not log.isEnabledFor(logging.DEBUG):  # Dask's INFO chatter (nannies, comms) is not for the user; importing
         # distributed installs its own loggers, so this comes after the import
         for name in ("distributed", "distributed.scheduler", "distributed.nanny", "distributed.core", "distributed.worker",

@@ -69,7 +69,8 @@ def _grid(model: CollisionModel, step: float) -> tuple[np.ndarray, np.ndarray, n
 def compiled_for(kernel, *args):
     """`kernel`'s compiled entry point for the types of `args` (loaded from numba's cache, or compiled, once):
     a call to it skips numba's type dispatch, ~0.65 of the ~0.9 us a dispatched call of `_motion` costs, which
-    OMPL's ~1000 motion checks per plan pay each. Only for arguments of exactly these types (it converts none)."""
+    OMPL's ~1000 motion checks per plan pay each. Scalars are converted as by the dispatcher; arrays are not
+    checked: pass the very arrays whose types were given (another dtype or layout is misread, not refused)."""
     return kernel.compile(tuple(nb.typeof(a) for a in args))
 
 
@@ -142,7 +143,7 @@ def _motion_checker(model: CollisionModel, step: float, counter: CheckCounter):
     motion = compiled_for(_motion, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, dist, free, geo)
 
     def check(ax: float, ay: float, az: float, bx: float, by: float, bz: float) -> bool:
-        r = motion(float(ax), float(ay), float(az), float(bx), float(by), float(bz), dist, free, geo)
+        r = motion(ax, ay, az, bx, by, bz, dist, free, geo)
         if r == 0:  # the new state is outside the box
             return False
         counter.motions += 1

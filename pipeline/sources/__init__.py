@@ -82,7 +82,8 @@ class MapCloud:
     scanned: bool = True  # False for meshes: every cell of the map is known
     observed_model: str = "footprint rule (no sensor poses)"  # how observed space is decided, for info and the report
     _index: Any = field(default=None, repr=False, compare=False)  # tiles' crop index, built lazily
-    _extent: Any = field(default=None, repr=False, compare=False)  # (points, their extent), `extent`
+    # (points, their extent), `extent`; not an init field, so dataclasses.replace(points=...) keeps no old array
+    _extent: Any = field(default=None, init=False, repr=False, compare=False)
 
     def extent(self) -> np.ndarray:
         """(3,) extent of the points [m], computed once per points array (every tile of a shard asks for it:
