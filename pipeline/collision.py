@@ -253,9 +253,9 @@ class CollisionModel:
         res = float(resolution)
         occ, pad, origin, points, observed_fraction = _occupancy(points, size, res, safety_radius, unknown)
         # sqrt in float64 of exact integer squares, then float32: scipy's distance_transform_edt(~occ), bit for bit
-        cells = np.sqrt(squared_edt(occ)) if occ.any() else np.full(occ.shape, np.inf)
+        inner = (slice(pad, -pad),) * 3
+        cells = np.sqrt(squared_edt(occ, pad)[inner]) if occ.any() else np.full(occ[inner].shape, np.inf)
         dist = cells.astype(np.float32) * np.float32(res)
-        dist = dist[pad:-pad, pad:-pad, pad:-pad]
         if len(points):
             # The grid distance is within e = res*sqrt(3)/2 of the true one (a point vs its cell centre),
             # so only cells with |grid - safety_radius| <= e can be misclassified: those get exact

@@ -69,9 +69,11 @@ def _envelope_line(g: np.ndarray, f: np.ndarray, line: np.ndarray, v: np.ndarray
 
 
 @numba.njit(cache=True)
-def squared_edt(occupied: np.ndarray) -> np.ndarray:
+def squared_edt(occupied: np.ndarray, margin: int = 0) -> np.ndarray:
     """(nx, ny, nz) float64: squared distance in cells^2 from each cell centre to the nearest occupied one
-    (0 on occupied cells); the grid must hold at least one occupied cell."""
+    (0 on occupied cells); the grid must hold at least one occupied cell. Only the cells at least `margin`
+    from every face are finished (the others hold partial values): the y pass skips the lines of the z margin
+    and the x pass those of both, which feed no finished cell, for a caller that crops the margin."""
     nx, ny, nz = occupied.shape
     g = np.empty((nx, ny, nz))
     for i in range(nx):  # along z: distance to the nearest occupied cell of the line, from both sides
@@ -93,10 +95,10 @@ def squared_edt(occupied: np.ndarray) -> np.ndarray:
     f, line = np.empty(m), np.empty(m)
     v, z = np.empty(m, dtype=np.int64), np.empty(m + 1)
     for i in range(nx):  # along y
-        for k in range(nz):
+        for k in range(margin, nz - margin):
             _envelope_line(g[i, :, k], f, line, v, z)
-    for j in range(ny):  # along x
-        for k in range(nz):
+    for j in range(margin, ny - margin):  # along x
+        for k in range(margin, nz - margin):
             _envelope_line(g[:, j, k], f, line, v, z)
     return g
 

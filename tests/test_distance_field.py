@@ -22,6 +22,10 @@ def test_squared_edt_is_scipys_transform_squared(shape, density):
     got = squared_edt(occ)
     assert np.array_equal(np.sqrt(got), ref)
     assert np.array_equal(got, np.round(got)) and got[occ].max() == 0.0
+    for margin in (1, 3):  # the collision model's use: the margin is cropped, the rest is finished
+        inner = (slice(margin, -margin),) * 3
+        if min(shape) > 2 * margin:
+            assert np.array_equal(squared_edt(occ, margin)[inner], got[inner])
 
 
 def _maps(rng):
