@@ -186,6 +186,35 @@ class PickleGuard:
                                f"a worker died); the folder stays valid and a rerun resumes")
 
 
+def build_security():
+    """Mutual-TLS credentials for one build's LocalCluster, in memory: one self-signed certificate that is every
+    role's (client, scheduler, worker) and the only CA, as Dask's `Security.temporary()` makes them, but with an
+    ECDSA P-256 key instead of RSA-2048, whose generation cost 33 ms of CPU on average (up to 0.1 s: a prime
+    search) in every build, against 0.03 ms; P-256 is as strong as RSA-3072."""
+    import datetime
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+    from distributed.security import Security
+
+    key = ec.generate_private_key(ec.SECP256R1())
+    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "allocgen-build")])
+    now = datetime.datetime.now(datetime.UTC)
+    cert = (x509.CertificateBuilder().subject_name(name).issuer_name(name).public_key(key.public_key())
+            .serial_number(x509.random_serial_number()).not_valid_before(now - datetime.timedelta(minutes=5))
+            .not_valid_after(now + datetime.timedelta(days=365))
+            .add_extension(x509.SubjectAlternativeName([x509.DNSName("allocgen-build")]), critical=False)
+            .sign(key, hashes.SHA256()))
+    key_pem = key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                serialization.NoEncryption()).decode()
+    cert_pem = cert.public_bytes(serialization.Encoding.PEM).decode()
+    return Security(require_encryption=True, tls_ca_file=cert_pem, tls_client_key=key_pem, tls_client_cert=cert_pem,
+                    tls_scheduler_key=key_pem, tls_scheduler_cert=cert_pem, tls_worker_key=key_pem,
+                    tls_worker_cert=cert_pem)
+
+
 def dask_client(opts: ClusterOptions, n_tasks: int | None = None):
     """A Dask client: an existing scheduler (--scheduler) or a LocalCluster bound to 127.0.0.1 with per-build TLS,
     of at most `n_tasks` workers (a worker with no shard to run would only cost its ~0.6 s of CPU to start).
@@ -236,7 +265,7 @@ def dask_client(opts: ClusterOptions, n_tasks: int | None = None):
     try:
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
                                dashboard_address="127.0.0.1:0", scheduler_kwargs={"dashboard": opts.dashboard},
-                               silence_logs=logging.CRITICAL, security=Security.temporary(), protocol="tls://")
+                               silence_logs=logging.CRITICAL, security=build_security(), protocol="tls://")
         return Client(cluster, security=cluster.security, deserializers=["msgpack"]), cluster
     except BaseException:  # SIGTERM, Ctrl-C or an error while the cluster starts: close what was started
         for half in set(SpecCluster._instances) - before:

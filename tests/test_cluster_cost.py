@@ -73,3 +73,21 @@ def test_only_a_build_asked_for_it_starts_the_dashboard() -> None:
     assert _build_options(parser.parse_args(["build", "wf.yaml", "--dashboard"])).cluster.dashboard is True
     assert _build_options(parser.parse_args(["regen", "d", "--shard", "s"])).cluster.dashboard is False
     assert _build_options(parser.parse_args(["regen", "d", "--shard", "s", "--dashboard"])).cluster.dashboard is True
+
+
+def test_the_per_build_credentials_are_an_ec_key_not_an_rsa_prime_search() -> None:
+    """Dask's Security.temporary() made an RSA-2048 key in every build: 33 ms of CPU on average, up to 0.1 s.
+    The same one-certificate setup (every role's certificate and the only CA) with a P-256 key costs 0.03 ms."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+
+    from allocgen.pipeline.driver import build_security
+
+    sec = build_security()
+    key = serialization.load_pem_private_key(sec.tls_client_key.encode(), password=None)
+    cert = x509.load_pem_x509_certificate(sec.tls_ca_file.encode())
+    assert isinstance(key, ec.EllipticCurvePrivateKey) and key.curve.name == "secp256r1"
+    assert cert.public_key() == key.public_key() and sec.require_encryption
+    assert {sec.tls_client_cert, sec.tls_scheduler_cert, sec.tls_worker_cert} == {sec.tls_ca_file}
+    assert build_security().tls_client_key != sec.tls_client_key  # a new key per build
