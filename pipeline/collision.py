@@ -45,11 +45,34 @@ def _occupancy(points: np.ndarray, size: np.ndarray, res: float, safety_radius: 
         inner = (slice(pad, -pad),) * 3
         # boundary: unknown cells with an observed cell among their 6 face neighbours (a surface of
         # points one cell apart: no convex polytope kept safety_radius >= resolution away crosses it)
-        near_known = ndimage.binary_dilation(~unknown)
-        boundary = origin + (np.argwhere(unknown & near_known) + 0.5) * res
+        boundary = origin + (_unknown_boundary(np.ascontiguousarray(unknown)) + 0.5) * res
         occ[inner] |= unknown
         points = np.concatenate([points, boundary]) if len(boundary) else points
     return occ, pad, origin, points, observed_fraction
+
+
+@nb.njit(cache=True, nogil=True)
+def _unknown_boundary(unknown):  # pragma: no cover - compiled
+    """(B,3) int64 indices, in C order, of the unknown cells with an observed cell among their 6 face neighbours
+    inside the grid: np.argwhere(unknown & ndimage.binary_dilation(~unknown)), without two full-grid passes."""
+    nx, ny, nz = unknown.shape
+    out = np.empty((0, 3), np.int64)
+    for fill in range(2):  # count, then write
+        n = 0
+        for i in range(nx):
+            for j in range(ny):
+                for k in range(nz):
+                    if not unknown[i, j, k]:
+                        continue
+                    if ((i > 0 and not unknown[i - 1, j, k]) or (i + 1 < nx and not unknown[i + 1, j, k])
+                            or (j > 0 and not unknown[i, j - 1, k]) or (j + 1 < ny and not unknown[i, j + 1, k])
+                            or (k > 0 and not unknown[i, j, k - 1]) or (k + 1 < nz and not unknown[i, j, k + 1])):
+                        if fill:
+                            out[n, 0], out[n, 1], out[n, 2] = i, j, k
+                        n += 1
+        if not fill:
+            out = np.empty((n, 3), np.int64)
+    return out
 
 
 def _shell_band(res: float) -> float:

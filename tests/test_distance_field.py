@@ -69,3 +69,19 @@ def test_collision_model_equals_the_scipy_construction_on_real_maps():
         ref[shell] = np.where(np.isfinite(d), d, ref[shell]).astype(np.float32)
         assert np.array_equal(model.distance, ref)
         assert np.array_equal(model.free, ref > 0.3)
+
+
+@pytest.mark.parametrize("shape, density", [((1, 1, 1), 1.0), ((3, 1, 4), 0.5), ((5, 6, 7), 0.0), ((30, 20, 15), 0.3),
+                                            ((40, 30, 20), 0.95), ((24, 31, 17), 1.0)])
+def test_unknown_boundary_is_scipys_dilation(shape, density):
+    """The unknown-space boundary (its centres are obstacle points) is the unknown cells with an observed face
+    neighbour inside the grid, in np.argwhere's order: what scipy's binary_dilation of the observed cells gives."""
+    from allocgen.pipeline.collision import _unknown_boundary
+
+    rng = np.random.default_rng(len(shape) + int(density * 100))
+    unknown = rng.random(shape) < density
+    if density > 0.5 and min(shape) > 2:
+        unknown = ndimage.binary_closing(unknown)  # blobs with holes, like a scan's unseen space
+    got = _unknown_boundary(np.ascontiguousarray(unknown))
+    assert np.array_equal(got, np.argwhere(unknown & ndimage.binary_dilation(~unknown)))
+    assert got.dtype == np.int64 and got.shape[1] == 3
