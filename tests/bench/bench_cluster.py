@@ -1,6 +1,6 @@
 """What per-build TLS costs the local cluster: start-up, task round trips and result transfer of a
-LocalCluster with `Security.temporary()` (what `allocgen build` starts) against plain TCP (what it started
-before), measured in the same run, interleaved, best of `--repeat`.
+LocalCluster with the per-build credentials of `allocgen build` (`pipeline.driver.build_security`) against plain
+TCP (what it started before), measured in the same run, interleaved, best of `--repeat`.
 
     python tests/bench/bench_cluster.py [--workers 2] [--tasks 200] [--repeat 3]
 """
@@ -20,10 +20,11 @@ def _payload(n_bytes: int) -> np.ndarray:
 
 def run(tls: bool, workers: int, tasks: int) -> dict[str, float]:
     from distributed import Client, LocalCluster
-    from distributed.security import Security
+
+    from allocgen.pipeline.driver import build_security
 
     t0 = time.perf_counter()
-    kw = {"security": Security.temporary(), "protocol": "tls://"} if tls else {}
+    kw = {"security": build_security(), "protocol": "tls://"} if tls else {}
     cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
                            dashboard_address="127.0.0.1:0", silence_logs=logging.CRITICAL, **kw)
     client = Client(cluster, security=cluster.security)
