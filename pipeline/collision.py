@@ -54,7 +54,8 @@ def _occupancy(points: np.ndarray, size: np.ndarray, res: float, safety_radius: 
 @nb.njit(cache=True, nogil=True)
 def _unknown_boundary(unknown):  # pragma: no cover - compiled
     """(B,3) int64 indices, in C order, of the unknown cells with an observed cell among their 6 face neighbours
-    inside the grid: np.argwhere(unknown & ndimage.binary_dilation(~unknown)), without two full-grid passes."""
+    inside the grid: np.argwhere(unknown & ndimage.binary_dilation(~unknown)), in one kernel (a count, then the
+    indices) instead of a dilated copy of the grid, its AND and a scan of it."""
     nx, ny, nz = unknown.shape
     out = np.empty((0, 3), np.int64)
     for fill in range(2):  # count, then write

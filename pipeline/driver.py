@@ -23,6 +23,7 @@ import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from allocgen.pipeline.config import Workflow
 from allocgen.pipeline.landing import FolderLock, ManifestKeeper, ensure_dataset_folder
@@ -41,6 +42,9 @@ from allocgen.storage.manifest import Manifest
 from allocgen.storage.metadata import write_dataset_metadata
 from allocgen.storage.objectstore import is_url
 from allocgen.storage.paths import safe_file_stem
+
+if TYPE_CHECKING:  # distributed is imported where a cluster is made (it costs ~0.25 s of CPU)
+    from distributed.security import Security
 
 log = logging.getLogger("allocgen.build")
 
@@ -186,7 +190,7 @@ class PickleGuard:
                                f"a worker died); the folder stays valid and a rerun resumes")
 
 
-def build_security():
+def build_security() -> Security:
     """Mutual-TLS credentials for one build's LocalCluster, in memory: one self-signed certificate that is every
     role's (client, scheduler, worker) and the only CA, as Dask's `Security.temporary()` makes them, but with an
     ECDSA P-256 key instead of RSA-2048, whose generation cost 33 ms of CPU on average (up to 0.1 s: a prime
