@@ -321,7 +321,6 @@ def _solve_locked(cfg, model, start, goal, seed, step, counter, custom_motion, o
     ob, og, ou = _ompl()
     dist, free, geo = _grid(model, step)
     value = compiled_for(_value, 0.0, 0.0, 0.0, dist, free, geo)
-    motion = compiled_for(_motion, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, dist, free, geo)
 
     def valid(state) -> bool:
         counter.points += 1
@@ -338,6 +337,7 @@ def _solve_locked(cfg, model, start, goal, seed, step, counter, custom_motion, o
     si.setStateValidityChecker(valid)
     si.setStateValidityCheckingResolution(step / space.getMaximumExtent())  # used by custom_motion=False
     if custom_motion:
+        motion = compiled_for(_motion, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, dist, free, geo)
 
         class _Motion(ob.MotionValidator):
             def checkMotion(self, a, b) -> bool:  # noqa: N802 (OMPL's name)
