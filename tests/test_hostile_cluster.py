@@ -340,6 +340,22 @@ def test_a_dataloader_with_workers_reads_under_ulimit_64(tmp_path: Path) -> None
 
 # ----------------------------------------------------------------------------- SIGTERM while the cluster starts
 
+def _multiprocessing_children(proc) -> list:
+    """The build's processes of multiprocessing (its resource tracker, the LocalCluster's first process): not
+    `uname -p`, which importing h5py runs before the CLI's SIGTERM handler exists (a SIGTERM then ends the
+    process by the default action, before anything was started; the test caught that child under load)."""
+    import psutil
+
+    out = []
+    for child in proc.children():
+        try:
+            if any("multiprocessing" in part for part in child.cmdline()):
+                out.append(child)
+        except psutil.Error:  # gone meanwhile
+            pass
+    return out
+
+
 @pytest.mark.e2e
 def test_sigterm_while_the_local_cluster_starts_is_one_line(tmp_path: Path) -> None:
     """SIGTERM right after the build starts its LocalCluster's first process printed Dask's 20-line atexit
@@ -354,7 +370,7 @@ def test_sigterm_while_the_local_cluster_starts_is_one_line(tmp_path: Path) -> N
                                  "--workers", "1"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         me = psutil.Process(proc.pid)
         deadline = time.monotonic() + 60
-        while not me.children() and time.monotonic() < deadline and proc.poll() is None:
+        while not _multiprocessing_children(me) and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.02)
         time.sleep(delay)
         children = me.children(recursive=True)
