@@ -19,7 +19,12 @@ import numba as nb
 import numpy as np
 from scipy import ndimage
 
-from allocgen.pipeline.distance_field import nearest_point_distances, squared_edt
+from allocgen.pipeline.distance_field import PointBuckets, nearest_point_distances, squared_edt
+
+
+def _pad(safety_radius: float, res: float) -> int:
+    """Cells of padding around a tile's grid: points just outside the box still inflate into it."""
+    return int(np.ceil(safety_radius / res)) + 2
 
 
 def _occupancy(points: np.ndarray, size: np.ndarray, res: float, safety_radius: float, unknown: np.ndarray | None
@@ -29,8 +34,7 @@ def _occupancy(points: np.ndarray, size: np.ndarray, res: float, safety_radius: 
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     shape = np.maximum(np.ceil(size / res - 1e-9).astype(int), 1)
     origin = -shape * res / 2.0
-    # Pad so that points just outside the box still inflate into it.
-    pad = int(np.ceil(safety_radius / res)) + 2
+    pad = _pad(safety_radius, res)
     occ = np.zeros(shape + 2 * pad, dtype=bool)
     if len(points):
         idx = np.floor((points - origin) / res).astype(np.int64) + pad
@@ -245,6 +249,7 @@ class CollisionModel:
     _free_flat: np.ndarray = field(default=None, repr=False, compare=False)
     _scalar: ScalarLookup | None = field(default=None, repr=False, compare=False)
     _components: tuple | None = field(default=None, repr=False, compare=False)
+    _buckets: PointBuckets | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         self.size = np.asarray(self.size, dtype=float)
@@ -258,6 +263,7 @@ class CollisionModel:
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
         state["_scalar"] = None  # a cache of ~1e6 Python floats: rebuilt on demand, never shipped
+        state["_buckets"] = None  # rebuilt on demand from the obstacles
         return state
 
     def components(self) -> tuple[np.ndarray, int]:
@@ -322,6 +328,15 @@ class CollisionModel:
         out = self.distance.ravel()[flat].astype(np.float64)
         out[~inside] = 0.0
         return out
+
+    def obstacle_distances(self, xyz: np.ndarray, bound: float) -> np.ndarray:
+        """(N,) exact distance from points inside the box to the nearest obstacle point, inf beyond `bound`
+        (at most the grid's padding, safety_radius + 2 cells): a k-d tree's bounded query, bit for bit."""
+        if self._buckets is None:
+            pad = _pad(self.safety_radius, self.resolution)
+            self._buckets = PointBuckets(self.obstacles, self.origin, self.resolution,
+                                         tuple(np.asarray(self.free.shape) + 2 * pad), pad)
+        return self._buckets.distances(xyz, bound)
 
     def points_free(self, xyz: np.ndarray) -> np.ndarray:
         """(N,) bool: inside the box and in a free cell."""

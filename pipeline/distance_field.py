@@ -11,6 +11,8 @@
   summed in the same order as a point's, is at most every one of its points' computed squared distances. The sum
   (dx^2 + dy^2) + dz^2, the strict bound test on squares and the final sqrt are those of scipy's cKDTree
   query, so the distances equal it bit for bit (tests/test_distance_field.py).
+- `PointBuckets`: the same buckets and search, built once, from any coordinates inside the grid: the queries
+  stage's exact clearance of its start and goal draws, without building a k-d tree per tile.
 """
 
 from __future__ import annotations
@@ -107,16 +109,14 @@ _BLOCK = 8  # cells per axis of the buckets points are kept in (0.8 m at 0.1 m: 
 _ROUNDING = 1.0 + 1e-9  # slack on the box bounds (exact without it, see above): insurance against fused arithmetic
 
 
-@numba.njit(cache=True)
-def _nearest(points: np.ndarray, cells: np.ndarray, origin: np.ndarray, res: float, shape: np.ndarray, pad: int,
-             centres: np.ndarray, bound: float) -> np.ndarray:
-    """`nearest_point_distances` on bucketed points: `cells` (P,3) each point's cell in the padded grid of
-    `shape` (-1: outside it), `centres` (S,3) cell indices of the unpadded grid."""
+@numba.njit(cache=True, inline="always")
+def _buckets(points: np.ndarray, cells: np.ndarray, shape: np.ndarray):
+    """Points by bucket of _BLOCK^3 cells of the padded grid of `shape`, contiguous (CSR: bucket b holds
+    pts[start[b]:start[b+1]]), with each bucket's bounding box; `cells` (P,3) each point's cell (-1: outside the
+    padded grid, never within the bound of a query inside the unpadded one)."""
     nb = _BLOCK
-    bx, by, bz = (shape[0] + nb - 1) // nb, (shape[1] + nb - 1) // nb, (shape[2] + nb - 1) // nb
-    n_blocks = bx * by * bz
-    # points by bucket of the padded grid, contiguous (CSR), with each bucket's bounding box; a point outside
-    # the padded grid is never within `bound` of a centre
+    by, bz = (shape[1] + nb - 1) // nb, (shape[2] + nb - 1) // nb
+    n_blocks = ((shape[0] + nb - 1) // nb) * by * bz
     start = np.zeros(n_blocks + 1, dtype=np.int64)
     for p in range(points.shape[0]):
         if cells[p, 0] >= 0:
@@ -135,50 +135,87 @@ def _nearest(points: np.ndarray, cells: np.ndarray, origin: np.ndarray, res: flo
                 box_lo[b, a] = min(box_lo[b, a], points[p, a])
                 box_hi[b, a] = max(box_hi[b, a], points[p, a])
             fill[b] += 1
+    return start, pts, box_lo, box_hi
+
+
+@numba.njit(cache=True, inline="always")
+def _nearest_sq(start, pts, box_lo, box_hi, shape, reach, bound2, ci, cj, ck, x, y, z, near, near_lb) -> float:
+    """Squared distance from (x, y, z), in padded cell (ci, cj, ck), to the nearest bucketed point (inf when no
+    bucket is within the bound): the buckets nearer than the bound, nearest box first (insertion sort: 8 to 27
+    of them with 0.1 m cells and 8^3-cell buckets; quadratic in their number, so slower where bound / res is
+    large), until a box is farther than the best point found."""
+    nb = _BLOCK
+    by, bz = (shape[1] + nb - 1) // nb, (shape[2] + nb - 1) // nb
+    k = 0
+    for qi in range(max(ci - reach, 0) // nb, min(ci + reach, shape[0] - 1) // nb + 1):
+        for qj in range(max(cj - reach, 0) // nb, min(cj + reach, shape[1] - 1) // nb + 1):
+            for qk in range(max(ck - reach, 0) // nb, min(ck + reach, shape[2] - 1) // nb + 1):
+                q = (qi * by + qj) * bz + qk
+                if start[q] == start[q + 1]:
+                    continue
+                gx = max(box_lo[q, 0] - x, x - box_hi[q, 0], 0.0)
+                gy = max(box_lo[q, 1] - y, y - box_hi[q, 1], 0.0)
+                gz = max(box_lo[q, 2] - z, z - box_hi[q, 2], 0.0)
+                lb = gx * gx + gy * gy + gz * gz
+                if lb > bound2 * _ROUNDING:
+                    continue
+                t = k
+                while t > 0 and near_lb[t - 1] > lb:
+                    near[t], near_lb[t] = near[t - 1], near_lb[t - 1]
+                    t -= 1
+                near[t], near_lb[t] = q, lb
+                k += 1
+    best = np.inf
+    for t in range(k):
+        if near_lb[t] > best * _ROUNDING:  # so is every later bucket's: none holds a nearer point
+            break
+        q = near[t]
+        for c in range(start[q], start[q + 1]):
+            dx = x - pts[c, 0]
+            dy = y - pts[c, 1]
+            dz = z - pts[c, 2]
+            d2 = dx * dx + dy * dy
+            d2 += dz * dz
+            best = min(best, d2)
+    return best
+
+
+@numba.njit(cache=True)
+def _nearest(points: np.ndarray, cells: np.ndarray, origin: np.ndarray, res: float, shape: np.ndarray, pad: int,
+             centres: np.ndarray, bound: float) -> np.ndarray:
+    """`nearest_point_distances` on bucketed points: `cells` (P,3) each point's cell in the padded grid of
+    `shape` (-1: outside it), `centres` (S,3) cell indices of the unpadded grid."""
+    start, pts, box_lo, box_hi = _buckets(points, cells, shape)
     # a point within `bound` of a cell centre lies in a cell at most `reach` cells away along each axis
     reach = int(math.ceil(bound / res)) + 1
     bound2 = bound * bound
     out = np.full(centres.shape[0], np.inf)
-    n_near = (2 * reach // nb + 2) ** 3
+    n_near = (2 * reach // _BLOCK + 2) ** 3
     near, near_lb = np.empty(n_near, dtype=np.int64), np.empty(n_near)
     for s in range(centres.shape[0]):
-        ci, cj, ck = centres[s, 0] + pad, centres[s, 1] + pad, centres[s, 2] + pad
         x = origin[0] + (centres[s, 0] + 0.5) * res
         y = origin[1] + (centres[s, 1] + 0.5) * res
         z = origin[2] + (centres[s, 2] + 0.5) * res
-        # the buckets whose box is nearer than the bound, nearest first (insertion sort: 8 to 27 of them with
-        # 0.1 m cells and 8^3-cell buckets; quadratic in their number, so slower where bound / res is large)
-        k = 0
-        for qi in range(max(ci - reach, 0) // nb, min(ci + reach, shape[0] - 1) // nb + 1):
-            for qj in range(max(cj - reach, 0) // nb, min(cj + reach, shape[1] - 1) // nb + 1):
-                for qk in range(max(ck - reach, 0) // nb, min(ck + reach, shape[2] - 1) // nb + 1):
-                    q = (qi * by + qj) * bz + qk
-                    if start[q] == start[q + 1]:
-                        continue
-                    gx = max(box_lo[q, 0] - x, x - box_hi[q, 0], 0.0)
-                    gy = max(box_lo[q, 1] - y, y - box_hi[q, 1], 0.0)
-                    gz = max(box_lo[q, 2] - z, z - box_hi[q, 2], 0.0)
-                    lb = gx * gx + gy * gy + gz * gz
-                    if lb > bound2 * _ROUNDING:
-                        continue
-                    t = k
-                    while t > 0 and near_lb[t - 1] > lb:
-                        near[t], near_lb[t] = near[t - 1], near_lb[t - 1]
-                        t -= 1
-                    near[t], near_lb[t] = q, lb
-                    k += 1
-        best = np.inf
-        for t in range(k):
-            if near_lb[t] > best * _ROUNDING:  # so is every later bucket's: none holds a nearer point
-                break
-            q = near[t]
-            for c in range(start[q], start[q + 1]):
-                dx = x - pts[c, 0]
-                dy = y - pts[c, 1]
-                dz = z - pts[c, 2]
-                d2 = dx * dx + dy * dy
-                d2 += dz * dz
-                best = min(best, d2)
+        best = _nearest_sq(start, pts, box_lo, box_hi, shape, reach, bound2, centres[s, 0] + pad, centres[s, 1] + pad,
+                           centres[s, 2] + pad, x, y, z, near, near_lb)
+        if best < bound2:
+            out[s] = math.sqrt(best)
+    return out
+
+
+@numba.njit(cache=True)
+def _nearest_to(start, pts, box_lo, box_hi, res: float, shape: np.ndarray, queries: np.ndarray,
+                query_cells: np.ndarray, bound: float) -> np.ndarray:
+    """`PointBuckets.distances`: `queries` (Q,3) coordinates, `query_cells` their padded cells."""
+    # a point within `bound` of a query lies in a cell at most ceil(bound / res) cells from the query's, per axis
+    reach = int(math.ceil(bound / res)) + 1
+    bound2 = bound * bound
+    out = np.full(queries.shape[0], np.inf)
+    n_near = (2 * reach // _BLOCK + 2) ** 3
+    near, near_lb = np.empty(n_near, dtype=np.int64), np.empty(n_near)
+    for s in range(queries.shape[0]):
+        best = _nearest_sq(start, pts, box_lo, box_hi, shape, reach, bound2, query_cells[s, 0], query_cells[s, 1],
+                           query_cells[s, 2], queries[s, 0], queries[s, 1], queries[s, 2], near, near_lb)
         if best < bound2:
             out[s] = math.sqrt(best)
     return out
@@ -192,10 +229,39 @@ def nearest_point_distances(points: np.ndarray, origin: np.ndarray, res: float, 
     which holds when (pad + 1/2) * res > bound (checked)."""
     if not (pad + 0.5) * res > bound:
         raise ValueError(f"a pad of {pad} cells of {res} m does not reach the bound {bound} m")
+    points, cells, origin, shape_a = _bucket_inputs(points, origin, res, shape, pad)
+    return _nearest(points, cells, origin, float(res), shape_a, int(pad), np.ascontiguousarray(centres, dtype=np.int64),
+                    float(bound))
+
+
+def _bucket_inputs(points: np.ndarray, origin: np.ndarray, res: float, shape: tuple[int, ...], pad: int):
+    """(points as float64, each point's cell in the padded grid or -1 outside it, origin, shape) for the kernels."""
     points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
     origin = np.asarray(origin, dtype=np.float64)
     shape_a = np.asarray(shape, dtype=np.int64)
     cells = np.floor((points - origin) / res).astype(np.int64) + pad  # the cell `_occupancy` marks for a point
     cells[~np.all((cells >= 0) & (cells < shape_a), axis=1)] = -1
-    return _nearest(points, cells, origin, float(res), shape_a, int(pad), np.ascontiguousarray(centres, dtype=np.int64),
-                    float(bound))
+    return points, cells, origin, shape_a
+
+
+class PointBuckets:
+    """A point set bucketed once in a padded grid (`_buckets`), for exact nearest-point distances from any
+    number of query coordinates inside the unpadded grid at `origin`: scipy's cKDTree query with
+    distance_upper_bound, bit for bit, without building a tree. A point outside the padded grid is at least
+    pad * res from every query, so a bound must stay below pad * res (checked)."""
+
+    def __init__(self, points: np.ndarray, origin: np.ndarray, res: float, shape: tuple[int, ...], pad: int) -> None:
+        points, cells, self.origin, self.shape = _bucket_inputs(points, origin, res, shape, pad)
+        self.res, self.pad = float(res), int(pad)
+        self.arrays = _buckets(points, cells, self.shape)  # (start, pts, box_lo, box_hi)
+
+    def distances(self, queries: np.ndarray, bound: float) -> np.ndarray:
+        """(Q,) distance from each query to the nearest point, inf when none is nearer than `bound`."""
+        if not self.pad * self.res > bound:
+            raise ValueError(f"a pad of {self.pad} cells of {self.res} m does not reach the bound {bound} m")
+        queries = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
+        if not np.all((queries >= self.origin) & (queries <= self.origin + (self.shape - 2 * self.pad) * self.res)):
+            raise ValueError("PointBuckets.distances: a query lies outside the grid")
+        query_cells = np.minimum(np.floor((queries - self.origin) / self.res).astype(np.int64) + self.pad,
+                                 self.shape - 1)
+        return _nearest_to(*self.arrays, self.res, self.shape, queries, query_cells, float(bound))

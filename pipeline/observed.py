@@ -42,13 +42,16 @@ scanned footprint (beside a room, beyond a sweep's reach) and above everything s
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numba as nb
 import numpy as np
 from scipy import ndimage
-from scipy.spatial import cKDTree
 
 from allocgen.pipeline.collision import voxel_downsample
+
+if TYPE_CHECKING:
+    from scipy.spatial import cKDTree
 
 END_TOLERANCE = 0.5  # [m] a ray may graze cells holding returns this close to its end (surfaces at shallow incidence)
 RAY_WINDOW = 3.0  # [m] returns this far outside the tile box still shoot rays through it
@@ -296,6 +299,8 @@ def nearest_positions(ends: np.ndarray, positions: np.ndarray, k: int, max_range
     positions = np.ascontiguousarray(positions, np.float64).reshape(-1, 3)
 
     def from_tree(points: np.ndarray) -> np.ndarray:
+        from scipy.spatial import cKDTree  # here: a map's grid is cached, so most builds never cast rays
+
         t = tree if tree is not None else cKDTree(positions)
         dist, idx = t.query(points, k=k, distance_upper_bound=max_range)
         dist, idx = dist.reshape(len(points), k), idx.reshape(len(points), k)
@@ -615,6 +620,8 @@ def build_observation_grid(points: np.ndarray, positions: np.ndarray, resolution
     if len(pts) and len(positions):
         lo = base.astype(np.float64) * res
         k = max(1, min(opts.rays_per_return, len(positions)))
+        from scipy.spatial import cKDTree
+
         tree = cKDTree(positions) if len(positions) > MAX_BRUTE_POSITIONS else None
         buf = np.empty(3 * (int(sum(table.shape)) * BLOCK + 8), np.int64)
         i_lo, i_hi = int(np.floor(both_lo[0] / res)), int(np.floor(both_hi[0] / res)) + 1

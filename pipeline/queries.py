@@ -12,7 +12,6 @@ not depend on the map.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from allocgen.pipeline.collision import CollisionModel
 from allocgen.pipeline.config import QueryConfig
@@ -101,8 +100,8 @@ def sample_queries(
         raise ValueError(f"queries.margin: {cfg.margin} m leaves no room in a tile of size {tuple(size)}")
     min_distance = cfg.min_distance if cfg.min_distance is not None else 0.5 * float(np.hypot(size[0], size[1]))
     labels = free_components(model)
-    obstacles = np.asarray(model.obstacles, dtype=np.float64).reshape(-1, 3)
-    tree = cKDTree(obstacles) if len(obstacles) else None
+    has_obstacles = len(model.obstacles) > 0
+    bound = model.safety_radius * (1 + 1e-9) + 1e-9
     queries: list[Query] = []
     rejects: list[Reject] = []
     n_try = max(int(cfg.max_attempts), 1)
@@ -116,10 +115,10 @@ def sample_queries(
         cg = _component_of(model, labels, g)
         ok &= (cs > 0) & (cs == cg)
         n_grid, best = int(ok.sum()), None
-        if tree is not None and ok.any():  # exact clearance of the grid-valid candidates
+        if has_obstacles and ok.any():  # exact clearance of the grid-valid candidates
             idx = np.nonzero(ok)[0]
-            ds = tree.query(s[idx], k=1, distance_upper_bound=model.safety_radius * (1 + 1e-9) + 1e-9)[0]
-            dg = tree.query(g[idx], k=1, distance_upper_bound=model.safety_radius * (1 + 1e-9) + 1e-9)[0]
+            ds = model.obstacle_distances(s[idx], bound)
+            dg = model.obstacle_distances(g[idx], bound)
             ok[idx] = (ds > model.safety_radius) & (dg > model.safety_radius)
             best = float(np.minimum(ds, dg).max())
         if not ok.any():

@@ -9,7 +9,7 @@ from scipy.spatial import cKDTree
 
 import maps
 from allocgen.pipeline.collision import CollisionModel, _occupancy, _shell_band
-from allocgen.pipeline.distance_field import nearest_point_distances, squared_edt
+from allocgen.pipeline.distance_field import PointBuckets, nearest_point_distances, squared_edt
 
 
 @pytest.mark.parametrize("shape, density", [((1, 1, 1), 1.0), ((1, 7, 1), 0.2), ((9, 1, 13), 0.1), ((30, 20, 15), 0.002),
@@ -85,3 +85,25 @@ def test_unknown_boundary_is_scipys_dilation(shape, density):
     got = _unknown_boundary(np.ascontiguousarray(unknown))
     assert np.array_equal(got, np.argwhere(unknown & ndimage.binary_dilation(~unknown)))
     assert got.dtype == np.int64 and got.shape[1] == 3
+
+
+@pytest.mark.parametrize("radius", [0.3, 0.12, 0.45])
+def test_point_bucket_distances_are_cKDTrees_within_the_bound(radius):
+    """From any coordinates inside the grid (the queries stage's start and goal draws, on cell faces and corners
+    too), distances equal a k-d tree's bounded query bit for bit; inf beyond the bound."""
+    rng = np.random.default_rng(int(radius * 1000))
+    size, clouds = _maps(rng)
+    for pts in clouds:
+        occ, pad, origin, pts64, _ = _occupancy(pts, size, 0.1, radius, None)
+        buckets = PointBuckets(pts64, origin, 0.1, occ.shape, pad)
+        on_faces = np.round(rng.uniform(-size / 2, size / 2, size=(300, 3)), 1)
+        queries = np.concatenate([rng.uniform(-size / 2, size / 2, size=(3000, 3)), on_faces, [size / 2, -size / 2]])
+        for bound in (radius * (1 + 1e-9) + 1e-9, 0.5 * pad * 0.1):
+            ref, _ = cKDTree(pts64).query(queries, k=1, distance_upper_bound=bound)
+            got = buckets.distances(queries, bound)
+            assert np.isinf(ref).any() and np.isfinite(ref).any()
+            assert np.array_equal(got, ref)
+    with pytest.raises(ValueError, match="does not reach"):
+        buckets.distances(queries, pad * 0.1)
+    with pytest.raises(ValueError, match="outside the grid"):
+        buckets.distances(size[None] / 2 + 0.01, radius)

@@ -150,6 +150,19 @@ def test_a_relabel_does_not_load_scipy_spatial() -> None:
     assert "scipy.spatial" not in loaded
 
 
+def test_a_random_map_shard_does_not_load_scipy_spatial() -> None:
+    """Every stage of a random-map shard runs without scipy.spatial (~0.05 s of CPU per worker): the queries
+    stage's exact clearance is `distance_field.PointBuckets`, not a k-d tree per tile, and observed space casts
+    rays (with a k-d tree of poses) only for scanned maps."""
+    loaded = _loaded_after("from allocgen.pipeline.workflow import workflow_from_dict\n"
+                           "from allocgen.pipeline.shardwork import plan_shards, compute_shard\n"
+                           "wf = workflow_from_dict({'name': 'r', 'seed': 1, 'sources': [{'kind': 'random', 'name': 'r', "
+                           "'n_tiles': 1}], 'queries': {'per_tile': 3}})\n"
+                           "r = compute_shard(wf, plan_shards(wf)[0], None)\nassert r.samples, r.rejects")
+    assert {"allocgen.pipeline.queries", "allocgen.pipeline.labels", "allocgen.pipeline.observed"} <= loaded
+    assert "scipy.spatial" not in loaded
+
+
 def test_no_module_imports_another_modules_private_name() -> None:
     """What modules share is public (minco's compile options, polytope's compiled kernels); a private name
     (`_x`) is its module's own: `from allocgen.pipeline.minco import _NJIT` tied three modules to one detail."""
