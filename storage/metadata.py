@@ -19,7 +19,6 @@ import warnings
 from pathlib import Path
 from typing import Any
 
-import h5py
 import numpy as np
 
 from allocgen import __version__
@@ -27,6 +26,8 @@ from allocgen.storage.atomic import atomic_write_text, is_temp, sha256_file
 from allocgen.storage.manifest import MANIFEST_NAME, Manifest
 from allocgen.storage.paths import shard_path
 from allocgen.storage.schema import load_schema
+from allocgen.storage.splits import SPLIT_NAMES, boxes_of, shard_tile_boxes, split_by_tile
+from allocgen.storage.validate import open_shard
 
 CROISSANT_NAME, INDEX_NAME, CARD_NAME = "croissant.json", "samples.csv", "README.md"
 CARD_MARK = "<!-- written by allocgen: replaced with the dataset's metadata; remove this line to keep your own -->"
@@ -69,20 +70,28 @@ def _docs(name: str) -> tuple[str, str]:
 
 
 class _Listing:
-    """What `split_by_tile` reads of a dataset (tiles, their samples, shard paths), from the shards' small arrays:
-    the reader (storage.dataset) imports torch when installed, seconds a build's driver should not spend."""
+    """What `split_by_tile` and samples.csv read of a dataset (tiles, their boxes and samples, the index columns,
+    shard paths), each shard read once through the checked open: the reader (storage.dataset) imports torch when
+    installed, seconds a build's driver should not spend."""
 
     def __init__(self, folder: Path, manifest: Manifest):
         self.root = folder
         self.paths = [shard_path(folder, e["path"]) for e in manifest.shards]
         self.tile_ids: list[str] = []
         self.tile_environments: list[str] = []
-        tiles = []
+        self.columns: list[dict[str, np.ndarray]] = []  # per shard: the /samples arrays samples.csv lists
+        tiles, boxes = [], []
         for p in self.paths:
-            with h5py.File(p, "r") as f:
-                tiles.append(np.asarray(f["samples/tile"][()], np.int64) + len(self.tile_ids))
+            with open_shard(p, str(p), layout=False) as f:
+                s = f["samples"]
+                cols = {src: s[src][()] for _, src, _ in INDEX_COLUMNS.values() if src}
+                cols["tile"] = np.asarray(s["tile"][()], np.int64)
+                self.columns.append(cols)
+                tiles.append(cols["tile"] + len(self.tile_ids))
                 self.tile_ids += [str(x) for x in f["tiles/tile_id"].asstr()[()]]
                 self.tile_environments += [str(x) for x in f["tiles/environment"].asstr()[()]]
+                boxes.append(shard_tile_boxes(f))
+        self.boxes = boxes_of(folder, boxes)
         self._tiles = np.concatenate(tiles) if tiles else np.zeros(0, np.int64)
         self.global_indices = np.arange(len(self._tiles))
 
@@ -100,14 +109,12 @@ class _Listing:
 
 def _index(folder: Path, manifest: Manifest) -> tuple[str, dict[str, int], dict[str, Any]]:
     """samples.csv's text, sample counts by split and environment, and the splits' totals."""
-    from allocgen.storage.splits import SPLIT_NAMES, split_by_tile
-
     ds = _Listing(folder, manifest)
     split = np.full(len(ds), "", dtype=object)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # a small dataset warns of sparse environments: the counts say it
         try:
-            for name, part in zip(SPLIT_NAMES, split_by_tile(ds, allow_empty=True)):  # type: ignore[arg-type]
+            for name, part in zip(SPLIT_NAMES, split_by_tile(ds, allow_empty=True, boxes=ds.boxes)):  # type: ignore[arg-type]
                 split[part.global_indices] = name
         except ValueError:
             pass
@@ -116,17 +123,12 @@ def _index(folder: Path, manifest: Manifest) -> tuple[str, dict[str, int], dict[
     w.writerow(INDEX_COLUMNS)
     envs: dict[str, int] = {}
     g = 0
-    for entry, path in zip(manifest.shards, ds.paths):
-        with h5py.File(path, "r") as f:
-            s = f["samples"]
-            cols = {name: s[src][()] for name, (_, src, _) in INDEX_COLUMNS.items() if src}
-            tile_ids = f["tiles/tile_id"].asstr()[()]
-            tile_envs = f["tiles/environment"].asstr()[()]
-            tiles = s["tile"][()]
-        for r in range(len(tiles)):
-            env = str(tile_envs[tiles[r]])
+    for entry, cols in zip(manifest.shards, ds.columns):
+        for r in range(len(cols["tile"])):
+            tile = int(ds._tiles[g])  # the dataset's tile number
+            env = ds.tile_environments[tile]
             envs[env] = envs.get(env, 0) + 1
-            w.writerow([entry["id"], r, tile_ids[tiles[r]], env, split[g], int(cols["n_segments"][r]),
+            w.writerow([entry["id"], r, ds.tile_ids[tile], env, split[g], int(cols["n_segments"][r]),
                         repr(float(cols["total_time"][r])), repr(float(cols["control_effort"][r])),
                         repr(float(cols["objective"][r])), str(bool(cols["qp_feasible"][r])).lower()])
             g += 1

@@ -26,6 +26,7 @@ import warnings
 import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -34,6 +35,8 @@ from allocgen.storage.manifest import Manifest
 from allocgen.storage.validate import open_shard
 
 if TYPE_CHECKING:
+    import h5py
+
     from allocgen.storage.dataset import ShardDataset
 
 PROTOCOLS = ("random", "paper")
@@ -52,28 +55,38 @@ class TileBoxes:
     own_map: np.ndarray  # (T,) bool: the tile is its own map (random sources)
 
 
-def tile_boxes(dataset: ShardDataset) -> TileBoxes:
-    """The boxes of every tile of `dataset` (all shards, filtered tiles included), read from /tiles."""
-    sources, origins, sizes = [], [], []
-    for p in dataset.paths:
-        with open_shard(p, str(p), layout=False) as f:  # checked again: the file may have been replaced since
-            t = f["tiles"]
-            n = len(t["tile_id"])
-            sources += [str(x) for x in t["source"].asstr()[()]]
-            origins.append(np.asarray(t["origin"][()], np.float64).reshape(n, 3))
-            sizes.append(np.broadcast_to(np.asarray(f.attrs["tile_size"], np.float64), (n, 3)))
+def shard_tile_boxes(f: h5py.File) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """(source names, (n,3) origins, (n,3) sizes) of the tiles of one open shard, from /tiles."""
+    t = f["tiles"]
+    n = len(t["tile_id"])
+    return ([str(x) for x in t["source"].asstr()[()]], np.asarray(t["origin"][()], np.float64).reshape(n, 3),
+            np.broadcast_to(np.asarray(f.attrs["tile_size"], np.float64), (n, 3)))
+
+
+def boxes_of(root: Path, per_shard: list[tuple[list[str], np.ndarray, np.ndarray]]) -> TileBoxes:
+    """The TileBoxes of a dataset folder from each shard's `shard_tile_boxes`, in shard order (which sources are
+    random, so each tile its own map, comes from the workflow its manifest records)."""
     try:
-        recorded = Manifest.load(dataset.root).workflow.get("sources", [])
+        recorded = Manifest.load(root).workflow.get("sources", [])
     except (OSError, ValueError):
         recorded = []
     random_sources = {s.get("name") for s in recorded if isinstance(s, dict) and s.get("kind") == "random"}
-    src = np.array(sources, dtype=object)
+    sources = [name for names, _, _ in per_shard for name in names]
     return TileBoxes(
-        source=src,
-        origin=np.concatenate(origins) if origins else np.zeros((0, 3)),
-        size=np.concatenate(sizes) if sizes else np.zeros((0, 3)),
+        source=np.array(sources, dtype=object),
+        origin=np.concatenate([o for _, o, _ in per_shard]) if per_shard else np.zeros((0, 3)),
+        size=np.concatenate([z for _, _, z in per_shard]) if per_shard else np.zeros((0, 3)),
         own_map=np.array([s in random_sources for s in sources], bool),
     )
+
+
+def tile_boxes(dataset: ShardDataset) -> TileBoxes:
+    """The boxes of every tile of `dataset` (all shards, filtered tiles included), read from /tiles."""
+    per_shard = []
+    for p in dataset.paths:
+        with open_shard(p, str(p), layout=False) as f:  # checked again: the file may have been replaced since
+            per_shard.append(shard_tile_boxes(f))
+    return boxes_of(dataset.root, per_shard)
 
 
 def tile_groups(boxes: TileBoxes) -> np.ndarray:
@@ -178,10 +191,12 @@ def _deal(groups: list[int], weight: dict[int, int], fr: np.ndarray, rng: np.ran
 
 
 def split_by_tile(dataset: ShardDataset, fractions: Sequence[float] | None = None, seed: int = 0,
-                  protocol: str = "random", allow_empty: bool = False) -> list[ShardDataset]:
+                  protocol: str = "random", allow_empty: bool = False, boxes: TileBoxes | None = None
+                  ) -> list[ShardDataset]:
     """Split `dataset` into len(fractions) datasets (protocol "paper": train, val, test) so that no map
     point is in two splits (overlapping tiles are grouped), stratified by environment, deterministic from
-    the tile ids, boxes and `seed`. Fractions are shares of the samples. See the module docstring."""
+    the tile ids, boxes and `seed`. Fractions are shares of the samples. See the module docstring.
+    `boxes`: the dataset's `tile_boxes`, when the caller has read them already."""
     if protocol not in PROTOCOLS:
         raise ValueError(f"protocol {protocol!r}: expected one of {', '.join(PROTOCOLS)}")
     fr_in = fractions if fractions is not None else ((0.9, 0.1) if protocol == "paper" else (0.8, 0.1, 0.1))
@@ -193,7 +208,7 @@ def split_by_tile(dataset: ShardDataset, fractions: Sequence[float] | None = Non
                          f"{'+'.join(PAPER_TRAIN)}; the test split is every {'/'.join(PAPER_TEST)} tile")
     tiles = dataset.sample_tiles()
     env = np.array(dataset.tile_environments, dtype=object)
-    boxes = tile_boxes(dataset)
+    boxes = boxes if boxes is not None else tile_boxes(dataset)
     group = tile_groups(boxes)
     cut_split = np.full(len(group), -2, np.int64)  # per tile: its split when its group was cut along the flight
     n_out = len(fr) + (1 if protocol == "paper" else 0)

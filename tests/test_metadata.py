@@ -104,3 +104,32 @@ def test_relabel_and_regen_keep_the_metadata_in_step_and_a_users_readme_is_kept(
     _in_step(folder)
     assert (folder / "README.md").read_text() == "my notes\n"
     assert not [p for p in folder.iterdir() if p.name.startswith(".") and p.name != ".lock"]
+
+
+def test_the_metadata_reads_each_shard_once_through_the_checked_open(built: Path, tmp_path: Path,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every build rewrites samples.csv and croissant.json from all shards, so their cost grows with the dataset,
+    not with what the build changed: each shard was opened three times (twice by a plain h5py.File, following
+    links before the checked open refused them). Now once, by `open_shard`, and the files are the same."""
+    from allocgen.storage import metadata, validate
+
+    shutil.copytree(built / "data", tmp_path / "data")
+    folder = tmp_path / "data"
+    before = {n: (folder / n).read_bytes() for n in ("samples.csv", "croissant.json", "README.md")}
+    opens: list[str] = []
+    real_init = h5py.File.__init__
+
+    def counting(self, name, *args, **kwargs):
+        if isinstance(name, (str, Path)):  # not the wrappers h5py makes of open objects
+            opens.append(Path(name).name)
+        real_init(self, name, *args, **kwargs)
+
+    checked: list[str] = []
+    real_checked = validate.open_checked
+    monkeypatch.setattr(h5py.File, "__init__", counting)
+    monkeypatch.setattr(validate, "open_checked", lambda path, *a, **k: checked.append(path.name) or real_checked(path, *a, **k))
+    metadata.write_dataset_metadata(folder)
+    shards = sorted(p.name for p in (folder / "shards").glob("*.h5"))
+    assert sorted(checked) == shards
+    assert len(opens) == len(shards) and not [o for o in opens if o.endswith(".h5")]  # by descriptor: no path swap
+    assert {n: (folder / n).read_bytes() for n in before} == before
