@@ -105,19 +105,14 @@ def _attr_problems(oid: Any, n: int, path: str) -> list[tuple[str, str]]:
         if size > MAX_ATTR_BYTES:
             out.append(("attribute too large", f"{where}: {size} bytes, at most {MAX_ATTR_BYTES} allowed; not read"))
             continue
-        if h5py.check_vlen_dtype(aid.dtype) is not None or h5py.check_string_dtype(aid.dtype) is not None:
-            v = h5py.AttributeManager(_high_level(oid))[name]
-            length = sum(len(x) for x in np.ravel(v) if isinstance(x, (str, bytes))) if isinstance(v, np.ndarray) \
-                else len(v) if isinstance(v, (str, bytes)) else 0
+        dt = aid.dtype
+        if (h5py.check_vlen_dtype(dt) is not None or h5py.check_string_dtype(dt) is not None) and aid.shape is not None:
+            value = np.empty(aid.shape, dtype=dt)
+            aid.read(value)  # from the open attribute (strings as bytes): no high-level wrapper, no second lookup
+            length = sum(len(x) for x in value.ravel() if isinstance(x, (str, bytes)))
             if length > MAX_ATTR_BYTES:
-                out.append(("attribute too large", f"{where}: {length} characters, at most {MAX_ATTR_BYTES} allowed"))
+                out.append(("attribute too large", f"{where}: {length} bytes of text, at most {MAX_ATTR_BYTES} allowed"))
     return out
-
-
-def _high_level(oid: Any) -> Any:
-    if isinstance(oid, h5py.h5f.FileID):
-        return h5py.File(oid)
-    return h5py.Dataset(oid) if isinstance(oid, h5py.h5d.DatasetID) else h5py.Group(oid)
 
 
 def _dataset_problems(did: Any, path: str, file_size: int, sizeof_addr: int) -> list[tuple[str, str]]:

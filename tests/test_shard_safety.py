@@ -201,7 +201,7 @@ def fifo(folder: Path) -> str:
 def huge_attribute(f: h5py.File, folder: Path) -> str:
     """A 20 MB shard_id (the issue's was 200 MB): no line of that length, no 20 MB read for a message."""
     f.attrs["shard_id"] = "s" * (20 << 20)
-    return "attribute shard_id: 20971520 characters, at most 65536 allowed"
+    return "attribute shard_id: 20971520 bytes of text, at most 65536 allowed"
 
 
 def huge_fixed_attribute(folder: Path) -> str:
