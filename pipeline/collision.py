@@ -13,6 +13,7 @@ that asks this model (queries, paths, corridors) stays in observed space without
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numba as nb
@@ -102,6 +103,42 @@ def _dilate_ball(grid: np.ndarray, r2: float) -> np.ndarray:
     for i, j, k in _ball_boxes(r2):
         out |= ndimage.maximum_filter(grid, size=(2 * i + 1, 2 * j + 1, 2 * k + 1), mode="constant", cval=False)
     return out
+
+
+@nb.njit(cache=True, nogil=True)
+def _grid_distances(sq, pad, res32, r32, band):  # pragma: no cover - compiled
+    """(float32 distances of the inner grid (pad cells off each face), (S,3) int64 inner indices, in C order, of
+    its cells with |distance - r| <= band): the distance is float32(sqrt(sq)) * res in float32, i.e. scipy's
+    distance_transform_edt(~occ) bit for bit; the band test is NumPy's np.abs(dist - r) <= band (a float32
+    difference, compared in float64), one pass instead of five whole-grid array operations."""
+    nx, ny, nz = sq.shape[0] - 2 * pad, sq.shape[1] - 2 * pad, sq.shape[2] - 2 * pad
+    dist = np.empty((nx, ny, nz), np.float32)
+    count = 0
+    for i in range(nx):
+        for j in range(ny):
+            for k in range(nz):
+                v = np.float32(math.sqrt(sq[i + pad, j + pad, k + pad])) * res32
+                dist[i, j, k] = v
+                if np.float64(abs(v - r32)) <= band:
+                    count += 1
+    shell = np.empty((count, 3), np.int64)
+    s = 0
+    for i in range(nx):
+        for j in range(ny):
+            for k in range(nz):
+                if np.float64(abs(dist[i, j, k] - r32)) <= band:
+                    shell[s, 0], shell[s, 1], shell[s, 2] = i, j, k
+                    s += 1
+    return dist, shell
+
+
+@nb.njit(cache=True, nogil=True)
+def _set_shell(dist, shell, d):  # pragma: no cover - compiled
+    """dist at the shell cells replaced by their exact distances `d` (float64, rounded to float32); an inf
+    (no point within the bound) keeps the grid value."""
+    for s in range(shell.shape[0]):
+        if math.isfinite(d[s]):
+            dist[shell[s, 0], shell[s, 1], shell[s, 2]] = np.float32(d[s])
 
 
 _FAR = 1 << 14  # a squared cell distance beyond every ball of `_yz_sq_dist` (int16; reach <= _MAX_REACH)
@@ -281,22 +318,20 @@ class CollisionModel:
         `free` does not depend on where points sit in their cells."""
         size = np.asarray(size, dtype=float)
         res = float(resolution)
+        safety_radius = float(safety_radius)  # compared with the float32 distances as float32 (NumPy's rule for a float)
         occ, pad, origin, points, observed_fraction = _occupancy(points, size, res, safety_radius, unknown)
-        # sqrt in float64 of exact integer squares, then float32: scipy's distance_transform_edt(~occ), bit for bit
-        inner = (slice(pad, -pad),) * 3
-        cells = np.sqrt(squared_edt(occ, pad)[inner]) if occ.any() else np.full(occ[inner].shape, np.inf)
-        dist = cells.astype(np.float32) * np.float32(res)
-        if len(points):
+        inner_shape = tuple(np.asarray(occ.shape) - 2 * pad)
+        if occ.any():
             # The grid distance is within e = res*sqrt(3)/2 of the true one (a point vs its cell centre),
             # so only cells with |grid - safety_radius| <= e can be misclassified: those get exact
             # distances, which makes `free` exact at every cell centre.
             band = _shell_band(res)
-            shell = np.nonzero(np.abs(dist - safety_radius) <= band)
-            if len(shell[0]):
-                d = nearest_point_distances(points, origin, res, occ.shape, pad, np.stack(shell, axis=1),
-                                            safety_radius + 2.0 * band)
-                d = np.where(np.isfinite(d), d, dist[shell])  # beyond the bound: keep the grid value
-                dist[shell] = d.astype(np.float32)
+            dist, shell = _grid_distances(squared_edt(occ, pad), pad, np.float32(res), np.float32(safety_radius), band)
+            if len(points) and len(shell):
+                d = nearest_point_distances(points, origin, res, occ.shape, pad, shell, safety_radius + 2.0 * band)
+                _set_shell(dist, shell, d)
+        else:
+            dist = np.full(inner_shape, np.inf, dtype=np.float32)
         free = dist > safety_radius
         if unknown is not None and unknown.any():
             # an unknown cell is never free: with safety_radius below the band its grid distance 0 falls in
