@@ -6,8 +6,8 @@
   sqrt(squared_edt(occ)) equals scipy's `distance_transform_edt(~occ)` bit for bit.
 - `nearest_point_distances`: the exact distance from given cell centres to the nearest of a point set,
   within an upper bound: points are kept in buckets of _BLOCK^3 cells with their bounding boxes, and each
-  centre visits the buckets nearer than the bound, nearest box first, until a box is farther than the best
-  point found. No nearer point is passed over: rounding is monotone, so a box's gap on each axis, squared and
+  centre visits its own bucket, then those nearer than both the bound and the best point found so far. No
+  nearer point is passed over: rounding is monotone, so a box's gap on each axis, squared and
   summed in the same order as a point's, is at most every one of its points' computed squared distances. The sum
   (dx^2 + dy^2) + dz^2, the strict bound test on squares and the final sqrt are those of scipy's cKDTree
   query, so the distances equal it bit for bit (tests/test_distance_field.py).
@@ -105,7 +105,7 @@ def squared_edt(occupied: np.ndarray, margin: int = 0) -> np.ndarray:
     return g
 
 
-_BLOCK = 8  # cells per axis of the buckets points are kept in (0.8 m at 0.1 m: fewest box tests plus distances on forest tiles)
+_BLOCK = 6  # cells per axis of the buckets (0.6 m at 0.1 m; a forest tile's shell: 18.8 ms, 19.8 at 8, 20.3 at 7, 23.4 at 5)
 _ROUNDING = 1.0 + 1e-9  # slack on the box bounds (exact without it, see above): insurance against fused arithmetic
 
 
@@ -139,44 +139,41 @@ def _buckets(points: np.ndarray, cells: np.ndarray, shape: np.ndarray):
 
 
 @numba.njit(cache=True, inline="always")
-def _nearest_sq(start, pts, box_lo, box_hi, shape, reach, bound2, ci, cj, ck, x, y, z, near, near_lb) -> float:
+def _scan(start, pts, q, x, y, z, best) -> float:
+    """min(best, the squared distances from (x, y, z) to the points of bucket q), each as (dx^2 + dy^2) + dz^2."""
+    for c in range(start[q], start[q + 1]):
+        dx = x - pts[c, 0]
+        dy = y - pts[c, 1]
+        dz = z - pts[c, 2]
+        d2 = dx * dx + dy * dy
+        d2 += dz * dz
+        best = min(best, d2)
+    return best
+
+
+@numba.njit(cache=True, inline="always")
+def _nearest_sq(start, pts, box_lo, box_hi, shape, reach, bound2, ci, cj, ck, x, y, z) -> float:
     """Squared distance from (x, y, z), in padded cell (ci, cj, ck), to the nearest bucketed point (inf when no
-    bucket is within the bound): the buckets nearer than the bound, nearest box first (insertion sort: 8 to 27
-    of them with 0.1 m cells and 8^3-cell buckets; quadratic in their number, so slower where bound / res is
-    large), until a box is farther than the best point found."""
+    bucket is within the bound): the query's own bucket first, then every other bucket within `reach` cells
+    whose box is nearer than both the bound and the best point found so far. A skipped box holds no nearer
+    point, and the minimum of the same squared distances does not depend on the order they are visited in."""
     nb = _BLOCK
     by, bz = (shape[1] + nb - 1) // nb, (shape[2] + nb - 1) // nb
-    k = 0
+    own = ((ci // nb) * by + cj // nb) * bz + ck // nb
+    best = _scan(start, pts, own, x, y, z, np.inf)
     for qi in range(max(ci - reach, 0) // nb, min(ci + reach, shape[0] - 1) // nb + 1):
         for qj in range(max(cj - reach, 0) // nb, min(cj + reach, shape[1] - 1) // nb + 1):
             for qk in range(max(ck - reach, 0) // nb, min(ck + reach, shape[2] - 1) // nb + 1):
                 q = (qi * by + qj) * bz + qk
-                if start[q] == start[q + 1]:
+                if q == own or start[q] == start[q + 1]:
                     continue
                 gx = max(box_lo[q, 0] - x, x - box_hi[q, 0], 0.0)
                 gy = max(box_lo[q, 1] - y, y - box_hi[q, 1], 0.0)
                 gz = max(box_lo[q, 2] - z, z - box_hi[q, 2], 0.0)
                 lb = gx * gx + gy * gy + gz * gz
-                if lb > bound2 * _ROUNDING:
+                if lb > bound2 * _ROUNDING or lb > best * _ROUNDING:
                     continue
-                t = k
-                while t > 0 and near_lb[t - 1] > lb:
-                    near[t], near_lb[t] = near[t - 1], near_lb[t - 1]
-                    t -= 1
-                near[t], near_lb[t] = q, lb
-                k += 1
-    best = np.inf
-    for t in range(k):
-        if near_lb[t] > best * _ROUNDING:  # so is every later bucket's: none holds a nearer point
-            break
-        q = near[t]
-        for c in range(start[q], start[q + 1]):
-            dx = x - pts[c, 0]
-            dy = y - pts[c, 1]
-            dz = z - pts[c, 2]
-            d2 = dx * dx + dy * dy
-            d2 += dz * dz
-            best = min(best, d2)
+                best = _scan(start, pts, q, x, y, z, best)
     return best
 
 
@@ -190,14 +187,12 @@ def _nearest(points: np.ndarray, cells: np.ndarray, origin: np.ndarray, res: flo
     reach = int(math.ceil(bound / res)) + 1
     bound2 = bound * bound
     out = np.full(centres.shape[0], np.inf)
-    n_near = (2 * reach // _BLOCK + 2) ** 3
-    near, near_lb = np.empty(n_near, dtype=np.int64), np.empty(n_near)
     for s in range(centres.shape[0]):
         x = origin[0] + (centres[s, 0] + 0.5) * res
         y = origin[1] + (centres[s, 1] + 0.5) * res
         z = origin[2] + (centres[s, 2] + 0.5) * res
         best = _nearest_sq(start, pts, box_lo, box_hi, shape, reach, bound2, centres[s, 0] + pad, centres[s, 1] + pad,
-                           centres[s, 2] + pad, x, y, z, near, near_lb)
+                           centres[s, 2] + pad, x, y, z)
         if best < bound2:
             out[s] = math.sqrt(best)
     return out
@@ -211,11 +206,9 @@ def _nearest_to(start, pts, box_lo, box_hi, res: float, shape: np.ndarray, queri
     reach = int(math.ceil(bound / res)) + 1
     bound2 = bound * bound
     out = np.full(queries.shape[0], np.inf)
-    n_near = (2 * reach // _BLOCK + 2) ** 3
-    near, near_lb = np.empty(n_near, dtype=np.int64), np.empty(n_near)
     for s in range(queries.shape[0]):
         best = _nearest_sq(start, pts, box_lo, box_hi, shape, reach, bound2, query_cells[s, 0], query_cells[s, 1],
-                           query_cells[s, 2], queries[s, 0], queries[s, 1], queries[s, 2], near, near_lb)
+                           query_cells[s, 2], queries[s, 0], queries[s, 1], queries[s, 2])
         if best < bound2:
             out[s] = math.sqrt(best)
     return out
