@@ -21,6 +21,7 @@ import stat
 import tempfile
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -141,7 +142,7 @@ def _cloud(source: SourceConfig, base_dir: str, content_hash: str, tile_xy: tupl
     if key not in _CLOUDS:
         _CLOUDS.clear()  # maps can be GBs: keep one
         try:
-            _CLOUDS[key] = load_source(source, base_dir, tile_xy)
+            _CLOUDS[key] = load_source(source, base_dir, tile_xy, cached_plausibility(source, content_hash, cache_root()))
         except SourceError as exc:
             _CLOUDS[key] = SourceLoadError(str(exc))
         except Exception as exc:  # noqa: BLE001 - any reader failure (ValueError, MemoryError, ...) is this source's
@@ -181,38 +182,96 @@ def cache_folder(root: Path, kind: str) -> Path | None:
     return folder
 
 
+def cached_arrays(root: Path, kind: str, key: str, suffix: str, dtypes: dict[str, str],
+                  compute: Callable[[], dict[str, Any]], valid: Callable[[dict[str, Any]], bool] | None = None
+                  ) -> dict[str, Any]:
+    """The arrays of entry `key` (hex) in the worker's `kind` cache, or `compute()`'s, written atomically for the
+    next process; a damaged entry, or one whose arrays `valid` refuses, is rebuilt, never trusted
+    (`storage.arraycache`), and an untrusted cache folder (`cache_folder`) is not used."""
+    from allocgen.storage.arraycache import CacheDamaged, entry_path, load_arrays, save_arrays
+
+    folder = cache_folder(root, kind)
+    if folder is None:
+        return compute()
+    path = entry_path(folder, key, suffix)
+    try:
+        arrays = load_arrays(path, key, dtypes)
+        if arrays is not None and (valid is None or valid(arrays)):
+            return arrays
+        if arrays is not None:
+            log.warning("%s: not what the %s cache holds; rebuilding it", path, kind)
+    except (CacheDamaged, ValueError, OSError) as exc:
+        log.warning("%s; rebuilding it", exc)
+    arrays = compute()
+    try:
+        save_arrays(path, key, arrays)
+    except OSError as exc:
+        log.warning("%s: cannot write the %s cache (%s)", path, kind, exc)
+    return arrays
+
+
+def _entry_key(*parts: Any) -> str:
+    from allocgen.pipeline.keys import digest
+
+    return hashlib.sha256(digest(list(parts)).encode()).hexdigest()
+
+
 def attach_observation(cloud: MapCloud, wf: Workflow, source: SourceConfig, source_hash: str, root: Path) -> None:
     """Give a scanned map with sensor positions its observation grid (`pipeline.observed`) from the cache,
     content-addressed by everything that shapes it (the source's content hash and options, the grid resolution,
     the tiles stage's code); a missing or damaged entry is built and written atomically."""
     from allocgen.pipeline import tiles  # a stage module: loaded on the worker only (see top)
-    from allocgen.pipeline.keys import code_version, digest
+    from allocgen.pipeline.keys import code_version
     from allocgen.pipeline.observed import ObservationGrid
-    from allocgen.storage.arraycache import CacheDamaged, entry_path, load_arrays, save_arrays
 
     res = float(wf.tile.grid_resolution)
     index = tiles.crop_index(cloud, wf.tile, source.options)
     if index.positions is None or (index.observation is not None and index.observation.resolution == res):
         return
-    key = hashlib.sha256(digest(["observation-grid", code_version("tiles"), source.kind, source_hash, source.options,
-                                 res]).encode()).hexdigest()
-    folder = cache_folder(root, "observed")
-    if folder is None:
-        tiles.observation_grid(index, res)
-        return
-    path = entry_path(folder, key, OBSERVATION_SUFFIX)
+    key = _entry_key("observation-grid", code_version("tiles"), source.kind, source_hash, source.options, res)
+    arrays = cached_arrays(root, "observed", key, OBSERVATION_SUFFIX, ObservationGrid.ARRAYS,
+                           lambda: tiles.observation_grid(index, res).to_arrays())
+    if index.observation is None or index.observation.resolution != res:  # loaded, not built here
+        index.observation = ObservationGrid.from_arrays(arrays)
+
+
+def cached_plausibility(source: SourceConfig, source_hash: str, root: Path) -> Callable[..., list[str]]:
+    """`sources.plausibility_warnings` for `load_source`, from the worker's cache: a pure function of the loaded
+    map (~0.2 s of CPU for a 1 M-point map, a k-d tree and two RANSAC planes, in every worker of every build),
+    content-addressed by the source's content hash and options, the text's `where`, the tile and the code."""
+    from allocgen.pipeline.keys import code_version
+    from allocgen.pipeline.sources import plausibility_warnings
+
+    def warnings_of(points: Any, where: str, tile_xy: tuple[float, float]) -> list[str]:
+        import numpy as np
+
+        key = _entry_key("plausibility", code_version("tiles"), source.kind, source_hash, source.options, where,
+                         list(tile_xy))
+        computed: list[list[str]] = []
+
+        def compute() -> dict[str, Any]:
+            computed.append(plausibility_warnings(points, where, tile_xy))
+            return {"text": np.frombuffer(json.dumps(computed[0]).encode(), np.uint8)}
+
+        arrays = cached_arrays(root, "warnings", key, ".warnings", {"text": "|u1"}, compute,
+                               lambda a: _lines(a["text"]) is not None)
+        if computed:
+            return computed[0]
+        lines = _lines(arrays["text"]) or []
+        for w in lines:  # as plausibility_warnings logs them
+            log.warning("%s", w)
+        return lines
+
+    return warnings_of
+
+
+def _lines(text: Any) -> list[str] | None:
+    """The list of lines JSON-encoded in a uint8 array, or None if it holds anything else."""
     try:
-        arrays = load_arrays(path, key, ObservationGrid.ARRAYS)
-        if arrays is not None:
-            index.observation = ObservationGrid.from_arrays(arrays)
-            return
-    except (CacheDamaged, ValueError, OSError) as exc:
-        log.warning("%s; rebuilding it", exc)
-    grid = tiles.observation_grid(index, res)
-    try:
-        save_arrays(path, key, grid.to_arrays())
-    except OSError as exc:
-        log.warning("%s: cannot write the observation cache (%s)", path, exc)
+        lines = json.loads(text.tobytes().decode())
+    except ValueError:
+        return None
+    return lines if isinstance(lines, list) and all(isinstance(w, str) for w in lines) else None
 
 
 SHAPING_SECTIONS = ("seed", "tile", "queries", "path", "corridor", "label")  # of workflow_to_dict; not `shards` (storage)

@@ -321,3 +321,49 @@ def test_scale_and_up_axis_options(tmp_path):
     assert upright.warnings == [] and np.abs(_world(upright) - scene).max() < 1e-5
     with pytest.raises(SourceError, match="up_axis must be 'z' or 'y'"):
         _load("pcd", path, up_axis="x")
+
+
+def test_a_workers_plausibility_advice_is_cached_per_map_and_a_bad_entry_recomputed(tmp_path, monkeypatch, caplog):
+    """The advice on a loaded map (~0.2 s of CPU for a 1 M-point map, in every worker of every build) is read
+    from the worker's cache once computed: the same lines, logged again; another path (the text names it) or map
+    content is another entry; an entry that is damaged or holds anything but lines is recomputed, never used."""
+    from allocgen.pipeline import sources
+    from allocgen.pipeline.worker import cached_plausibility
+
+    scene = fx.forest_points(20_000, 5)
+    paths = [tmp_path / "a" / "yup.xyz", tmp_path / "b" / "yup.xyz"]
+    for p in paths:
+        p.parent.mkdir()
+        fx.write_xyz(str(p), np.stack([scene[:, 0], scene[:, 2], -scene[:, 1]], axis=1))
+    calls = []
+    real = sources.plausibility_warnings
+    monkeypatch.setattr(sources, "plausibility_warnings", lambda *a: calls.append(a[1]) or real(*a))
+    root = tmp_path / "cache"
+
+    def load(path: Path) -> list[str]:
+        src = SourceConfig(kind="pcd", name="s", path=str(path), options={"voxel": 0})
+        return load_source(src, "/", None, cached_plausibility(src, source_content_hash(src, "/"), root)).warnings
+
+    first = load(paths[0])
+    assert any("up_axis: y" in w for w in first) and len(calls) == 1
+    with caplog.at_level(logging.WARNING, logger="allocgen.worker"):
+        assert load(paths[0]) == first and len(calls) == 1
+    assert "up_axis: y" in caplog.text  # logged as when computed
+    assert load(paths[1]) != first and len(calls) == 2  # its own path in the text: its own entry
+    entry = next(e for e in (root / "warnings").iterdir() if b"/a/" in e.read_bytes())
+    key = entry.name.removesuffix(".warnings")
+    good = entry.read_bytes()
+    damaged = bytearray(good)
+    damaged[-5] ^= 0x20  # one character of the payload: its checksum fails
+    from allocgen.storage.arraycache import save_arrays
+
+    for bad in (good[:-3], bytes(damaged), None):
+        if bad is None:  # a whole entry under the right key, holding no list of lines
+            save_arrays(entry, key, {"text": np.frombuffer(b'{"up_axis": "y"}', np.uint8)})
+        else:
+            entry.write_bytes(bad)
+        n = len(calls)
+        with caplog.at_level(logging.WARNING, logger="allocgen.worker"):
+            assert load(paths[0]) == first and len(calls) == n + 1
+        assert "rebuilding it" in caplog.text and entry.read_bytes() == good  # rewritten whole
+        caplog.clear()

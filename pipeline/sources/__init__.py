@@ -41,6 +41,7 @@ import logging
 import os
 import re
 import stat
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -484,9 +485,11 @@ def plausibility_warnings(points: np.ndarray, where: str, tile_xy: tuple[float, 
     return out
 
 
-def load_source(cfg: SourceConfig, base_dir: str, tile_xy: tuple[float, float] | None = None) -> MapCloud:
+def load_source(cfg: SourceConfig, base_dir: str, tile_xy: tuple[float, float] | None = None,
+                plausibility: Callable[[np.ndarray, str, tuple[float, float]], list[str]] | None = None) -> MapCloud:
     """Load a pcd / rosbag / mesh source into a MapCloud (re-centred in float64, float32 points); raises SourceError.
-    `tile_xy` (default: the default tile's) keeps the plausibility advice from making the map smaller than a tile."""
+    `tile_xy` (default: the default tile's) keeps the plausibility advice from making the map smaller than a tile;
+    `plausibility` computes that advice (default `plausibility_warnings`; a worker's reads its cache)."""
     if cfg.kind == "random":
         raise SourceError(f"source {cfg.name!r}: random sources have no map to load (tiles generate them)")
     path = resolve_paths(cfg, base_dir)[0] if cfg.kind in KINDS else None
@@ -545,7 +548,8 @@ def load_source(cfg: SourceConfig, base_dir: str, tile_xy: tuple[float, float] |
         content_hash=content_hash,
         dropped_points=dropped,
         offset=offset,
-        warnings=notes + plausibility_warnings(pts, where, tile_xy or (TileConfig().size[0], TileConfig().size[1])),
+        warnings=notes + (plausibility or plausibility_warnings)(pts, where, tile_xy or (TileConfig().size[0],
+                                                                                           TileConfig().size[1])),
         sensor_positions=positions,
         scanned=cfg.kind != "mesh",
         observed_model=model,
