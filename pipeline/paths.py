@@ -267,7 +267,6 @@ def plan_path(
     """
     if cfg.planner not in _PLANNERS:
         raise ValueError(f"path.planner: unknown planner {cfg.planner!r}; use one of {', '.join(_PLANNERS)}")
-    counter = counter if counter is not None else CheckCounter()
     start = np.asarray(query.start, float).reshape(3, -1)[:, 0]
     goal = np.asarray(query.goal, float).reshape(3, -1)[:, 0]
     # One step for the planner's motion checks and the final verification (identical samples, so
@@ -302,7 +301,7 @@ def _solve(
     goal: np.ndarray,
     seed: int,
     step: float,
-    counter: CheckCounter,
+    counter: CheckCounter | None,
     custom_motion: bool = True,
 ) -> np.ndarray | str:
     """Run the OMPL planner under the module lock (OMPL's seed is process-global and its samplers
@@ -323,7 +322,8 @@ def _solve_locked(cfg, model, start, goal, seed, step, counter, custom_motion, o
     value = compiled_for(_value, 0.0, 0.0, 0.0, dist, free, geo)
 
     def valid(state) -> bool:
-        counter.points += 1
+        if counter is not None:
+            counter.points += 1
         return value(state[0], state[1], state[2], dist, free, geo) > 0.0
 
     ou.RNG.setSeed(seed)  # before any planner object exists: its samplers take seeds from here
@@ -342,17 +342,17 @@ def _solve_locked(cfg, model, start, goal, seed, step, counter, custom_motion, o
         class _Motion(ob.MotionValidator):
             def checkMotion(self, a, b) -> bool:  # noqa: N802 (OMPL's name)
                 # _motion_checker's check, inlined: this is called about a thousand times per plan
-                r = motion(a[0], a[1], a[2], b[0], b[1], b[2], dist, free, geo)
-                if r > 0:
-                    counter.motions += 1
-                    counter.points += r
-                    return True
-                if r < 0:
-                    counter.motions += 1
-                    counter.points -= r
-                return False
+                return motion(a[0], a[1], a[2], b[0], b[1], b[2], dist, free, geo) > 0
 
-        si.setMotionValidator(_Motion(si))
+        class _CountingMotion(ob.MotionValidator):  # the same, counting for a benchmark (~2.5% of a plan's CPU)
+            def checkMotion(self, a, b) -> bool:  # noqa: N802
+                r = motion(a[0], a[1], a[2], b[0], b[1], b[2], dist, free, geo)
+                if r != 0:
+                    counter.motions += 1
+                    counter.points += abs(r)
+                return r > 0
+
+        si.setMotionValidator((_Motion if counter is None else _CountingMotion)(si))
     si.setup()
     o["pdef"] = pdef = ob.ProblemDefinition(si)
     s, g = space.allocState(), space.allocState()
@@ -382,8 +382,9 @@ def _solve_locked(cfg, model, start, goal, seed, step, counter, custom_motion, o
         return iterations > budget or (first >= 0 and iterations - first >= refine)
 
     planner.solve(ob.PlannerTerminationCondition(stop))
-    counter.iterations = iterations
-    counter.first_solution = first
+    if counter is not None:
+        counter.iterations = iterations
+        counter.first_solution = first
     if not pdef.hasExactSolution():
         return f"no_path: no exact solution in {min(iterations, budget)} planner iterations (path.max_iterations {budget})"
     sol = pdef.getSolutionPath()
