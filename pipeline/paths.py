@@ -239,12 +239,24 @@ def shortcut(model: CollisionModel, path: np.ndarray, step: float, spacing: floa
     return out
 
 
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _path_free_kernel(path: np.ndarray, dist: np.ndarray, free: np.ndarray, geo: np.ndarray,
+                      shape: np.ndarray) -> bool:
+    for i in range(path.shape[0] - 1):  # noqa: SIM110 (a loop: numba compiles no all() over a generator)
+        if not _segment_free(path[i], path[i + 1], dist, free, geo, shape):
+            return False
+    return True
+
+
 def path_free(model: CollisionModel, path: np.ndarray, step: float) -> bool:
-    """True when every segment of the polyline is free at sample spacing <= step."""
+    """True when every segment of the polyline is free at sample spacing <= step: model.segments_free's test
+    (the same samples and cell arithmetic, tests/test_paths.py), compiled, stopping at the first blocked sample."""
     path = np.asarray(path, dtype=float)
     if len(path) < 2:
         return bool(model.points_free(path).all())
-    return bool(model.segments_free(path[:-1], path[1:], step).all())
+    dist, free, geo = _grid(model, step)
+    return bool(_path_free_kernel(np.ascontiguousarray(path, dtype=np.float64), dist, free, geo,
+                                  np.asarray(model.free.shape, dtype=np.int64)))
 
 
 def plan_path(
@@ -279,7 +291,7 @@ def plan_path(
     if not model.points_free(goal[None])[0]:
         return "goal_in_collision"
     seed = seed32(rng)  # drawn even for straight lines, so rng use does not depend on the map
-    if model.segments_free(start[None], goal[None], fine)[0]:
+    if path_free(model, np.stack([start, goal]), fine):
         return np.stack([start, goal])
 
     raw = _solve(cfg, model, start, goal, seed, fine, counter, custom_motion)

@@ -202,6 +202,26 @@ def test_threads_do_not_break_determinism(pillar_world):
             np.testing.assert_array_equal(a, b)
 
 
+def test_compiled_path_check_equals_segments_free(pillar_world):
+    """path_free (the straight-line, shortcut and final checks of every plan) is compiled: it decides every
+    polyline exactly like the vectorized CollisionModel.segments_free, near obstacles and at the box faces too."""
+    from allocgen.pipeline.paths import path_free
+
+    _, model, _ = pillar_world
+    rng = np.random.default_rng(21)
+    half = model.size / 2
+    got, want = [], []
+    for _ in range(600):
+        n = int(rng.integers(2, 7))
+        p = rng.uniform(-half * 1.02, half * 1.02, size=(1, 3)) + np.cumsum(rng.normal(0, 0.8, size=(n, 3)), axis=0)
+        if rng.random() < 0.3:
+            p = np.clip(p, -half, half)  # on the faces
+        for step in (RES / 4, 0.3):
+            got.append(path_free(model, p, step))
+            want.append(bool(model.segments_free(p[:-1], p[1:], step).all()))
+    assert got == want and 0.2 < np.mean(want) < 0.8
+
+
 def test_planner_motion_check_equals_segments_free(pillar_world):
     """The planner's scalar check (with open-space skipping) decides exactly like the vectorized one."""
     from allocgen.pipeline.paths import _motion_checker
