@@ -20,7 +20,7 @@ import numba as nb
 import numpy as np
 from scipy import ndimage
 
-from allocgen.pipeline.distance_field import PointBuckets, nearest_point_distances, squared_edt
+from allocgen.pipeline.distance_field import PointBuckets, nearest_point_distances, point_cells, squared_edt
 
 
 def _pad(safety_radius: float, res: float) -> int:
@@ -38,9 +38,8 @@ def _occupancy(points: np.ndarray, size: np.ndarray, res: float, safety_radius: 
     pad = _pad(safety_radius, res)
     occ = np.zeros(shape + 2 * pad, dtype=bool)
     if len(points):
-        idx = np.floor((points - origin) / res).astype(np.int64) + pad
-        ok = np.all((idx >= 0) & (idx < occ.shape), axis=1)
-        occ[tuple(idx[ok].T)] = True
+        cells = point_cells(np.ascontiguousarray(points), origin, res, np.asarray(occ.shape, dtype=np.int64), pad)
+        occ[tuple(cells[cells[:, 0] >= 0].T)] = True
     observed_fraction = 1.0
     if unknown is not None and unknown.any():
         unknown = np.asarray(unknown, dtype=bool)

@@ -227,14 +227,31 @@ def nearest_point_distances(points: np.ndarray, origin: np.ndarray, res: float, 
                     float(bound))
 
 
+@numba.njit(cache=True)
+def point_cells(points: np.ndarray, origin: np.ndarray, res: float, shape: np.ndarray, pad: int) -> np.ndarray:
+    """(P,3) int64: each point's cell in the grid of `shape` whose unpadded part starts at `origin` (pad cells
+    in), floor((p - origin) / res) + pad per axis as NumPy computes it; a row of -1 for a point outside the grid
+    (or not finite)."""
+    cells = np.empty((points.shape[0], 3), dtype=np.int64)
+    for p in range(points.shape[0]):
+        inside = True
+        for a in range(3):
+            v = np.floor((points[p, a] - origin[a]) / res)
+            if not (-pad <= v < shape[a] - pad):  # false for NaN too
+                inside = False
+                break
+            cells[p, a] = int(v) + pad
+        if not inside:
+            cells[p, 0] = cells[p, 1] = cells[p, 2] = -1
+    return cells
+
+
 def _bucket_inputs(points: np.ndarray, origin: np.ndarray, res: float, shape: tuple[int, ...], pad: int):
     """(points as float64, each point's cell in the padded grid or -1 outside it, origin, shape) for the kernels."""
     points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
     origin = np.asarray(origin, dtype=np.float64)
     shape_a = np.asarray(shape, dtype=np.int64)
-    cells = np.floor((points - origin) / res).astype(np.int64) + pad  # the cell `_occupancy` marks for a point
-    cells[~np.all((cells >= 0) & (cells < shape_a), axis=1)] = -1
-    return points, cells, origin, shape_a
+    return points, point_cells(points, origin, float(res), shape_a, int(pad)), origin, shape_a
 
 
 class PointBuckets:

@@ -107,3 +107,21 @@ def test_point_bucket_distances_are_cKDTrees_within_the_bound(radius):
         buckets.distances(queries, pad * 0.1)
     with pytest.raises(ValueError, match="outside the grid"):
         buckets.distances(size[None] / 2 + 0.01, radius)
+
+
+def test_point_cells_are_numpys_floor_of_the_offsets():
+    """The cell every kernel buckets a point in (and `_occupancy` marks): floor((p - origin) / res) + pad as
+    NumPy computes it, -1 rows outside the padded grid (on its faces, just past them) and for points not finite."""
+    from allocgen.pipeline.distance_field import point_cells
+
+    rng = np.random.default_rng(3)
+    shape, pad, res = np.array([135, 135, 60]), 5, 0.1
+    origin = -(shape - 2 * pad) * res / 2.0
+    pts = rng.uniform(origin - 1.0, origin + shape * res, size=(20000, 3))
+    faces = np.round(rng.uniform(origin - 0.6, -origin + 0.6, size=(2000, 3)), 1)  # exactly on cell faces
+    pts = np.concatenate([pts, faces, [[np.nan, 0, 0], [np.inf, 0, 0], [0, -np.inf, 0], [1e300, 0, 0]]])
+    with np.errstate(invalid="ignore"):
+        want = np.floor((pts - origin) / res).astype(np.int64) + pad
+    want[~(np.all((want >= 0) & (want < shape), axis=1) & np.all(np.isfinite(pts), axis=1))] = -1
+    got = point_cells(pts, origin, res, shape, pad)
+    assert np.array_equal(got, want) and (got[:, 0] < 0).sum() > 1000 and (got[:, 0] >= 0).sum() > 15000
