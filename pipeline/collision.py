@@ -18,7 +18,6 @@ from dataclasses import dataclass, field
 
 import numba as nb
 import numpy as np
-from scipy import ndimage
 
 from allocgen.pipeline.distance_field import PointBuckets, nearest_point_distances, point_cells, squared_edt
 
@@ -98,6 +97,8 @@ def _ball_boxes(r2: float) -> list[tuple[int, int, int]]:
 
 def _dilate_ball(grid: np.ndarray, r2: float) -> np.ndarray:
     """grid dilated by every integer offset o with |o|^2 <= r2 (in cells^2; False where none)."""
+    from scipy import ndimage  # here: the reference, and the bound's path for radii of many cells only
+
     out = np.zeros_like(grid)
     for i, j, k in _ball_boxes(r2):
         out |= ndimage.maximum_filter(grid, size=(2 * i + 1, 2 * j + 1, 2 * k + 1), mode="constant", cval=False)
@@ -138,6 +139,54 @@ def _set_shell(dist, shell, d):  # pragma: no cover - compiled
     for s in range(shell.shape[0]):
         if math.isfinite(d[s]):
             dist[shell[s, 0], shell[s, 1], shell[s, 2]] = np.float32(d[s])
+
+
+@nb.njit(cache=True, nogil=True)
+def connected_components(free):  # pragma: no cover - compiled
+    """(int32 labels, count) of the 6-connected components of the True cells, numbered from 1 in the C order of
+    their first cell (0 elsewhere): scipy.ndimage.label(free), cell for cell (tests/test_collision.py), by a
+    depth-first fill from each first cell, without importing scipy.ndimage (~0.05 s of CPU per worker)."""
+    nx, ny, nz = free.shape
+    cells = free.ravel()
+    labels = np.zeros(nx * ny * nz, np.int32)
+    stack = np.empty(nx * ny * nz, np.int64)
+    syz = ny * nz
+    n = 0
+    for c in range(nx * ny * nz):
+        if not cells[c] or labels[c] != 0:
+            continue
+        n += 1
+        labels[c] = n
+        stack[0] = c
+        top = 1
+        while top > 0:
+            top -= 1
+            u = stack[top]
+            i, j, k = u // syz, (u // nz) % ny, u % nz
+            for v, ok in ((u - syz, i > 0), (u + syz, i < nx - 1), (u - nz, j > 0), (u + nz, j < ny - 1),
+                          (u - 1, k > 0), (u + 1, k < nz - 1)):
+                if ok and cells[v] and labels[v] == 0:
+                    labels[v] = n
+                    stack[top] = v
+                    top += 1
+    return labels.reshape((nx, ny, nz)), n
+
+
+@nb.njit(cache=True, nogil=True)
+def label_box(labels, label):  # pragma: no cover - compiled
+    """(3,) int64 edge lengths in cells of the bounding box of the cells holding `label` (zeros when none):
+    the slices' spans of scipy.ndimage.find_objects(labels)[label - 1]."""
+    nx, ny, nz = labels.shape
+    lo = np.array([nx, ny, nz], np.int64)
+    hi = np.full(3, -1, np.int64)
+    for i in range(nx):
+        for j in range(ny):
+            for k in range(nz):
+                if labels[i, j, k] == label:
+                    lo[0], hi[0] = min(lo[0], i), max(hi[0], i)
+                    lo[1], hi[1] = min(lo[1], j), max(hi[1], j)
+                    lo[2], hi[2] = min(lo[2], k), max(hi[2], k)
+    return np.maximum(hi - lo + 1, 0)
 
 
 _FAR = 1 << 14  # a squared cell distance beyond every ball of `_yz_sq_dist` (int16; reach <= _MAX_REACH)
@@ -306,7 +355,7 @@ class CollisionModel:
         """(labels, count) of the 6-connected components of free space (label 0: occupied); computed once,
         shared by the tiles stage's fragmentation check and the queries stage's reachability check."""
         if self._components is None:
-            self._components = ndimage.label(self.free)
+            self._components = connected_components(np.ascontiguousarray(self.free))
         return self._components
 
     @classmethod

@@ -46,7 +46,6 @@ from typing import TYPE_CHECKING
 
 import numba as nb
 import numpy as np
-from scipy import ndimage
 
 from allocgen.pipeline.collision import voxel_downsample
 
@@ -376,6 +375,8 @@ def observed_from_returns(returns: np.ndarray, size: np.ndarray, resolution: flo
     np.maximum.at(zmax, flat, z)
     zmin, zmax = zmin.reshape(cshape), zmax.reshape(cshape)
     has = np.isfinite(zmin)
+    from scipy import ndimage  # here: the no-pose fallback only
+
     # dilate the footprint by one column; a filled-in column starts at its neighbours' lowest return
     foot = ndimage.binary_dilation(has, structure=np.ones((3, 3), bool))
     zmin_f = np.where(has, zmin, ndimage.minimum_filter(np.where(has, zmin, np.inf), size=3, mode="constant", cval=np.inf))

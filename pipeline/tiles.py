@@ -59,10 +59,9 @@ from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import ndimage
 
 from allocgen.pipeline import observed as obs
-from allocgen.pipeline.collision import CollisionModel, free_fraction_bound, voxel_downsample
+from allocgen.pipeline.collision import CollisionModel, free_fraction_bound, label_box, voxel_downsample
 from allocgen.pipeline.config import SourceConfig, TileConfig
 from allocgen.pipeline.records import Reject, Tile
 from allocgen.pipeline.rng import stream
@@ -182,8 +181,7 @@ def free_space_reason(points: np.ndarray, tile_cfg: TileConfig, model: Collision
     if n == 0:
         return f"too_little_free_space: no free cell after safety_radius {tile_cfg.safety_radius:g} m"
     largest = int(np.argmax(np.bincount(labels.ravel())[1:])) + 1
-    box = ndimage.find_objects(labels, max_label=largest)[largest - 1]
-    span = np.array([s.stop - s.start for s in box], dtype=float) * model.resolution
+    span = label_box(labels, largest).astype(float) * model.resolution
     need = 0.5 * float(np.linalg.norm(size))
     if np.linalg.norm(span) < need:
         return (f"fragmented_free_space: largest free component spans {float(np.linalg.norm(span)):.1f} m "

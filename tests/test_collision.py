@@ -166,3 +166,24 @@ def test_unknown_cells_are_never_free_even_below_the_exact_band():
         model = CollisionModel.build(np.zeros((0, 3)), size, RES, r, unknown)
         assert not model.free[unknown].any(), r
         assert model.free[0, 0, 0]
+
+
+@pytest.mark.parametrize("shape, density", [((1, 1, 1), 1.0), ((30, 20, 15), 0.5), ((40, 30, 20), 0.3),
+                                            ((25, 25, 25), 0.7), ((60, 50, 20), 0.0), ((64, 64, 32), 0.32)])
+def test_components_and_boxes_are_scipys(shape, density):
+    """The free-space components (queries' reachability, tiles' fragmentation check) are scipy.ndimage.label's,
+    numbered alike (the largest component's tie-break and every start/goal's component depend on it), and each
+    component's box spans find_objects' slices; near the percolation density too, where components are largest."""
+    from scipy import ndimage
+
+    from allocgen.pipeline.collision import connected_components, label_box
+
+    rng = np.random.default_rng(int(density * 100) + shape[0])
+    for _ in range(3):
+        free = rng.random(shape) < density
+        want, n_want = ndimage.label(free)
+        got, n_got = connected_components(free)
+        assert n_got == n_want and got.dtype == want.dtype and np.array_equal(got, want)
+        for label, box in list(enumerate(ndimage.find_objects(want), 1))[:50]:
+            assert label_box(got, label).tolist() == [s.stop - s.start for s in box]
+    assert label_box(got, n_got + 1).tolist() == [0, 0, 0]

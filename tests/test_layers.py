@@ -111,7 +111,7 @@ STAGE_LIBRARIES = ("numba", "scipy", "ompl", "osqp", "open3d", "torch")
 def _loaded_after(code: str) -> set[str]:
     """Top-level and pipeline modules loaded in a fresh interpreter after running `code`."""
     code += ("\nimport sys; print(' '.join(sorted(m for m in sys.modules if m.split('.')[0] in "
-             f"{STAGE_LIBRARIES!r} and '.' not in m or m.startswith('allocgen.pipeline.') or m in ('scipy.optimize', 'scipy.spatial'))))")
+             f"{STAGE_LIBRARIES!r} and '.' not in m or m.startswith('allocgen.pipeline.') or m in ('scipy.optimize', 'scipy.spatial', 'scipy.ndimage'))))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT, check=True)
     return set(out.stdout.split())
 
@@ -150,17 +150,18 @@ def test_a_relabel_does_not_load_scipy_spatial() -> None:
     assert "scipy.spatial" not in loaded
 
 
-def test_a_random_map_shard_does_not_load_scipy_spatial() -> None:
-    """Every stage of a random-map shard runs without scipy.spatial (~0.05 s of CPU per worker): the queries
-    stage's exact clearance is `distance_field.PointBuckets`, not a k-d tree per tile, and observed space casts
-    rays (with a k-d tree of poses) only for scanned maps."""
+def test_a_random_map_shard_does_not_load_scipy_spatial_or_ndimage() -> None:
+    """Every stage of a random-map shard runs without scipy.spatial and scipy.ndimage (~0.05 s of CPU each per
+    worker): the queries stage's exact clearance is `distance_field.PointBuckets`, not a k-d tree per tile,
+    observed space casts rays (with a k-d tree of poses) only for scanned maps, and free-space components are
+    `collision.connected_components`."""
     loaded = _loaded_after("from allocgen.pipeline.workflow import workflow_from_dict\n"
                            "from allocgen.pipeline.shardwork import plan_shards, compute_shard\n"
                            "wf = workflow_from_dict({'name': 'r', 'seed': 1, 'sources': [{'kind': 'random', 'name': 'r', "
                            "'n_tiles': 1}], 'queries': {'per_tile': 3}})\n"
                            "r = compute_shard(wf, plan_shards(wf)[0], None)\nassert r.samples, r.rejects")
     assert {"allocgen.pipeline.queries", "allocgen.pipeline.labels", "allocgen.pipeline.observed"} <= loaded
-    assert "scipy.spatial" not in loaded
+    assert not {"scipy.spatial", "scipy.ndimage"} & loaded
 
 
 def test_no_module_imports_another_modules_private_name() -> None:
