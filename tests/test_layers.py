@@ -111,7 +111,8 @@ STAGE_LIBRARIES = ("numba", "scipy", "ompl", "osqp", "open3d", "torch")
 def _loaded_after(code: str) -> set[str]:
     """Top-level and pipeline modules loaded in a fresh interpreter after running `code`."""
     code += ("\nimport sys; print(' '.join(sorted(m for m in sys.modules if m.split('.')[0] in "
-             f"{STAGE_LIBRARIES!r} and '.' not in m or m.startswith('allocgen.pipeline.') or m in ('scipy.optimize', 'scipy.spatial', 'scipy.ndimage'))))")
+             f"{STAGE_LIBRARIES!r} and '.' not in m or m.startswith('allocgen.pipeline.') "
+             "or m in ('scipy.optimize', 'scipy.spatial', 'scipy.ndimage'))))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT, check=True)
     return set(out.stdout.split())
 
