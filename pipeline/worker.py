@@ -196,7 +196,7 @@ def cached_arrays(root: Path, kind: str, key: str, suffix: str, dtypes: dict[str
     path = entry_path(folder, key, suffix)
     try:
         arrays = load_arrays(path, key, dtypes)
-        if arrays is not None and (valid is None or valid(arrays)):
+        if arrays is not None and _holds(valid, arrays):
             return arrays
         if arrays is not None:
             log.warning("%s: not what the %s cache holds; rebuilding it", path, kind)
@@ -208,6 +208,14 @@ def cached_arrays(root: Path, kind: str, key: str, suffix: str, dtypes: dict[str
     except OSError as exc:
         log.warning("%s: cannot write the %s cache (%s)", path, kind, exc)
     return arrays
+
+
+def _holds(valid: Callable[[dict[str, Any]], bool] | None, arrays: dict[str, Any]) -> bool:
+    """Whether `valid` accepts an entry's arrays; any exception it raises (on crafted arrays) is a refusal."""
+    try:
+        return valid is None or bool(valid(arrays))
+    except Exception:  # noqa: BLE001 - an entry that makes the check fail is not used
+        return False
 
 
 def _entry_key(*parts: Any) -> str:
@@ -229,10 +237,12 @@ def attach_observation(cloud: MapCloud, wf: Workflow, source: SourceConfig, sour
     if index.positions is None or (index.observation is not None and index.observation.resolution == res):
         return
     key = _entry_key("observation-grid", code_version("tiles"), source.kind, source_hash, source.options, res)
-    arrays = cached_arrays(root, "observed", key, OBSERVATION_SUFFIX, ObservationGrid.ARRAYS,
-                           lambda: tiles.observation_grid(index, res).to_arrays())
-    if index.observation is None or index.observation.resolution != res:  # loaded, not built here
-        index.observation = ObservationGrid.from_arrays(arrays)
+    loaded: list[ObservationGrid] = []  # the grid of an entry read back (its arrays checked by from_arrays)
+    cached_arrays(root, "observed", key, OBSERVATION_SUFFIX, ObservationGrid.ARRAYS,
+                  lambda: tiles.observation_grid(index, res).to_arrays(),
+                  lambda a: loaded.append(ObservationGrid.from_arrays(a)) is None)
+    if loaded:  # else built here: tiles.observation_grid attached it
+        index.observation = loaded[-1]
 
 
 def cached_plausibility(source: SourceConfig, source_hash: str, root: Path) -> Callable[..., list[str]]:
@@ -269,7 +279,7 @@ def _lines(text: Any) -> list[str] | None:
     """The list of lines JSON-encoded in a uint8 array, or None if it holds anything else."""
     try:
         lines = json.loads(text.tobytes().decode())
-    except ValueError:
+    except (ValueError, RecursionError):  # not JSON, or nested past the parser's depth
         return None
     return lines if isinstance(lines, list) and all(isinstance(w, str) for w in lines) else None
 

@@ -19,7 +19,7 @@ from allocgen.pipeline import tiles
 from allocgen.pipeline.config import SourceConfig, TileConfig, Workflow
 from allocgen.pipeline.sources import load_source, source_content_hash
 from allocgen.pipeline.worker import OBSERVATION_SUFFIX, attach_observation
-from allocgen.storage.arraycache import load_arrays
+from allocgen.storage.arraycache import load_arrays, save_arrays
 
 RES = 0.1
 OPTS = obs.RayOptions(max_range=25.0)
@@ -177,13 +177,21 @@ def test_a_cache_folder_others_can_write_is_not_used(sequence, tmp_path, caplog)
     assert _same(again, built) and "not a private folder" in caplog.text and entry.read_bytes() == b"planted"
 
 
-@pytest.mark.parametrize("damage", ["flip", "truncate", "garbage", "symlink"])
+@pytest.mark.parametrize("damage", ["flip", "truncate", "garbage", "symlink", "crafted"])
 def test_a_damaged_cache_entry_is_rebuilt_never_trusted(sequence, tmp_path, damage, caplog):
+    """Damage a checksum catches, and a whole entry under the right key whose arrays describe no grid (a
+    block outside the table): both rebuilt, never used, and the shard is built."""
     dataset = tmp_path / "cache"
     built, _ = _attach(sequence, dataset)
     (entry,) = _entries(dataset)
     data = bytearray(entry.read_bytes())
-    if damage == "flip":
+    if damage == "crafted":
+        key = entry.name[: -len(OBSERVATION_SUFFIX)]
+        arrays = load_arrays(entry, key, obs.ObservationGrid.ARRAYS)
+        arrays["blocks"] = arrays["blocks"].copy()
+        arrays["blocks"][0] = -1
+        save_arrays(entry, key, arrays)
+    elif damage == "flip":
         data[-100] ^= 0xFF  # one observed bit flipped deep in the payload
         entry.write_bytes(bytes(data))
     elif damage == "truncate":

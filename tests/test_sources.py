@@ -357,9 +357,9 @@ def test_a_workers_plausibility_advice_is_cached_per_map_and_a_bad_entry_recompu
     damaged[-5] ^= 0x20  # one character of the payload: its checksum fails
     from allocgen.storage.arraycache import save_arrays
 
-    for bad in (good[:-3], bytes(damaged), None):
-        if bad is None:  # a whole entry under the right key, holding no list of lines
-            save_arrays(entry, key, {"text": np.frombuffer(b'{"up_axis": "y"}', np.uint8)})
+    for bad in (good[:-3], bytes(damaged), b'{"up_axis": "y"}', b"[" * 100_000 + b"]" * 100_000):
+        if bad.startswith((b"{", b"[")):  # a whole entry under the right key, holding no list of lines
+            save_arrays(entry, key, {"text": np.frombuffer(bad, np.uint8)})
         else:
             entry.write_bytes(bad)
         n = len(calls)
