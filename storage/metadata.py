@@ -27,7 +27,7 @@ from allocgen.storage.manifest import MANIFEST_NAME, Manifest
 from allocgen.storage.paths import shard_path
 from allocgen.storage.schema import load_schema
 from allocgen.storage.splits import SPLIT_NAMES, boxes_of, shard_tile_boxes, split_by_tile
-from allocgen.storage.validate import open_shard
+from allocgen.storage.validate import ShardOpenError, open_shard
 
 CROISSANT_NAME, INDEX_NAME, CARD_NAME = "croissant.json", "samples.csv", "README.md"
 CARD_MARK = "<!-- written by allocgen: replaced with the dataset's metadata; remove this line to keep your own -->"
@@ -86,6 +86,9 @@ class _Listing:
                 s = f["samples"]
                 cols = {src: s[src][()] for _, src, _ in INDEX_COLUMNS.values() if src}
                 cols["tile"] = np.asarray(s["tile"][()], np.int64)
+                n_tiles = len(f["tiles/tile_id"])
+                if np.any((cols["tile"] < 0) | (cols["tile"] >= n_tiles)):  # else it would name another shard's tile
+                    raise ShardOpenError(f"{p.name}: /samples/tile outside the shard's {n_tiles} tiles")
                 self.columns.append(cols)
                 tiles.append(cols["tile"] + len(self.tile_ids))
                 self.tile_ids += [str(x) for x in f["tiles/tile_id"].asstr()[()]]

@@ -209,6 +209,8 @@ def split_by_tile(dataset: ShardDataset, fractions: Sequence[float] | None = Non
     tiles = dataset.sample_tiles()
     env = np.array(dataset.tile_environments, dtype=object)
     boxes = boxes if boxes is not None else tile_boxes(dataset)
+    if len(boxes.source) != len(dataset.tile_ids):
+        raise ValueError(f"boxes of {len(boxes.source)} tiles for a dataset of {len(dataset.tile_ids)}")
     group = tile_groups(boxes)
     cut_split = np.full(len(group), -2, np.int64)  # per tile: its split when its group was cut along the flight
     n_out = len(fr) + (1 if protocol == "paper" else 0)

@@ -133,3 +133,21 @@ def test_the_metadata_reads_each_shard_once_through_the_checked_open(built: Path
     assert sorted(checked) == shards
     assert len(opens) == len(shards) and not [o for o in opens if o.endswith(".h5")]  # by descriptor: no path swap
     assert {n: (folder / n).read_bytes() for n in before} == before
+
+
+def test_a_sample_naming_a_tile_its_shard_does_not_hold_stops_the_metadata(built: Path, tmp_path: Path) -> None:
+    """samples.csv names each sample's tile from its shard's /tiles: a /samples/tile past them (a shard the
+    checked open accepts) is refused naming the shard, and the files written before stay as they were, instead
+    of the sample being listed under the next shard's tile and split."""
+    from allocgen.storage import metadata
+    from allocgen.storage.validate import ShardOpenError
+
+    shutil.copytree(built / "data", tmp_path / "data")
+    folder = tmp_path / "data"
+    before = (folder / "samples.csv").read_bytes()
+    first = sorted((folder / "shards").glob("*.h5"))[0]
+    with h5py.File(first, "r+") as f:
+        f["samples/tile"][-1] = len(f["tiles/tile_id"])
+    with pytest.raises(ShardOpenError, match=f"{first.name}: /samples/tile outside the shard's 1 tiles"):
+        metadata.write_dataset_metadata(folder)
+    assert (folder / "samples.csv").read_bytes() == before
