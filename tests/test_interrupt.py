@@ -52,9 +52,12 @@ def _a_shard_landed(out: Path) -> bool:
 def test_ctrl_c_prints_interrupted_and_nothing_of_dask(tmp_path: Path, moment: str) -> None:
     (tmp_path / "wf.yaml").write_text(WORKFLOW)
     out = tmp_path / "out"
+    # as a terminal's foreground job: SIGINT at its default (a test run started in the background, e.g. `make
+    # test &` in a script, inherits it ignored, and Python then never raises KeyboardInterrupt)
     proc = subprocess.Popen([sys.executable, "-m", "allocgen.pipeline.cli", "build", str(tmp_path / "wf.yaml"), "--out",
                              str(out), "--workers", "2"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True)
+                            text=True, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + 180
         ready = (lambda: _workers_starting(proc.pid)) if moment == "workers starting" else (lambda: _a_shard_landed(out))
