@@ -33,6 +33,8 @@ from allocgen.pipeline.remote import RemoteDataset, RemoteKeeper
 from allocgen.pipeline.worker import (
     PROGRESS_TOPIC,
     ShardOutcome,
+    cache_folder,
+    cache_root,
     exception_line,
     outcome_from_bytes,
     run_shard_encoded,
@@ -441,7 +443,7 @@ def _write_metadata(folder: Path | RemoteDataset) -> None:
     if not isinstance(folder, Path):
         return
     try:
-        write_dataset_metadata(folder)
+        write_dataset_metadata(folder, cache_folder(cache_root(), "listings"))
     except Exception as exc:  # noqa: BLE001 - metadata never fails a build
         log.warning("%s: dataset metadata (croissant.json, README.md) not written: %s", folder, _first_line(exc))
 

@@ -42,14 +42,16 @@ def save_arrays(path: Path, key: str, arrays: dict[str, np.ndarray]) -> None:
     parts = [np.ascontiguousarray(a) for a in arrays.values()]
     h = hashlib.sha256()
     for a in parts:
-        h.update(memoryview(a).cast("B"))
+        if a.size:  # a zero-size array has no bytes (and memoryview cannot cast its shape)
+            h.update(memoryview(a).cast("B"))
     header = json.dumps({"key": key, "sha256": h.hexdigest(),
                          "arrays": [{"name": n, "dtype": a.dtype.str, "shape": list(a.shape)} for n, a in zip(arrays, parts)]}
                         ).encode()
     with atomic_path(Path(path)) as tmp, open(tmp, "wb") as fh:
         fh.write(MAGIC + struct.pack("<I", len(header)) + header)
         for a in parts:
-            fh.write(memoryview(a).cast("B"))
+            if a.size:
+                fh.write(memoryview(a).cast("B"))
         fh.flush()
         os.fsync(fh.fileno())
 

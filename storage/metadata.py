@@ -12,10 +12,14 @@ from __future__ import annotations
 
 import copy
 import csv
+import hashlib
 import io
 import json
+import os
 import re
+import stat
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +30,7 @@ from allocgen.storage.atomic import atomic_write_text, is_temp, sha256_file
 from allocgen.storage.manifest import MANIFEST_NAME, Manifest
 from allocgen.storage.paths import shard_path
 from allocgen.storage.schema import load_schema
-from allocgen.storage.splits import SPLIT_NAMES, boxes_of, shard_tile_boxes, split_by_tile
+from allocgen.storage.splits import SPLIT_NAMES, boxes_of, split_by_tile
 from allocgen.storage.validate import ShardOpenError, open_shard
 
 CROISSANT_NAME, INDEX_NAME, CARD_NAME = "croissant.json", "samples.csv", "README.md"
@@ -69,31 +73,119 @@ def _docs(name: str) -> tuple[str, str]:
     return spec["description"], spec["x-units"]
 
 
+LISTING_SUFFIX = ".listing"
+_TEXT_FIELDS = ("tile_id", "environment", "source")  # /tiles datasets of strings a listing keeps
+_LISTING_ARRAYS = {"text": "|u1", "origin": "<f8", "tile_size": "<f8", "tile": "<i8", "n_segments": "<i8",
+                   "total_time": "<f8", "control_effort": "<f8", "objective": "<f8", "qp_feasible": "|u1"}
+
+
+@dataclass
+class ShardListing:
+    """What samples.csv and the splits need of one shard: its tiles (ids, environments, sources, boxes) and its
+    samples' index columns, as float64 / int64 (the exact values of the stored float32 / integers)."""
+
+    text: dict[str, list[str]]  # _TEXT_FIELDS -> one string per tile
+    origin: np.ndarray  # (n_tiles, 3)
+    tile_size: np.ndarray  # (3,)
+    columns: dict[str, np.ndarray]  # "tile" and the /samples sources of INDEX_COLUMNS, one value per sample
+
+    @classmethod
+    def read(cls, path: Path) -> ShardListing:
+        """Read through the checked open; ShardOpenError (naming the shard) if refused or if a sample names a tile
+        the shard does not hold (it would take another shard's tile and split)."""
+        with open_shard(path, str(path), layout=False) as f:
+            s, t = f["samples"], f["tiles"]
+            columns = {src: np.asarray(s[src][()]) for _, src, _ in INDEX_COLUMNS.values() if src}
+            columns["tile"] = s["tile"][()]
+            out = cls({k: [str(x) for x in t[k].asstr()[()]] for k in _TEXT_FIELDS},
+                      np.asarray(t["origin"][()], np.float64).reshape(-1, 3), np.asarray(f.attrs["tile_size"], np.float64),
+                      {k: np.asarray(v, _LISTING_ARRAYS[k]) for k, v in columns.items()})
+        if (problem := out.problem()) is not None:
+            raise ShardOpenError(f"{path.name}: {problem}")
+        return out
+
+    def problem(self) -> str | None:
+        """Why the listing is inconsistent (lengths, tile numbers), or None."""
+        n = len(self.text["tile_id"])
+        if any(len(v) != n for v in self.text.values()) or self.origin.shape != (n, 3) or self.tile_size.shape != (3,):
+            return "/tiles datasets of different lengths"
+        if len({len(v) for v in self.columns.values()}) > 1:
+            return "/samples datasets of different lengths"
+        if np.any((self.columns["tile"] < 0) | (self.columns["tile"] >= n)):
+            return f"/samples/tile outside the shard's {n} tiles"
+        return None
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The stored form: `_LISTING_ARRAYS`, in its order (the text fields as JSON)."""
+        arrays = {"text": np.frombuffer(json.dumps(self.text).encode(), np.uint8), "origin": self.origin,
+                  "tile_size": self.tile_size, **self.columns}
+        return {k: arrays[k] for k in _LISTING_ARRAYS}
+
+    @classmethod
+    def from_arrays(cls, a: dict[str, np.ndarray]) -> ShardListing:
+        """The listing of `to_arrays`' arrays; ValueError when they are not one (a cache entry is a claim)."""
+        text = json.loads(a["text"].tobytes().decode())
+        if not (isinstance(text, dict) and set(text) == set(_TEXT_FIELDS)
+                and all(isinstance(v, list) and all(isinstance(x, str) for x in v) for v in text.values())):
+            raise ValueError("not the tiles' text fields")
+        out = cls(text, a["origin"], a["tile_size"], {k: a[k] for k in _LISTING_ARRAYS if k not in ("text", "origin", "tile_size")})
+        if (problem := out.problem()) is not None:
+            raise ValueError(problem)
+        return out
+
+
+def shard_listing(path: Path, entry: dict[str, Any], cache: Path | None) -> ShardListing:
+    """The listing of the shard at `path` listed by manifest entry `entry`. With `cache` (a private folder of the
+    user), content-addressed by the entry's sha256: read from there while the file has the size and mtime it
+    landed with (the planner's rule for an untouched shard); else read through the checked open, and stored
+    only when the file's sha256 is the entry's (so an entry never describes other content than its key's)."""
+    from allocgen.storage.arraycache import CacheDamaged, entry_path, load_arrays, save_arrays
+
+    sha = entry.get("sha256")
+    if cache is None or not isinstance(sha, str) or not re.fullmatch(r"[0-9a-f]{64}", sha):
+        return ShardListing.read(path)
+    key = hashlib.sha256(f"listing-v1:{sha}:{','.join(_LISTING_ARRAYS)}".encode()).hexdigest()
+    where = entry_path(cache, key, LISTING_SUFFIX)
+    try:
+        st = os.stat(path, follow_symlinks=False)
+        untouched = stat.S_ISREG(st.st_mode) and st.st_size == entry.get("bytes") and st.st_mtime_ns == entry.get("mtime_ns")
+    except OSError:
+        untouched = False
+    if untouched:
+        try:
+            arrays = load_arrays(where, key, _LISTING_ARRAYS)
+            if arrays is not None:
+                return ShardListing.from_arrays(arrays)
+        except (CacheDamaged, ValueError, OSError):  # rebuilt below
+            pass
+    listing = ShardListing.read(path)
+    try:
+        if untouched and sha256_file(path) == sha:
+            save_arrays(where, key, listing.to_arrays())
+    except OSError:  # a cache that cannot be written: the metadata is still right, the next build reads again
+        pass
+    return listing
+
+
 class _Listing:
     """What `split_by_tile` and samples.csv read of a dataset (tiles, their boxes and samples, the index columns,
-    shard paths), each shard read once through the checked open: the reader (storage.dataset) imports torch when
-    installed, seconds a build's driver should not spend."""
+    shard paths), each shard once (`shard_listing`): the reader (storage.dataset) imports torch when installed,
+    seconds a build's driver should not spend."""
 
-    def __init__(self, folder: Path, manifest: Manifest):
+    def __init__(self, folder: Path, manifest: Manifest, cache: Path | None = None):
         self.root = folder
         self.paths = [shard_path(folder, e["path"]) for e in manifest.shards]
         self.tile_ids: list[str] = []
         self.tile_environments: list[str] = []
         self.columns: list[dict[str, np.ndarray]] = []  # per shard: the /samples arrays samples.csv lists
         tiles, boxes = [], []
-        for p in self.paths:
-            with open_shard(p, str(p), layout=False) as f:
-                s = f["samples"]
-                cols = {src: s[src][()] for _, src, _ in INDEX_COLUMNS.values() if src}
-                cols["tile"] = np.asarray(s["tile"][()], np.int64)
-                n_tiles = len(f["tiles/tile_id"])
-                if np.any((cols["tile"] < 0) | (cols["tile"] >= n_tiles)):  # else it would name another shard's tile
-                    raise ShardOpenError(f"{p.name}: /samples/tile outside the shard's {n_tiles} tiles")
-                self.columns.append(cols)
-                tiles.append(cols["tile"] + len(self.tile_ids))
-                self.tile_ids += [str(x) for x in f["tiles/tile_id"].asstr()[()]]
-                self.tile_environments += [str(x) for x in f["tiles/environment"].asstr()[()]]
-                boxes.append(shard_tile_boxes(f))
+        for e, p in zip(manifest.shards, self.paths):
+            listing = shard_listing(p, e, cache)
+            self.columns.append(listing.columns)
+            tiles.append(listing.columns["tile"] + len(self.tile_ids))
+            self.tile_ids += listing.text["tile_id"]
+            self.tile_environments += listing.text["environment"]
+            boxes.append((listing.text["source"], listing.origin, np.broadcast_to(listing.tile_size, listing.origin.shape)))
         self.boxes = boxes_of(folder, boxes)
         self._tiles = np.concatenate(tiles) if tiles else np.zeros(0, np.int64)
         self.global_indices = np.arange(len(self._tiles))
@@ -110,9 +202,9 @@ class _Listing:
         return new
 
 
-def _index(folder: Path, manifest: Manifest) -> tuple[str, dict[str, int], dict[str, Any]]:
+def _index(folder: Path, manifest: Manifest, cache: Path | None = None) -> tuple[str, dict[str, int], dict[str, Any]]:
     """samples.csv's text, sample counts by split and environment, and the splits' totals."""
-    ds = _Listing(folder, manifest)
+    ds = _Listing(folder, manifest, cache)
     split = np.full(len(ds), "", dtype=object)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # a small dataset warns of sparse environments: the counts say it
@@ -223,15 +315,16 @@ def card(manifest: Manifest, counts: dict[str, int], extra: dict[str, Any]) -> s
     return "\n".join(lines)
 
 
-def write_dataset_metadata(folder: Path) -> None:
+def write_dataset_metadata(folder: Path, listing_cache: Path | None = None) -> None:
     """Write samples.csv, croissant.json and README.md of `folder` from its manifest and shards (each atomic).
-    A README.md that allocgen did not write (no CARD_MARK first line) is kept."""
+    A README.md that allocgen did not write (no CARD_MARK first line) is kept. `listing_cache`: a private folder
+    where each shard's listing is kept (`shard_listing`), so a build reads only the shards it changed."""
     folder = Path(folder)
     manifest = Manifest.load(folder)
     for p in folder.iterdir():  # temporaries of a killed earlier write of these files (the caller holds the lock)
         if is_temp(p) and p.is_file() and re.match(rf"^\.({'|'.join(map(re.escape, (CROISSANT_NAME, INDEX_NAME, CARD_NAME)))})\.", p.name):
             p.unlink()
-    text, counts, extra = _index(folder, manifest)
+    text, counts, extra = _index(folder, manifest, listing_cache)
     atomic_write_text(folder / INDEX_NAME, text, fault_points=False)
     doc = croissant(folder, manifest, sha256_file(folder / INDEX_NAME))
     atomic_write_text(folder / CROISSANT_NAME, json.dumps(doc, indent=1) + "\n", fault_points=False)

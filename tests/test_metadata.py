@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -151,3 +152,53 @@ def test_a_sample_naming_a_tile_its_shard_does_not_hold_stops_the_metadata(built
     with pytest.raises(ShardOpenError, match=f"{first.name}: /samples/tile outside the shard's 1 tiles"):
         metadata.write_dataset_metadata(folder)
     assert (folder / "samples.csv").read_bytes() == before
+
+
+def test_the_metadata_reads_only_shards_it_has_no_listing_of(built: Path, tmp_path: Path,
+                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    """Each command rewrites the metadata from every shard (7.9 ms of CPU a 400-sample shard, ~5 s at the paper's
+    650): with the driver's listing cache, a shard is read once per content. A cached listing is used only while
+    the file has the size and mtime it landed with; a damaged entry, or a whole one that is no listing, is never
+    used; the files are the same either way."""
+    import numpy as np
+
+    from allocgen.storage import metadata, validate
+    from allocgen.storage.arraycache import load_arrays, save_arrays
+
+    shutil.copytree(built / "data", tmp_path / "data")
+    folder, cache = tmp_path / "data", tmp_path / "cache"
+    cache.mkdir(mode=0o700)
+    names = ("samples.csv", "croissant.json", "README.md")
+    want = {n: (folder / n).read_bytes() for n in names}
+    checked: list[str] = []
+    real_checked = validate.open_checked
+    monkeypatch.setattr(validate, "open_checked", lambda path, *a, **k: checked.append(path.name) or real_checked(path, *a, **k))
+
+    def write() -> list[str]:
+        checked.clear()
+        metadata.write_dataset_metadata(folder, cache)
+        assert {n: (folder / n).read_bytes() for n in names} == want
+        return sorted(checked)
+
+    shards = sorted(p.name for p in (folder / "shards").glob("*.h5"))
+    assert write() == shards and len(list(cache.iterdir())) == len(shards)  # read, then listed
+    assert write() == []  # nothing read
+    first = folder / "shards" / shards[0]
+    os.utime(first, ns=(first.stat().st_atime_ns, first.stat().st_mtime_ns + 1))  # touched since it landed
+    assert write() == [shards[0]] and write() == [shards[0]]  # read each time, never stored for the touched file
+    os.utime(first, ns=(first.stat().st_atime_ns, first.stat().st_mtime_ns - 1))
+    entries = sorted(cache.iterdir())
+    for entry in entries:
+        data = bytearray(entry.read_bytes())
+        data[-1] ^= 0xFF  # fails its checksum
+        entry.write_bytes(bytes(data))
+    assert write() == shards and write() == []  # rebuilt
+    for entry in entries:  # whole entries under the right keys, naming a tile the shard does not hold
+        key = entry.name.removesuffix(metadata.LISTING_SUFFIX)
+        arrays = load_arrays(entry, key, metadata._LISTING_ARRAYS)
+        arrays["tile"] = arrays["tile"] + 5
+        save_arrays(entry, key, arrays)
+    assert write() == shards and write() == []
+    empty = tmp_path / "empty.listing"  # a shard with no sample stores zero-size arrays
+    save_arrays(empty, "ab", {"origin": np.zeros((0, 3)), "tile": np.zeros(0, np.int64)})
+    assert load_arrays(empty, "ab", {"origin": "<f8", "tile": "<i8"})["origin"].shape == (0, 3)
