@@ -47,7 +47,7 @@ def save_arrays(path: Path, key: str, arrays: dict[str, np.ndarray]) -> None:
     header = json.dumps({"key": key, "sha256": h.hexdigest(),
                          "arrays": [{"name": n, "dtype": a.dtype.str, "shape": list(a.shape)} for n, a in zip(arrays, parts)]}
                         ).encode()
-    with atomic_path(Path(path)) as tmp, open(tmp, "wb") as fh:
+    with atomic_path(Path(path), fault_points=False) as tmp, open(tmp, "wb") as fh:  # a cache: no dataset write point
         fh.write(MAGIC + struct.pack("<I", len(header)) + header)
         for a in parts:
             if a.size:

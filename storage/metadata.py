@@ -74,6 +74,8 @@ def _docs(name: str) -> tuple[str, str]:
 
 
 LISTING_SUFFIX = ".listing"
+_READER_VERSION = hashlib.sha256(b"".join((Path(__file__).parent / f).read_bytes()
+                                          for f in ("metadata.py", "validate.py"))).hexdigest()[:16]
 _TEXT_FIELDS = ("tile_id", "environment", "source")  # /tiles datasets of strings a listing keeps
 _LISTING_ARRAYS = {"text": "|u1", "origin": "<f8", "tile_size": "<f8", "tile": "<i8", "n_segments": "<i8",
                    "total_time": "<f8", "control_effort": "<f8", "objective": "<f8", "qp_feasible": "|u1"}
@@ -105,11 +107,11 @@ class ShardListing:
         return out
 
     def problem(self) -> str | None:
-        """Why the listing is inconsistent (lengths, tile numbers), or None."""
+        """Why the listing is inconsistent (lengths, ranks, tile numbers), or None."""
         n = len(self.text["tile_id"])
         if any(len(v) != n for v in self.text.values()) or self.origin.shape != (n, 3) or self.tile_size.shape != (3,):
             return "/tiles datasets of different lengths"
-        if len({len(v) for v in self.columns.values()}) > 1:
+        if any(v.ndim != 1 for v in self.columns.values()) or len({len(v) for v in self.columns.values()}) > 1:
             return "/samples datasets of different lengths"
         if np.any((self.columns["tile"] < 0) | (self.columns["tile"] >= n)):
             return f"/samples/tile outside the shard's {n} tiles"
@@ -139,12 +141,13 @@ def shard_listing(path: Path, entry: dict[str, Any], cache: Path | None) -> Shar
     user), content-addressed by the entry's sha256: read from there while the file has the size and mtime it
     landed with (the planner's rule for an untouched shard); else read through the checked open, and stored
     only when the file's sha256 is the entry's (so an entry never describes other content than its key's)."""
-    from allocgen.storage.arraycache import CacheDamaged, entry_path, load_arrays, save_arrays
+    from allocgen.storage.arraycache import entry_path, load_arrays, save_arrays
 
     sha = entry.get("sha256")
     if cache is None or not isinstance(sha, str) or not re.fullmatch(r"[0-9a-f]{64}", sha):
         return ShardListing.read(path)
-    key = hashlib.sha256(f"listing-v1:{sha}:{','.join(_LISTING_ARRAYS)}".encode()).hexdigest()
+    # the code that reads a shard is part of the key: a newer version's checked open may refuse what an older read
+    key = hashlib.sha256(f"listing:{_READER_VERSION}:{sha}:{','.join(_LISTING_ARRAYS)}".encode()).hexdigest()
     where = entry_path(cache, key, LISTING_SUFFIX)
     try:
         st = os.stat(path, follow_symlinks=False)
@@ -155,8 +158,10 @@ def shard_listing(path: Path, entry: dict[str, Any], cache: Path | None) -> Shar
         try:
             arrays = load_arrays(where, key, _LISTING_ARRAYS)
             if arrays is not None:
-                return ShardListing.from_arrays(arrays)
-        except (CacheDamaged, ValueError, OSError):  # rebuilt below
+                listing = ShardListing.from_arrays(arrays)
+                if len(listing.columns["tile"]) == entry.get("n_samples") and listing.text["tile_id"] == entry.get("tiles"):
+                    return listing
+        except Exception:  # noqa: BLE001 - damaged (CacheDamaged), unreadable, or crafted arrays: read again below
             pass
     listing = ShardListing.read(path)
     try:

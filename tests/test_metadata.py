@@ -193,12 +193,27 @@ def test_the_metadata_reads_only_shards_it_has_no_listing_of(built: Path, tmp_pa
         data[-1] ^= 0xFF  # fails its checksum
         entry.write_bytes(bytes(data))
     assert write() == shards and write() == []  # rebuilt
-    for entry in entries:  # whole entries under the right keys, naming a tile the shard does not hold
-        key = entry.name.removesuffix(metadata.LISTING_SUFFIX)
-        arrays = load_arrays(entry, key, metadata._LISTING_ARRAYS)
-        arrays["tile"] = arrays["tile"] + 5
-        save_arrays(entry, key, arrays)
-    assert write() == shards and write() == []
+    # whole entries under the right keys that are no listing of the shard: a tile it does not hold, text nested
+    # past JSON's parser depth, a column of another rank, fewer samples than the manifest lists
+    crafts = [lambda a: {**a, "tile": a["tile"] + 5},
+              lambda a: {**a, "text": np.frombuffer(b"[" * 100_000 + b"]" * 100_000, np.uint8)},
+              lambda a: {**a, "n_segments": np.stack([a["n_segments"]] * 2, axis=1)},
+              lambda a: {k: v[:1] if k in ("tile", "n_segments", "total_time", "control_effort", "objective",
+                                           "qp_feasible") else v for k, v in a.items()}]
+    for craft in crafts:
+        for entry in entries:
+            key = entry.name.removesuffix(metadata.LISTING_SUFFIX)
+            save_arrays(entry, key, craft(load_arrays(entry, key, metadata._LISTING_ARRAYS)))
+        assert write() == shards and write() == []  # every shard read again, its listing stored again
     empty = tmp_path / "empty.listing"  # a shard with no sample stores zero-size arrays
     save_arrays(empty, "ab", {"origin": np.zeros((0, 3)), "tile": np.zeros(0, np.int64)})
     assert load_arrays(empty, "ab", {"origin": "<f8", "tile": "<i8"})["origin"].shape == (0, 3)
+
+
+def test_a_build_keeps_a_listing_of_each_shard_it_lists(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The driver passes its cache to the metadata: after a build, every listed shard has its listing there."""
+    monkeypatch.setenv("ALLOCGEN_CACHE", str(tmp_path / "cache"))
+    (tmp_path / "wf.yaml").write_text(WORKFLOW)
+    assert main(["build", str(tmp_path / "wf.yaml"), "--out", str(tmp_path / "data"), "--quiet", "--workers", "1"]) == 0
+    n = len(json.loads((tmp_path / "data" / "manifest.json").read_text())["shards"])
+    assert n == 2 and len(list((tmp_path / "cache" / "listings").glob("*.listing"))) == n
