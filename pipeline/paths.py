@@ -291,8 +291,9 @@ def plan_path(
     if not model.points_free(goal[None])[0]:
         return "goal_in_collision"
     seed = seed32(rng)  # drawn even for straight lines, so rng use does not depend on the map
-    if path_free(model, np.stack([start, goal]), fine):
-        return np.stack([start, goal])
+    line = np.stack([start, goal])
+    if path_free(model, line, fine):
+        return line
 
     raw = _solve(cfg, model, start, goal, seed, fine, counter, custom_motion)
     if isinstance(raw, str):
@@ -350,19 +351,16 @@ def _solve_locked(cfg, model, start, goal, seed, step, counter, custom_motion, o
     si.setStateValidityCheckingResolution(step / space.getMaximumExtent())  # used by custom_motion=False
     if custom_motion:
         motion = compiled_for(_motion, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, dist, free, geo)
+        counted = _motion_checker(model, step, counter) if counter is not None else None
 
         class _Motion(ob.MotionValidator):
             def checkMotion(self, a, b) -> bool:  # noqa: N802 (OMPL's name)
-                # _motion_checker's check, inlined: this is called about a thousand times per plan
+                # _motion_checker's verdict, inlined: this is called about a thousand times per plan
                 return motion(a[0], a[1], a[2], b[0], b[1], b[2], dist, free, geo) > 0
 
-        class _CountingMotion(ob.MotionValidator):  # the same, counting for a benchmark (~2.5% of a plan's CPU)
+        class _CountingMotion(ob.MotionValidator):  # for a benchmark's counter (~2.5% of a plan's CPU)
             def checkMotion(self, a, b) -> bool:  # noqa: N802
-                r = motion(a[0], a[1], a[2], b[0], b[1], b[2], dist, free, geo)
-                if r != 0:
-                    counter.motions += 1
-                    counter.points += abs(r)
-                return r > 0
+                return counted(a[0], a[1], a[2], b[0], b[1], b[2])
 
         si.setMotionValidator((_Motion if counter is None else _CountingMotion)(si))
     si.setup()
